@@ -343,6 +343,19 @@ class QueueSerial:
         with self._link._cond:
             return len(self._link._to_host)
 
+    def read_available(self):
+        """Every byte waiting now (b"" if none), never blocking: one lock instead of
+        ``in_waiting`` + ``read`` (the lockstep host's per-tick path)."""
+        link = self._link
+        if not self.is_open:
+            raise LinkError("QueueSerial: read on a closed port")
+        if not link._to_host:
+            return b""
+        with link._cond:
+            data = bytes(link._to_host)
+            link._to_host.clear()
+        return data
+
     def read(self, size=1):
         link = self._link
         if not self.is_open:
@@ -350,14 +363,18 @@ class QueueSerial:
         with link._cond:
             if not link._to_host and self.timeout != 0:
                 deadline = None if self.timeout is None else time.monotonic() + self.timeout
-                while not link._to_host and self.is_open:
-                    if deadline is None:
-                        link._cond.wait(0.1)
-                    else:
-                        left = deadline - time.monotonic()
-                        if left <= 0:
-                            break
-                        link._cond.wait(left)
+                link._waiting += 1
+                try:
+                    while not link._to_host and self.is_open:
+                        if deadline is None:
+                            link._cond.wait(0.1)
+                        else:
+                            left = deadline - time.monotonic()
+                            if left <= 0:
+                                break
+                            link._cond.wait(left)
+                finally:
+                    link._waiting -= 1
             buf = link._to_host
             n = min(size, len(buf))
             data = bytes(buf[:n])
@@ -419,6 +436,7 @@ class QueueLink(Link):
         self._cond = threading.Condition()
         self._to_fw = collections.deque()
         self._to_host = bytearray()
+        self._waiting = 0         # readers blocked in QueueSerial.read (under _cond)
         self._limit = host_buffer_limit
         self.path = None
         self.firmware = _FirmwareSide(self)
@@ -441,7 +459,7 @@ class QueueLink(Link):
     def _fw_write(self, data):
         if not data:
             return
-        data = self.to_host.apply(bytes(data))
+        data = self.to_host.apply(data if type(data) is bytes else bytes(data))
         if not data:
             return
         self.counters.bytes_to_host += len(data)
@@ -451,7 +469,8 @@ class QueueLink(Link):
                 self.counters.bytes_to_host_dropped += len(data) - max(room, 0)
                 data = data[:max(room, 0)]
             self._to_host += data
-            self._cond.notify_all()
+            if self._waiting:
+                self._cond.notify_all()
 
     def close(self):
         self.host.close()

@@ -82,6 +82,8 @@ class LockstepHost:
         self.counts = {}
         self.on_message = None
         self._codecs = {}
+        # QueueSerial.read_available: everything waiting in one call (else in_waiting+read)
+        self._take = getattr(port, "read_available", None)
 
     def _next_seq(self):
         self.seq = (self.seq + 1) & 0xFFFF
@@ -129,10 +131,17 @@ class LockstepHost:
     def poll(self):
         """Read and dispatch everything the firmware sent; returns the messages."""
         port = self.port
-        n = getattr(port, "in_waiting", 0)
-        if not n:
-            return ()
-        msgs = self.decoder.feed(port.read(n))
+        take = self._take
+        if take is not None:
+            data = take()
+            if not data:
+                return ()
+        else:
+            n = getattr(port, "in_waiting", 0)
+            if not n:
+                return ()
+            data = port.read(n)
+        msgs = self.decoder.feed(data)
         counts = self.counts
         for m in msgs:
             name = m.name

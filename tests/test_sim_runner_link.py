@@ -149,3 +149,30 @@ def test_queue_link_roundtrip_and_timeouts():
     link.close()
     with pytest.raises(LinkError):
         host.write(b"x")
+
+
+def test_queue_link_read_available_and_a_blocked_reader_is_woken():
+    import threading
+    link = QueueLink(timeout=30.0)
+    host = link.host
+    assert host.read_available() == b""
+    link.firmware.write(b"abc")
+    link.firmware.write(bytearray(b"de"))
+    assert host.read_available() == b"abcde"
+    assert host.read_available() == b"" and host.in_waiting == 0
+    # a reader blocked in read() (timeout 30 s) returns as soon as the firmware writes: the
+    # writer only notifies when someone waits, so this hangs 30 s if that count is wrong
+    got = []
+    t = threading.Thread(target=lambda: got.append((host.read(10),)))
+    t.start()
+    deadline = time.monotonic() + 2.0
+    while link._waiting == 0 and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert link._waiting == 1
+    link.firmware.write(b"xyz")
+    t.join(15.0)
+    assert not t.is_alive() and got[0][0] == b"xyz"
+    assert link._waiting == 0
+    link.close()
+    with pytest.raises(LinkError):
+        host.read_available()
