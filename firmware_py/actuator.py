@@ -170,8 +170,12 @@ def all_currents(tau, dq, i_lim, i_out, scale):
     Returns a bit mask of the saturated legs (scale < 1).
 
     One pass over the 12 joints does the unsaturated case (the same arithmetic as
-    ``leg_currents``); a leg with a current beyond its limit is then redone by
-    ``leg_currents`` (which recomputes the same currents and scales the leg)."""
+    ``leg_currents``); a leg with a current beyond its limit is then scaled here with
+    ``leg_currents``' own arithmetic, inlined: the factor of ``torque_scale_for_limit`` per
+    joint (the same operations in the same order), and, when the factor is below 1, the
+    scaled torques' currents as ``current_for_torque`` computes them, clamped. A factor of
+    exactly 1 leaves the torques as they are (t * 1.0 == t), so their currents are the
+    first pass's, only clamped. The tests pin this to ``leg_currents`` bit for bit."""
     inv_band = _INV_BAND
     c_nm = C_NM
     b_nm = B_NM_S
@@ -197,13 +201,72 @@ def all_currents(tau, dq, i_lim, i_out, scale):
         m = i_lim[j]
         if i > m or i < -m:
             over |= 1 << (j // 3)
+    if not over:
+        scale[0] = 1.0
+        scale[1] = 1.0
+        scale[2] = 1.0
+        scale[3] = 1.0
+        return 0
     sat = 0
     for leg in range(4):
-        if (over >> leg) & 1:
-            a = leg_currents(tau, dq, i_lim, i_out, 3 * leg)
-            scale[leg] = a
-            if a < 1.0:
-                sat |= 1 << leg
-        else:
+        if not (over >> leg) & 1:
             scale[leg] = 1.0
+            continue
+        b = 3 * leg
+        a = 1.0
+        for j in range(b, b + 3):
+            t = tau[j]
+            if t != 0.0:                      # (torque_scale_for_limit, inlined)
+                w = dq[j]
+                s = w * inv_band
+                if s > 1.0:
+                    s = 1.0
+                elif s < -1.0:
+                    s = -1.0
+                f = c_nm * s + b_nm * w
+                if t > 0.0:
+                    x = i_lim[j] * (k - el * s)
+                    if (t + f) <= x:
+                        continue
+                    x = (x - f) / t
+                elif t < 0.0:
+                    x = i_lim[j] * (k + el * s)
+                    if (t + f) >= -x:
+                        continue
+                    x = (x + f) / -t
+                else:
+                    continue
+                if x < a:
+                    a = x if x >= 0.0 else 0.0
+        scale[leg] = a
+        if a < 1.0:
+            sat |= 1 << leg
+            for j in range(b, b + 3):
+                t = tau[j] * a
+                tau[j] = t
+                w = dq[j]                     # (current_for_torque, inlined)
+                s = w * inv_band
+                if s > 1.0:
+                    s = 1.0
+                elif s < -1.0:
+                    s = -1.0
+                g = t + c_nm * s + b_nm * w
+                if g >= 0.0:
+                    i = g / (k - el * s)
+                else:
+                    i = g / (k + el * s)
+                m = i_lim[j]
+                if i > m:
+                    i = m
+                elif i < -m:
+                    i = -m
+                i_out[j] = i
+        else:
+            for j in range(b, b + 3):
+                i = i_out[j]
+                m = i_lim[j]
+                if i > m:
+                    i_out[j] = m
+                elif i < -m:
+                    i_out[j] = -m
     return sat

@@ -46,6 +46,9 @@ _TIME_MASK = const(0x3FFFFFFF)
 _MAX_FRAMES_PER_BUS = const(64)
 _ID_TORQUE = const(0x10)
 _ID_JPD = const(0x11)
+_IDX_LEG_SATURATED = const(9)       # safety.bit_index(STATUS_LEG_SATURATED)
+
+assert safety.bit_index(safety.STATUS_LEG_SATURATED) == _IDX_LEG_SATURATED
 
 NJ = const(12)
 # Motion command bounds (besides the configured gain caps and joint limits).
@@ -278,8 +281,12 @@ class Core:
                         tau[j] = 0.0
             sat = actuator.all_currents(tau, dq, sfty.i_lim, cur, self._scale)
             if sat:
+                # latch() is a no-op for a leg already reported while the bit is set
+                # (the common case of a leg that stays saturated): skip the call then.
+                reported = sfty.joint_masks[_IDX_LEG_SATURATED] if (
+                    sfty.status & safety.STATUS_LEG_SATURATED) else 0
                 for leg in range(4):
-                    if (sat >> leg) & 1:
+                    if (sat >> leg) & 1 and not (reported >> (3 * leg)) & 1:
                         sfty.latch(safety.STATUS_LEG_SATURATED, 3 * leg, self._scale[leg])
             if bad:
                 for j in range(NJ):
