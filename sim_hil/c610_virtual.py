@@ -31,6 +31,14 @@ _COUNTS_PER_OUTPUT_RAD = GEAR_RATIO * COUNTS_PER_TURN / _TWO_PI
 _RPM_PER_OUTPUT_RAD_S = GEAR_RATIO * 60.0 / _TWO_PI
 _FB = struct.Struct(">HhhH")
 _CMD = struct.Struct(">hhhh")
+# Bumped whenever any controller's fault flags change: the plant re-checks which buses have
+# a faulted controller (those take the Python path) only then.
+_fault_epoch = [0]
+
+
+def fault_epoch():
+    """A number that changes whenever any VirtualC610's fault flags change."""
+    return _fault_epoch[0]
 
 
 def command_frame_id(esc_id):
@@ -95,10 +103,30 @@ class VirtualC610:
         self.feedback_id = FEEDBACK_ID_BASE + esc_id
         self.setpoint_ma = 0
         self.commands = 0
-        self.feedback_stopped = False
-        self.encoder_stuck = False
+        self._feedback_stopped = False
+        self._encoder_stuck = False
         self._stuck_count = None
         self._last_count = None
+
+    @property
+    def feedback_stopped(self):
+        """Fault: the controller stays silent."""
+        return self._feedback_stopped
+
+    @feedback_stopped.setter
+    def feedback_stopped(self, on):
+        self._feedback_stopped = on
+        _fault_epoch[0] += 1
+
+    @property
+    def encoder_stuck(self):
+        """Fault: the angle stays at its last value and the speed reads 0."""
+        return self._encoder_stuck
+
+    @encoder_stuck.setter
+    def encoder_stuck(self, on):
+        self._encoder_stuck = on
+        _fault_epoch[0] += 1
 
     def theta_true(self, q_phys):
         """True output angle (rad, motor direction) for a physical joint angle."""

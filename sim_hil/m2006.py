@@ -41,6 +41,7 @@ import numpy as np
 
 from firmware_py import robot
 
+from . import accel
 from .errors import SimError
 
 GEAR_RATIO = robot.GEAR_RATIO
@@ -135,7 +136,17 @@ class M2006Bank:
         self._mean_gain = self.tau_s / self.dt_s * (1.0 - self._decay)
         self.enabled = [True] * n
         self._ones = [1.0] * n
+        self._bank_advance = accel.kernels().bank_advance
+        self._params = self.params
         self.reset()
+
+    @property
+    def params(self):
+        """The constants of ``accel.bank_advance`` for this bank (a tuple of floats)."""
+        return (self.dt_s, self.tau_s, self._decay, self._mean_gain, KT_NM_PER_A, GEAR_RATIO,
+                FRICTION_COULOMB_NM, FRICTION_LOAD_DEPENDENT, STICK_SPEED_RAD_S,
+                STICTION_FACTOR, RESISTANCE_OHM, _EMF_PER_OUTPUT_RAD_S,
+                _VOLTAGE_FREE_SPEED_RAD_S, VOLTAGE_LIMIT_V, _INV_R, CURRENT_LIMIT_A)
 
     def reset(self):
         """All currents and set-points to zero."""
@@ -200,92 +211,10 @@ class M2006Bank:
         ``signs[k] * speeds[k]`` (signs +/-1.0: joint-side speeds in); returns the drive
         torques times the signs (joint-side torques out)."""
         multi = self._advance_segments() if self._extra else None
-        h = self.dt_s
-        tau = self.tau_s
-        inv_tau = 1.0 / tau
-        inv_h = 1.0 / h
-        E = self._decay
-        G = self._mean_gain
-        exp = math.exp
-        u0s = self.setpoint_a
-        i0s = self.current_a
-        tds = self._td
-        u1s = self._u1
-        enabled = self.enabled
-        kt = KT_NM_PER_A
-        gear = GEAR_RATIO
-        f_c = FRICTION_COULOMB_NM
-        f_l = FRICTION_LOAD_DEPENDENT
-        stick = STICK_SPEED_RAD_S
-        stiction = STICTION_FACTOR
-        r_ohm = RESISTANCE_OHM
-        k_emf = _EMF_PER_OUTPUT_RAD_S
-        w_free = _VOLTAGE_FREE_SPEED_RAD_S
-        cur = []
-        mean_l = []
-        drive = []
-        level_l = []
-        power = []
-        joint = []
-        td_last = None
-        r = 0.0
-        k = 0
-        for sgn, speed in zip(signs, speeds):
-            w = sgn * speed
-            u0 = u0s[k]
-            d0 = i0s[k] - u0
-            u1 = u1s[k]
-            if multi is not None and k in multi:
-                i_end, mean = multi[k]
-            elif u1 is None:
-                i_end = u0 + d0 * E
-                mean = u0 + d0 * G
-            else:
-                # New set-point u1 from td into the step. Exact solution of the lag, with
-                # r = exp(-(h - td)/tau) and D = u0 - u1:
-                #   i(h) = u1 + D r + (i0 - u0) E,  mean = u1 + (i0 - u0) G + D (td + tau (1 - r))/h
-                td = tds[k]
-                if td != td_last:         # the motors of one frame share its arrival time
-                    r = exp((td - h) * inv_tau)
-                    td_last = td
-                dd = u0 - u1
-                i_end = u1 + dd * r + d0 * E
-                mean = u1 + d0 * G + dd * (td + tau - tau * r) * inv_h
-                u0s[k] = u1
-                u1s[k] = None
-                tds[k] = 0.0
-            emf = w * k_emf
-            # Set-points are within +/-10 A, so the lag stays there; only the back-EMF
-            # (voltage) limit can bind, above ~43 rad/s.
-            if w > w_free or w < -w_free:
-                hi = (VOLTAGE_LIMIT_V - emf) * _INV_R
-                if hi > CURRENT_LIMIT_A:
-                    hi = CURRENT_LIMIT_A
-                lo = (-VOLTAGE_LIMIT_V - emf) * _INV_R
-                if lo < -CURRENT_LIMIT_A:
-                    lo = -CURRENT_LIMIT_A
-                i_end = hi if i_end > hi else (lo if i_end < lo else i_end)
-                mean = hi if mean > hi else (lo if mean < lo else mean)
-            if not enabled[k]:
-                i_end = 0.0
-                mean = 0.0
-            k += 1
-            cur.append(i_end)
-            mean_l.append(mean)
-            tau_m = kt * mean
-            t_out = gear * tau_m
-            drive.append(t_out)
-            joint.append(sgn * t_out)
-            level = f_c + f_l * (tau_m if tau_m >= 0.0 else -tau_m)
-            if -stick < w < stick:
-                level *= stiction
-            level_l.append(level)
-            power.append(mean * (r_ohm * mean + emf))
-        self.current_a = cur
-        self.mean_current_a = mean_l
-        self.drive_torque_nm = drive
-        self.friction_level_nm = level_l
-        self.power_w = power
+        (self.current_a, self.mean_current_a, self.drive_torque_nm, self.friction_level_nm,
+         self.power_w, joint) = self._bank_advance(
+            self.setpoint_a, self.current_a, self._td, self._u1, self.enabled, signs, speeds,
+            multi, self._params)
         return joint
 
     def _advance_segments(self):

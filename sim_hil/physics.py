@@ -29,7 +29,7 @@ import numpy as np
 
 from firmware_py import kinematics, robot
 
-from . import m2006
+from . import accel, m2006
 from .errors import SimError
 
 TIMESTEP_S = 0.001
@@ -239,6 +239,7 @@ class RobotPhysics:
         self.dq = self.data.qvel[6:18]
         self._frictionloss = self.model.dof_frictionloss[6:18]
         self._ctrl = self.data.ctrl
+        self._put = accel.kernels().put_f64
         self.base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "base")
         self._suspend_eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, SUSPEND_WELD)
         self._s_gyro = m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "imu_gyro")]
@@ -290,8 +291,12 @@ class RobotPhysics:
 
     def step(self, joint_torque_nm, friction_level_nm):
         """Apply joint torques (Nm) and dry-friction limits (Nm), advance one timestep."""
-        self._ctrl[:] = joint_torque_nm
-        self._frictionloss[:] = friction_level_nm
+        if type(joint_torque_nm) is list and type(friction_level_nm) is list:
+            self._put(self._ctrl, joint_torque_nm)          # the plant's lists: no numpy
+            self._put(self._frictionloss, friction_level_nm)
+        else:
+            self._ctrl[:] = joint_torque_nm
+            self._frictionloss[:] = friction_level_nm
         mujoco.mj_step(self.model, self.data)
 
     @property

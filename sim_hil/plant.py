@@ -38,7 +38,7 @@ import numpy as np
 
 from firmware_py import robot
 
-from . import c610_virtual, canbus, m2006, physics
+from . import accel, c610_virtual, canbus, m2006, physics
 from .errors import SimError
 
 SCENES = ("flat", "dyno")
@@ -215,8 +215,20 @@ class Plant:
                 r[c.frame_id].append((k, c, c.slot))
             self._routes.append(r)
         self.faults = PlantFaults(self)
+        # Kernels (sim_hil.accel: C or the Python references), and per bus whether no
+        # controller on it is faulted (then the bus_stream kernel applies), re-checked when
+        # c610_virtual.fault_epoch() changes.
+        self._k = accel.kernels()
+        self.accel_backend = self._k.name
+        self._fault_epoch = None
+        self._bus_clean = [True] * robot.NUM_BUSES
         self._sample_imu()
         self._closed = False
+
+    def _check_faults(self):
+        self._fault_epoch = c610_virtual.fault_epoch()
+        self._bus_clean = [not any(c.encoder_stuck or c.feedback_stopped
+                                   for _, c in self._bus_c610s[b]) for b in self._bus_range]
 
     # ---- lockstep ---------------------------------------------------------------------
     @property
@@ -246,167 +258,37 @@ class Plant:
             q = [self._sign_l[0] * d.angle_rad]
             dq = [self._sign_l[0] * d.speed_rad_s]
         cur = bank.current_a
-        memo = self._fb_memo
-        floor = math.floor
-        pack = _FB_STRUCT.pack
-        S16, S15, C16, bits_fixed = self._bit_tables
+        if self._fault_epoch != c610_virtual.fault_epoch():
+            self._check_faults()
+        clean = self._bus_clean
+        bus_stream = self._k.bus_stream
         deliver_many = self._deliver_many
         for b in self._bus_range:
             tb = timing[b]
-            routes = self._routes[b]
-            # The firmware's command frames (ready at t0), with their lengths; key = the
-            # arbitration order (ID, then queue position).
-            cmds = []
-            pos = 0
-            stream = not tb._pending and tb._in_flight is None and tb._free_us <= t0
-            fb_min = self._fb_min[b]
-            last = self._cmd_memo[b]       # can_id -> (data, bits, header) of its last frame
-            for can_id, data in transport.take_sent(b):
-                m = last.get(can_id)
-                if m is not None and m[0] == data:
-                    nb = m[1]
-                else:
-                    if len(data) == 8:
-                        # canbus.frame_bits_words(can_id, *words), inlined; the ID's header
-                        # state is kept in the memo
-                        hdr = m[2] if m is not None else None
-                        if hdr is None:
-                            hdr = canbus.frame_header(can_id, 8)
-                        w0, w1, w2, w3 = _WORDS_STRUCT.unpack(data)
-                        crc, nb, s = hdr
-                        crc = C16[(crc << 1) ^ w0]
-                        x = S16[(s << 16) | w0]
-                        crc = C16[(crc << 1) ^ w1]
-                        y = S16[((x & 7) << 16) | w1]
-                        crc = C16[(crc << 1) ^ w2]
-                        z = S16[((y & 7) << 16) | w2]
-                        crc = C16[(crc << 1) ^ w3]
-                        s = S16[((z & 7) << 16) | w3]
-                        nb += (bits_fixed + (x >> 3) + (y >> 3) + (z >> 3) + (s >> 3)
-                               + (S15[((s & 7) << 15) | crc] >> 3))
-                    else:
-                        hdr = None
-                        nb = canbus.frame_bits(can_id, data)
-                    if len(last) > 64:
-                        last.clear()
-                    last[can_id] = (data, nb, hdr)
-                if can_id >= fb_min:
-                    stream = False
-                cmds.append(((can_id << 32) | pos, can_id, data, _CMD, None, nb))
-                pos += 1
-            if stream:
-                # The bus is idle at t0 and every command ID is below the feedback IDs
-                # (ascending in plan order), so the arbitration order is known without
-                # sorting: stream the frames through CanBusTiming.transmit_window's loop
-                # (same arithmetic, same state; see CanBusTiming._stream_state/_end_stream).
+            sent = transport.take_sent(b)
+            if clean[b] and not tb._pending and tb._in_flight is None and tb._free_us <= t0:
+                # The bus is idle at t0 and no controller on it is faulted: the kernel
+                # streams its frames in arbitration order (None: it does not apply).
                 ws, upb, late_after, drop, rng = tb._stream_state(t0)
-                if len(cmds) > 1:
-                    cmds.sort()
-                t = t0
-                busy = 0.0
-                n_bits = 0
-                started = 0
-                n_late = 0
-                n_drop = 0
-                flight = None
-                rest = []
-                for f in cmds:
-                    if t >= t1:
-                        rest.append(f)
-                        continue
-                    nb = f[5]
-                    done = t + nb * upb
-                    n_bits += nb
-                    started += 1
-                    if done > t1:
-                        busy += t1 - (t if t > ws else ws)
-                        flight = (t, done, [t0, -1, f[1], f[2], _CMD, None])
-                        t = done
-                        continue
-                    busy += done - (t if t > ws else ws)
-                    t = done
-                    if done > late_after:
-                        n_late += 1
-                    if drop > 0.0 and rng() < drop:
-                        n_drop += 1
-                    else:
-                        self._command(routes, f[1], f[2], (done - t0) * 1e-6)
-                to_fw = []
-            else:
-                frames = cmds
-            for k, c, fid, sign, mount, ka, hdr in self._bus_fb[b]:
-                # VirtualC610.feedback, inlined (same arithmetic)
-                count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
-                rpm = round(sign * dq[k] * _RPM_PER_OUTPUT_RAD_S)
-                if rpm > 32767 or rpm < -32768:
-                    rpm = 32767 if rpm > 0 else -32768
-                ma = round(cur[k] * 1000.0)
-                if ma > 32767 or ma < -32768:
-                    ma = 32767 if ma > 0 else -32768
-                if c.encoder_stuck or c.feedback_stopped:
-                    fr = c.feedback_from(count, rpm, ma)
-                    if fr is None:
-                        continue
-                    nb = canbus.frame_bits(fid, fr[1])
-                else:
-                    c._last_count = count
-                    w1 = rpm & 0xFFFF
-                    w2 = ma & 0xFFFF
-                    key = (count << 32) | (w1 << 16) | w2
-                    m = memo[k]          # the frame is often the same as a millisecond ago
-                    if m[0] != key:
-                        # canbus.frame_bits_words(fid, count, w1, w2, 0, hdr), inlined
-                        crc, nb, s = hdr
-                        crc = C16[(crc << 1) ^ count]
-                        x = S16[(s << 16) | count]
-                        crc = C16[(crc << 1) ^ w1]
-                        y = S16[((x & 7) << 16) | w1]
-                        crc = C16[(crc << 1) ^ w2]
-                        z = S16[((y & 7) << 16) | w2]
-                        crc = C16[crc << 1]
-                        s = S16[(z & 7) << 16]
-                        nb += (bits_fixed + (x >> 3) + (y >> 3) + (z >> 3) + (s >> 3)
-                               + (S15[((s & 7) << 15) | crc] >> 3))
-                        m = memo[k] = (key, (fid, pack(count, rpm, ma, 0)), nb)
-                    _, fr, nb = m
-                if not stream:
-                    frames.append((ka | pos, fid, fr[1], fr, k, nb))
-                elif t >= t1:
-                    rest.append((ka | pos, fid, fr[1], fr, k, nb))
-                else:
-                    done = t + nb * upb
-                    n_bits += nb
-                    started += 1
-                    if done > t1:
-                        busy += t1 - (t if t > ws else ws)
-                        flight = (t, done, [t0, -1, fid, fr[1], fr, k])
-                        t = done
-                    else:
-                        busy += done - (t if t > ws else ws)
-                        t = done
-                        if done > late_after:
-                            n_late += 1
-                        if drop > 0.0 and rng() < drop:
-                            n_drop += 1
+                res = bus_stream(t0, t1, sent, self._fb_min[b], self._bus_fb[b], q, dq, cur,
+                                 self._fb_memo, ws, upb, late_after, drop, rng, _CMD)
+                if res is not None:
+                    (commands, to_fw, pos, t, started, n_bits, n_late, n_drop, busy, flight,
+                     rest) = res
+                    tb._end_stream(t0, t1, pos, t, started, n_bits, n_late, n_drop, busy,
+                                   flight, rest)
+                    if commands:
+                        routes = self._routes[b]
+                        for can_id, data, at in commands:
+                            self._command(routes, can_id, data, at)
+                    if to_fw:
+                        if deliver_many is not None:
+                            deliver_many(b, to_fw)
                         else:
-                            to_fw.append(fr)
-                pos += 1
-            if stream:
-                tb._end_stream(t0, t1, pos, t, started, n_bits, n_late, n_drop, busy, flight,
-                               rest)
-            else:
-                to_fw = []
-                for t_done, can_id, data, sink in tb.transmit_window(t0, t1, frames):
-                    if sink is _CMD:
-                        self._command(routes, can_id, data, (t_done - t0) * 1e-6)
-                    else:
-                        to_fw.append(sink)
-            if to_fw:
-                if deliver_many is not None:
-                    deliver_many(b, to_fw)
-                else:
-                    for can_id, data in to_fw:
-                        transport.deliver(b, can_id, data)
+                            for can_id, data in to_fw:
+                                transport.deliver(b, can_id, data)
+                    continue
+            self._bus_general(b, t0, t1, sent, q, dq, cur)
         # M2006Bank.advance for joint-side speeds, returning joint-side torques (the same
         # products as sign * dq in, sign * drive out).
         joint_torque = bank._advance(dq, self._sign_l)
@@ -417,6 +299,171 @@ class Plant:
         self._t_us = t1
         self.steps += 1
         self._sample_imu()
+
+    def _bus_general(self, b, t0, t1, sent, q, dq, cur):
+        """Bus ``b``'s millisecond in Python: any fault, any bus state (the reference of the
+        bus_stream kernel's case, and the only path for the rest)."""
+        tb = self._timing[b]
+        transport = self._transport
+        memo = self._fb_memo
+        floor = math.floor
+        pack = _FB_STRUCT.pack
+        S16, S15, C16, bits_fixed = self._bit_tables
+        deliver_many = self._deliver_many
+        routes = self._routes[b]
+        # The firmware's command frames (ready at t0), with their lengths; key = the
+        # arbitration order (ID, then queue position).
+        cmds = []
+        pos = 0
+        stream = not tb._pending and tb._in_flight is None and tb._free_us <= t0
+        fb_min = self._fb_min[b]
+        last = self._cmd_memo[b]       # can_id -> (data, bits, header) of its last frame
+        for can_id, data in sent:
+            m = last.get(can_id)
+            if m is not None and m[0] == data:
+                nb = m[1]
+            else:
+                if len(data) == 8:
+                    # canbus.frame_bits_words(can_id, *words), inlined; the ID's header
+                    # state is kept in the memo
+                    hdr = m[2] if m is not None else None
+                    if hdr is None:
+                        hdr = canbus.frame_header(can_id, 8)
+                    w0, w1, w2, w3 = _WORDS_STRUCT.unpack(data)
+                    crc, nb, s = hdr
+                    crc = C16[(crc << 1) ^ w0]
+                    x = S16[(s << 16) | w0]
+                    crc = C16[(crc << 1) ^ w1]
+                    y = S16[((x & 7) << 16) | w1]
+                    crc = C16[(crc << 1) ^ w2]
+                    z = S16[((y & 7) << 16) | w2]
+                    crc = C16[(crc << 1) ^ w3]
+                    s = S16[((z & 7) << 16) | w3]
+                    nb += (bits_fixed + (x >> 3) + (y >> 3) + (z >> 3) + (s >> 3)
+                           + (S15[((s & 7) << 15) | crc] >> 3))
+                else:
+                    hdr = None
+                    nb = canbus.frame_bits(can_id, data)
+                if len(last) > 64:
+                    last.clear()
+                last[can_id] = (data, nb, hdr)
+            if can_id >= fb_min:
+                stream = False
+            cmds.append(((can_id << 32) | pos, can_id, data, _CMD, None, nb))
+            pos += 1
+        if stream:
+            # The bus is idle at t0 and every command ID is below the feedback IDs
+            # (ascending in plan order), so the arbitration order is known without
+            # sorting: stream the frames through CanBusTiming.transmit_window's loop
+            # (same arithmetic, same state; see CanBusTiming._stream_state/_end_stream).
+            ws, upb, late_after, drop, rng = tb._stream_state(t0)
+            if len(cmds) > 1:
+                cmds.sort()
+            t = t0
+            busy = 0.0
+            n_bits = 0
+            started = 0
+            n_late = 0
+            n_drop = 0
+            flight = None
+            rest = []
+            for f in cmds:
+                if t >= t1:
+                    rest.append(f)
+                    continue
+                nb = f[5]
+                done = t + nb * upb
+                n_bits += nb
+                started += 1
+                if done > t1:
+                    busy += t1 - (t if t > ws else ws)
+                    flight = (t, done, [t0, -1, f[1], f[2], _CMD, None])
+                    t = done
+                    continue
+                busy += done - (t if t > ws else ws)
+                t = done
+                if done > late_after:
+                    n_late += 1
+                if drop > 0.0 and rng() < drop:
+                    n_drop += 1
+                else:
+                    self._command(routes, f[1], f[2], (done - t0) * 1e-6)
+            to_fw = []
+        else:
+            frames = cmds
+        for k, c, fid, sign, mount, ka, hdr in self._bus_fb[b]:
+            # VirtualC610.feedback, inlined (same arithmetic)
+            count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
+            rpm = round(sign * dq[k] * _RPM_PER_OUTPUT_RAD_S)
+            if rpm > 32767 or rpm < -32768:
+                rpm = 32767 if rpm > 0 else -32768
+            ma = round(cur[k] * 1000.0)
+            if ma > 32767 or ma < -32768:
+                ma = 32767 if ma > 0 else -32768
+            if c.encoder_stuck or c.feedback_stopped:
+                fr = c.feedback_from(count, rpm, ma)
+                if fr is None:
+                    continue
+                nb = canbus.frame_bits(fid, fr[1])
+            else:
+                c._last_count = count
+                w1 = rpm & 0xFFFF
+                w2 = ma & 0xFFFF
+                key = (count << 32) | (w1 << 16) | w2
+                m = memo[k]          # the frame is often the same as a millisecond ago
+                if m[0] != key:
+                    # canbus.frame_bits_words(fid, count, w1, w2, 0, hdr), inlined
+                    crc, nb, s = hdr
+                    crc = C16[(crc << 1) ^ count]
+                    x = S16[(s << 16) | count]
+                    crc = C16[(crc << 1) ^ w1]
+                    y = S16[((x & 7) << 16) | w1]
+                    crc = C16[(crc << 1) ^ w2]
+                    z = S16[((y & 7) << 16) | w2]
+                    crc = C16[crc << 1]
+                    s = S16[(z & 7) << 16]
+                    nb += (bits_fixed + (x >> 3) + (y >> 3) + (z >> 3) + (s >> 3)
+                           + (S15[((s & 7) << 15) | crc] >> 3))
+                    m = memo[k] = (key, (fid, pack(count, rpm, ma, 0)), nb)
+                _, fr, nb = m
+            if not stream:
+                frames.append((ka | pos, fid, fr[1], fr, k, nb))
+            elif t >= t1:
+                rest.append((ka | pos, fid, fr[1], fr, k, nb))
+            else:
+                done = t + nb * upb
+                n_bits += nb
+                started += 1
+                if done > t1:
+                    busy += t1 - (t if t > ws else ws)
+                    flight = (t, done, [t0, -1, fid, fr[1], fr, k])
+                    t = done
+                else:
+                    busy += done - (t if t > ws else ws)
+                    t = done
+                    if done > late_after:
+                        n_late += 1
+                    if drop > 0.0 and rng() < drop:
+                        n_drop += 1
+                    else:
+                        to_fw.append(fr)
+            pos += 1
+        if stream:
+            tb._end_stream(t0, t1, pos, t, started, n_bits, n_late, n_drop, busy, flight,
+                           rest)
+        else:
+            to_fw = []
+            for t_done, can_id, data, sink in tb.transmit_window(t0, t1, frames):
+                if sink is _CMD:
+                    self._command(routes, can_id, data, (t_done - t0) * 1e-6)
+                else:
+                    to_fw.append(sink)
+        if to_fw:
+            if deliver_many is not None:
+                deliver_many(b, to_fw)
+            else:
+                for can_id, data in to_fw:
+                    transport.deliver(b, can_id, data)
 
     def _command(self, routes, can_id, data, at):
         """A command frame reaching the C610s ``at`` s into the step (VirtualC610.

@@ -1,0 +1,723 @@
+/* Compiled kernels of the emulator plant's per-millisecond work (see sim_hil/accel.py).
+ *
+ * Each function here has a pure-Python reference of the same name and signature in
+ * sim_hil/accel.py, and must equal it bit for bit: the same floating-point operations in the
+ * same order (built with -ffp-contract=off, no -ffast-math), libm floor/fmod/exp, Python's
+ * round() as nearbyint (half to even under the default rounding mode), Python's int % as a
+ * floored modulo, and the same exceptions where Python would raise.  Policy (fault paths,
+ * the general arbitration path, when to call what) stays in Python.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define COUNTS_PER_TURN 8192.0
+#define MAX_STREAM_CMDS 64
+
+/* ---- CAN frame length: CRC-15 + bit stuffing, table driven (byte at a time) ---------- */
+static uint8_t T8[8 * 256];      /* (stuff count << 3) | new state, 8 bits from a state */
+static uint8_t T7[8 * 128];      /* the same for 7 bits (the CRC's top 7 bits) */
+static uint16_t CRC8[256];       /* CRC-15 register after 8 more bits */
+static uint32_t HDR[2048 * 9];   /* header state per (ID, DLC): crc | count << 16 | state << 24 */
+static double COUNTS_PER_OUTPUT_RAD, RPM_PER_OUTPUT_RAD_S;
+static PyObject *str_last_count;
+
+static void stuff_step(int state, int value, int nbits, int *count_out, int *state_out)
+{
+    int last = (state >> 2) & 1, run = (state & 3) + 1, count = 0;
+    for (int k = nbits - 1; k >= 0; k--) {
+        int b = (value >> k) & 1;
+        if (b == last) {
+            run++;
+        } else {
+            last = b;
+            run = 1;
+        }
+        if (run == 5) {
+            count++;
+            last = 1 - b;
+            run = 1;
+        }
+    }
+    *count_out = count;
+    *state_out = 4 * last + run - 1;
+}
+
+static void build_tables(void)
+{
+    int c, ns;
+    for (int s = 0; s < 8; s++) {
+        for (int v = 0; v < 256; v++) {
+            stuff_step(s, v, 8, &c, &ns);
+            T8[(s << 8) | v] = (uint8_t)((c << 3) | ns);
+        }
+        for (int v = 0; v < 128; v++) {
+            stuff_step(s, v, 7, &c, &ns);
+            T7[(s << 7) | v] = (uint8_t)((c << 3) | ns);
+        }
+    }
+    for (int t = 0; t < 256; t++) {
+        int r = t << 7;
+        for (int i = 0; i < 8; i++) {
+            r = (r & 0x4000) ? ((r << 1) ^ 0x4599) : (r << 1);
+            r &= 0x7FFF;
+        }
+        CRC8[t] = (uint16_t)r;
+    }
+    for (int id = 0; id < 2048; id++) {
+        for (int dlc = 0; dlc <= 8; dlc++) {
+            int bits[19], n = 0;
+            bits[n++] = 0;
+            for (int k = 0; k < 11; k++)
+                bits[n++] = (id >> (10 - k)) & 1;
+            bits[n++] = 0;
+            bits[n++] = 0;
+            bits[n++] = 0;
+            for (int k = 0; k < 4; k++)
+                bits[n++] = (dlc >> (3 - k)) & 1;
+            int crc = 0, count = 0, last = -1, run = 0;
+            for (int i = 0; i < n; i++) {
+                int b = bits[i];
+                int nxt = b ^ ((crc >> 14) & 1);
+                crc = (crc << 1) & 0x7FFF;
+                if (nxt)
+                    crc ^= 0x4599;
+                if (b == last) {
+                    run++;
+                } else {
+                    last = b;
+                    run = 1;
+                }
+                if (run == 5) {
+                    count++;
+                    last = 1 - b;
+                    run = 1;
+                }
+            }
+            HDR[id * 9 + dlc] = (uint32_t)crc | ((uint32_t)count << 16)
+                                | ((uint32_t)(4 * last + run - 1) << 24);
+        }
+    }
+}
+
+static long frame_bits_raw(long can_id, const unsigned char *data, Py_ssize_t len)
+{
+    uint32_t h = HDR[can_id * 9 + len];
+    int crc = (int)(h & 0x7FFF), count = (int)((h >> 16) & 0xFF), s = (int)(h >> 24);
+    for (Py_ssize_t i = 0; i < len; i++) {
+        int b = data[i];
+        crc = ((crc << 8) & 0x7FFF) ^ CRC8[((crc >> 7) ^ b) & 0xFF];
+        int v = T8[(s << 8) | b];
+        count += v >> 3;
+        s = v & 7;
+    }
+    int v = T7[(s << 7) | (crc >> 8)];
+    count += v >> 3;
+    v = T8[((v & 7) << 8) | (crc & 0xFF)];
+    count += v >> 3;
+    return 19 + 8 * (long)len + 15 + count + 13;
+}
+
+static PyObject *py_frame_bits(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "frame_bits(can_id, data) takes 2 arguments");
+        return NULL;
+    }
+    long can_id = PyLong_AsLong(args[0]);
+    if (can_id == -1 && PyErr_Occurred())
+        return NULL;
+    if (can_id < 0 || can_id > 0x7FF) {
+        PyErr_Format(PyExc_ValueError, "frame_bits: can_id must be 0..0x7FF, got %ld", can_id);
+        return NULL;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[1], &view, PyBUF_SIMPLE) < 0)
+        return NULL;
+    if (view.len > 8) {
+        PyBuffer_Release(&view);
+        PyErr_Format(PyExc_ValueError, "frame_bits: data must be at most 8 bytes, got %zd",
+                     view.len);
+        return NULL;
+    }
+    long nb = frame_bits_raw(can_id, (const unsigned char *)view.buf, view.len);
+    PyBuffer_Release(&view);
+    return PyLong_FromLong(nb);
+}
+
+/* ---- C610 feedback quantisation ------------------------------------------------------ */
+/* Python's round(x) for a float: nearbyint (half to even), the same errors. */
+static int py_round_check(double x)
+{
+    if (isnan(x)) {
+        PyErr_SetString(PyExc_ValueError, "cannot convert float NaN to integer");
+        return -1;
+    }
+    if (isinf(x)) {
+        PyErr_SetString(PyExc_OverflowError, "cannot convert float infinity to integer");
+        return -1;
+    }
+    return 0;
+}
+
+static double clamp16(double r)
+{
+    if (r > 32767.0 || r < -32768.0)
+        r = r > 0 ? 32767.0 : -32768.0;
+    return r;
+}
+
+/* count = floor(sign * (q + mount) * C) % 8192; rpm = round(sign * dq * R) and mA =
+ * round(cur * 1000) saturated to int16. */
+static int quantise(double sign, double mount, double q, double dq, double cur, long *count,
+                    long *rpm, long *ma)
+{
+    double x = sign * (q + mount) * COUNTS_PER_OUTPUT_RAD;
+    if (py_round_check(x) < 0)
+        return -1;
+    double r = fmod(floor(x), COUNTS_PER_TURN);   /* exact for every finite double */
+    if (r < 0.0)
+        r += COUNTS_PER_TURN;
+    *count = (long)r;
+    double y = sign * dq * RPM_PER_OUTPUT_RAD_S;
+    if (py_round_check(y) < 0)
+        return -1;
+    *rpm = (long)clamp16(nearbyint(y));
+    double z = cur * 1000.0;
+    if (py_round_check(z) < 0)
+        return -1;
+    *ma = (long)clamp16(nearbyint(z));
+    return 0;
+}
+
+static int as_double(PyObject *o, double *out)
+{
+    double v = PyFloat_AsDouble(o);
+    if (v == -1.0 && PyErr_Occurred())
+        return -1;
+    *out = v;
+    return 0;
+}
+
+static PyObject *py_feedback_values(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    double v[5];
+    long count, rpm, ma;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError,
+                        "feedback_values(sign, mount_rad, q, dq, current_a) takes 5 arguments");
+        return NULL;
+    }
+    for (int i = 0; i < 5; i++)
+        if (as_double(args[i], &v[i]) < 0)
+            return NULL;
+    if (quantise(v[0], v[1], v[2], v[3], v[4], &count, &rpm, &ma) < 0)
+        return NULL;
+    return Py_BuildValue("(lll)", count, rpm, ma);
+}
+
+/* ---- one bus's millisecond, streamed (see accel.bus_stream) --------------------------- */
+typedef struct {
+    long id;
+    long pos;
+    long nb;
+    PyObject *data;    /* borrowed from the sent list */
+} Cmd;
+
+static int list_double(PyObject *list, Py_ssize_t k, double *out)
+{
+    if (!PyList_Check(list) || k < 0 || k >= PyList_GET_SIZE(list)) {
+        PyErr_SetString(PyExc_IndexError, "list index out of range");
+        return -1;
+    }
+    return as_double(PyList_GET_ITEM(list, k), out);
+}
+
+static PyObject *make_frame_tuple(long key_id, long pos, PyObject *id_obj, PyObject *data,
+                                  PyObject *sink, PyObject *mailbox, long nb)
+{
+    /* (can_id << 32 | pos, can_id, data, sink, mailbox, nbits) */
+    PyObject *key = PyLong_FromLongLong(((long long)key_id << 32) | pos);
+    if (key == NULL)
+        return NULL;
+    return Py_BuildValue("(NOOOOl)", key, id_obj, data, sink, mailbox, nb);
+}
+
+/* bus_stream(t0, t1, sent, fb_min, plan, q, dq, cur, memo, ws, upb, late_after, drop, rng,
+ *            cmd_sink) */
+static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 15) {
+        PyErr_SetString(PyExc_TypeError, "bus_stream takes 15 arguments");
+        return NULL;
+    }
+    PyObject *t0_obj = args[0], *sent = args[2], *plan = args[4];
+    PyObject *q = args[5], *dq = args[6], *cur = args[7], *memo = args[8];
+    PyObject *rng = args[13], *cmd_sink = args[14];
+    double t0d, t1d, ws, upb, late_after, drop;
+    long fb_min;
+    if (as_double(args[0], &t0d) < 0 || as_double(args[1], &t1d) < 0
+        || as_double(args[9], &ws) < 0 || as_double(args[10], &upb) < 0
+        || as_double(args[11], &late_after) < 0 || as_double(args[12], &drop) < 0)
+        return NULL;
+    fb_min = PyLong_AsLong(args[3]);
+    if (fb_min == -1 && PyErr_Occurred())
+        return NULL;
+    if (!PyList_Check(plan) || !PyList_Check(memo)) {
+        PyErr_SetString(PyExc_TypeError, "bus_stream: plan and memo must be lists");
+        return NULL;
+    }
+    PyObject *sent_fast = PySequence_Fast(sent, "bus_stream: sent must be a sequence");
+    if (sent_fast == NULL)
+        return NULL;
+    Py_ssize_t n_cmd = PySequence_Fast_GET_SIZE(sent_fast);
+    PyObject **items = PySequence_Fast_ITEMS(sent_fast);
+    Cmd cmds[MAX_STREAM_CMDS];
+    if (n_cmd > MAX_STREAM_CMDS)
+        goto cannot;
+    /* Anything the streamed path does not cover goes back to the caller (None) before any
+     * state has changed. */
+    for (Py_ssize_t i = 0; i < n_cmd; i++) {
+        PyObject *f = items[i];
+        if (!PyTuple_Check(f) || PyTuple_GET_SIZE(f) != 2 || !PyLong_CheckExact(PyTuple_GET_ITEM(f, 0))
+            || !PyBytes_CheckExact(PyTuple_GET_ITEM(f, 1)))
+            goto cannot;
+        long id = PyLong_AsLong(PyTuple_GET_ITEM(f, 0));
+        Py_ssize_t len = PyBytes_GET_SIZE(PyTuple_GET_ITEM(f, 1));
+        if (id < 0 || id > 0x7FF || len > 8 || id >= fb_min) {
+            PyErr_Clear();
+            goto cannot;
+        }
+        cmds[i].id = id;
+        cmds[i].pos = (long)i;
+        cmds[i].data = PyTuple_GET_ITEM(f, 1);
+        cmds[i].nb = frame_bits_raw(id, (const unsigned char *)PyBytes_AS_STRING(cmds[i].data),
+                                    len);
+    }
+    /* arbitration order: by ID, then queue position (insertion sort is stable) */
+    for (Py_ssize_t i = 1; i < n_cmd; i++) {
+        Cmd c = cmds[i];
+        Py_ssize_t j = i - 1;
+        while (j >= 0 && cmds[j].id > c.id) {
+            cmds[j + 1] = cmds[j];
+            j--;
+        }
+        cmds[j + 1] = c;
+    }
+
+    PyObject *cmds_out = PyList_New(0), *to_fw = PyList_New(0), *rest = PyList_New(0);
+    PyObject *flight = NULL, *result = NULL;
+    if (cmds_out == NULL || to_fw == NULL || rest == NULL)
+        goto fail;
+    double t = t0d, busy = 0.0;
+    int t_is_t0 = 1;             /* t is still the int t0 (nothing started yet) */
+    long n_bits = 0, started = 0, n_late = 0, n_drop = 0, pos = (long)n_cmd;
+
+#define T_OBJ() (t_is_t0 ? (Py_INCREF(t0_obj), t0_obj) : PyFloat_FromDouble(t))
+    /* One frame through the bus; on delivery runs DELIVER. */
+#define STREAM_FRAME(NB, MAKE_REST, MAKE_FLIGHT_ENTRY, DELIVER)                     \
+    do {                                                                             \
+        if (t >= t1d) {                                                              \
+            PyObject *rf_ = MAKE_REST;                                               \
+            if (rf_ == NULL || PyList_Append(rest, rf_) < 0) {                       \
+                Py_XDECREF(rf_);                                                     \
+                goto fail;                                                           \
+            }                                                                        \
+            Py_DECREF(rf_);                                                          \
+            break;                                                                   \
+        }                                                                            \
+        double done_ = t + (double)(NB) * upb;                                       \
+        n_bits += (NB);                                                              \
+        started++;                                                                   \
+        if (done_ > t1d) {                                                           \
+            busy += t1d - (t > ws ? t : ws);                                         \
+            PyObject *entry_ = MAKE_FLIGHT_ENTRY;                                    \
+            PyObject *tobj_ = entry_ ? T_OBJ() : NULL;                               \
+            Py_XDECREF(flight);                                                      \
+            flight = tobj_ ? Py_BuildValue("(NdN)", tobj_, done_, entry_) : NULL;    \
+            if (flight == NULL) {                                                    \
+                if (!tobj_)                                                          \
+                    Py_XDECREF(entry_);                                              \
+                goto fail;                                                           \
+            }                                                                        \
+            t = done_;                                                               \
+            t_is_t0 = 0;                                                             \
+            break;                                                                   \
+        }                                                                            \
+        busy += done_ - (t > ws ? t : ws);                                           \
+        t = done_;                                                                   \
+        t_is_t0 = 0;                                                                 \
+        if (done_ > late_after)                                                      \
+            n_late++;                                                                \
+        if (drop > 0.0) {                                                            \
+            PyObject *r_ = PyObject_CallNoArgs(rng);                                 \
+            if (r_ == NULL)                                                          \
+                goto fail;                                                           \
+            double rv_ = PyFloat_AsDouble(r_);                                       \
+            Py_DECREF(r_);                                                           \
+            if (rv_ == -1.0 && PyErr_Occurred())                                     \
+                goto fail;                                                           \
+            if (rv_ < drop) {                                                        \
+                n_drop++;                                                            \
+                break;                                                               \
+            }                                                                        \
+        }                                                                            \
+        DELIVER;                                                                     \
+    } while (0)
+
+    for (Py_ssize_t i = 0; i < n_cmd; i++) {
+        Cmd *c = &cmds[i];
+        PyObject *id_obj = PyTuple_GET_ITEM(items[c->pos], 0);
+        STREAM_FRAME(c->nb,
+                     make_frame_tuple(c->id, c->pos, id_obj, c->data, cmd_sink, Py_None, c->nb),
+                     Py_BuildValue("[OiOOOO]", t0_obj, -1, id_obj, c->data, cmd_sink, Py_None),
+                     {
+                         PyObject *d_ = Py_BuildValue("(OOd)", id_obj, c->data,
+                                                      (done_ - t0d) * 1e-6);
+                         if (d_ == NULL || PyList_Append(cmds_out, d_) < 0) {
+                             Py_XDECREF(d_);
+                             goto fail;
+                         }
+                         Py_DECREF(d_);
+                     });
+    }
+
+    Py_ssize_t n_plan = PyList_GET_SIZE(plan);
+    for (Py_ssize_t i = 0; i < n_plan; i++) {
+        PyObject *e = PyList_GET_ITEM(plan, i);
+        if (!PyTuple_Check(e) || PyTuple_GET_SIZE(e) < 5) {
+            PyErr_SetString(PyExc_TypeError, "bus_stream: bad plan entry");
+            goto fail;
+        }
+        PyObject *k_obj = PyTuple_GET_ITEM(e, 0), *c610 = PyTuple_GET_ITEM(e, 1);
+        PyObject *fid_obj = PyTuple_GET_ITEM(e, 2);
+        Py_ssize_t k = PyLong_AsSsize_t(k_obj);
+        long fid = PyLong_AsLong(fid_obj);
+        double sign, mount, qk, dqk, ck;
+        long count, rpm, ma;
+        if ((k == -1 || fid == -1) && PyErr_Occurred())
+            goto fail;
+        if (fid < 0 || fid > 0x7FF) {
+            PyErr_SetString(PyExc_ValueError, "bus_stream: feedback ID out of range");
+            goto fail;
+        }
+        if (as_double(PyTuple_GET_ITEM(e, 3), &sign) < 0
+            || as_double(PyTuple_GET_ITEM(e, 4), &mount) < 0
+            || list_double(q, k, &qk) < 0 || list_double(dq, k, &dqk) < 0
+            || list_double(cur, k, &ck) < 0)
+            goto fail;
+        if (quantise(sign, mount, qk, dqk, ck, &count, &rpm, &ma) < 0)
+            goto fail;
+        PyObject *cnt = PyLong_FromLong(count);
+        if (cnt == NULL)
+            goto fail;
+        int rc = PyObject_SetAttr(c610, str_last_count, cnt);
+        Py_DECREF(cnt);
+        if (rc < 0)
+            goto fail;
+        long long key = ((long long)count << 32) | ((rpm & 0xFFFF) << 16) | (ma & 0xFFFF);
+        if (k >= PyList_GET_SIZE(memo)) {
+            PyErr_SetString(PyExc_IndexError, "list index out of range");
+            goto fail;
+        }
+        PyObject *m = PyList_GET_ITEM(memo, k);
+        long long mkey = -2;
+        if (PyTuple_Check(m) && PyTuple_GET_SIZE(m) == 3) {
+            mkey = PyLong_AsLongLong(PyTuple_GET_ITEM(m, 0));
+            if (mkey == -1 && PyErr_Occurred())
+                goto fail;
+        }
+        if (mkey != key || !PyTuple_Check(m) || PyTuple_GET_SIZE(m) != 3) {
+            unsigned char b[8];
+            b[0] = (unsigned char)(count >> 8);
+            b[1] = (unsigned char)count;
+            b[2] = (unsigned char)(rpm >> 8);
+            b[3] = (unsigned char)rpm;
+            b[4] = (unsigned char)(ma >> 8);
+            b[5] = (unsigned char)ma;
+            b[6] = 0;
+            b[7] = 0;
+            long nbf = frame_bits_raw(fid, b, 8);
+            PyObject *nm = Py_BuildValue("(L(Oy#)l)", key, fid_obj, (const char *)b,
+                                         (Py_ssize_t)8, nbf);
+            if (nm == NULL)
+                goto fail;
+            PyList_SetItem(memo, k, nm);       /* steals nm, drops the old entry */
+            m = nm;
+        }
+        PyObject *fr = PyTuple_GET_ITEM(m, 1);
+        long nb = PyLong_AsLong(PyTuple_GET_ITEM(m, 2));
+        if (nb == -1 && PyErr_Occurred())
+            goto fail;
+        if (!PyTuple_Check(fr) || PyTuple_GET_SIZE(fr) != 2) {
+            PyErr_SetString(PyExc_TypeError, "bus_stream: bad memo entry");
+            goto fail;
+        }
+        PyObject *fdata = PyTuple_GET_ITEM(fr, 1);
+        STREAM_FRAME(nb,
+                     make_frame_tuple(fid, pos, fid_obj, fdata, fr, k_obj, nb),
+                     Py_BuildValue("[OiOOOO]", t0_obj, -1, fid_obj, fdata, fr, k_obj),
+                     {
+                         if (PyList_Append(to_fw, fr) < 0)
+                             goto fail;
+                     });
+        pos++;
+    }
+#undef STREAM_FRAME
+    {
+        PyObject *t_obj = T_OBJ();
+        if (t_obj == NULL)
+            goto fail;
+        result = Py_BuildValue("(NNlNllllNNN)", cmds_out, to_fw, pos, t_obj, started, n_bits,
+                               n_late, n_drop, PyFloat_FromDouble(busy),
+                               flight ? flight : (Py_INCREF(Py_None), Py_None), rest);
+    }
+#undef T_OBJ
+    Py_DECREF(sent_fast);
+    return result;
+fail:
+    Py_XDECREF(cmds_out);
+    Py_XDECREF(to_fw);
+    Py_XDECREF(rest);
+    Py_XDECREF(flight);
+    Py_DECREF(sent_fast);
+    return NULL;
+cannot:
+    Py_DECREF(sent_fast);
+    Py_RETURN_NONE;
+}
+
+/* ---- M2006 bank: one step of n current loops (see accel.bank_advance) ----------------- */
+enum { P_H, P_TAU, P_E, P_G, P_KT, P_GEAR, P_FC, P_FL, P_STICK, P_STICTION, P_R, P_KEMF,
+       P_WFREE, P_VLIM, P_INVR, P_ILIM, N_PARAMS };
+
+static PyObject *py_bank_advance(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "bank_advance takes 9 arguments");
+        return NULL;
+    }
+    PyObject *u0s = args[0], *i0s = args[1], *tds = args[2], *u1s = args[3];
+    PyObject *enabled = args[4], *signs = args[5], *speeds = args[6], *multi = args[7];
+    PyObject *params = args[8];
+    double P[N_PARAMS];
+    if (!PyList_Check(u0s) || !PyList_Check(i0s) || !PyList_Check(tds) || !PyList_Check(u1s)
+        || !PyList_Check(enabled) || !PyList_Check(signs) || !PyList_Check(speeds)) {
+        PyErr_SetString(PyExc_TypeError, "bank_advance: the per-motor values must be lists");
+        return NULL;
+    }
+    if (multi != Py_None && !PyDict_Check(multi)) {
+        PyErr_SetString(PyExc_TypeError, "bank_advance: multi must be a dict or None");
+        return NULL;
+    }
+    if (!PyTuple_Check(params) || PyTuple_GET_SIZE(params) != N_PARAMS) {
+        PyErr_Format(PyExc_TypeError, "bank_advance: params must be a tuple of %d floats",
+                     (int)N_PARAMS);
+        return NULL;
+    }
+    for (int i = 0; i < N_PARAMS; i++)
+        if (as_double(PyTuple_GET_ITEM(params, i), &P[i]) < 0)
+            return NULL;
+    const double h = P[P_H], tau = P[P_TAU], E = P[P_E], G = P[P_G];
+    const double inv_tau = 1.0 / tau, inv_h = 1.0 / h;
+    Py_ssize_t n = PyList_GET_SIZE(signs);
+    if (PyList_GET_SIZE(speeds) < n)
+        n = PyList_GET_SIZE(speeds);
+    if (PyList_GET_SIZE(u0s) < n || PyList_GET_SIZE(i0s) < n || PyList_GET_SIZE(tds) < n
+        || PyList_GET_SIZE(u1s) < n || PyList_GET_SIZE(enabled) < n) {
+        PyErr_SetString(PyExc_IndexError, "list index out of range");
+        return NULL;
+    }
+    PyObject *out[6];
+    for (int j = 0; j < 6; j++) {
+        out[j] = PyList_New(n);
+        if (out[j] == NULL) {
+            for (int i = 0; i < j; i++)
+                Py_DECREF(out[i]);
+            return NULL;
+        }
+    }
+    double td_last = 0.0, r = 0.0;
+    int have_last = 0;
+    PyObject *zero = NULL;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        double sgn, speed, u0, i0, i_end, mean;
+        if (as_double(PyList_GET_ITEM(signs, k), &sgn) < 0
+            || as_double(PyList_GET_ITEM(speeds, k), &speed) < 0
+            || as_double(PyList_GET_ITEM(u0s, k), &u0) < 0
+            || as_double(PyList_GET_ITEM(i0s, k), &i0) < 0)
+            goto fail;
+        double w = sgn * speed;
+        double d0 = i0 - u0;
+        PyObject *u1o = PyList_GET_ITEM(u1s, k);
+        PyObject *mk = NULL;
+        if (multi != Py_None) {
+            PyObject *ko = PyLong_FromSsize_t(k);
+            if (ko == NULL)
+                goto fail;
+            mk = PyDict_GetItemWithError(multi, ko);
+            Py_DECREF(ko);
+            if (mk == NULL && PyErr_Occurred())
+                goto fail;
+        }
+        if (mk != NULL) {
+            if (!PyTuple_Check(mk) || PyTuple_GET_SIZE(mk) != 2) {
+                PyErr_SetString(PyExc_TypeError, "bank_advance: multi values must be pairs");
+                goto fail;
+            }
+            if (as_double(PyTuple_GET_ITEM(mk, 0), &i_end) < 0
+                || as_double(PyTuple_GET_ITEM(mk, 1), &mean) < 0)
+                goto fail;
+        } else if (u1o == Py_None) {
+            i_end = u0 + d0 * E;
+            mean = u0 + d0 * G;
+        } else {
+            double td, u1;
+            if (as_double(PyList_GET_ITEM(tds, k), &td) < 0 || as_double(u1o, &u1) < 0)
+                goto fail;
+            if (!have_last || td != td_last) {
+                r = exp((td - h) * inv_tau);
+                td_last = td;
+                have_last = 1;
+            }
+            double dd = u0 - u1;
+            i_end = u1 + dd * r + d0 * E;
+            mean = u1 + d0 * G + dd * (td + tau - tau * r) * inv_h;
+            Py_INCREF(u1o);
+            PyList_SetItem(u0s, k, u1o);
+            Py_INCREF(Py_None);
+            PyList_SetItem(u1s, k, Py_None);
+            if (zero == NULL && (zero = PyFloat_FromDouble(0.0)) == NULL)
+                goto fail;
+            Py_INCREF(zero);
+            PyList_SetItem(tds, k, zero);
+        }
+        double emf = w * P[P_KEMF];
+        if (w > P[P_WFREE] || w < -P[P_WFREE]) {
+            double hi = (P[P_VLIM] - emf) * P[P_INVR];
+            if (hi > P[P_ILIM])
+                hi = P[P_ILIM];
+            double lo = (-P[P_VLIM] - emf) * P[P_INVR];
+            if (lo < -P[P_ILIM])
+                lo = -P[P_ILIM];
+            i_end = i_end > hi ? hi : (i_end < lo ? lo : i_end);
+            mean = mean > hi ? hi : (mean < lo ? lo : mean);
+        }
+        int en = PyObject_IsTrue(PyList_GET_ITEM(enabled, k));
+        if (en < 0)
+            goto fail;
+        if (!en) {
+            i_end = 0.0;
+            mean = 0.0;
+        }
+        double tau_m = P[P_KT] * mean;
+        double t_out = P[P_GEAR] * tau_m;
+        double level = P[P_FC] + P[P_FL] * (tau_m >= 0.0 ? tau_m : -tau_m);
+        if (-P[P_STICK] < w && w < P[P_STICK])
+            level *= P[P_STICTION];
+        double vals[6] = {i_end, mean, t_out, level, mean * (P[P_R] * mean + emf), sgn * t_out};
+        for (int j = 0; j < 6; j++) {
+            PyObject *f = PyFloat_FromDouble(vals[j]);
+            if (f == NULL)
+                goto fail;
+            PyList_SET_ITEM(out[j], k, f);
+        }
+    }
+    Py_XDECREF(zero);
+    return Py_BuildValue("(NNNNNN)", out[0], out[1], out[2], out[3], out[4], out[5]);
+fail:
+    Py_XDECREF(zero);
+    for (int j = 0; j < 6; j++)
+        Py_DECREF(out[j]);
+    return NULL;
+}
+
+/* ---- put_f64(buffer, values): buffer[:] = values for a contiguous float64 buffer ------- */
+static PyObject *py_put_f64(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "put_f64(buffer, values) takes 2 arguments");
+        return NULL;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[0], &view, PyBUF_WRITABLE | PyBUF_FORMAT | PyBUF_C_CONTIGUOUS) < 0)
+        return NULL;
+    if (view.itemsize != 8 || view.format == NULL || strcmp(view.format, "d") != 0) {
+        PyBuffer_Release(&view);
+        PyErr_SetString(PyExc_TypeError, "put_f64: the buffer must hold float64 ('d')");
+        return NULL;
+    }
+    PyObject *seq = PySequence_Fast(args[1], "put_f64: values must be a sequence");
+    if (seq == NULL) {
+        PyBuffer_Release(&view);
+        return NULL;
+    }
+    Py_ssize_t n = view.len / 8;
+    if (PySequence_Fast_GET_SIZE(seq) != n) {
+        PyErr_Format(PyExc_ValueError, "put_f64: %zd values for a buffer of %zd",
+                     PySequence_Fast_GET_SIZE(seq), n);
+        goto fail;
+    }
+    PyObject **it = PySequence_Fast_ITEMS(seq);
+    double *dst = (double *)view.buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double v;
+        if (PyFloat_CheckExact(it[i])) {
+            v = PyFloat_AS_DOUBLE(it[i]);
+        } else if (as_double(it[i], &v) < 0) {
+            goto fail;
+        }
+        dst[i] = v;
+    }
+    Py_DECREF(seq);
+    PyBuffer_Release(&view);
+    Py_RETURN_NONE;
+fail:
+    Py_DECREF(seq);
+    PyBuffer_Release(&view);
+    return NULL;
+}
+
+static PyMethodDef methods[] = {
+    {"frame_bits", (PyCFunction)(void (*)(void))py_frame_bits, METH_FASTCALL,
+     "frame_bits(can_id, data) -> bits on the wire of a standard data frame (0..8 bytes)."},
+    {"feedback_values", (PyCFunction)(void (*)(void))py_feedback_values, METH_FASTCALL,
+     "feedback_values(sign, mount_rad, q, dq, current_a) -> (count, rpm, mA) of a C610."},
+    {"bus_stream", (PyCFunction)(void (*)(void))py_bus_stream, METH_FASTCALL,
+     "One bus's millisecond streamed in arbitration order (see sim_hil.accel.bus_stream)."},
+    {"bank_advance", (PyCFunction)(void (*)(void))py_bank_advance, METH_FASTCALL,
+     "One step of the M2006 current loops (see sim_hil.accel.bank_advance)."},
+    {"put_f64", (PyCFunction)(void (*)(void))py_put_f64, METH_FASTCALL,
+     "put_f64(buffer, values): buffer[:] = values for a C-contiguous float64 buffer."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, "sim_hil._accel",
+                                       "Compiled kernels of the emulator plant.", -1, methods};
+
+PyMODINIT_FUNC PyInit__accel(void)
+{
+    /* The same constants as sim_hil.c610_virtual, computed the same way. */
+    const double two_pi = 2.0 * 3.141592653589793;
+    COUNTS_PER_OUTPUT_RAD = 36.0 * 8192 / two_pi;
+    RPM_PER_OUTPUT_RAD_S = 36.0 * 60.0 / two_pi;
+    build_tables();
+    str_last_count = PyUnicode_InternFromString("_last_count");
+    if (str_last_count == NULL)
+        return NULL;
+    PyObject *m = PyModule_Create(&moduledef);
+    if (m == NULL)
+        return NULL;
+    /* accel.py checks these against sim_hil.c610_virtual before using this module */
+    if (PyModule_AddObject(m, "COUNTS_PER_OUTPUT_RAD",
+                           PyFloat_FromDouble(COUNTS_PER_OUTPUT_RAD)) < 0
+        || PyModule_AddObject(m, "RPM_PER_OUTPUT_RAD_S",
+                              PyFloat_FromDouble(RPM_PER_OUTPUT_RAD_S)) < 0
+        || PyModule_AddIntConstant(m, "COUNTS_PER_TURN", (long)COUNTS_PER_TURN) < 0
+        || PyModule_AddIntConstant(m, "MAX_STREAM_CMDS", MAX_STREAM_CMDS) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

@@ -1,0 +1,303 @@
+"""Kernels of the plant's per-millisecond work: the compiled ones (``sim_hil._accel``, a small
+optional C extension built by setup.py) or their pure-Python references here.
+
+Each kernel is a function of its arguments (state it updates is passed in: memo lists, the
+bank's lists), and the C one equals the reference here bit for bit (same operations in the
+same order; tests/test_sim_accel*.py check them on random and edge inputs and whole
+scenarios). Policy stays in the callers: fault paths, the general arbitration path of
+``CanBusTiming`` and when a kernel applies are Python.
+
+    from sim_hil import accel
+    accel.BACKEND            # "c" or "python": what new plants/banks/physics use
+    accel.NATIVE_ERROR       # why the C kernels are not available (None if they are)
+    accel.kernels()          # the namespace in use: frame_bits, feedback_values,
+                             # bus_stream, bank_advance, put_f64
+    accel.set_backend("python" | "c")   # for tests and benchmarks; returns the previous
+
+``PUPPER_SIM_ACCEL=0`` in the environment selects the references at import.
+
+Kernels:
+
+- ``frame_bits(can_id, data)``: bits on the wire of a standard CAN data frame (CRC-15 and
+  stuffing from the actual bits); equals ``canbus.frame_bits``.
+- ``feedback_values(sign, mount_rad, q, dq, current_a)``: a C610's (count, rpm, mA).
+- ``bus_stream(...)``: one bus's millisecond when its arbitration order is known (see its
+  docstring); None when it does not apply.
+- ``bank_advance(...)``: one step of the M2006 current loops (``M2006Bank._advance``).
+- ``put_f64(buffer, values)``: ``buffer[:] = values`` for a float64 buffer (MuJoCo's ctrl and
+  dof_frictionloss).
+"""
+import math
+import os
+import struct
+import types
+
+from . import canbus, c610_virtual
+from .errors import SimError
+
+_FB_STRUCT = struct.Struct(">HhhH")
+_COUNTS = c610_virtual.COUNTS_PER_TURN
+_COUNTS_PER_OUTPUT_RAD = c610_virtual._COUNTS_PER_OUTPUT_RAD
+_RPM_PER_OUTPUT_RAD_S = c610_virtual._RPM_PER_OUTPUT_RAD_S
+
+
+# ---- references ---------------------------------------------------------------------------
+
+def frame_bits(can_id, data):
+    """Bits on the wire of a standard data frame with ``data`` (0..8 bytes)."""
+    return canbus.frame_bits(can_id, data)
+
+
+def feedback_values(sign, mount_rad, q, dq, current_a):
+    """(count, rpm, mA) a C610 reports for joint angle ``q``/speed ``dq`` (physical
+    convention) and motor current ``current_a`` (VirtualC610.feedback's quantisation)."""
+    count = math.floor(sign * (q + mount_rad) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
+    rpm = round(sign * dq * _RPM_PER_OUTPUT_RAD_S)
+    if rpm > 32767 or rpm < -32768:
+        rpm = 32767 if rpm > 0 else -32768
+    ma = round(current_a * 1000.0)
+    if ma > 32767 or ma < -32768:
+        ma = 32767 if ma > 0 else -32768
+    return count, rpm, ma
+
+
+def bus_stream(t0, t1, sent, fb_min, plan, q, dq, cur, memo, ws, upb, late_after, drop, rng,
+               cmd_sink):
+    """One bus's millisecond [t0, t1) streamed in arbitration order, for a bus idle at t0
+    with nothing pending and no faulted controller (the caller checks that).
+
+    ``sent``: the firmware's command frames [(can_id, data)] in queue order; ``fb_min``: the
+    lowest feedback ID (plan IDs ascending); ``plan``: per controller (motor k, VirtualC610,
+    feedback ID, sign, mount, ...); ``q``/``dq``/``cur``: lists by motor; ``memo``: per motor
+    the last feedback frame (key, (ID, data), bits), updated; (ws, upb, late_after, drop,
+    rng) from ``CanBusTiming._stream_state``; ``cmd_sink`` the sink of command frames.
+
+    Returns None (nothing changed) when the order is not known without sorting (a command ID
+    at or above ``fb_min``), a frame is not (int, bytes) of at most 8 bytes, or there are more
+    than 64 commands; else ``(commands, to_fw, pos, t, started, n_bits, n_late, n_drop,
+    busy, flight, rest)``: the command frames delivered [(can_id, data, at_s)] in order, the
+    feedback frames delivered [(ID, data)] in order, and the rest for
+    ``CanBusTiming._end_stream``. Each controller's ``_last_count`` is set.
+    """
+    if len(sent) > 64:
+        return None
+    for f in sent:
+        if type(f) is not tuple or len(f) != 2 or type(f[0]) is not int or \
+                type(f[1]) is not bytes or not 0 <= f[0] <= 0x7FF or len(f[1]) > 8 or \
+                f[0] >= fb_min:
+            return None
+    cmds = []
+    pos = 0
+    for can_id, data in sent:
+        cmds.append(((can_id << 32) | pos, can_id, data, cmd_sink, None,
+                     canbus.frame_bits(can_id, data)))
+        pos += 1
+    if len(cmds) > 1:
+        cmds.sort()
+    commands = []
+    to_fw = []
+    rest = []
+    t = t0
+    busy = 0.0
+    n_bits = 0
+    started = 0
+    n_late = 0
+    n_drop = 0
+    flight = None
+    for f in cmds:
+        if t >= t1:
+            rest.append(f)
+            continue
+        nb = f[5]
+        done = t + nb * upb
+        n_bits += nb
+        started += 1
+        if done > t1:
+            busy += t1 - (t if t > ws else ws)
+            flight = (t, done, [t0, -1, f[1], f[2], cmd_sink, None])
+            t = done
+            continue
+        busy += done - (t if t > ws else ws)
+        t = done
+        if done > late_after:
+            n_late += 1
+        if drop > 0.0 and rng() < drop:
+            n_drop += 1
+        else:
+            commands.append((f[1], f[2], (done - t0) * 1e-6))
+    floor = math.floor
+    pack = _FB_STRUCT.pack
+    for e in plan:
+        k, c, fid, sign, mount = e[0], e[1], e[2], e[3], e[4]
+        # feedback_values, inlined
+        count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
+        rpm = round(sign * dq[k] * _RPM_PER_OUTPUT_RAD_S)
+        if rpm > 32767 or rpm < -32768:
+            rpm = 32767 if rpm > 0 else -32768
+        ma = round(cur[k] * 1000.0)
+        if ma > 32767 or ma < -32768:
+            ma = 32767 if ma > 0 else -32768
+        c._last_count = count
+        key = (count << 32) | ((rpm & 0xFFFF) << 16) | (ma & 0xFFFF)
+        m = memo[k]          # the frame is often the same as a millisecond ago
+        if m[0] != key:
+            data = pack(count, rpm, ma, 0)
+            m = memo[k] = (key, (fid, data), canbus.frame_bits(fid, data))
+        _, fr, nb = m
+        if t >= t1:
+            rest.append(((fid << 32) | pos, fid, fr[1], fr, k, nb))
+        else:
+            done = t + nb * upb
+            n_bits += nb
+            started += 1
+            if done > t1:
+                busy += t1 - (t if t > ws else ws)
+                flight = (t, done, [t0, -1, fid, fr[1], fr, k])
+                t = done
+            else:
+                busy += done - (t if t > ws else ws)
+                t = done
+                if done > late_after:
+                    n_late += 1
+                if drop > 0.0 and rng() < drop:
+                    n_drop += 1
+                else:
+                    to_fw.append(fr)
+        pos += 1
+    return (commands, to_fw, pos, t, started, n_bits, n_late, n_drop, busy, flight, rest)
+
+
+def bank_advance(u0s, i0s, tds, u1s, enabled, signs, speeds, multi, params):
+    """One step of n M2006 current loops (``M2006Bank._advance``): motor k turns at
+    ``signs[k] * speeds[k]`` (output side); ``u0s``/``i0s`` set-points and currents at the
+    step's start, ``tds``/``u1s`` a new set-point u1 (or None) from td into the step (taken
+    over: u0s[k] = u1, u1s[k] = None, tds[k] = 0.0); ``multi`` {k: (current at the end, mean)}
+    for motors integrated segment by segment, or None; ``params`` = ``M2006Bank.params``.
+    Returns (current, mean current, drive torque, friction level, power, joint torque)."""
+    (h, tau, E, G, kt, gear, f_c, f_l, stick, stiction, r_ohm, k_emf, w_free, v_lim, inv_r,
+     i_lim) = params
+    inv_tau = 1.0 / tau
+    inv_h = 1.0 / h
+    exp = math.exp
+    cur = []
+    mean_l = []
+    drive = []
+    level_l = []
+    power = []
+    joint = []
+    td_last = None
+    r = 0.0
+    k = 0
+    for sgn, speed in zip(signs, speeds):
+        w = sgn * speed
+        u0 = u0s[k]
+        d0 = i0s[k] - u0
+        u1 = u1s[k]
+        if multi is not None and k in multi:
+            i_end, mean = multi[k]
+        elif u1 is None:
+            i_end = u0 + d0 * E
+            mean = u0 + d0 * G
+        else:
+            # New set-point u1 from td into the step. Exact solution of the lag, with
+            # r = exp(-(h - td)/tau) and D = u0 - u1:
+            #   i(h) = u1 + D r + (i0 - u0) E,  mean = u1 + (i0 - u0) G + D (td + tau (1 - r))/h
+            td = tds[k]
+            if td != td_last:         # the motors of one frame share its arrival time
+                r = exp((td - h) * inv_tau)
+                td_last = td
+            dd = u0 - u1
+            i_end = u1 + dd * r + d0 * E
+            mean = u1 + d0 * G + dd * (td + tau - tau * r) * inv_h
+            u0s[k] = u1
+            u1s[k] = None
+            tds[k] = 0.0
+        emf = w * k_emf
+        # Set-points are within +/-10 A, so the lag stays there; only the back-EMF
+        # (voltage) limit can bind, above ~43 rad/s.
+        if w > w_free or w < -w_free:
+            hi = (v_lim - emf) * inv_r
+            if hi > i_lim:
+                hi = i_lim
+            lo = (-v_lim - emf) * inv_r
+            if lo < -i_lim:
+                lo = -i_lim
+            i_end = hi if i_end > hi else (lo if i_end < lo else i_end)
+            mean = hi if mean > hi else (lo if mean < lo else mean)
+        if not enabled[k]:
+            i_end = 0.0
+            mean = 0.0
+        k += 1
+        cur.append(i_end)
+        mean_l.append(mean)
+        tau_m = kt * mean
+        t_out = gear * tau_m
+        drive.append(t_out)
+        joint.append(sgn * t_out)
+        level = f_c + f_l * (tau_m if tau_m >= 0.0 else -tau_m)
+        if -stick < w < stick:
+            level *= stiction
+        level_l.append(level)
+        power.append(mean * (r_ohm * mean + emf))
+    return cur, mean_l, drive, level_l, power, joint
+
+
+def put_f64(buffer, values):
+    """``buffer[:] = values`` (a float64 numpy array or view)."""
+    buffer[:] = values
+
+
+reference = types.SimpleNamespace(
+    name="python", frame_bits=frame_bits, feedback_values=feedback_values,
+    bus_stream=bus_stream, bank_advance=bank_advance, put_f64=put_f64)
+
+
+# ---- loader -------------------------------------------------------------------------------
+
+def _load_native():
+    try:
+        from . import _accel
+    except ImportError as e:
+        return None, "sim_hil._accel is not built (%s)" % e
+    if (_accel.COUNTS_PER_OUTPUT_RAD != _COUNTS_PER_OUTPUT_RAD
+            or _accel.RPM_PER_OUTPUT_RAD_S != _RPM_PER_OUTPUT_RAD_S
+            or _accel.COUNTS_PER_TURN != _COUNTS):
+        return None, "sim_hil._accel was built for other C610 constants"
+    ns = types.SimpleNamespace(
+        name="c", frame_bits=_accel.frame_bits, feedback_values=_accel.feedback_values,
+        bus_stream=_accel.bus_stream, bank_advance=_accel.bank_advance,
+        put_f64=_accel.put_f64)
+    return ns, None
+
+
+native, NATIVE_ERROR = _load_native()
+ENV_DISABLED = os.environ.get("PUPPER_SIM_ACCEL", "").strip() == "0"
+if native is not None and not ENV_DISABLED:
+    BACKEND = "c"
+    _active = native
+else:
+    BACKEND = "python"
+    _active = reference
+
+
+def kernels(backend=None):
+    """The kernel namespace of ``backend`` ("c", "python"; default: the one in use)."""
+    if backend is None:
+        return _active
+    if backend == "python":
+        return reference
+    if backend == "c":
+        if native is None:
+            raise SimError("accel: the C kernels are not available: %s" % NATIVE_ERROR)
+        return native
+    raise SimError("accel: backend must be 'c' or 'python', got %r" % (backend,))
+
+
+def set_backend(backend):
+    """Make ``backend`` the one new plants, banks and physics use; returns the previous."""
+    global BACKEND, _active
+    ns = kernels(backend)
+    prev = BACKEND
+    BACKEND = ns.name
+    _active = ns
+    return prev

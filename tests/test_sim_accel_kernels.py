@@ -1,0 +1,370 @@
+"""Each C kernel (sim_hil._accel) equals its pure-Python reference (sim_hil.accel) on random
+and edge inputs: frame lengths, C610 quantisation, the streamed bus window, the M2006 bank
+step, the buffer writes. Plus the loader's contract (PUPPER_SIM_ACCEL, PUPPER_REQUIRE_ACCEL).
+"""
+import math
+import os
+import random
+import shutil
+import struct
+import subprocess
+import sys
+import sysconfig
+
+import numpy as np
+import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
+
+from sim_hil import accel, c610_virtual, canbus, m2006
+from sim_hil.errors import SimError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+C = accel.native
+PY = accel.reference
+needs_c = pytest.mark.skipif(C is None, reason="C kernels not built: %s" % accel.NATIVE_ERROR)
+floats_any = st.floats(allow_nan=True, allow_infinity=True)
+finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+def _same(a, b):
+    """Equal, with floats compared bit for bit (NaN == NaN, 0.0 != -0.0), recursively."""
+    if isinstance(a, float) or isinstance(b, float):
+        return type(a) is type(b) and struct.pack("<d", a) == struct.pack("<d", b)
+    if isinstance(a, (list, tuple)):
+        return (type(a) is type(b) and len(a) == len(b)
+                and all(_same(x, y) for x, y in zip(a, b)))
+    return type(a) is type(b) and a == b
+
+
+def _outcome(fn, *args):
+    try:
+        return ("ok", fn(*args))
+    except Exception as e:                  # the same exception type and message
+        return ("raise", type(e).__name__, str(e))
+
+
+# ---- loader ---------------------------------------------------------------------------
+
+def test_backend_names_and_selection():
+    assert accel.BACKEND in ("c", "python")
+    assert accel.kernels("python") is accel.reference
+    with pytest.raises(SimError, match="backend must be"):
+        accel.kernels("fortran")
+    if C is None:
+        with pytest.raises(SimError, match="not available"):
+            accel.kernels("c")
+    else:
+        assert accel.kernels("c").name == "c"
+
+
+def _probe(env):
+    code = "from sim_hil import accel; print(accel.BACKEND)"
+    e = dict(os.environ)
+    e.update(env)
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=e, check=True,
+                          capture_output=True, text=True).stdout.strip()
+
+
+def test_env_var_selects_the_python_references():
+    assert _probe({"PUPPER_SIM_ACCEL": "0"}) == "python"
+    assert _probe({"PUPPER_SIM_ACCEL": "1"}) == ("c" if C is not None else "python")
+
+
+def test_extension_built_when_required():
+    """With PUPPER_REQUIRE_ACCEL=1 and a C compiler on PATH, the extension must be there."""
+    if os.environ.get("PUPPER_REQUIRE_ACCEL") != "1":
+        pytest.skip("PUPPER_REQUIRE_ACCEL is not 1")
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        pytest.skip("no C compiler (%s) on PATH" % cc)
+    assert C is not None, "sim_hil._accel missing although %s is on PATH: %s" % (
+        cc, accel.NATIVE_ERROR)
+
+
+# ---- frame bits ---------------------------------------------------------------------
+
+def test_frame_bits_known_values():
+    """Independent values: an all-zero 8-byte frame at ID 0 stuffs to the maximum of the
+    length formula's range; the C kernel's lengths lie in 111..135 (8 bytes)."""
+    assert canbus.frame_bits_reference(0, bytes(8)) == PY.frame_bits(0, bytes(8))
+    assert 111 <= PY.frame_bits(0x201, bytes(8)) <= 135
+    if C is not None:
+        assert C.frame_bits(0, bytes(8)) == canbus.frame_bits_reference(0, bytes(8))
+        assert C.frame_bits(0x7FF, b"\xff" * 8) == canbus.frame_bits_reference(0x7FF, b"\xff" * 8)
+        with pytest.raises(ValueError, match="can_id"):
+            C.frame_bits(0x800, b"")
+        with pytest.raises(ValueError, match="at most 8"):
+            C.frame_bits(1, bytes(9))
+
+
+@needs_c
+@settings(max_examples=400)
+@given(st.integers(0, 0x7FF), st.binary(max_size=8))
+@example(0, bytes(8))
+@example(0x7FF, b"\xff" * 8)
+@example(0x555, b"\xaa\x55" * 4)
+def test_frame_bits_equals_reference(can_id, data):
+    n = C.frame_bits(can_id, data)
+    assert n == PY.frame_bits(can_id, data) == canbus.frame_bits_reference(can_id, data)
+
+
+# ---- C610 quantisation --------------------------------------------------------------
+
+EDGE_Q = [0.0, -0.0, 1e-300, -1e-300, 2 * math.pi / 36 * 1.0, -2 * math.pi / 36,
+          1e300, -1e300, 1e17, -1e17, math.nan, math.inf, -math.inf]
+
+
+@needs_c
+@settings(max_examples=500)
+@given(st.sampled_from([1, -1]), finite, st.one_of(finite, st.sampled_from(EDGE_Q)),
+       floats_any, floats_any)
+@example(1, 0.0, -1e-12, 0.0, 0.0)                  # count near the wrap: 8191
+@example(-1, 0.0, 2 * math.pi / 36 * (1 - 1e-15), 0.0, 0.0)
+@example(1, 0.0, 0.0, 32767.5 / (36 * 60 / (2 * math.pi)), 32.7675)   # halves: to even
+@example(1, 0.0, 0.0, -32768.5 / (36 * 60 / (2 * math.pi)), -32.7685)
+@example(1, 0.0, 0.0, 1e9, 1e9)                   # clamped rpm and mA
+@example(-1, 0.0, 0.0, 1e9, -1e9)
+@example(1, 0.0, 0.0, 0.0, 0.0025)                # 2.5 mA -> 2 (half to even)
+@example(1, 0.0, 0.0, 0.0, 0.0035)
+@example(1, 0.0, math.nan, 0.0, 0.0)
+@example(1, 0.0, 0.0, math.inf, 0.0)
+@example(1, 0.0, 0.0, 0.0, -math.inf)
+@example(1, 1e308, 1e308, 0.0, 0.0)               # the product overflows to inf
+def test_feedback_values_equals_reference(sign, mount, q, dq, cur):
+    a = _outcome(C.feedback_values, sign, mount, q, dq, cur)
+    b = _outcome(PY.feedback_values, sign, mount, q, dq, cur)
+    assert a == b
+    if a[0] == "ok":
+        count, rpm, ma = a[1]
+        assert 0 <= count < 8192 and -32768 <= rpm <= 32767 and -32768 <= ma <= 32767
+
+
+def test_feedback_values_matches_the_c610():
+    """The reference is VirtualC610.feedback's quantisation (and an independent value)."""
+    c = c610_virtual.VirtualC610(3, -1, 0.25)
+    rnd = random.Random(2)
+    for _ in range(300):
+        q, dq, cur = rnd.uniform(-4, 4), rnd.uniform(-60, 60), rnd.uniform(-12, 12)
+        fid, data = c.feedback(q, dq, cur)
+        assert struct.unpack(">HhhH", data)[:3] == PY.feedback_values(-1, 0.25, q, dq, cur)
+    # q = one output revolution / 72 = half a rotor turn: count 4096; 1 rad/s -> 344 rpm
+    assert PY.feedback_values(1, 0.0, 2 * math.pi / 72, 1.0, 1.0) == (4096, 344, 1000)
+
+
+# ---- bus stream ---------------------------------------------------------------------
+
+class _C610Stub:
+    def __init__(self):
+        self._last_count = None
+
+
+def _plan(rnd, n_motors):
+    ids = sorted(rnd.sample(range(0x201, 0x209), rnd.randrange(0, 7)))
+    plan = []
+    for fid in ids:
+        k = rnd.randrange(n_motors)
+        plan.append((k, _C610Stub(), fid, rnd.choice((1, -1)), rnd.uniform(-3, 3),
+                     fid << 32, canbus.frame_header(fid, 8)))
+    return plan
+
+
+class _Rng:
+    def __init__(self, seed):
+        self.r = random.Random(seed)
+        self.calls = 0
+
+    def __call__(self):
+        self.calls += 1
+        return self.r.random()
+
+
+def _stream_case(seed):
+    rnd = random.Random(seed)
+    n = 12
+    plan = _plan(rnd, n)
+    fb_min = plan[0][2] if plan else 0x800
+    sent = []
+    for _ in range(rnd.choice((0, 1, 2, 2, 3, 5, 9))):
+        hi = fb_min - 1 if rnd.random() < 0.9 else 0x7FF
+        sent.append((rnd.randrange(0, max(1, hi + 1)),
+                     bytes(rnd.randrange(256) for _ in range(rnd.choice((8, 8, 8, 0, 3))))))
+    scale = rnd.choice((1.0, 1.0, 10.0, 1e6))
+    q = [rnd.uniform(-1, 1) * scale for _ in range(n)]
+    dq = [rnd.uniform(-80, 80) for _ in range(n)]
+    cur = [rnd.uniform(-40, 40) for _ in range(n)]
+    if rnd.random() < 0.1:
+        q[rnd.randrange(n)] = rnd.choice((math.nan, math.inf))
+    memo = [(-1, None, 0)] * n
+    t0 = rnd.randrange(0, 10 ** 7) * 1000
+    upb = rnd.choice((1.0, 1.0, 2.0, 8.0, 0.5))
+    ws = t0 - rnd.choice((0.0, 0.0, 13.5, -13.5))   # (the window start may lie after t0)
+    drop = rnd.choice((0.0, 0.0, 0.1, 1.0))
+    return (t0, t0 + 1000, sent, fb_min, plan, q, dq, cur, memo, float(ws), upb,
+            t0 // 1000.0 * 1000.0 + 1000.0, drop, seed)
+
+
+def _run_stream(kern, case, repeat):
+    t0, t1, sent, fb_min, plan, q, dq, cur, memo, ws, upb, late, drop, seed = case
+    plan = [(e[0], _C610Stub()) + e[2:] for e in plan]
+    memo = list(memo)
+    rng = _Rng(seed)
+    outs = []
+    for _ in range(repeat):                 # again with the memo filled
+        outs.append(_outcome(kern.bus_stream, t0, t1, list(sent), fb_min, plan, q, dq, cur,
+                             memo, ws, upb, late, drop, rng, "command"))
+    return outs, [e[1]._last_count for e in plan], memo, rng.calls
+
+
+@needs_c
+@settings(max_examples=300)
+@given(st.integers(0, 2 ** 32))
+def test_bus_stream_equals_reference(seed):
+    case = _stream_case(seed)
+    a = _run_stream(C, case, 2)
+    b = _run_stream(PY, case, 2)
+    assert _same(a[0], b[0]), (a[0], b[0])
+    assert a[1:] == b[1:]
+
+
+def test_bus_stream_declines_what_it_does_not_cover():
+    """None (and nothing touched) for a command ID at/above the feedback IDs, a non-bytes
+    payload, or too many frames."""
+    for kern in [PY] + ([C] if C is not None else []):
+        plan = [(0, _C610Stub(), 0x201, 1, 0.0)]
+        memo = [(-1, None, 0)]
+        args = (0, 1000, None, 0x201, plan, [0.0], [0.0], [0.0], memo, 0.0, 1.0, 1000.0,
+                0.0, None, "command")
+        for sent in ([(0x201, bytes(8))], [(0x200, bytearray(8))], [(0x200, bytes(8))] * 65,
+                     [(0x200, bytes(9))]):
+            a = list(args)
+            a[2] = sent
+            assert kern.bus_stream(*a) is None
+        assert memo == [(-1, None, 0)] and plan[0][1]._last_count is None
+
+
+def test_bus_stream_reference_against_transmit_window():
+    """The streamed window equals CanBusTiming.transmit_window on the same frames."""
+    rnd = random.Random(7)
+    for trial in range(60):
+        plan = _plan(rnd, 12)
+        if not plan:
+            continue
+        n_cmd = rnd.randrange(0, 4)
+        sent = [(rnd.randrange(0x100, plan[0][2]), bytes(rnd.randrange(256) for _ in range(8)))
+                for _ in range(n_cmd)]
+        q = [rnd.uniform(-2, 2) for _ in range(12)]
+        dq = [rnd.uniform(-9, 9) for _ in range(12)]
+        cur = [rnd.uniform(-9, 9) for _ in range(12)]
+        ta = canbus.CanBusTiming(0, seed=trial)
+        tb = canbus.CanBusTiming(0, seed=trial)
+        drop = rnd.choice((0.0, 0.2))
+        ta.set_drop_rate(drop)
+        tb.set_drop_rate(drop)
+        memo = [(-1, None, 0)] * 12
+        res = PY.bus_stream(0, 1000, sent, plan[0][2], plan, q, dq, cur, memo,
+                            *ta._stream_state(0), "command")
+        commands, to_fw, pos, t, started, n_bits, n_late, n_drop, busy, flight, rest = res
+        ta._end_stream(0, 1000, pos, t, started, n_bits, n_late, n_drop, busy, flight, rest)
+        frames = [((i << 32) | p, i, d, "command", None, canbus.frame_bits(i, d))
+                  for p, (i, d) in enumerate(sent)]
+        for p, e in enumerate(plan):
+            k = e[0]
+            cnt, rpm, ma = PY.feedback_values(e[3], e[4], q[k], dq[k], cur[k])
+            data = struct.pack(">HhhH", cnt, rpm, ma, 0)
+            fr = (e[2], data)
+            frames.append(((e[2] << 32) | (n_cmd + p), e[2], data, fr, k,
+                           canbus.frame_bits(e[2], data)))
+        out = tb.transmit_window(0, 1000, frames)
+        assert [(i, d, (td - 0) * 1e-6) for td, i, d, s in out if s == "command"] == commands
+        assert [s for td, i, d, s in out if s != "command"] == to_fw
+        assert ta.stats() == tb.stats()
+
+
+# ---- M2006 bank ---------------------------------------------------------------------
+
+def _bank_case(seed):
+    rnd = random.Random(seed)
+    n = rnd.choice((1, 3, 12))
+    bank = m2006.M2006Bank(n)
+    edges = (m2006.STICK_SPEED_RAD_S, -m2006.STICK_SPEED_RAD_S,
+             m2006._VOLTAGE_FREE_SPEED_RAD_S, -m2006._VOLTAGE_FREE_SPEED_RAD_S)
+    speeds = [rnd.choice((rnd.uniform(-70, 70), rnd.uniform(-3e-3, 3e-3), 0.0, -0.0,
+                          45.0, -44.0, rnd.choice(edges))) for _ in range(n)]
+    signs = [rnd.choice((1.0, -1.0)) for _ in range(n)]
+    u0s = [rnd.uniform(-10, 10) for _ in range(n)]
+    i0s = [rnd.uniform(-12, 12) for _ in range(n)]
+    frame_times = [rnd.choice((0.0, 1e-3, rnd.uniform(0, 1e-3))) for _ in range(3)]
+    tds = [0.0] * n
+    u1s = [None] * n
+    for k in range(n):
+        if rnd.random() < 0.7:
+            tds[k] = rnd.choice(frame_times)
+            u1s[k] = rnd.uniform(-10, 10)
+    enabled = [rnd.random() < 0.9 for _ in range(n)]
+    multi = None
+    if rnd.random() < 0.2:
+        multi = {k: (rnd.uniform(-10, 10), rnd.uniform(-10, 10))
+                 for k in rnd.sample(range(n), rnd.randrange(1, n + 1))}
+    if rnd.random() < 0.05:
+        speeds[0] = rnd.choice((math.nan, math.inf, -math.inf))
+    if rnd.random() < 0.05:
+        u0s[-1] = math.nan
+    return (u0s, i0s, tds, u1s, enabled, signs, speeds, multi, bank.params)
+
+
+def _run_bank(kern, case):
+    args = [list(a) if isinstance(a, list) else a for a in case]
+    out = _outcome(kern.bank_advance, *args)
+    return out, args[:4]
+
+
+@needs_c
+@settings(max_examples=400)
+@given(st.integers(0, 2 ** 32))
+def test_bank_advance_equals_reference(seed):
+    case = _bank_case(seed)
+    a = _run_bank(C, case)
+    b = _run_bank(PY, case)
+    assert _same(a, b), (a, b)
+
+
+def test_bank_reference_is_the_physics():
+    """Independent check of the reference: a step with no new set-point decays the error
+    by exp(-h/tau); at standstill the friction level is the breakaway torque."""
+    bank = m2006.M2006Bank(1)
+    bank.set_state(0, 2.0, 5.0)
+    bank.advance([0.0])
+    assert bank.current_a[0] == pytest.approx(5.0 - 3.0 * math.exp(-1e-3 / 9.3e-3), rel=1e-14)
+    tau_m = m2006.KT_NM_PER_A * bank.mean_current_a[0]
+    assert bank.friction_level_nm[0] == pytest.approx(
+        float(m2006.breakaway_torque_nm(tau_m)), rel=1e-14)
+
+
+# ---- buffers ------------------------------------------------------------------------
+
+@needs_c
+@given(st.lists(floats_any, min_size=1, max_size=20))
+def test_put_f64_equals_numpy_assignment(values):
+    a = np.full(len(values) + 4, 7.0)
+    b = a.copy()
+    C.put_f64(a[2:2 + len(values)], values)
+    PY.put_f64(b[2:2 + len(values)], values)
+    assert a.tobytes() == b.tobytes()
+
+
+@needs_c
+def test_put_f64_refuses_bad_buffers():
+    with pytest.raises(ValueError):
+        C.put_f64(np.zeros(3), [1.0, 2.0])
+    with pytest.raises(TypeError):
+        C.put_f64(np.zeros(3, dtype=np.float32), [1.0, 2.0, 3.0])
+    with pytest.raises((TypeError, ValueError, BufferError)):
+        C.put_f64(np.zeros(6)[::2], [1.0, 2.0, 3.0])
+    ro = np.zeros(2)
+    ro.flags.writeable = False
+    with pytest.raises((TypeError, ValueError, BufferError)):
+        C.put_f64(ro, [1.0, 2.0])
+    a = np.zeros(2)
+    C.put_f64(a, [1, 2.5])                  # ints convert as numpy does
+    assert a.tolist() == [1.0, 2.5]
