@@ -34,6 +34,7 @@ C_NM = robot.FRICTION_COULOMB_NM                                             # 0
 B_NM_S = robot.FRICTION_VISCOUS_NM_S_PER_RAD                                 # 0.0045
 SIGN_BAND_RAD_S = 0.05
 _INV_BAND = 1.0 / SIGN_BAND_RAD_S
+_NEG_BAND = -SIGN_BAND_RAD_S
 _K_MINUS_L = K_NM_PER_A - L_NM_PER_A
 _K_PLUS_L = K_NM_PER_A + L_NM_PER_A
 
@@ -181,15 +182,19 @@ def all_currents(tau, dq, i_lim, i_out, scale):
     b_nm = B_NM_S
     k = K_NM_PER_A
     el = L_NM_PER_A
+    band = SIGN_BAND_RAD_S
+    nband = _NEG_BAND
+    kml = _K_MINUS_L
+    kpl = _K_PLUS_L
     over = 0
     for j in range(12):
         w = dq[j]
-        if w >= SIGN_BAND_RAD_S:
+        if w >= band:
             g = tau[j] + c_nm + b_nm * w
-            i = g / _K_MINUS_L if g >= 0.0 else g / _K_PLUS_L
-        elif w <= -SIGN_BAND_RAD_S:
+            i = g / kml if g >= 0.0 else g / kpl
+        elif w <= nband:
             g = tau[j] - c_nm + b_nm * w
-            i = g / _K_PLUS_L if g >= 0.0 else g / _K_MINUS_L
+            i = g / kpl if g >= 0.0 else g / kml
         else:
             s = w * inv_band
             g = tau[j] + c_nm * s + b_nm * w
@@ -218,19 +223,26 @@ def all_currents(tau, dq, i_lim, i_out, scale):
             t = tau[j]
             if t != 0.0:                      # (torque_scale_for_limit, inlined)
                 w = dq[j]
-                s = w * inv_band
-                if s > 1.0:
-                    s = 1.0
-                elif s < -1.0:
-                    s = -1.0
-                f = c_nm * s + b_nm * w
+                if w >= band:                 # s = 1: c_nm * s == c_nm, k - el * s == kml
+                    f = c_nm + b_nm * w
+                    dp = kml
+                    dn = kpl
+                elif w <= nband:              # s = -1: c_nm * s == -c_nm, k - el * s == kpl
+                    f = -c_nm + b_nm * w
+                    dp = kpl
+                    dn = kml
+                else:
+                    s = w * inv_band
+                    f = c_nm * s + b_nm * w
+                    dp = k - el * s
+                    dn = k + el * s
                 if t > 0.0:
-                    x = i_lim[j] * (k - el * s)
+                    x = i_lim[j] * dp
                     if (t + f) <= x:
                         continue
                     x = (x - f) / t
                 elif t < 0.0:
-                    x = i_lim[j] * (k + el * s)
+                    x = i_lim[j] * dn
                     if (t + f) >= -x:
                         continue
                     x = (x + f) / -t
@@ -244,17 +256,20 @@ def all_currents(tau, dq, i_lim, i_out, scale):
             for j in range(b, b + 3):
                 t = tau[j] * a
                 tau[j] = t
-                w = dq[j]                     # (current_for_torque, inlined)
-                s = w * inv_band
-                if s > 1.0:
-                    s = 1.0
-                elif s < -1.0:
-                    s = -1.0
-                g = t + c_nm * s + b_nm * w
-                if g >= 0.0:
-                    i = g / (k - el * s)
+                w = dq[j]                     # (current_for_torque, as in the first pass)
+                if w >= band:
+                    g = t + c_nm + b_nm * w
+                    i = g / kml if g >= 0.0 else g / kpl
+                elif w <= nband:
+                    g = t - c_nm + b_nm * w
+                    i = g / kpl if g >= 0.0 else g / kml
                 else:
-                    i = g / (k + el * s)
+                    s = w * inv_band
+                    g = t + c_nm * s + b_nm * w
+                    if g >= 0.0:
+                        i = g / (k - el * s)
+                    else:
+                        i = g / (k + el * s)
                 m = i_lim[j]
                 if i > m:
                     i = m

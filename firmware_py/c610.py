@@ -304,7 +304,33 @@ class MotorArray:
     @micropython.native
     def command_frames(self, bus, current_a):
         """(data_0x200, data_0x1FF) for ``bus`` from 12 joint-side currents (A): set-point
-        sign * i * 1000 mA rounded half away from zero, clamped to +/-10000."""
+        sign * i * 1000 mA rounded half away from zero, clamped to +/-10000 (the six
+        joints written out: no loop, no set-point list)."""
+        b = bus * 6
+        km = self.k_ma
+        v = current_a[b] * km[b]
+        s0 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+              else (-int(0.5 - v) if v > -10000.0 else -10000))
+        v = current_a[b + 1] * km[b + 1]
+        s1 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+              else (-int(0.5 - v) if v > -10000.0 else -10000))
+        v = current_a[b + 2] * km[b + 2]
+        s2 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+              else (-int(0.5 - v) if v > -10000.0 else -10000))
+        v = current_a[b + 3] * km[b + 3]
+        s3 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+              else (-int(0.5 - v) if v > -10000.0 else -10000))
+        v = current_a[b + 4] * km[b + 4]
+        s4 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+              else (-int(0.5 - v) if v > -10000.0 else -10000))
+        v = current_a[b + 5] * km[b + 5]
+        s5 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+              else (-int(0.5 - v) if v > -10000.0 else -10000))
+        return struct.pack(">hhhh", s0, s1, s2, s3), struct.pack(">hhhh", s4, s5, 0, 0)
+
+    @micropython.native
+    def _command_frames_loop(self, bus, current_a):
+        """Reference form of ``command_frames`` (a loop over the six joints; tests)."""
         b = bus * 6
         km = self.k_ma
         sp = self._sp

@@ -39,3 +39,14 @@ def test_fused_saturation_path_equals_leg_currents_bit_for_bit(tau, dq, lim):
     assert _bits(out_a) == _bits(out_b)
     for j in range(12):
         assert abs(out_a[j]) <= lim[j]
+
+
+@settings(max_examples=300)
+@given(st.lists(st.one_of(st.floats(-12.0, 12.0), st.floats(allow_nan=True),
+                          st.sampled_from([0.0005, -0.0005, 10.0, -10.0, 9.9995])),
+                min_size=12, max_size=12),
+       st.lists(st.sampled_from([1, -1]), min_size=12, max_size=12), st.integers(0, 1))
+def test_unrolled_command_frames_equal_the_loop_form(cur, signs, bus):
+    from firmware_py import c610
+    m = c610.MotorArray(signs=signs)
+    assert m.command_frames(bus, cur) == m._command_frames_loop(bus, cur)
