@@ -489,6 +489,147 @@ cannot:
     Py_RETURN_NONE;
 }
 
+/* ---- command frames reaching the C610s (see accel.apply_commands) ---------------------- */
+static PyObject *str_setpoint_ma, *str_commands;
+
+static PyObject *py_apply_commands(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "apply_commands takes 7 arguments");
+        return NULL;
+    }
+    PyObject *commands = args[0], *routes = args[1], *u1s = args[2], *tds = args[3];
+    PyObject *extra = args[4], *dt_obj = args[5];
+    double dt;
+    long max_ma = PyLong_AsLong(args[6]);
+    if (max_ma == -1 && PyErr_Occurred())
+        return NULL;
+    if (as_double(dt_obj, &dt) < 0)
+        return NULL;
+    if (!PyDict_Check(routes) || !PyList_Check(u1s) || !PyList_Check(tds)
+        || !PyList_Check(extra)) {
+        PyErr_SetString(PyExc_TypeError,
+                        "apply_commands: routes must be a dict; u1s, tds, extra lists");
+        return NULL;
+    }
+    PyObject *seq = PySequence_Fast(commands, "apply_commands: commands must be a sequence");
+    if (seq == NULL)
+        return NULL;
+    long unknown = 0;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+    PyObject **items = PySequence_Fast_ITEMS(seq);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *f = items[i];
+        if (!PyTuple_Check(f) || PyTuple_GET_SIZE(f) != 3) {
+            PyErr_SetString(PyExc_TypeError, "apply_commands: (can_id, data, at_s) expected");
+            goto fail;
+        }
+        PyObject *targets = PyDict_GetItemWithError(routes, PyTuple_GET_ITEM(f, 0));
+        if (targets == NULL && PyErr_Occurred())
+            goto fail;
+        Py_ssize_t len = PyObject_Length(PyTuple_GET_ITEM(f, 1));
+        if (len < 0)
+            goto fail;
+        if (targets == NULL || len != 8) {
+            unknown++;
+            continue;
+        }
+        Py_buffer view;
+        if (PyObject_GetBuffer(PyTuple_GET_ITEM(f, 1), &view, PyBUF_SIMPLE) < 0)
+            goto fail;
+        const unsigned char *d = (const unsigned char *)view.buf;
+        long vals[4];
+        for (int j = 0; j < 4; j++) {
+            long v = (d[2 * j] << 8) | d[2 * j + 1];
+            vals[j] = v >= 0x8000 ? v - 0x10000 : v;
+        }
+        PyBuffer_Release(&view);
+        PyObject *at = PyTuple_GET_ITEM(f, 2);
+        double atv;
+        if (as_double(at, &atv) < 0)
+            goto fail;
+        if (atv < 0.0)
+            at = PyFloat_FromDouble(0.0);
+        else if (atv > dt)
+            at = (Py_INCREF(dt_obj), dt_obj);
+        else
+            Py_INCREF(at);
+        if (at == NULL)
+            goto fail;
+        PyObject *tl = PySequence_Fast(targets, "apply_commands: routes values must be sequences");
+        if (tl == NULL) {
+            Py_DECREF(at);
+            goto fail;
+        }
+        Py_ssize_t nt = PySequence_Fast_GET_SIZE(tl);
+        PyObject **ti = PySequence_Fast_ITEMS(tl);
+        for (Py_ssize_t j = 0; j < nt; j++) {
+            PyObject *tg = ti[j];
+            if (!PyTuple_Check(tg) || PyTuple_GET_SIZE(tg) != 3)
+                goto bad_target;
+            Py_ssize_t k = PyLong_AsSsize_t(PyTuple_GET_ITEM(tg, 0));
+            long slot = PyLong_AsLong(PyTuple_GET_ITEM(tg, 2));
+            if (((k == -1 || slot == -1) && PyErr_Occurred()) || slot < 0 || slot > 3
+                || k < 0 || k >= PyList_GET_SIZE(u1s) || k >= PyList_GET_SIZE(tds))
+                goto bad_target;
+            PyObject *c = PyTuple_GET_ITEM(tg, 1);
+            long ma = vals[slot];
+            if (ma > max_ma)
+                ma = max_ma;
+            else if (ma < -max_ma)
+                ma = -max_ma;
+            PyObject *mao = PyLong_FromLong(ma);
+            if (mao == NULL || PyObject_SetAttr(c, str_setpoint_ma, mao) < 0) {
+                Py_XDECREF(mao);
+                goto target_fail;
+            }
+            Py_DECREF(mao);
+            PyObject *cnt = PyObject_GetAttr(c, str_commands);
+            if (cnt == NULL)
+                goto target_fail;
+            PyObject *one = PyLong_FromLong(1);
+            PyObject *cnt1 = one ? PyNumber_InPlaceAdd(cnt, one) : NULL;
+            Py_DECREF(cnt);
+            Py_XDECREF(one);
+            if (cnt1 == NULL || PyObject_SetAttr(c, str_commands, cnt1) < 0) {
+                Py_XDECREF(cnt1);
+                goto target_fail;
+            }
+            Py_DECREF(cnt1);
+            PyObject *amps = PyFloat_FromDouble((double)ma * 1e-3);
+            if (amps == NULL)
+                goto target_fail;
+            if (PyList_GET_ITEM(u1s, k) == Py_None) {
+                Py_INCREF(at);
+                PyList_SetItem(tds, k, at);
+                PyList_SetItem(u1s, k, amps);
+            } else {
+                PyObject *e = Py_BuildValue("(nON)", k, at, amps);
+                if (e == NULL || PyList_Append(extra, e) < 0) {
+                    Py_XDECREF(e);
+                    goto target_fail;
+                }
+                Py_DECREF(e);
+            }
+            continue;
+        bad_target:
+            if (!PyErr_Occurred())
+                PyErr_SetString(PyExc_TypeError, "apply_commands: bad route target");
+        target_fail:
+            Py_DECREF(tl);
+            Py_DECREF(at);
+            goto fail;
+        }
+        Py_DECREF(tl);
+        Py_DECREF(at);
+    }
+    Py_DECREF(seq);
+    return PyLong_FromLong(unknown);
+fail:
+    Py_DECREF(seq);
+    return NULL;
+}
+
 /* ---- M2006 bank: one step of n current loops (see accel.bank_advance) ----------------- */
 enum { P_H, P_TAU, P_E, P_G, P_KT, P_GEAR, P_FC, P_FL, P_STICK, P_STICTION, P_R, P_KEMF,
        P_WFREE, P_VLIM, P_INVR, P_ILIM, N_PARAMS };
@@ -687,6 +828,8 @@ static PyMethodDef methods[] = {
      "feedback_values(sign, mount_rad, q, dq, current_a) -> (count, rpm, mA) of a C610."},
     {"bus_stream", (PyCFunction)(void (*)(void))py_bus_stream, METH_FASTCALL,
      "One bus's millisecond streamed in arbitration order (see sim_hil.accel.bus_stream)."},
+    {"apply_commands", (PyCFunction)(void (*)(void))py_apply_commands, METH_FASTCALL,
+     "Command frames reaching the C610s (see sim_hil.accel.apply_commands)."},
     {"bank_advance", (PyCFunction)(void (*)(void))py_bank_advance, METH_FASTCALL,
      "One step of the M2006 current loops (see sim_hil.accel.bank_advance)."},
     {"put_f64", (PyCFunction)(void (*)(void))py_put_f64, METH_FASTCALL,
@@ -704,7 +847,9 @@ PyMODINIT_FUNC PyInit__accel(void)
     RPM_PER_OUTPUT_RAD_S = 36.0 * 60.0 / two_pi;
     build_tables();
     str_last_count = PyUnicode_InternFromString("_last_count");
-    if (str_last_count == NULL)
+    str_setpoint_ma = PyUnicode_InternFromString("setpoint_ma");
+    str_commands = PyUnicode_InternFromString("commands");
+    if (str_last_count == NULL || str_setpoint_ma == NULL || str_commands == NULL)
         return NULL;
     PyObject *m = PyModule_Create(&moduledef);
     if (m == NULL)

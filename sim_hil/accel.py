@@ -11,7 +11,7 @@ scenarios). Policy stays in the callers: fault paths, the general arbitration pa
     accel.BACKEND            # "c" or "python": what new plants/banks/physics use
     accel.NATIVE_ERROR       # why the C kernels are not available (None if they are)
     accel.kernels()          # the namespace in use: frame_bits, feedback_values,
-                             # bus_stream, bank_advance, put_f64
+                             # bus_stream, apply_commands, bank_advance, put_f64
     accel.set_backend("python" | "c")   # for tests and benchmarks; returns the previous
 
 ``PUPPER_SIM_ACCEL=0`` in the environment selects the references at import.
@@ -23,6 +23,7 @@ Kernels:
 - ``feedback_values(sign, mount_rad, q, dq, current_a)``: a C610's (count, rpm, mA).
 - ``bus_stream(...)``: one bus's millisecond when its arbitration order is known (see its
   docstring); None when it does not apply.
+- ``apply_commands(...)``: the command frames a bus delivered, into the C610s and the bank.
 - ``bank_advance(...)``: one step of the M2006 current loops (``M2006Bank._advance``).
 - ``put_f64(buffer, values)``: ``buffer[:] = values`` for a float64 buffer (MuJoCo's ctrl and
   dof_frictionloss).
@@ -36,6 +37,7 @@ from . import canbus, c610_virtual
 from .errors import SimError
 
 _FB_STRUCT = struct.Struct(">HhhH")
+_CMD_STRUCT = struct.Struct(">hhhh")
 _COUNTS = c610_virtual.COUNTS_PER_TURN
 _COUNTS_PER_OUTPUT_RAD = c610_virtual._COUNTS_PER_OUTPUT_RAD
 _RPM_PER_OUTPUT_RAD_S = c610_virtual._RPM_PER_OUTPUT_RAD_S
@@ -167,6 +169,42 @@ def bus_stream(t0, t1, sent, fb_min, plan, q, dq, cur, memo, ws, upb, late_after
     return (commands, to_fw, pos, t, started, n_bits, n_late, n_drop, busy, flight, rest)
 
 
+def apply_commands(commands, routes, u1s, tds, extra, dt_s, max_ma):
+    """Command frames [(can_id, data, at_s)] reaching their C610s ``at_s`` into the step, in
+    order (VirtualC610.apply_setpoint_ma and M2006Bank.set_command for values the C610 has
+    bounded): ``routes`` maps a command ID to [(motor k, VirtualC610, slot)]; each target
+    clamps its int16 set-point to +/-``max_ma``, counts the command, and the bank's first
+    change this step goes to ``tds[k]``/``u1s[k]``, further ones to ``extra``
+    [(k, at_s, A)]; ``at_s`` is clamped to 0..``dt_s``. Returns the number of frames nobody
+    here takes (unknown ID or not 8 bytes)."""
+    unknown = 0
+    unpack = _CMD_STRUCT.unpack
+    for can_id, data, at in commands:
+        targets = routes.get(can_id)
+        if targets is None or len(data) != 8:
+            unknown += 1
+            continue
+        vals = unpack(data)
+        if at < 0.0:
+            at = 0.0
+        elif at > dt_s:
+            at = dt_s
+        for k, c, slot in targets:
+            ma = vals[slot]
+            if ma > max_ma:
+                ma = max_ma
+            elif ma < -max_ma:
+                ma = -max_ma
+            c.setpoint_ma = ma
+            c.commands += 1
+            if u1s[k] is None:
+                tds[k] = at
+                u1s[k] = ma * 1e-3
+            else:
+                extra.append((k, at, ma * 1e-3))
+    return unknown
+
+
 def bank_advance(u0s, i0s, tds, u1s, enabled, signs, speeds, multi, params):
     """One step of n M2006 current loops (``M2006Bank._advance``): motor k turns at
     ``signs[k] * speeds[k]`` (output side); ``u0s``/``i0s`` set-points and currents at the
@@ -249,7 +287,8 @@ def put_f64(buffer, values):
 
 reference = types.SimpleNamespace(
     name="python", frame_bits=frame_bits, feedback_values=feedback_values,
-    bus_stream=bus_stream, bank_advance=bank_advance, put_f64=put_f64)
+    bus_stream=bus_stream, apply_commands=apply_commands, bank_advance=bank_advance,
+    put_f64=put_f64)
 
 
 # ---- loader -------------------------------------------------------------------------------
@@ -265,8 +304,8 @@ def _load_native():
         return None, "sim_hil._accel was built for other C610 constants"
     ns = types.SimpleNamespace(
         name="c", frame_bits=_accel.frame_bits, feedback_values=_accel.feedback_values,
-        bus_stream=_accel.bus_stream, bank_advance=_accel.bank_advance,
-        put_f64=_accel.put_f64)
+        bus_stream=_accel.bus_stream, apply_commands=_accel.apply_commands,
+        bank_advance=_accel.bank_advance, put_f64=_accel.put_f64)
     return ns, None
 
 

@@ -262,6 +262,7 @@ class Plant:
             self._check_faults()
         clean = self._bus_clean
         bus_stream = self._k.bus_stream
+        apply_commands = self._k.apply_commands
         deliver_many = self._deliver_many
         for b in self._bus_range:
             tb = timing[b]
@@ -278,9 +279,10 @@ class Plant:
                     tb._end_stream(t0, t1, pos, t, started, n_bits, n_late, n_drop, busy,
                                    flight, rest)
                     if commands:
-                        routes = self._routes[b]
-                        for can_id, data, at in commands:
-                            self._command(routes, can_id, data, at)
+                        # self._command for each, in order
+                        self.unknown_frames += apply_commands(
+                            commands, self._routes[b], bank._u1, bank._td, bank._extra,
+                            bank.dt_s, _MAX_MA)
                     if to_fw:
                         if deliver_many is not None:
                             deliver_many(b, to_fw)

@@ -368,3 +368,61 @@ def test_put_f64_refuses_bad_buffers():
     a = np.zeros(2)
     C.put_f64(a, [1, 2.5])                  # ints convert as numpy does
     assert a.tolist() == [1.0, 2.5]
+
+
+# ---- command frames -----------------------------------------------------------------
+
+class _Ctl:
+    def __init__(self):
+        self.setpoint_ma = 0
+        self.commands = 0
+
+
+def _command_case(seed):
+    rnd = random.Random(seed)
+    ctls = [_Ctl() for _ in range(12)]
+    routes = {}
+    for fid in (0x200, 0x1FF):
+        routes[fid] = [(k, ctls[k], rnd.randrange(4))
+                       for k in rnd.sample(range(12), rnd.randrange(0, 5))]
+    commands = []
+    for _ in range(rnd.randrange(0, 7)):
+        fid = rnd.choice((0x200, 0x1FF, 0x1FF, 0x300))
+        n = rnd.choice((8, 8, 8, 2))
+        vals = [rnd.choice((rnd.randrange(-32768, 32768), 10000, -10000, 10001, -10001,
+                            32767, -32768, 0)) for _ in range(4)]
+        data = struct.pack(">hhhh", *vals)[:n]
+        at = rnd.choice((rnd.uniform(0, 1e-3), -1e-6, 2e-3, 0.0, 1e-3))
+        commands.append((fid, data, at))
+    u1s = [None if rnd.random() < 0.7 else rnd.uniform(-10, 10) for _ in range(12)]
+    tds = [0.0] * 12
+    return commands, routes, ctls, u1s, tds
+
+
+def _run_commands(kern, seed):
+    commands, routes, ctls, u1s, tds = _command_case(seed)
+    extra = [(0, 0.5e-3, 1.0)]
+    out = _outcome(kern.apply_commands, commands, routes, u1s, tds, extra, 1e-3, 10000)
+    return out, u1s, tds, extra, [(c.setpoint_ma, c.commands) for c in ctls]
+
+
+@needs_c
+@settings(max_examples=300)
+@given(st.integers(0, 2 ** 32))
+def test_apply_commands_equals_reference(seed):
+    a = _run_commands(C, seed)
+    b = _run_commands(PY, seed)
+    assert _same(a, b), (a, b)
+
+
+def test_apply_commands_reference_values():
+    """Independent values: 0x200 slot 1 carries -12000 mA -> clamped -10000 -> -10 A at
+    the frame's arrival; an unknown ID is counted."""
+    c = _Ctl()
+    u1s, tds, extra = [None], [0.0], []
+    data = struct.pack(">hhhh", 5, -12000, 7, 8)
+    n = PY.apply_commands([(0x200, data, 3e-4), (0x300, data, 1e-4)], {0x200: [(0, c, 1)]},
+                          u1s, tds, extra, 1e-3, 10000)
+    assert (n, u1s, tds, extra, c.setpoint_ma, c.commands) == (1, [-10.0], [3e-4], [], -10000, 1)
+    PY.apply_commands([(0x200, data, 5e-3)], {0x200: [(0, c, 0)]}, u1s, tds, extra, 1e-3, 10000)
+    assert extra == [(0, 1e-3, 0.005)] and c.commands == 2 and c.setpoint_ma == 5
