@@ -7,7 +7,10 @@ Scenario ``cart`` (default): 12-joint CARTESIAN_IMPEDANCE holding the default st
 control, safety, actuator inversion, 4 C610 frames encoded, one TELEMETRY frame encoded),
 with a new CARTESIAN_IMPEDANCE_COMMAND decoded every 10th tick (a 100 Hz host, which
 keeps the 50 ms watchdog fed). ``cart_cmd_every_tick``: the same with a command decoded
-on every tick (a 1 kHz host). Only ``core.tick`` is timed; the fake plant runs outside.
+on every tick (a 1 kHz host). ``jpd_saturating``: JOINT_PD to random targets 0.5 rad around
+the stance every 20 ticks with kp 6, kd 0.3 (the Gym env's random actions), so that legs
+saturate and the per-leg current scaling runs (``saturated_tick_fraction`` in the output).
+Only ``core.tick`` is timed; the fake plant runs outside.
 
 Output: per-tick median / p99 / max in microseconds (time.ticks_us under MicroPython,
 perf_counter_ns under CPython) and, under MicroPython, heap bytes allocated per tick
@@ -56,7 +59,21 @@ def build(scenario):
         return wire.encode(name, seq[0], **fields)
 
     cmds = []
-    for k in range(16):
+    if scenario == "jpd_saturating":
+        # the Gym env's random actions: q_ref = stance + 0.5 rad * uniform(-1, 1) per joint
+        # (clipped to the joint limits), kp 6 Nm/rad, kd 0.3: most ticks saturate some legs
+        x = 12345
+        for k in range(16):
+            q_ref = []
+            for j in range(12):
+                x = (x * 1103515245 + 12345) & 0x7FFFFFFF
+                v = q0[j] + 0.5 * (2.0 * x / 2147483648.0 - 1.0)
+                lo = robot.Q_MIN_RAD[j] + 0.05
+                hi = robot.Q_MAX_RAD[j] - 0.05
+                q_ref.append(lo if v < lo else (hi if v > hi else v))
+            cmds.append(frame("JOINT_PD_COMMAND", q_ref=q_ref, dq_ref=[0.0] * 12,
+                              kp=[6.0] * 12, kd=[0.3] * 12, tau_ff=[0.0] * 12))
+    for k in range(16 if not cmds else 0):
         cmds.append(frame("CARTESIAN_IMPEDANCE_COMMAND", r_ref=r_ref, v_ref=[0.0] * 12,
                           f_ff=[0.0, 0.0, -2.0 + 0.01 * k] * 4,
                           kp=[400.0, 400.0, 600.0] * 4, kd=[10.0, 10.0, 12.0] * 4))
@@ -102,6 +119,8 @@ def _timed_pass(core, plant, host, cmds, every, ticks, now, idle_gc, reserve, ti
     """``ticks`` timed ticks; with ``idle_gc`` the collector runs between ticks (untimed)
     whenever less than ``reserve`` bytes are free, as ``firmware_py.main.run`` does."""
     collections = 0
+    saturated = 0
+    scale = core._scale
     gc.collect()
     for i in range(ticks):
         if i % every == 0:
@@ -115,6 +134,8 @@ def _timed_pass(core, plant, host, cmds, every, ticks, now, idle_gc, reserve, ti
             t0 = time.perf_counter_ns()
             core.tick(now)
             times[i] = time.perf_counter_ns() - t0
+        if scale[0] < 1.0 or scale[1] < 1.0 or scale[2] < 1.0 or scale[3] < 1.0:
+            saturated += 1
         plant.step()
         now += 1000
         if idle_gc and gc.mem_free() < reserve:
@@ -127,14 +148,17 @@ def _timed_pass(core, plant, host, cmds, every, ticks, now, idle_gc, reserve, ti
         med = vals[ticks // 2] / 1000.0
         p99 = vals[min(ticks - 1, (99 * ticks) // 100)] / 1000.0
         mx = vals[-1] / 1000.0
-    return now, {"median_us": med, "p99_us": p99, "max_us": mx, "idle_collections": collections}
+    return now, {"median_us": med, "p99_us": p99, "max_us": mx, "idle_collections": collections,
+                 "saturated_tick_fraction": saturated / ticks}
 
 
 def run(ticks=3000, scenario="cart"):
     # the big buffers first: a small heap fragments once the modules are loaded
     times_a = _new_times(ticks)
     core, plant, host, cmds, hello, arm = build(scenario)
-    every = 1 if scenario == "cart_cmd_every_tick" else 10
+    every = 1 if scenario == "cart_cmd_every_tick" else (20 if scenario == "jpd_saturating"
+                                                         else 10)
+    want_mode = 3 if scenario == "jpd_saturating" else 4
     now = 0
     # warm up: feedback flowing, session, armed, first command
     for i in range(5):
@@ -153,9 +177,9 @@ def run(ticks=3000, scenario="cart"):
         core.tick(now)
         plant.step()
         now += 1000
-    if core.mode != 4:
-        raise RuntimeError("benchmark core not in CARTESIAN_IMPEDANCE: mode %d status 0x%x %r" % (
-            core.mode, core.status, core.last_error))
+    if core.mode != want_mode:
+        raise RuntimeError("benchmark core not in mode %d: mode %d status 0x%x %r" % (
+            want_mode, core.mode, core.status, core.last_error))
     alloc = None
     reserve = 0
     if _MP:
@@ -197,7 +221,7 @@ def run(ticks=3000, scenario="cart"):
         out["gc_collect_us"] = _diff(_ticks(), t0) / 10.0
         out["heap_free_after_collect"] = gc.mem_free()
         out["heap_live_bytes"] = gc.mem_alloc()
-    out["mode_ok"] = core.mode == 4 and core.errors == 0
+    out["mode_ok"] = core.mode == want_mode and core.errors == 0
     out["status"] = core.status
     return out
 

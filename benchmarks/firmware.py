@@ -14,7 +14,8 @@ microseconds per tick and, under MicroPython, heap bytes allocated per tick
 ``firmware_py.main.run`` does on the board: the tick numbers) and ``auto_gc`` (the
 collector triggers inside whichever tick exhausts the heap). Targets (MicroPython, idle
 regime): median <= 60 us, p99 <= 150 us. A noisy VM: compare numbers from one run; with
-``--repeats`` the run with the lowest median is kept; ``--rt auto`` (default) runs the
+``--repeats`` the run with the lowest median is kept; scenario ``jpd_saturating`` times the
+tick with legs saturating (the Gym env's random actions); ``--rt auto`` (default) runs the
 MicroPython process under SCHED_FIFO when permitted (recorded in the output).
 """
 import argparse
@@ -31,6 +32,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "benchmarks", "_mp_firmware_bench.py")
 TARGETS = {"micropython_median_us": 60.0, "micropython_p99_us": 150.0}
 SMALL_HEAPS = ("256K", "320K", "384K", "512K")
+SCENARIOS = {
+    "cart": "command decoded every 10th tick",
+    "cart_cmd_every_tick": "command decoded every tick",
+    "jpd_saturating": "Gym-like random JOINT_PD targets every 20th tick, legs saturating",
+}
 
 
 def rt_prefix(mode):
@@ -112,6 +118,8 @@ def _fmt(r):
     if not r:
         return "n/a"
     s = "median %6.1f us  p99 %6.1f us  max %7.1f us" % (r["median_us"], r["p99_us"], r["max_us"])
+    if r.get("saturated_tick_fraction"):
+        s += "  saturated %3.0f%%" % (100.0 * r["saturated_tick_fraction"])
     if r.get("heap_bytes_per_tick") is not None:
         s += "  heap %6.0f B/tick" % r["heap_bytes_per_tick"]
     if r.get("auto_gc_p99_us") is not None:
@@ -141,13 +149,12 @@ def main(argv=None):
     if cpu is not None:
         result["machine"]["cpu"] = cpu
     print("MicroPython scheduler: %s" % result["micropython_scheduler"])
-    for scenario in ("cart", "cart_cmd_every_tick"):
+    for scenario in ("cart", "cart_cmd_every_tick", "jpd_saturating"):
         res = {"cpython": run_cpython(args.ticks, args.repeats, scenario)}
         if exe:
             res["micropython"] = run_micropython(args.ticks, args.repeats, scenario, exe)
         result[scenario] = res
-        print("scenario %s (%s)" % (scenario, "command decoded every 10th tick"
-                                    if scenario == "cart" else "command decoded every tick"))
+        print("scenario %s (%s)" % (scenario, SCENARIOS[scenario]))
         print("  CPython %-10s %s" % ("", _fmt(res["cpython"])))
         if exe:
             mp = res["micropython"]
