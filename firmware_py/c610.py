@@ -219,6 +219,59 @@ class MotorArray:
         self.frames += n
         return n
 
+    @micropython.native
+    def apply_frames(self, bus, frames):
+        """Apply a sequence of received frames of CAN bus ``bus`` (oldest first, as a bus's
+        optional ``recv_many(limit)`` returns them); returns their number. The same
+        decoding as ``drain`` (which takes the frames one ``recv()`` at a time)."""
+        base = bus * 6
+        seen = self.seen
+        last = self.last
+        tot = self.total
+        qs = self.q
+        dqs = self.dq
+        cur = self.current
+        kq = self.k_q
+        kdq = self.k_dq
+        ki = self.k_i
+        zero = self.zero_offset
+        fresh = self.fresh
+        n = 0
+        for fr in frames:
+            n += 1
+            data = fr[1]
+            k = fr[0] - 0x201
+            if k < 0 or k >= 6 or len(data) < 6 or base + k >= 12:
+                self.unknown_frames += 1
+                continue
+            j = base + k
+            count = (data[0] << 8) | data[1]
+            rpm = (data[2] << 8) | data[3]
+            if rpm >= 0x8000:
+                rpm -= 0x10000
+            ma = (data[4] << 8) | data[5]
+            if ma >= 0x8000:
+                ma -= 0x10000
+            if seen[j]:
+                d = count - last[j]
+                if d > 4096:
+                    d -= 8192
+                elif d < -4096:
+                    d += 8192
+                total = tot[j] + d
+            else:
+                total = count
+                seen[j] = 1
+            tot[j] = total
+            last[j] = count
+            qs[j] = total * kq[j] - zero[j]
+            dqs[j] = rpm * kdq[j]
+            cur[j] = ma * ki[j]
+            fresh |= 1 << j
+        self.fresh = fresh
+        self.frames += n
+        return n
+
     def _drain_struct(self, bus, dev, limit):
         """``drain`` for runtimes with ``struct.Struct`` (CPython): the same decoding,
         one C call per frame."""
@@ -286,9 +339,74 @@ class MotorArray:
         self.frames += n
         return n
 
+    def _apply_frames_struct(self, bus, frames):
+        """``apply_frames`` for runtimes with ``struct.Struct`` (CPython), decoding as
+        ``_drain_struct``."""
+        base = bus * 6
+        seen = self.seen
+        last = self.last
+        tot = self.total
+        qs = self.q
+        dqs = self.dq
+        cur = self.current
+        kq = self.k_q
+        kdq = self.k_dq
+        ki = self.k_i
+        zero = self.zero_offset
+        fresh = self.fresh
+        unpack = _S_FB.unpack_from
+        bad = _StructError
+        kmax = 12 - base if base > 6 else 6
+        n = 0
+        for fr in frames:
+            n += 1
+            data = fr[1]
+            k = fr[0] - 0x201
+            if k < 0 or k >= kmax:
+                self.unknown_frames += 1
+                continue
+            j = base + k
+            try:
+                count, rpm, ma = unpack(data)
+            except bad:
+                self.unknown_frames += 1
+                continue
+            except TypeError:
+                if len(data) < 6:
+                    self.unknown_frames += 1
+                    continue
+                count = (data[0] << 8) | data[1]
+                rpm = (data[2] << 8) | data[3]
+                if rpm >= 0x8000:
+                    rpm -= 0x10000
+                ma = (data[4] << 8) | data[5]
+                if ma >= 0x8000:
+                    ma -= 0x10000
+            if seen[j]:
+                d = count - last[j]
+                if d > 4096:
+                    d -= 8192
+                elif d < -4096:
+                    d += 8192
+                total = tot[j] + d
+            else:
+                total = count
+                seen[j] = 1
+            tot[j] = total
+            last[j] = count
+            qs[j] = total * kq[j] - zero[j]
+            dqs[j] = rpm * kdq[j]
+            cur[j] = ma * ki[j]
+            fresh |= 1 << j
+        self.fresh = fresh
+        self.frames += n
+        return n
+
     _drain_index = drain
+    _apply_frames_index = apply_frames
     if _S_FB is not None:
         drain = _drain_struct
+        apply_frames = _apply_frames_struct
 
     def requalify(self):
         """Recompute q after a zero-offset change (no new frame needed)."""

@@ -4,7 +4,8 @@
     while True:
         core.tick(now_us)          # time only from the caller; never raises
 
-``buses``: CAN bus objects (``send(can_id, data) -> bool``, ``recv() -> (id, data) | None``),
+``buses``: CAN bus objects (``send(can_id, data) -> bool``, ``recv() -> (id, data) | None``,
+optionally ``recv_many(limit)`` -> a sequence of at most ``limit`` frames, oldest first),
 bus b carrying joints 6b..6b+5 (ESC ids 1..6); ``host``: byte stream (``read() -> bytes |
 None``, ``write(data)``); ``imu``: ``read(out) -> bool`` (gyro rad/s, accel m/s^2, body
 frame); ``store``: ``load() -> bytes | None``, ``save(data) -> bool``. See
@@ -100,6 +101,9 @@ class Core:
 
     def __init__(self, buses, host, imu=None, store=None, board="unknown"):
         self.buses = list(buses)
+        # optional batch read: bus.recv_many(limit) -> sequence of at most ``limit``
+        # (can_id, data) frames, oldest first, removed from its receive queue (empty: none)
+        self._recv_many = [getattr(bus, "recv_many", None) for bus in self.buses]
         self.host = host
         self.imu = imu
         self.store = store
@@ -210,10 +214,15 @@ class Core:
         sfty.tick = n
         motors = self.motors
 
-        # 1. CAN feedback
+        # 1. CAN feedback (a bus with recv_many hands over its frames in one call)
         b = 0
+        many = self._recv_many
         for bus in self.buses:
-            motors.drain(b, bus, _MAX_FRAMES_PER_BUS)
+            rm = many[b]
+            if rm is None:
+                motors.drain(b, bus, _MAX_FRAMES_PER_BUS)
+            else:
+                motors.apply_frames(b, rm(_MAX_FRAMES_PER_BUS))
             b += 1
         fresh = motors.fresh              # (motors.take_fresh(), inlined)
         motors.fresh = 0

@@ -113,7 +113,7 @@ def _record_gym(steps, seeds, out_path):
 
 
 # ---- replay and scenarios (run in a subprocess on each tree) ----------------------------
-def _replay(rec_path, out_path):
+def _replay(rec_path, out_path, recv_many=False):
     import struct
     import time
 
@@ -143,6 +143,13 @@ def _replay(rec_path, out_path):
             sink(struct.pack("<BBH", 1, self.index, can_id) + bytes(data))
             return self.ok.pop(0) if self.ok else True
 
+    class BusMany(Bus):
+        def recv_many(self, limit):
+            k = self.k
+            out = self.rx[k:k + limit]
+            self.k = k + len(out)
+            return out
+
     class Host:
         def __init__(self):
             self.reads = []
@@ -167,7 +174,7 @@ def _replay(rec_path, out_path):
 
     perf = time.perf_counter_ns
     for rec in cores:
-        buses = [Bus(0), Bus(1)]
+        buses = [BusMany(0), BusMany(1)] if recv_many else [Bus(0), Bus(1)]
         host = Host()
         imu = Imu() if rec["imu"] else None
         store = MemoryStore(rec["store"]) if rec["has_store"] else None
@@ -197,12 +204,12 @@ def _replay(rec_path, out_path):
         n, times[n // 2] / 1000.0, times[(9 * n) // 10] / 1000.0, times[(99 * n) // 100] / 1000.0))
 
 
-def _scenarios(seeds, ticks, out_path):
+def _scenarios(seeds, ticks, out_path, recv_many=False):
     sys.path.insert(1, os.path.join(HERE, "portable"))
     import _fw_equiv
     with open(out_path, "wb") as f:
         for seed in range(seeds):
-            _fw_equiv.run(seed, ticks, f.write)
+            _fw_equiv.run(seed, ticks, f.write, recv_many)
 
 
 # ---- driver -------------------------------------------------------------------------------
@@ -242,6 +249,8 @@ def main(argv=None):
     ap.add_argument("--gym-steps", type=int, default=400)
     ap.add_argument("--gym-seeds", type=int, default=2)
     ap.add_argument("--recording", help="reuse (or write) this Gym recording")
+    ap.add_argument("--recv-many", action="store_true",
+                    help="the new tree's buses offer the batch read recv_many(limit)")
     ap.add_argument("--tree", help=argparse.SUPPRESS)
     ap.add_argument("--do", help=argparse.SUPPRESS)
     ap.add_argument("--args", nargs="*", default=[], help=argparse.SUPPRESS)
@@ -251,9 +260,9 @@ def main(argv=None):
         if a.do == "record":
             _record_gym(int(a.args[0]), int(a.args[1]), a.args[2])
         elif a.do == "replay":
-            print(_replay_wrapper(a.args[0], a.args[1]))
+            print(_replay_wrapper(a.args[0], a.args[1], a.args[2:] == ["many"]))
         elif a.do == "scenarios":
-            _scenarios(int(a.args[0]), int(a.args[1]), a.args[2])
+            _scenarios(int(a.args[0]), int(a.args[1]), a.args[2], a.args[3:] == ["many"])
         return 0
     if not a.base:
         ap.error("--base is required")
@@ -265,7 +274,8 @@ def main(argv=None):
         pa = os.path.join(tmp, "scen_base.bin")
         pb = os.path.join(tmp, "scen_new.bin")
         _sub(base, "--do", "scenarios", "--args", str(a.seeds), str(a.ticks), pa)
-        _sub(new, "--do", "scenarios", "--args", str(a.seeds), str(a.ticks), pb)
+        _sub(new, "--do", "scenarios", "--args", str(a.seeds), str(a.ticks), pb,
+             *(["many"] if a.recv_many else []))
         ok &= _compare("scenarios %dx%d ticks" % (a.seeds, a.ticks), pa, pb)
     if a.gym_steps > 0:
         rec = a.recording or os.path.join(tmp, "gym.pkl")
@@ -274,18 +284,19 @@ def main(argv=None):
         pa = os.path.join(tmp, "gym_base.bin")
         pb = os.path.join(tmp, "gym_new.bin")
         print("  base replay: " + _sub(base, "--do", "replay", "--args", rec, pa))
-        print("  new replay:  " + _sub(new, "--do", "replay", "--args", rec, pb))
+        print("  new replay:  " + _sub(new, "--do", "replay", "--args", rec, pb,
+                                       *(["many"] if a.recv_many else [])))
         ok &= _compare("gym replay", pa, pb)
     print("EQUIVALENT" if ok else "NOT EQUIVALENT")
     return 0 if ok else 1
 
 
-def _replay_wrapper(rec, out):
+def _replay_wrapper(rec, out, recv_many=False):
     import io
     import contextlib
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        _replay(rec, out)
+        _replay(rec, out, recv_many)
     return buf.getvalue().strip()
 
 

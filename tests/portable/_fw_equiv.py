@@ -72,6 +72,16 @@ class ScriptBus:
         return not self.refuse
 
 
+class ScriptBusMany(ScriptBus):
+    """The same bus with the optional batch read ``recv_many(limit)``."""
+
+    def recv_many(self, limit):
+        k = self.k
+        out = self.rx[k:k + limit]
+        self.k = k + len(out)
+        return out
+
+
 class ScriptHost:
     def __init__(self, sink):
         self.sink = sink
@@ -273,15 +283,17 @@ class _Motors:
             out[a], out[b] = out[b], out[a]
 
 
-def run(seed, ticks, sink):
-    """Run scenario ``seed`` for ``ticks`` ticks, feeding ``sink(bytes)`` every output."""
+def run(seed, ticks, sink, recv_many=False):
+    """Run scenario ``seed`` for ``ticks`` ticks, feeding ``sink(bytes)`` every output;
+    ``recv_many``: the buses offer the batch read (the outputs must not change)."""
     rng = Rng(seed)
     cfg = config_mod.Config()
     q0 = _stance_q()
     cfg.zero_offset = [rng.uniform(-0.5, 0.5) for _ in range(12)]
     cfg.validate()
     store = MemoryStore(cfg.pack())
-    buses = [ScriptBus(0, sink), ScriptBus(1, sink)]
+    cls = ScriptBusMany if recv_many else ScriptBus
+    buses = [cls(0, sink), cls(1, sink)]
     host = ScriptHost(sink)
     imu = ScriptImu()
     core = Core(buses, host, imu=imu, store=store, board="equiv")
@@ -332,10 +344,10 @@ def run(seed, ticks, sink):
     return core
 
 
-def digest(seed, ticks):
+def digest(seed, ticks, recv_many=False):
     """SHA-256 hex digest of scenario ``seed``'s output stream."""
     import hashlib
     import binascii
     h = hashlib.sha256()
-    run(seed, ticks, h.update)
+    run(seed, ticks, h.update, recv_many)
     return binascii.hexlify(h.digest()).decode()

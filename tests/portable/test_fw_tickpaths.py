@@ -22,3 +22,46 @@ def test_unrolled_command_frames_equal_the_loop_form():
     m = c610.MotorArray(signs=signs)
     lo, hi = m.command_frames(0, [0.0015, -0.0025, 9.9995, -20.0, 0.0, 0.0] + [0.0] * 6)
     assert lo == c610.pack_command(2, -3, 10000, -10000)
+
+
+class _Frames:
+    def __init__(self, frames):
+        self.frames = list(frames)
+
+    def recv(self):
+        return self.frames.pop(0) if self.frames else None
+
+
+def _state(m):
+    return (list(m.q), list(m.dq), list(m.current), list(m.total), list(m.last), list(m.seen),
+            m.frames, m.fresh, m.unknown_frames)
+
+
+def test_apply_frames_equals_drain():
+    frames = []
+    for r in range(60):
+        k = r % 9                                   # ids 0x201..0x209 (7..9: not ours)
+        count = (r * 2711) % 8192
+        rpm = (r * 977) % 65536 - 32768
+        ma = (r * 331) % 65536 - 32768
+        data = bytes([count >> 8, count & 255, (rpm >> 8) & 255, rpm & 255,
+                      (ma >> 8) & 255, ma & 255, 0, 0])
+        if r % 13 == 5:
+            data = data[:4]                         # too short
+        frames.append((0x201 + k, data))
+    frames.append((0x100, b"\x00" * 8))
+    for bus in (0, 1):
+        offs = [0.01 * j - 0.05 for j in range(12)]
+        a = c610.MotorArray(zero_offset=list(offs))
+        b = c610.MotorArray(zero_offset=list(offs))
+        c = c610.MotorArray(zero_offset=list(offs))
+        d = c610.MotorArray(zero_offset=list(offs))
+        for lo in range(0, len(frames), 7):
+            batch = frames[lo:lo + 7]
+            na = a.drain(bus, _Frames(batch), 64)
+            nb = b.apply_frames(bus, batch)
+            nc = c610.MotorArray._apply_frames_index(c, bus, batch)
+            nd = c610.MotorArray._drain_index(d, bus, _Frames(batch), 64)
+            assert na == nb == nc == nd == len(batch)
+            assert _state(a) == _state(b) == _state(c) == _state(d)
+        assert a.unknown_frames > 0 and a.fresh == 0x3F << (6 * bus)

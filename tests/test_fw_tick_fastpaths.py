@@ -50,3 +50,42 @@ def test_unrolled_command_frames_equal_the_loop_form(cur, signs, bus):
     from firmware_py import c610
     m = c610.MotorArray(signs=signs)
     assert m.command_frames(bus, cur) == m._command_frames_loop(bus, cur)
+
+
+_can_ids = st.one_of(st.integers(0x201, 0x206), st.integers(0x1F0, 0x210))
+_payload = st.one_of(st.binary(min_size=0, max_size=8),
+                     st.binary(min_size=8, max_size=8).map(bytearray),
+                     st.lists(st.integers(0, 255), min_size=0, max_size=8))
+
+
+@settings(max_examples=300)
+@given(bus=st.integers(0, 1),
+       batches=st.lists(st.lists(st.tuples(_can_ids, _payload), max_size=10), max_size=6),
+       offsets=st.lists(st.floats(-1.0, 1.0), min_size=12, max_size=12))
+def test_apply_frames_equals_drain(bus, batches, offsets):
+    """The batch path (a bus's ``recv_many``) decodes exactly as ``drain`` (one recv at a
+    time), in the CPython struct form and the portable index form."""
+    from firmware_py import c610
+
+    class Frames:
+        def __init__(self, fr):
+            self.fr = list(fr)
+
+        def recv(self):
+            return self.fr.pop(0) if self.fr else None
+
+    ms = [c610.MotorArray(zero_offset=list(offsets)) for _ in range(4)]
+    cls = c610.MotorArray
+    for frames in batches:
+        n = [ms[0].drain(bus, Frames(frames), 64), ms[1].apply_frames(bus, frames),
+             cls._apply_frames_index(ms[2], bus, frames),
+             cls._drain_index(ms[3], bus, Frames(frames), 64)]
+        assert n == [len(frames)] * 4
+        st0 = [(m.q, m.dq, m.current, m.total, m.last, m.seen, m.frames, m.fresh,
+                m.unknown_frames) for m in ms]
+        assert st0[0] == st0[1] == st0[2] == st0[3]
+
+
+def test_cpython_uses_the_struct_batch_path():
+    from firmware_py import c610
+    assert c610.MotorArray.apply_frames is c610.MotorArray._apply_frames_struct
