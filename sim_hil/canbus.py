@@ -692,10 +692,45 @@ class VirtualPort:
 def _tx_message(can):
     """One reusable python-can Message per sender, refilled for each frame: the virtual bus
     deep-copies a message into each receiver's queue before ``send`` returns, so the
-    sender's object is free again at once. Its ``data`` is immutable bytes, which copy for
-    free (a bytearray takes copy's slow path); the receiver's copy holds a bytearray, as
-    python-can's messages always do."""
-    return can.Message(arbitration_id=0, is_extended_id=False, dlc=0)
+    sender's object is free again at once. Its ``data`` is immutable bytes. It is a
+    ``Message`` whose ``__deepcopy__`` (the copy python-can's virtual bus makes) builds the
+    same plain ``Message`` as python-can's own (every field, ``data`` as a new bytearray),
+    without the keyword constructor: ~4 us less per frame, the bulk of the virtual bus's
+    cost. The receiver's copy is an ordinary ``can.Message``."""
+    return _message_class(can)(arbitration_id=0, is_extended_id=False, dlc=0)
+
+
+_TX_MESSAGE_CLASS = []
+
+
+def _message_class(can):
+    if _TX_MESSAGE_CLASS:
+        return _TX_MESSAGE_CLASS[0]
+    message = can.Message
+    new = message.__new__
+
+    class TxMessage(message):
+        __slots__ = ()
+
+        def __deepcopy__(self, memo):
+            # can.Message.__deepcopy__'s fields (channel: a str, int or None here)
+            m = new(message)
+            m.timestamp = self.timestamp
+            m.arbitration_id = self.arbitration_id
+            m.is_extended_id = self.is_extended_id
+            m.is_remote_frame = self.is_remote_frame
+            m.is_error_frame = self.is_error_frame
+            m.channel = self.channel
+            m.is_fd = self.is_fd
+            m.is_rx = self.is_rx
+            m.bitrate_switch = self.bitrate_switch
+            m.error_state_indicator = self.error_state_indicator
+            m.data = bytearray() if self.is_remote_frame else bytearray(self.data)
+            m.dlc = self.dlc
+            return m
+
+    _TX_MESSAGE_CLASS.append(TxMessage)
+    return TxMessage
 
 
 class VirtualTransport:
