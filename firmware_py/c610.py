@@ -423,7 +423,7 @@ class MotorArray:
     def command_frames(self, bus, current_a):
         """(data_0x200, data_0x1FF) for ``bus`` from 12 joint-side currents (A): set-point
         sign * i * 1000 mA rounded half away from zero, clamped to +/-10000 (the six
-        joints written out: no loop, no set-point list)."""
+        joints written out: no loop, no set-point list; the tests hold the loop form)."""
         b = bus * 6
         km = self.k_ma
         v = current_a[b] * km[b]
@@ -445,18 +445,3 @@ class MotorArray:
         s5 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
               else (-int(0.5 - v) if v > -10000.0 else -10000))
         return struct.pack(">hhhh", s0, s1, s2, s3), struct.pack(">hhhh", s4, s5, 0, 0)
-
-    @micropython.native
-    def _command_frames_loop(self, bus, current_a):
-        """Reference form of ``command_frames`` (a loop over the six joints; tests)."""
-        b = bus * 6
-        km = self.k_ma
-        sp = self._sp
-        for k in range(6):
-            v = current_a[b + k] * km[b + k]
-            if v >= 0.0:
-                sp[k] = int(v + 0.5) if v < 10000.0 else 10000
-            else:
-                sp[k] = -int(0.5 - v) if v > -10000.0 else -10000
-        return (struct.pack(">hhhh", sp[0], sp[1], sp[2], sp[3]),
-                struct.pack(">hhhh", sp[4], sp[5], 0, 0))

@@ -47,9 +47,16 @@ def test_fused_saturation_path_equals_leg_currents_bit_for_bit(tau, dq, lim):
                 min_size=12, max_size=12),
        st.lists(st.sampled_from([1, -1]), min_size=12, max_size=12), st.integers(0, 1))
 def test_unrolled_command_frames_equal_the_loop_form(cur, signs, bus):
+    import os
+    import sys
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "portable"))
+    try:
+        from test_fw_tickpaths import command_frames_loop
+    finally:
+        sys.path.pop(0)
     from firmware_py import c610
     m = c610.MotorArray(signs=signs)
-    assert m.command_frames(bus, cur) == m._command_frames_loop(bus, cur)
+    assert m.command_frames(bus, cur) == command_frames_loop(m, bus, cur)
 
 
 _can_ids = st.one_of(st.integers(0x201, 0x206), st.integers(0x1F0, 0x210))

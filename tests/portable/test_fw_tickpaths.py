@@ -1,5 +1,22 @@
 """Unrolled tick code equals its loop form (portable: CPython and MicroPython)."""
+import struct
+
 from firmware_py import c610, robot
+
+
+def command_frames_loop(m, bus, current_a):
+    """Reference form of ``MotorArray.command_frames`` (the loop it was unrolled from)."""
+    b = bus * 6
+    km = m.k_ma
+    sp = [0] * 6
+    for k in range(6):
+        v = current_a[b + k] * km[b + k]
+        if v >= 0.0:
+            sp[k] = int(v + 0.5) if v < 10000.0 else 10000
+        else:
+            sp[k] = -int(0.5 - v) if v > -10000.0 else -10000
+    return (struct.pack(">hhhh", sp[0], sp[1], sp[2], sp[3]),
+            struct.pack(">hhhh", sp[4], sp[5], 0, 0))
 
 
 def test_unrolled_command_frames_equal_the_loop_form():
@@ -12,7 +29,7 @@ def test_unrolled_command_frames_equal_the_loop_form():
         cur = [values[(r + 3 * j) % len(values)] for j in range(12)]
         for bus in (0, 1):
             got = m.command_frames(bus, cur)
-            want = m._command_frames_loop(bus, cur)
+            want = command_frames_loop(m, bus, cur)
             assert got == want, (bus, cur, got, want)
             assert len(got[0]) == 8 and got[1][4:] == b"\x00\x00\x00\x00"
             n += 1
