@@ -218,6 +218,155 @@ static PyObject *py_feedback_values(PyObject *self, PyObject *const *args, Py_ss
     return Py_BuildValue("(lll)", count, rpm, ma);
 }
 
+/* ---- command frames reaching the C610s (see accel.apply_commands) ---------------------- */
+static PyObject *str_setpoint_ma, *str_commands;
+
+/* Returns the number of unknown frames, or -1 with an exception set. */
+static long apply_commands_impl(PyObject *commands, PyObject *routes, PyObject *u1s,
+                                PyObject *tds, PyObject *extra, PyObject *dt_obj,
+                                PyObject *max_ma_obj)
+{
+    double dt;
+    long max_ma = PyLong_AsLong(max_ma_obj);
+    if (max_ma == -1 && PyErr_Occurred())
+        return -1;
+    if (as_double(dt_obj, &dt) < 0)
+        return -1;
+    if (!PyDict_Check(routes) || !PyList_Check(u1s) || !PyList_Check(tds)
+        || !PyList_Check(extra)) {
+        PyErr_SetString(PyExc_TypeError,
+                        "apply_commands: routes must be a dict; u1s, tds, extra lists");
+        return -1;
+    }
+    PyObject *seq = PySequence_Fast(commands, "apply_commands: commands must be a sequence");
+    if (seq == NULL)
+        return -1;
+    long unknown = 0;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+    PyObject **items = PySequence_Fast_ITEMS(seq);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *f = items[i];
+        if (!PyTuple_Check(f) || PyTuple_GET_SIZE(f) != 3) {
+            PyErr_SetString(PyExc_TypeError, "apply_commands: (can_id, data, at_s) expected");
+            goto fail;
+        }
+        PyObject *targets = PyDict_GetItemWithError(routes, PyTuple_GET_ITEM(f, 0));
+        if (targets == NULL && PyErr_Occurred())
+            goto fail;
+        Py_ssize_t len = PyObject_Length(PyTuple_GET_ITEM(f, 1));
+        if (len < 0)
+            goto fail;
+        if (targets == NULL || len != 8) {
+            unknown++;
+            continue;
+        }
+        Py_buffer view;
+        if (PyObject_GetBuffer(PyTuple_GET_ITEM(f, 1), &view, PyBUF_SIMPLE) < 0)
+            goto fail;
+        const unsigned char *d = (const unsigned char *)view.buf;
+        long vals[4];
+        for (int j = 0; j < 4; j++) {
+            long v = (d[2 * j] << 8) | d[2 * j + 1];
+            vals[j] = v >= 0x8000 ? v - 0x10000 : v;
+        }
+        PyBuffer_Release(&view);
+        PyObject *at = PyTuple_GET_ITEM(f, 2);
+        double atv;
+        if (as_double(at, &atv) < 0)
+            goto fail;
+        if (atv < 0.0)
+            at = PyFloat_FromDouble(0.0);
+        else if (atv > dt)
+            at = (Py_INCREF(dt_obj), dt_obj);
+        else
+            Py_INCREF(at);
+        if (at == NULL)
+            goto fail;
+        PyObject *tl = PySequence_Fast(targets, "apply_commands: routes values must be sequences");
+        if (tl == NULL) {
+            Py_DECREF(at);
+            goto fail;
+        }
+        Py_ssize_t nt = PySequence_Fast_GET_SIZE(tl);
+        PyObject **ti = PySequence_Fast_ITEMS(tl);
+        for (Py_ssize_t j = 0; j < nt; j++) {
+            PyObject *tg = ti[j];
+            if (!PyTuple_Check(tg) || PyTuple_GET_SIZE(tg) != 3)
+                goto bad_target;
+            Py_ssize_t k = PyLong_AsSsize_t(PyTuple_GET_ITEM(tg, 0));
+            long slot = PyLong_AsLong(PyTuple_GET_ITEM(tg, 2));
+            if (((k == -1 || slot == -1) && PyErr_Occurred()) || slot < 0 || slot > 3
+                || k < 0 || k >= PyList_GET_SIZE(u1s) || k >= PyList_GET_SIZE(tds))
+                goto bad_target;
+            PyObject *c = PyTuple_GET_ITEM(tg, 1);
+            long ma = vals[slot];
+            if (ma > max_ma)
+                ma = max_ma;
+            else if (ma < -max_ma)
+                ma = -max_ma;
+            PyObject *mao = PyLong_FromLong(ma);
+            if (mao == NULL || PyObject_SetAttr(c, str_setpoint_ma, mao) < 0) {
+                Py_XDECREF(mao);
+                goto target_fail;
+            }
+            Py_DECREF(mao);
+            PyObject *cnt = PyObject_GetAttr(c, str_commands);
+            if (cnt == NULL)
+                goto target_fail;
+            PyObject *one = PyLong_FromLong(1);
+            PyObject *cnt1 = one ? PyNumber_InPlaceAdd(cnt, one) : NULL;
+            Py_DECREF(cnt);
+            Py_XDECREF(one);
+            if (cnt1 == NULL || PyObject_SetAttr(c, str_commands, cnt1) < 0) {
+                Py_XDECREF(cnt1);
+                goto target_fail;
+            }
+            Py_DECREF(cnt1);
+            PyObject *amps = PyFloat_FromDouble((double)ma * 1e-3);
+            if (amps == NULL)
+                goto target_fail;
+            if (PyList_GET_ITEM(u1s, k) == Py_None) {
+                Py_INCREF(at);
+                PyList_SetItem(tds, k, at);
+                PyList_SetItem(u1s, k, amps);
+            } else {
+                PyObject *e = Py_BuildValue("(nON)", k, at, amps);
+                if (e == NULL || PyList_Append(extra, e) < 0) {
+                    Py_XDECREF(e);
+                    goto target_fail;
+                }
+                Py_DECREF(e);
+            }
+            continue;
+        bad_target:
+            if (!PyErr_Occurred())
+                PyErr_SetString(PyExc_TypeError, "apply_commands: bad route target");
+        target_fail:
+            Py_DECREF(tl);
+            Py_DECREF(at);
+            goto fail;
+        }
+        Py_DECREF(tl);
+        Py_DECREF(at);
+    }
+    Py_DECREF(seq);
+    return unknown;
+fail:
+    Py_DECREF(seq);
+    return -1;
+}
+
+static PyObject *py_apply_commands(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "apply_commands takes 7 arguments");
+        return NULL;
+    }
+    long unknown = apply_commands_impl(args[0], args[1], args[2], args[3], args[4], args[5],
+                                       args[6]);
+    return unknown < 0 ? NULL : PyLong_FromLong(unknown);
+}
+
 /* ---- one bus's millisecond, streamed (see accel.bus_stream) --------------------------- */
 typedef struct {
     long id;
@@ -245,24 +394,119 @@ static PyObject *make_frame_tuple(long key_id, long pos, PyObject *id_obj, PyObj
     return Py_BuildValue("(NOOOOl)", key, id_obj, data, sink, mailbox, nb);
 }
 
-/* bus_stream(t0, t1, sent, fb_min, plan, q, dq, cur, memo, ws, upb, late_after, drop, rng,
- *            cmd_sink) */
+/* Attribute helpers (CanBusTiming's state). */
+static int get_double_attr(PyObject *o, PyObject *name, double *out)
+{
+    PyObject *v = PyObject_GetAttr(o, name);
+    if (v == NULL)
+        return -1;
+    int rc = as_double(v, out);
+    Py_DECREF(v);
+    return rc;
+}
+
+/* o.name += value (steals value) */
+static int add_attr(PyObject *o, PyObject *name, PyObject *value)
+{
+    if (value == NULL)
+        return -1;
+    PyObject *v = PyObject_GetAttr(o, name);
+    if (v == NULL) {
+        Py_DECREF(value);
+        return -1;
+    }
+    PyObject *sum = PyNumber_InPlaceAdd(v, value);
+    Py_DECREF(v);
+    Py_DECREF(value);
+    if (sum == NULL)
+        return -1;
+    int rc = PyObject_SetAttr(o, name, sum);
+    Py_DECREF(sum);
+    return rc;
+}
+
+static PyObject *s_window_start, *s_us_per_bit, *s_window_us, *s_drop_rate, *s_rng, *s_random,
+    *s_free_us, *s_frames, *s_bits, *s_busy_us, *s_late_frames, *s_dropped_frames,
+    *s_last_window_load, *s_peak_window_load, *s_t_us;
+
+/* CanBusTiming._end_stream for a window that left nothing on the wire and nothing pending
+ * (the same operations on the same Python objects), else the method itself. */
+static int end_stream(PyObject *tb, PyObject *t0_obj, PyObject *t1_obj, long pos,
+                      PyObject *t_obj, long started, long n_bits, long n_late, long n_drop,
+                      double busy, double upb, PyObject *flight, PyObject *rest)
+{
+    if (flight != NULL || PyList_GET_SIZE(rest) > 0) {
+        PyObject *r = PyObject_CallMethod(tb, "_end_stream", "OOlOlllldOO", t0_obj, t1_obj,
+                                          pos, t_obj, started, n_bits, n_late, n_drop, busy,
+                                          flight ? flight : Py_None, rest);
+        Py_XDECREF(r);
+        return r == NULL ? -1 : 0;
+    }
+    if (pos) {
+        if (PyObject_SetAttr(tb, s_free_us, t_obj) < 0
+            || add_attr(tb, s_frames, PyLong_FromLong(started)) < 0
+            || add_attr(tb, s_bits, PyLong_FromLong(n_bits)) < 0
+            || add_attr(tb, s_busy_us, PyFloat_FromDouble((double)n_bits * upb)) < 0
+            || add_attr(tb, s_late_frames, PyLong_FromLong(n_late)) < 0
+            || add_attr(tb, s_dropped_frames, PyLong_FromLong(n_drop)) < 0)
+            return -1;
+    }
+    /* _close_window(t1, busy) */
+    PyObject *ws = PyObject_GetAttr(tb, s_window_start);
+    if (ws == NULL)
+        return -1;
+    PyObject *span = PyNumber_Subtract(t1_obj, ws);
+    Py_DECREF(ws);
+    if (span == NULL)
+        return -1;
+    double spand;
+    if (as_double(span, &spand) < 0) {
+        Py_DECREF(span);
+        return -1;
+    }
+    if (spand > 0.0) {
+        PyObject *busy_obj = PyFloat_FromDouble(busy);
+        PyObject *load = busy_obj ? PyNumber_TrueDivide(busy_obj, span) : NULL;
+        Py_XDECREF(busy_obj);
+        if (load == NULL || PyObject_SetAttr(tb, s_last_window_load, load) < 0) {
+            Py_XDECREF(load);
+            Py_DECREF(span);
+            return -1;
+        }
+        PyObject *peak = PyObject_GetAttr(tb, s_peak_window_load);
+        int gt = peak ? PyObject_RichCompareBool(load, peak, Py_GT) : -1;
+        Py_XDECREF(peak);
+        if (gt < 0 || (gt && PyObject_SetAttr(tb, s_peak_window_load, load) < 0)) {
+            Py_DECREF(load);
+            Py_DECREF(span);
+            return -1;
+        }
+        Py_DECREF(load);
+    }
+    Py_DECREF(span);
+    if (PyObject_SetAttr(tb, s_window_start, t1_obj) < 0
+        || PyObject_SetAttr(tb, s_t_us, t1_obj) < 0)
+        return -1;
+    return 0;
+}
+
+/* bus_stream(tb, t0, t1, sent, fb_min, plan, q, dq, cur, memo, cmd_sink, routes, u1s, tds,
+ *            extra, dt_s, max_ma) */
 static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 15) {
-        PyErr_SetString(PyExc_TypeError, "bus_stream takes 15 arguments");
+    if (nargs != 17) {
+        PyErr_SetString(PyExc_TypeError, "bus_stream takes 17 arguments");
         return NULL;
     }
-    PyObject *t0_obj = args[0], *sent = args[2], *plan = args[4];
-    PyObject *q = args[5], *dq = args[6], *cur = args[7], *memo = args[8];
-    PyObject *rng = args[13], *cmd_sink = args[14];
-    double t0d, t1d, ws, upb, late_after, drop;
+    PyObject *tb = args[0], *t0_obj = args[1], *t1_obj = args[2], *sent = args[3];
+    PyObject *plan = args[5], *q = args[6], *dq = args[7], *cur = args[8], *memo = args[9];
+    PyObject *cmd_sink = args[10];
+    PyObject *rng = NULL;
+    double t0d, t1d, ws = 0.0, upb = 0.0, late_after = 0.0, drop = 0.0;
     long fb_min;
-    if (as_double(args[0], &t0d) < 0 || as_double(args[1], &t1d) < 0
-        || as_double(args[9], &ws) < 0 || as_double(args[10], &upb) < 0
-        || as_double(args[11], &late_after) < 0 || as_double(args[12], &drop) < 0)
+    if (as_double(t0_obj, &t0d) < 0 || as_double(t1_obj, &t1d) < 0)
         return NULL;
-    fb_min = PyLong_AsLong(args[3]);
+    fb_min = PyLong_AsLong(args[4]);
     if (fb_min == -1 && PyErr_Occurred())
         return NULL;
     if (!PyList_Check(plan) || !PyList_Check(memo)) {
@@ -311,6 +555,29 @@ static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t
     PyObject *flight = NULL, *result = NULL;
     if (cmds_out == NULL || to_fw == NULL || rest == NULL)
         goto fail;
+    {
+        /* CanBusTiming._stream_state(t0): late_after = t0 // window * window + window */
+        PyObject *window = PyObject_GetAttr(tb, s_window_us);
+        PyObject *a = window ? PyNumber_FloorDivide(t0_obj, window) : NULL;
+        PyObject *b = a ? PyNumber_Multiply(a, window) : NULL;
+        PyObject *c = b ? PyNumber_Add(b, window) : NULL;
+        int rc = c ? as_double(c, &late_after) : -1;
+        Py_XDECREF(window);
+        Py_XDECREF(a);
+        Py_XDECREF(b);
+        Py_XDECREF(c);
+        if (rc < 0 || get_double_attr(tb, s_window_start, &ws) < 0
+            || get_double_attr(tb, s_us_per_bit, &upb) < 0
+            || get_double_attr(tb, s_drop_rate, &drop) < 0)
+            goto fail;
+        if (drop > 0.0) {
+            PyObject *r = PyObject_GetAttr(tb, s_rng);
+            rng = r ? PyObject_GetAttr(r, s_random) : NULL;
+            Py_XDECREF(r);
+            if (rng == NULL)
+                goto fail;
+        }
+    }
     double t = t0d, busy = 0.0;
     int t_is_t0 = 1;             /* t is still the int t0 (nothing started yet) */
     long n_bits = 0, started = 0, n_late = 0, n_drop = 0, pos = (long)n_cmd;
@@ -470,164 +737,34 @@ static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t
         PyObject *t_obj = T_OBJ();
         if (t_obj == NULL)
             goto fail;
-        result = Py_BuildValue("(NNlNllllNNN)", cmds_out, to_fw, pos, t_obj, started, n_bits,
-                               n_late, n_drop, PyFloat_FromDouble(busy),
-                               flight ? flight : (Py_INCREF(Py_None), Py_None), rest);
+        int rc = end_stream(tb, t0_obj, t1_obj, pos, t_obj, started, n_bits, n_late, n_drop,
+                            busy, upb, flight, rest);
+        Py_DECREF(t_obj);
+        if (rc < 0)
+            goto fail;
     }
 #undef T_OBJ
-    Py_DECREF(sent_fast);
-    return result;
+    {
+        long unknown = 0;
+        if (PyList_GET_SIZE(cmds_out) > 0) {
+            unknown = apply_commands_impl(cmds_out, args[11], args[12], args[13], args[14],
+                                          args[15], args[16]);
+            if (unknown < 0)
+                goto fail;
+        }
+        result = Py_BuildValue("(Ol)", to_fw, unknown);
+    }
 fail:
     Py_XDECREF(cmds_out);
     Py_XDECREF(to_fw);
     Py_XDECREF(rest);
     Py_XDECREF(flight);
+    Py_XDECREF(rng);
     Py_DECREF(sent_fast);
-    return NULL;
+    return result;
 cannot:
     Py_DECREF(sent_fast);
     Py_RETURN_NONE;
-}
-
-/* ---- command frames reaching the C610s (see accel.apply_commands) ---------------------- */
-static PyObject *str_setpoint_ma, *str_commands;
-
-static PyObject *py_apply_commands(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
-{
-    if (nargs != 7) {
-        PyErr_SetString(PyExc_TypeError, "apply_commands takes 7 arguments");
-        return NULL;
-    }
-    PyObject *commands = args[0], *routes = args[1], *u1s = args[2], *tds = args[3];
-    PyObject *extra = args[4], *dt_obj = args[5];
-    double dt;
-    long max_ma = PyLong_AsLong(args[6]);
-    if (max_ma == -1 && PyErr_Occurred())
-        return NULL;
-    if (as_double(dt_obj, &dt) < 0)
-        return NULL;
-    if (!PyDict_Check(routes) || !PyList_Check(u1s) || !PyList_Check(tds)
-        || !PyList_Check(extra)) {
-        PyErr_SetString(PyExc_TypeError,
-                        "apply_commands: routes must be a dict; u1s, tds, extra lists");
-        return NULL;
-    }
-    PyObject *seq = PySequence_Fast(commands, "apply_commands: commands must be a sequence");
-    if (seq == NULL)
-        return NULL;
-    long unknown = 0;
-    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
-    PyObject **items = PySequence_Fast_ITEMS(seq);
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *f = items[i];
-        if (!PyTuple_Check(f) || PyTuple_GET_SIZE(f) != 3) {
-            PyErr_SetString(PyExc_TypeError, "apply_commands: (can_id, data, at_s) expected");
-            goto fail;
-        }
-        PyObject *targets = PyDict_GetItemWithError(routes, PyTuple_GET_ITEM(f, 0));
-        if (targets == NULL && PyErr_Occurred())
-            goto fail;
-        Py_ssize_t len = PyObject_Length(PyTuple_GET_ITEM(f, 1));
-        if (len < 0)
-            goto fail;
-        if (targets == NULL || len != 8) {
-            unknown++;
-            continue;
-        }
-        Py_buffer view;
-        if (PyObject_GetBuffer(PyTuple_GET_ITEM(f, 1), &view, PyBUF_SIMPLE) < 0)
-            goto fail;
-        const unsigned char *d = (const unsigned char *)view.buf;
-        long vals[4];
-        for (int j = 0; j < 4; j++) {
-            long v = (d[2 * j] << 8) | d[2 * j + 1];
-            vals[j] = v >= 0x8000 ? v - 0x10000 : v;
-        }
-        PyBuffer_Release(&view);
-        PyObject *at = PyTuple_GET_ITEM(f, 2);
-        double atv;
-        if (as_double(at, &atv) < 0)
-            goto fail;
-        if (atv < 0.0)
-            at = PyFloat_FromDouble(0.0);
-        else if (atv > dt)
-            at = (Py_INCREF(dt_obj), dt_obj);
-        else
-            Py_INCREF(at);
-        if (at == NULL)
-            goto fail;
-        PyObject *tl = PySequence_Fast(targets, "apply_commands: routes values must be sequences");
-        if (tl == NULL) {
-            Py_DECREF(at);
-            goto fail;
-        }
-        Py_ssize_t nt = PySequence_Fast_GET_SIZE(tl);
-        PyObject **ti = PySequence_Fast_ITEMS(tl);
-        for (Py_ssize_t j = 0; j < nt; j++) {
-            PyObject *tg = ti[j];
-            if (!PyTuple_Check(tg) || PyTuple_GET_SIZE(tg) != 3)
-                goto bad_target;
-            Py_ssize_t k = PyLong_AsSsize_t(PyTuple_GET_ITEM(tg, 0));
-            long slot = PyLong_AsLong(PyTuple_GET_ITEM(tg, 2));
-            if (((k == -1 || slot == -1) && PyErr_Occurred()) || slot < 0 || slot > 3
-                || k < 0 || k >= PyList_GET_SIZE(u1s) || k >= PyList_GET_SIZE(tds))
-                goto bad_target;
-            PyObject *c = PyTuple_GET_ITEM(tg, 1);
-            long ma = vals[slot];
-            if (ma > max_ma)
-                ma = max_ma;
-            else if (ma < -max_ma)
-                ma = -max_ma;
-            PyObject *mao = PyLong_FromLong(ma);
-            if (mao == NULL || PyObject_SetAttr(c, str_setpoint_ma, mao) < 0) {
-                Py_XDECREF(mao);
-                goto target_fail;
-            }
-            Py_DECREF(mao);
-            PyObject *cnt = PyObject_GetAttr(c, str_commands);
-            if (cnt == NULL)
-                goto target_fail;
-            PyObject *one = PyLong_FromLong(1);
-            PyObject *cnt1 = one ? PyNumber_InPlaceAdd(cnt, one) : NULL;
-            Py_DECREF(cnt);
-            Py_XDECREF(one);
-            if (cnt1 == NULL || PyObject_SetAttr(c, str_commands, cnt1) < 0) {
-                Py_XDECREF(cnt1);
-                goto target_fail;
-            }
-            Py_DECREF(cnt1);
-            PyObject *amps = PyFloat_FromDouble((double)ma * 1e-3);
-            if (amps == NULL)
-                goto target_fail;
-            if (PyList_GET_ITEM(u1s, k) == Py_None) {
-                Py_INCREF(at);
-                PyList_SetItem(tds, k, at);
-                PyList_SetItem(u1s, k, amps);
-            } else {
-                PyObject *e = Py_BuildValue("(nON)", k, at, amps);
-                if (e == NULL || PyList_Append(extra, e) < 0) {
-                    Py_XDECREF(e);
-                    goto target_fail;
-                }
-                Py_DECREF(e);
-            }
-            continue;
-        bad_target:
-            if (!PyErr_Occurred())
-                PyErr_SetString(PyExc_TypeError, "apply_commands: bad route target");
-        target_fail:
-            Py_DECREF(tl);
-            Py_DECREF(at);
-            goto fail;
-        }
-        Py_DECREF(tl);
-        Py_DECREF(at);
-    }
-    Py_DECREF(seq);
-    return PyLong_FromLong(unknown);
-fail:
-    Py_DECREF(seq);
-    return NULL;
 }
 
 /* ---- M2006 bank: one step of n current loops (see accel.bank_advance) ----------------- */
@@ -848,6 +985,25 @@ PyMODINIT_FUNC PyInit__accel(void)
     build_tables();
     str_last_count = PyUnicode_InternFromString("_last_count");
     str_setpoint_ma = PyUnicode_InternFromString("setpoint_ma");
+#define INTERN(var, text)                                   \
+    if ((var = PyUnicode_InternFromString(text)) == NULL)   \
+        return NULL;
+    INTERN(s_window_start, "_window_start");
+    INTERN(s_us_per_bit, "us_per_bit");
+    INTERN(s_window_us, "window_us");
+    INTERN(s_drop_rate, "drop_rate");
+    INTERN(s_rng, "_rng");
+    INTERN(s_random, "random");
+    INTERN(s_free_us, "_free_us");
+    INTERN(s_frames, "frames");
+    INTERN(s_bits, "bits");
+    INTERN(s_busy_us, "busy_us");
+    INTERN(s_late_frames, "late_frames");
+    INTERN(s_dropped_frames, "dropped_frames");
+    INTERN(s_last_window_load, "last_window_load");
+    INTERN(s_peak_window_load, "peak_window_load");
+    INTERN(s_t_us, "_t_us");
+#undef INTERN
     str_commands = PyUnicode_InternFromString("commands");
     if (str_last_count == NULL || str_setpoint_ma == NULL || str_commands == NULL)
         return NULL;

@@ -63,23 +63,25 @@ def feedback_values(sign, mount_rad, q, dq, current_a):
     return count, rpm, ma
 
 
-def bus_stream(t0, t1, sent, fb_min, plan, q, dq, cur, memo, ws, upb, late_after, drop, rng,
-               cmd_sink):
+def bus_stream(tb, t0, t1, sent, fb_min, plan, q, dq, cur, memo, cmd_sink, routes, u1s, tds,
+               extra, dt_s, max_ma):
     """One bus's millisecond [t0, t1) streamed in arbitration order, for a bus idle at t0
-    with nothing pending and no faulted controller (the caller checks that).
+    with nothing pending and no faulted controller (the caller checks that): the loop of
+    ``CanBusTiming.transmit_window`` over the firmware's command frames and then each
+    controller's feedback frame, without sorting.
 
+    ``tb``: the bus's ``CanBusTiming`` (its state advances as ``transmit_window``'s would);
     ``sent``: the firmware's command frames [(can_id, data)] in queue order; ``fb_min``: the
     lowest feedback ID (plan IDs ascending); ``plan``: per controller (motor k, VirtualC610,
     feedback ID, sign, mount, ...); ``q``/``dq``/``cur``: lists by motor; ``memo``: per motor
-    the last feedback frame (key, (ID, data), bits), updated; (ws, upb, late_after, drop,
-    rng) from ``CanBusTiming._stream_state``; ``cmd_sink`` the sink of command frames.
+    the last feedback frame (key, (ID, data), bits), updated; ``cmd_sink``: the sink of
+    command frames; the delivered command frames then go through ``apply_commands`` with
+    (routes, u1s, tds, extra, dt_s, max_ma).
 
     Returns None (nothing changed) when the order is not known without sorting (a command ID
     at or above ``fb_min``), a frame is not (int, bytes) of at most 8 bytes, or there are more
-    than 64 commands; else ``(commands, to_fw, pos, t, started, n_bits, n_late, n_drop,
-    busy, flight, rest)``: the command frames delivered [(can_id, data, at_s)] in order, the
-    feedback frames delivered [(ID, data)] in order, and the rest for
-    ``CanBusTiming._end_stream``. Each controller's ``_last_count`` is set.
+    than 64 commands; else ``(to_fw, unknown)``: the feedback frames delivered [(ID, data)]
+    in order and ``apply_commands``' count. Each controller's ``_last_count`` is set.
     """
     if len(sent) > 64:
         return None
@@ -96,6 +98,7 @@ def bus_stream(t0, t1, sent, fb_min, plan, q, dq, cur, memo, ws, upb, late_after
         pos += 1
     if len(cmds) > 1:
         cmds.sort()
+    ws, upb, late_after, drop, rng = tb._stream_state(t0)
     commands = []
     to_fw = []
     rest = []
@@ -166,7 +169,11 @@ def bus_stream(t0, t1, sent, fb_min, plan, q, dq, cur, memo, ws, upb, late_after
                 else:
                     to_fw.append(fr)
         pos += 1
-    return (commands, to_fw, pos, t, started, n_bits, n_late, n_drop, busy, flight, rest)
+    tb._end_stream(t0, t1, pos, t, started, n_bits, n_late, n_drop, busy, flight, rest)
+    unknown = 0
+    if commands:
+        unknown = apply_commands(commands, routes, u1s, tds, extra, dt_s, max_ma)
+    return to_fw, unknown
 
 
 def apply_commands(commands, routes, u1s, tds, extra, dt_s, max_ma):

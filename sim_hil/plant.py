@@ -262,7 +262,6 @@ class Plant:
             self._check_faults()
         clean = self._bus_clean
         bus_stream = self._k.bus_stream
-        apply_commands = self._k.apply_commands
         deliver_many = self._deliver_many
         for b in self._bus_range:
             tb = timing[b]
@@ -270,19 +269,13 @@ class Plant:
             if clean[b] and not tb._pending and tb._in_flight is None and tb._free_us <= t0:
                 # The bus is idle at t0 and no controller on it is faulted: the kernel
                 # streams its frames in arbitration order (None: it does not apply).
-                ws, upb, late_after, drop, rng = tb._stream_state(t0)
-                res = bus_stream(t0, t1, sent, self._fb_min[b], self._bus_fb[b], q, dq, cur,
-                                 self._fb_memo, ws, upb, late_after, drop, rng, _CMD)
+                res = bus_stream(tb, t0, t1, sent, self._fb_min[b], self._bus_fb[b], q, dq,
+                                 cur, self._fb_memo, _CMD, self._routes[b], bank._u1,
+                                 bank._td, bank._extra, bank.dt_s, _MAX_MA)
                 if res is not None:
-                    (commands, to_fw, pos, t, started, n_bits, n_late, n_drop, busy, flight,
-                     rest) = res
-                    tb._end_stream(t0, t1, pos, t, started, n_bits, n_late, n_drop, busy,
-                                   flight, rest)
-                    if commands:
-                        # self._command for each, in order
-                        self.unknown_frames += apply_commands(
-                            commands, self._routes[b], bank._u1, bank._td, bank._extra,
-                            bank.dt_s, _MAX_MA)
+                    to_fw, unknown = res
+                    if unknown:
+                        self.unknown_frames += unknown
                     if to_fw:
                         if deliver_many is not None:
                             deliver_many(b, to_fw)

@@ -179,6 +179,12 @@ class _Rng:
         return self.r.random()
 
 
+class _Ctl:
+    def __init__(self):
+        self.setpoint_ma = 0
+        self.commands = 0
+
+
 def _stream_case(seed):
     rnd = random.Random(seed)
     n = 12
@@ -187,7 +193,7 @@ def _stream_case(seed):
     sent = []
     for _ in range(rnd.choice((0, 1, 2, 2, 3, 5, 9))):
         hi = fb_min - 1 if rnd.random() < 0.9 else 0x7FF
-        sent.append((rnd.randrange(0, max(1, hi + 1)),
+        sent.append((rnd.choice((0x200, 0x1FF, rnd.randrange(0, max(1, hi + 1)))),
                      bytes(rnd.randrange(256) for _ in range(rnd.choice((8, 8, 8, 0, 3))))))
     scale = rnd.choice((1.0, 1.0, 10.0, 1e6))
     q = [rnd.uniform(-1, 1) * scale for _ in range(n)]
@@ -195,25 +201,43 @@ def _stream_case(seed):
     cur = [rnd.uniform(-40, 40) for _ in range(n)]
     if rnd.random() < 0.1:
         q[rnd.randrange(n)] = rnd.choice((math.nan, math.inf))
-    memo = [(-1, None, 0)] * n
     t0 = rnd.randrange(0, 10 ** 7) * 1000
-    upb = rnd.choice((1.0, 1.0, 2.0, 8.0, 0.5))
-    ws = t0 - rnd.choice((0.0, 0.0, 13.5, -13.5))   # (the window start may lie after t0)
-    drop = rnd.choice((0.0, 0.0, 0.1, 1.0))
-    return (t0, t0 + 1000, sent, fb_min, plan, q, dq, cur, memo, float(ws), upb,
-            t0 // 1000.0 * 1000.0 + 1000.0, drop, seed)
+    bus = dict(bitrate=rnd.choice((1e6, 1e6, 5e5, 125e3, 2e6)),
+               ws=t0 + rnd.choice((0, 0, 0, -13.5, 13.5)),   # (may lie after t0)
+               drop=rnd.choice((0.0, 0.0, 0.1, 1.0)), seed=seed,
+               peak=rnd.choice((0.0, 0.5, 2.0)))
+    u1s = [None if rnd.random() < 0.8 else rnd.uniform(-10, 10) for _ in range(n)]
+    return t0, sent, fb_min, plan, q, dq, cur, bus, u1s
 
 
-def _run_stream(kern, case, repeat):
-    t0, t1, sent, fb_min, plan, q, dq, cur, memo, ws, upb, late, drop, seed = case
+def _run_stream(kern, case, repeat=2):
+    t0, sent, fb_min, plan, q, dq, cur, bus, u1s = case
     plan = [(e[0], _C610Stub()) + e[2:] for e in plan]
-    memo = list(memo)
-    rng = _Rng(seed)
+    memo = [(-1, None, 0)] * len(q)
+    tb = canbus.CanBusTiming(0, bitrate_bps=bus["bitrate"], seed=bus["seed"])
+    tb.set_drop_rate(bus["drop"])
+    tb._window_start = bus["ws"]
+    tb._t_us = bus["ws"]
+    tb.peak_window_load = bus["peak"]
+    ctls = [_Ctl() for _ in range(12)]
+    routes = {0x200: [(k, ctls[k], k % 4) for k in range(4)],
+              0x1FF: [(k, ctls[k], k % 4) for k in range(4, 8)]}
+    u1s = list(u1s)
+    tds = [0.0] * len(q)
+    extra = []
     outs = []
-    for _ in range(repeat):                 # again with the memo filled
-        outs.append(_outcome(kern.bus_stream, t0, t1, list(sent), fb_min, plan, q, dq, cur,
-                             memo, ws, upb, late, drop, rng, "command"))
-    return outs, [e[1]._last_count for e in plan], memo, rng.calls
+    for r in range(repeat):                 # again: memo filled, the bus state moved on
+        outs.append(_outcome(kern.bus_stream, tb, t0 + 1000 * r, t0 + 1000 * (r + 1),
+                             list(sent), fb_min, plan, q, dq, cur, memo, "command", routes,
+                             u1s, tds, extra, 1e-3, 10000))
+        outs.append(tb.stats())
+        outs.append((tb._free_us, tb._window_start, tb._t_us, tb._in_flight,
+                     [e[:5] for e in tb._pending], sorted(tb._mailboxes),
+                     tb._rng.getstate()))
+        if tb._pending or tb._in_flight is not None:
+            break
+    return (outs, [e[1]._last_count for e in plan], memo, u1s, tds, extra,
+            [(c.setpoint_ma, c.commands) for c in ctls])
 
 
 @needs_c
@@ -221,10 +245,9 @@ def _run_stream(kern, case, repeat):
 @given(st.integers(0, 2 ** 32))
 def test_bus_stream_equals_reference(seed):
     case = _stream_case(seed)
-    a = _run_stream(C, case, 2)
-    b = _run_stream(PY, case, 2)
-    assert _same(a[0], b[0]), (a[0], b[0])
-    assert a[1:] == b[1:]
+    a = _run_stream(C, case)
+    b = _run_stream(PY, case)
+    assert _same(a, b), (a, b)
 
 
 def test_bus_stream_declines_what_it_does_not_cover():
@@ -233,14 +256,14 @@ def test_bus_stream_declines_what_it_does_not_cover():
     for kern in [PY] + ([C] if C is not None else []):
         plan = [(0, _C610Stub(), 0x201, 1, 0.0)]
         memo = [(-1, None, 0)]
-        args = (0, 1000, None, 0x201, plan, [0.0], [0.0], [0.0], memo, 0.0, 1.0, 1000.0,
-                0.0, None, "command")
+        tb = canbus.CanBusTiming(0)
+        before = tb.stats()
         for sent in ([(0x201, bytes(8))], [(0x200, bytearray(8))], [(0x200, bytes(8))] * 65,
                      [(0x200, bytes(9))]):
-            a = list(args)
-            a[2] = sent
-            assert kern.bus_stream(*a) is None
+            assert kern.bus_stream(tb, 0, 1000, sent, 0x201, plan, [0.0], [0.0], [0.0], memo,
+                                   "command", {}, [None], [0.0], [], 1e-3, 10000) is None
         assert memo == [(-1, None, 0)] and plan[0][1]._last_count is None
+        assert tb.stats() == before
 
 
 def test_bus_stream_reference_against_transmit_window():
@@ -256,29 +279,34 @@ def test_bus_stream_reference_against_transmit_window():
         q = [rnd.uniform(-2, 2) for _ in range(12)]
         dq = [rnd.uniform(-9, 9) for _ in range(12)]
         cur = [rnd.uniform(-9, 9) for _ in range(12)]
-        ta = canbus.CanBusTiming(0, seed=trial)
-        tb = canbus.CanBusTiming(0, seed=trial)
+        rate = rnd.choice((1e6, 5e5))
+        ta = canbus.CanBusTiming(0, bitrate_bps=rate, seed=trial)
+        tb = canbus.CanBusTiming(0, bitrate_bps=rate, seed=trial)
         drop = rnd.choice((0.0, 0.2))
         ta.set_drop_rate(drop)
         tb.set_drop_rate(drop)
         memo = [(-1, None, 0)] * 12
-        res = PY.bus_stream(0, 1000, sent, plan[0][2], plan, q, dq, cur, memo,
-                            *ta._stream_state(0), "command")
-        commands, to_fw, pos, t, started, n_bits, n_late, n_drop, busy, flight, rest = res
-        ta._end_stream(0, 1000, pos, t, started, n_bits, n_late, n_drop, busy, flight, rest)
+        routes = {i: [(0, _Ctl(), 0)] for i, _ in sent}
+        u1s, tds, extra = [None] * 12, [0.0] * 12, []
+        to_fw, unknown = PY.bus_stream(ta, 0, 1000, sent, plan[0][2], plan, q, dq, cur, memo,
+                                       "command", routes, u1s, tds, extra, 1e-3, 10000)
         frames = [((i << 32) | p, i, d, "command", None, canbus.frame_bits(i, d))
                   for p, (i, d) in enumerate(sent)]
         for p, e in enumerate(plan):
             k = e[0]
             cnt, rpm, ma = PY.feedback_values(e[3], e[4], q[k], dq[k], cur[k])
             data = struct.pack(">HhhH", cnt, rpm, ma, 0)
-            fr = (e[2], data)
-            frames.append(((e[2] << 32) | (n_cmd + p), e[2], data, fr, k,
+            frames.append(((e[2] << 32) | (n_cmd + p), e[2], data, (e[2], data), k,
                            canbus.frame_bits(e[2], data)))
         out = tb.transmit_window(0, 1000, frames)
-        assert [(i, d, (td - 0) * 1e-6) for td, i, d, s in out if s == "command"] == commands
+        cmds = [(i, d, td * 1e-6) for td, i, d, s in out if s == "command"]
+        u1r, tdr, extrar = [None] * 12, [0.0] * 12, []
+        assert unknown == PY.apply_commands(cmds, routes, u1r, tdr, extrar, 1e-3, 10000) == 0
+        assert (u1s, tds, extra) == (u1r, tdr, extrar)
         assert [s for td, i, d, s in out if s != "command"] == to_fw
         assert ta.stats() == tb.stats()
+        assert (ta._free_us, ta._in_flight, [e[2:] for e in ta._pending]) == \
+            (tb._free_us, tb._in_flight, [e[2:] for e in tb._pending])
 
 
 # ---- M2006 bank ---------------------------------------------------------------------
@@ -371,12 +399,6 @@ def test_put_f64_refuses_bad_buffers():
 
 
 # ---- command frames -----------------------------------------------------------------
-
-class _Ctl:
-    def __init__(self):
-        self.setpoint_ma = 0
-        self.commands = 0
-
 
 def _command_case(seed):
     rnd = random.Random(seed)
