@@ -448,3 +448,50 @@ def test_apply_commands_reference_values():
     assert (n, u1s, tds, extra, c.setpoint_ma, c.commands) == (1, [-10.0], [3e-4], [], -10000, 1)
     PY.apply_commands([(0x200, data, 5e-3)], {0x200: [(0, c, 0)]}, u1s, tds, extra, 1e-3, 10000)
     assert extra == [(0, 1e-3, 0.005)] and c.commands == 2 and c.setpoint_ma == 5
+
+
+# ---- python-can: the reusable tx message's copy -------------------------------------
+
+@settings(max_examples=200)
+@given(st.integers(0, 0x7FF), st.binary(max_size=8), st.booleans(), st.booleans(),
+       st.one_of(st.none(), st.text(max_size=5), st.integers(0, 9)),
+       st.floats(allow_nan=False), st.booleans())
+def test_tx_message_copy_equals_python_cans(can_id, data, remote, extended, channel, ts,
+                                            rx):
+    """The virtual bus deep-copies a sender's Message into each receiver's queue; the tx
+    message's own __deepcopy__ gives the same plain can.Message as python-can's."""
+    import copy
+
+    import can
+    m = canbus._tx_message(can)
+    m.arbitration_id = can_id
+    m.data = data
+    m.dlc = len(data)
+    m.is_remote_frame = remote
+    m.is_extended_id = extended
+    m.channel = channel
+    m.timestamp = ts
+    m.is_rx = rx
+    a = copy.deepcopy(m)
+    b = can.Message.__deepcopy__(m, {})
+    assert type(a) is can.Message and type(b) is can.Message
+    for name in can.Message.__slots__:
+        if name != "__weakref__":
+            va, vb = getattr(a, name), getattr(b, name)
+            assert type(va) is type(vb) and va == vb, name
+    assert a.data is not m.data and type(a.data) is bytearray
+
+
+def test_virtual_transport_delivers_python_can_messages():
+    t = canbus.VirtualTransport(1)
+    try:
+        t.deliver_many(0, [(0x201, bytes(range(8))), (0x202, b"\x01\x02")])
+        port = t.firmware_buses[0]
+        msg = port.bus.recv(timeout=1.0)
+        import can
+        assert type(msg) is can.Message and msg.arbitration_id == 0x201
+        assert msg.data == bytearray(range(8)) and msg.dlc == 8 and msg.is_rx
+        assert port.recv() == (0x202, b"\x01\x02")
+        assert port.recv() is None
+    finally:
+        t.close()
