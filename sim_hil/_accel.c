@@ -641,8 +641,9 @@ static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t
                      make_frame_tuple(c->id, c->pos, id_obj, c->data, cmd_sink, Py_None, c->nb),
                      Py_BuildValue("[OiOOOO]", t0_obj, -1, id_obj, c->data, cmd_sink, Py_None),
                      {
-                         PyObject *d_ = Py_BuildValue("(OOd)", id_obj, c->data,
-                                                      (done_ - t0d) * 1e-6);
+                         PyObject *at_ = PyFloat_FromDouble((done_ - t0d) * 1e-6);
+                         PyObject *d_ = at_ ? PyTuple_Pack(3, id_obj, c->data, at_) : NULL;
+                         Py_XDECREF(at_);
                          if (d_ == NULL || PyList_Append(cmds_out, d_) < 0) {
                              Py_XDECREF(d_);
                              goto fail;
@@ -707,10 +708,26 @@ static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t
             b[6] = 0;
             b[7] = 0;
             long nbf = frame_bits_raw(fid, b, 8);
-            PyObject *nm = Py_BuildValue("(L(Oy#)l)", key, fid_obj, (const char *)b,
-                                         (Py_ssize_t)8, nbf);
-            if (nm == NULL)
+            /* (key, (fid, data), bits), built directly (the hot path when frames change) */
+            PyObject *nm = PyTuple_New(3), *fr_new = PyTuple_New(2);
+            PyObject *key_o = PyLong_FromLongLong(key);
+            PyObject *data_o = PyBytes_FromStringAndSize((const char *)b, 8);
+            PyObject *nb_o = PyLong_FromLong(nbf);
+            if (nm == NULL || fr_new == NULL || key_o == NULL || data_o == NULL
+                || nb_o == NULL) {
+                Py_XDECREF(nm);
+                Py_XDECREF(fr_new);
+                Py_XDECREF(key_o);
+                Py_XDECREF(data_o);
+                Py_XDECREF(nb_o);
                 goto fail;
+            }
+            Py_INCREF(fid_obj);
+            PyTuple_SET_ITEM(fr_new, 0, fid_obj);
+            PyTuple_SET_ITEM(fr_new, 1, data_o);
+            PyTuple_SET_ITEM(nm, 0, key_o);
+            PyTuple_SET_ITEM(nm, 1, fr_new);
+            PyTuple_SET_ITEM(nm, 2, nb_o);
             PyList_SetItem(memo, k, nm);       /* steals nm, drops the old entry */
             m = nm;
         }

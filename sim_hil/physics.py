@@ -247,6 +247,9 @@ class RobotPhysics:
         self._s_quat = m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "imu_quat")]
         if not (self._s_acc == self._s_gyro + 3 and self._s_quat == self._s_gyro + 6):
             raise SimError("unexpected IMU sensor layout in the generated MJCF")
+        # A view of the 10 IMU values (MjData's buffers stay put; each .sensordata access
+        # would build a new array object)
+        self._imu_view = self.data.sensordata[self._s_gyro:self._s_gyro + 10]
         self.reset(initial)
 
     def reset(self, initial="lying"):
@@ -335,7 +338,7 @@ class RobotPhysics:
 
     def imu_sample_list(self):
         """[gyro x3, specific force x3, quat w,x,y,z] as floats (see ``imu_sample``)."""
-        return self.data.sensordata[self._s_gyro:self._s_gyro + 10].tolist()
+        return self._imu_view.tolist()
 
     def joint_friction_nm(self):
         """Dry-friction torque (Nm) on each joint in the last step (from the constraint forces)."""
