@@ -38,6 +38,7 @@ from .errors import SimError
 
 _FB_STRUCT = struct.Struct(">HhhH")
 _CMD_STRUCT = struct.Struct(">hhhh")
+_WORDS_STRUCT = struct.Struct(">HHHH")
 _COUNTS = c610_virtual.COUNTS_PER_TURN
 _COUNTS_PER_OUTPUT_RAD = c610_virtual._COUNTS_PER_OUTPUT_RAD
 _RPM_PER_OUTPUT_RAD_S = c610_virtual._RPM_PER_OUTPUT_RAD_S
@@ -73,7 +74,7 @@ def bus_stream(tb, t0, t1, sent, fb_min, plan, q, dq, cur, memo, cmd_sink, route
     ``tb``: the bus's ``CanBusTiming`` (its state advances as ``transmit_window``'s would);
     ``sent``: the firmware's command frames [(can_id, data)] in queue order; ``fb_min``: the
     lowest feedback ID (plan IDs ascending); ``plan``: per controller (motor k, VirtualC610,
-    feedback ID, sign, mount, ...); ``q``/``dq``/``cur``: lists by motor; ``memo``: per motor
+    feedback ID, sign, mount, ID << 32, canbus.frame_header(ID, 8)); ``q``/``dq``/``cur``: lists by motor; ``memo``: per motor
     the last feedback frame (key, (ID, data), bits), updated; ``cmd_sink``: the sink of
     command frames; the delivered command frames then go through ``apply_commands`` with
     (routes, u1s, tds, extra, dt_s, max_ma).
@@ -90,11 +91,28 @@ def bus_stream(tb, t0, t1, sent, fb_min, plan, q, dq, cur, memo, cmd_sink, route
                 type(f[1]) is not bytes or not 0 <= f[0] <= 0x7FF or len(f[1]) > 8 or \
                 f[0] >= fb_min:
             return None
+    S16, S15, C16, bits_fixed = canbus.frame_bits_tables()
+    unpack_words = _WORDS_STRUCT.unpack
     cmds = []
     pos = 0
     for can_id, data in sent:
-        cmds.append(((can_id << 32) | pos, can_id, data, cmd_sink, None,
-                     canbus.frame_bits(can_id, data)))
+        if len(data) == 8:
+            # canbus.frame_bits_words(can_id, *words), inlined (the Python backend's speed)
+            crc, nb, s = canbus.frame_header(can_id, 8)
+            w0, w1, w2, w3 = unpack_words(data)
+            crc = C16[(crc << 1) ^ w0]
+            x = S16[(s << 16) | w0]
+            crc = C16[(crc << 1) ^ w1]
+            y = S16[((x & 7) << 16) | w1]
+            crc = C16[(crc << 1) ^ w2]
+            z = S16[((y & 7) << 16) | w2]
+            crc = C16[(crc << 1) ^ w3]
+            s = S16[((z & 7) << 16) | w3]
+            nb += (bits_fixed + (x >> 3) + (y >> 3) + (z >> 3) + (s >> 3)
+                   + (S15[((s & 7) << 15) | crc] >> 3))
+        else:
+            nb = canbus.frame_bits(can_id, data)
+        cmds.append(((can_id << 32) | pos, can_id, data, cmd_sink, None, nb))
         pos += 1
     if len(cmds) > 1:
         cmds.sort()
@@ -132,8 +150,7 @@ def bus_stream(tb, t0, t1, sent, fb_min, plan, q, dq, cur, memo, cmd_sink, route
             commands.append((f[1], f[2], (done - t0) * 1e-6))
     floor = math.floor
     pack = _FB_STRUCT.pack
-    for e in plan:
-        k, c, fid, sign, mount = e[0], e[1], e[2], e[3], e[4]
+    for k, c, fid, sign, mount, _, hdr in plan:
         # feedback_values, inlined
         count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
         rpm = round(sign * dq[k] * _RPM_PER_OUTPUT_RAD_S)
@@ -146,8 +163,21 @@ def bus_stream(tb, t0, t1, sent, fb_min, plan, q, dq, cur, memo, cmd_sink, route
         key = (count << 32) | ((rpm & 0xFFFF) << 16) | (ma & 0xFFFF)
         m = memo[k]          # the frame is often the same as a millisecond ago
         if m[0] != key:
-            data = pack(count, rpm, ma, 0)
-            m = memo[k] = (key, (fid, data), canbus.frame_bits(fid, data))
+            # canbus.frame_bits_words(fid, count, w1, w2, 0, header), inlined
+            w1 = rpm & 0xFFFF
+            w2 = ma & 0xFFFF
+            crc, nb, s = hdr
+            crc = C16[(crc << 1) ^ count]
+            x = S16[(s << 16) | count]
+            crc = C16[(crc << 1) ^ w1]
+            y = S16[((x & 7) << 16) | w1]
+            crc = C16[(crc << 1) ^ w2]
+            z = S16[((y & 7) << 16) | w2]
+            crc = C16[crc << 1]
+            s = S16[(z & 7) << 16]
+            nb += (bits_fixed + (x >> 3) + (y >> 3) + (z >> 3) + (s >> 3)
+                   + (S15[((s & 7) << 15) | crc] >> 3))
+            m = memo[k] = (key, (fid, pack(count, rpm, ma, 0)), nb)
         _, fr, nb = m
         if t >= t1:
             rest.append(((fid << 32) | pos, fid, fr[1], fr, k, nb))

@@ -254,7 +254,7 @@ def test_bus_stream_declines_what_it_does_not_cover():
     """None (and nothing touched) for a command ID at/above the feedback IDs, a non-bytes
     payload, or too many frames."""
     for kern in [PY] + ([C] if C is not None else []):
-        plan = [(0, _C610Stub(), 0x201, 1, 0.0)]
+        plan = [(0, _C610Stub(), 0x201, 1, 0.0, 0x201 << 32, canbus.frame_header(0x201, 8))]
         memo = [(-1, None, 0)]
         tb = canbus.CanBusTiming(0)
         before = tb.stats()
