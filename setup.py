@@ -5,9 +5,18 @@ quietly and the package works in pure Python (``sim_hil.accel.BACKEND == "python
 Floating point must equal the Python reference bit for bit, hence no FMA contraction and no
 fast-math.
 """
+import hashlib
+import os
+
 from setuptools import Extension, setup
 
+SOURCE = os.path.join("sim_hil", "_accel.c")
+with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), SOURCE), "rb") as f:
+    # sim_hil.accel refuses a build whose source differs from the _accel.c beside it
+    SOURCE_SHA256 = hashlib.sha256(f.read()).hexdigest()
+
 setup(ext_modules=[
-    Extension("sim_hil._accel", ["sim_hil/_accel.c"], optional=True,
+    Extension("sim_hil._accel", [SOURCE], optional=True,
+              define_macros=[("ACCEL_SOURCE_SHA256", '"%s"' % SOURCE_SHA256)],
               extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"]),
 ])

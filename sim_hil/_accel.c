@@ -13,6 +13,9 @@
 #include <stdint.h>
 #include <string.h>
 
+#ifndef ACCEL_SOURCE_SHA256
+#define ACCEL_SOURCE_SHA256 ""
+#endif
 #define COUNTS_PER_TURN 8192.0
 #define MAX_STREAM_CMDS 64
 
@@ -1033,7 +1036,8 @@ PyMODINIT_FUNC PyInit__accel(void)
         || PyModule_AddObject(m, "RPM_PER_OUTPUT_RAD_S",
                               PyFloat_FromDouble(RPM_PER_OUTPUT_RAD_S)) < 0
         || PyModule_AddIntConstant(m, "COUNTS_PER_TURN", (long)COUNTS_PER_TURN) < 0
-        || PyModule_AddIntConstant(m, "MAX_STREAM_CMDS", MAX_STREAM_CMDS) < 0) {
+        || PyModule_AddIntConstant(m, "MAX_STREAM_CMDS", MAX_STREAM_CMDS) < 0
+        || PyModule_AddStringConstant(m, "SOURCE_SHA256", ACCEL_SOURCE_SHA256) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -28,6 +28,7 @@ Kernels:
 - ``put_f64(buffer, values)``: ``buffer[:] = values`` for a float64 buffer (MuJoCo's ctrl and
   dof_frictionloss).
 """
+import hashlib
 import math
 import os
 import struct
@@ -330,11 +331,25 @@ reference = types.SimpleNamespace(
 
 # ---- loader -------------------------------------------------------------------------------
 
+def _source_sha256():
+    """SHA-256 of the _accel.c beside this file, or None (an installed wheel has none)."""
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_accel.c")
+    try:
+        with open(path, "rb") as f:
+            return hashlib.sha256(f.read()).hexdigest()
+    except OSError:
+        return None
+
+
 def _load_native():
     try:
         from . import _accel
     except ImportError as e:
         return None, "sim_hil._accel is not built (%s)" % e
+    src = _source_sha256()
+    if src is not None and getattr(_accel, "SOURCE_SHA256", None) != src:
+        return None, ("sim_hil._accel is stale (built from another _accel.c): rebuild with "
+                      "'python3 -m pip install -e .' or 'python3 setup.py build_ext --inplace'")
     if (_accel.COUNTS_PER_OUTPUT_RAD != _COUNTS_PER_OUTPUT_RAD
             or _accel.RPM_PER_OUTPUT_RAD_S != _RPM_PER_OUTPUT_RAD_S
             or _accel.COUNTS_PER_TURN != _COUNTS):

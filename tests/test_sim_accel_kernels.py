@@ -58,6 +58,16 @@ def test_backend_names_and_selection():
         assert accel.kernels("c").name == "c"
 
 
+def test_a_stale_build_is_refused(monkeypatch):
+    if C is None:
+        pytest.skip("C kernels not built: %s" % accel.NATIVE_ERROR)
+    from sim_hil import _accel
+    assert _accel.SOURCE_SHA256 == accel._source_sha256()      # this build is current
+    monkeypatch.setattr(accel, "_source_sha256", lambda: "0" * 64)
+    ns, why = accel._load_native()
+    assert ns is None and "stale" in why
+
+
 def _probe(env):
     code = "from sim_hil import accel; print(accel.BACKEND)"
     e = dict(os.environ)
