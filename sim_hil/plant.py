@@ -25,6 +25,13 @@ drawn from the seeded RNG so that at boot theta_true * 36 lies inside one rotor 
 its central 80 %), hence the firmware's turn count starts right; ``mount_offsets`` are those
 values (the firmware's ``zero_offset`` for "calibrated").
 
+Speed: the per-millisecond work of a bus that is idle at t (no frame pending or on the wire)
+with no faulted controller (feedback, its frame lengths, the bus run in arbitration order,
+the commands reaching the C610s), the M2006 step and the MuJoCo buffer writes are kernels of
+``sim_hil.accel``: compiled C when ``sim_hil._accel`` is built, else their Python references,
+bit for bit the same (``plant.accel_backend``). Faults and the general arbitration path of
+``CanBusTiming`` run in Python here (``_bus_general``).
+
 Dyno scene: one actuator (ESC ID 1 on bus 0, joint 0's direction sign) on the test rig of
 ``sim_hil.physics.DynoPhysics``: ``set_load_speed``, ``set_load_torque``, ``set_load_free``,
 ``dyno_torque_nm()``. Its state has q[0] = sign * shaft angle (joint 0's view) and zeros for
