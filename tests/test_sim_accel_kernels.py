@@ -85,7 +85,7 @@ def test_extension_built_when_required():
     """With PUPPER_REQUIRE_ACCEL=1 and a C compiler on PATH, the extension must be there."""
     if os.environ.get("PUPPER_REQUIRE_ACCEL") != "1":
         pytest.skip("PUPPER_REQUIRE_ACCEL is not 1")
-    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    cc = (os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc").split()[0]
     if shutil.which(cc) is None:
         pytest.skip("no C compiler (%s) on PATH" % cc)
     assert C is not None, "sim_hil._accel missing although %s is on PATH: %s" % (
