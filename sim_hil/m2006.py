@@ -209,7 +209,9 @@ class M2006Bank:
     def _advance(self, speeds, signs):
         """``advance`` for exactly n Python floats (the plant's fast path): motor k turns at
         ``signs[k] * speeds[k]`` (signs +/-1.0: joint-side speeds in); returns the drive
-        torques times the signs (joint-side torques out)."""
+        torques times the signs (joint-side torques out). The loop is the kernel
+        ``accel.bank_advance`` (C or its Python reference) with this bank's ``params``,
+        taken at construction."""
         multi = self._advance_segments() if self._extra else None
         (self.current_a, self.mean_current_a, self.drive_torque_nm, self.friction_level_nm,
          self.power_w, joint) = self._bank_advance(
