@@ -595,6 +595,19 @@ class DirectPort:
         rx = self.rx
         return rx.popleft() if rx else None
 
+    def recv_many(self, limit):
+        """Up to ``limit`` frames, oldest first, removed from the queue (what ``limit``
+        ``recv()`` calls would return; ``()`` if none): the firmware's batch read."""
+        rx = self.rx
+        if not rx:
+            return ()
+        if len(rx) <= limit:
+            out = list(rx)
+            rx.clear()
+            return out
+        pop = rx.popleft
+        return [pop() for _ in range(max(0, limit))]
+
 
 class DirectTransport:
     """Two (or ``n_buses``) in-process buses; the fast path."""
@@ -684,6 +697,21 @@ class VirtualPort:
         if msg is None:
             return None
         return (msg.arbitration_id, bytes(msg.data))
+
+    def recv_many(self, limit):
+        """Up to ``limit`` frames, oldest first (what ``limit`` ``recv()`` calls would
+        return; ``()`` if none): the firmware's batch read."""
+        rx = self._rx
+        if not rx:
+            return ()
+        out = []
+        recv = self.bus.recv
+        while rx and len(out) < limit:
+            msg = recv(timeout=0.0)
+            if msg is None:
+                break
+            out.append((msg.arbitration_id, bytes(msg.data)))
+        return out
 
     def close(self):
         self.bus.shutdown()

@@ -58,6 +58,25 @@ LYING_SETTLE_STEPS = 600
 SUSPEND_WELD = "suspend"
 INITIAL_POSES = ("lying", "standing", "suspended")
 
+# MuJoCo stages this small model does not need, switched off for speed (~1.2 us of a
+# ~13 us mj_step): constraint-island discovery (one island here; the solver result is the
+# same) and the BVH mid-phase (18 geoms: brute force finds the same contacts). Traces are
+# bit-identical with and without them (tests/test_sim_physics.py checks it).
+SPEED_DISABLE_FLAGS = tuple(n for n in ("mjDSBL_ISLAND", "mjDSBL_MIDPHASE")
+                            if hasattr(mujoco.mjtDisableBit, n))
+
+
+def _speed_flags(model, on=True):
+    """Set (or clear) ``SPEED_DISABLE_FLAGS`` on ``model``."""
+    bits = 0
+    for n in SPEED_DISABLE_FLAGS:
+        bits |= int(getattr(mujoco.mjtDisableBit, n))
+    if on:
+        model.opt.disableflags |= bits
+    else:
+        model.opt.disableflags &= ~bits
+
+
 JOINT_NAMES = tuple("%s_%s" % (robot.LEG_NAMES[i // 3], robot.JOINT_NAMES[i % 3])
                     for i in range(robot.NUM_JOINTS))
 
@@ -225,6 +244,7 @@ class RobotPhysics:
 
     def __init__(self, initial="lying", floor_tilt_rad=(0.0, 0.0), obstacles=()):
         self.model = mujoco.MjModel.from_xml_string(robot_mjcf(floor_tilt_rad, obstacles))
+        _speed_flags(self.model)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.qadr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]

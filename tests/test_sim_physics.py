@@ -154,3 +154,36 @@ def test_imu_noise_and_bias_are_seeded():
     assert a.mean(axis=0) == pytest.approx(np.array([0, 0, 0, 0, 0, 9.81]) + bias, abs=0.01)
     assert a.std(axis=0) == pytest.approx([0.01] * 3 + [0.1] * 3, rel=0.1)
     assert np.abs(bias).max() > 0.0
+
+
+@pytest.mark.parametrize("scene", ["flat", "obstacles"])
+def test_speed_flags_leave_the_physics_bit_identical(scene):
+    """Island discovery and the mid-phase are off for speed only: with them back on, the
+    same torques give the same qpos/qvel/sensors bit for bit, through contacts, hard stops,
+    falls and (scene obstacles) boxes under the feet."""
+    from host_sdk.bench import scramble
+    obstacles = scramble.scene_geoms() if scene == "obstacles" else ()
+    if scene == "obstacles":
+        # the robot starts over the first box's front edge, so feet land on and beside it
+        first = obstacles[0]
+        obstacles = [dict(o, pos=(o["pos"][0] - first["pos"][0] + first["size"][0] * 0.5,
+                                  o["pos"][1], o["pos"][2])) for o in obstacles]
+    assert physics.SPEED_DISABLE_FLAGS
+    rng = np.random.default_rng(7)
+    torques = rng.uniform(-2.0, 2.0, (1500, robot.NUM_JOINTS))
+    level = m2006.breakaway_torque_nm(np.zeros(robot.NUM_JOINTS))
+    traces = []
+    for on in (True, False):
+        rp = physics.RobotPhysics(initial="standing", obstacles=obstacles)
+        assert bool(rp.model.opt.disableflags) is True
+        if not on:
+            physics._speed_flags(rp.model, False)
+            assert rp.model.opt.disableflags == 0
+        out = []
+        for k in range(len(torques)):
+            rp.step(torques[k] if k % 300 < 150 else np.zeros(robot.NUM_JOINTS), level)
+            out.append(np.concatenate([rp.data.qpos, rp.data.qvel, rp.data.sensordata]))
+        traces.append(np.array(out))
+    contacts = traces[0]
+    assert np.array_equal(traces[0], traces[1])
+    assert float(np.ptp(contacts[:, 2])) > 0.02          # it moved: fell, bounced, pushed
