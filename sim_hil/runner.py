@@ -25,12 +25,13 @@ Faults: ``emu.faults`` (``EmulatorFaults``) covers serial corruption and stoppin
 host's command stream (link side) and passes motor/CAN faults to ``plant.faults``.
 """
 import array
+import binascii
 import collections
 import math
 import threading
 import time
 
-from protocol import schema, wire
+from protocol import framing, schema, wire
 from sim_hil import board as board_mod
 from sim_hil.errors import SimError
 from sim_hil.faults import EmulatorFaults
@@ -60,6 +61,10 @@ def status_names(status):
     return [name for name, bit in schema.STATUS_BITS if int(status) & bit]
 
 
+_TELEMETRY = wire.codec("TELEMETRY")
+_TELEMETRY_LEN = _TELEMETRY.size + framing.OVERHEAD     # an unstuffed TELEMETRY frame body
+
+
 class LockstepHost:
     """A synchronous host for lockstep runs, straight on the portable protocol codec.
 
@@ -67,13 +72,20 @@ class LockstepHost:
     this host never blocks: ``send``/``request`` queue a frame and return its seq, ``poll``
     (called by ``Emulator.run_for`` before each tick) decodes what the firmware sent.
     ``port`` is any pyserial-like object (``QueueSerial`` with timeout 0 is the usual one).
+
+    ``telemetry`` is the newest TELEMETRY message. A poll that brings exactly one whole,
+    intact TELEMETRY frame (the usual tick) checks it (CRC, length, NaN/inf: the decoder's
+    counters stay exact) and keeps its bytes; they are decoded when ``telemetry`` is read,
+    so telemetry superseded unread costs no decoding. With ``on_message`` set, every message
+    is decoded as it arrives.
     """
 
     def __init__(self, port):
         self.port = port      # read only what in_waiting says is there: never blocks
         self.decoder = wire.Decoder()
         self.seq = 0
-        self.telemetry = None
+        self._telemetry = None
+        self._telemetry_body = None     # checked, not yet decoded (see the class doc)
         self.telemetry_count = 0
         self.hello_ack = None
         self.replies = {}
@@ -84,6 +96,20 @@ class LockstepHost:
         self._codecs = {}
         # QueueSerial.read_available: everything waiting in one call (else in_waiting+read)
         self._take = getattr(port, "read_available", None)
+
+    @property
+    def telemetry(self):
+        """The newest TELEMETRY (a decoded message), or None before the first."""
+        body = self._telemetry_body
+        if body is not None:
+            self._telemetry = _TELEMETRY.decode_body(body)
+            self._telemetry_body = None
+        return self._telemetry
+
+    @telemetry.setter
+    def telemetry(self, msg):
+        self._telemetry = msg
+        self._telemetry_body = None
 
     def _next_seq(self):
         self.seq = (self.seq + 1) & 0xFFFF
@@ -141,13 +167,17 @@ class LockstepHost:
             if not n:
                 return ()
             data = port.read(n)
+        if (data[0] == 0x7E and self.on_message is None and data[1] == _TELEMETRY.id
+                and self._telemetry_only(data)):
+            return _LAZY_TELEMETRY
         msgs = self.decoder.feed(data)
         counts = self.counts
         for m in msgs:
             name = m.name
             counts[name] = counts.get(name, 0) + 1
             if name == "TELEMETRY":
-                self.telemetry = m
+                self._telemetry = m
+                self._telemetry_body = None
                 self.telemetry_count += 1
             elif name == "ACK":
                 self.replies[m.ack_seq] = ("ACK", m)
@@ -164,11 +194,42 @@ class LockstepHost:
                 self.on_message(m)
         return msgs
 
+    def _telemetry_only(self, data):
+        """If ``data`` is exactly one whole TELEMETRY frame, intact and of this version's
+        length, account for it as ``Decoder.feed`` would, keep its body for the lazy
+        ``telemetry`` and return True; else False (nothing changed: the decoder takes it)."""
+        n = len(data)
+        dec = self.decoder
+        if (n < 3 or dec._pending or dec._discarding or data.find(b"\x7e", 1) != n - 1
+                or n - 2 > framing.MAX_STUFFED):
+            return False
+        body = data[1:n - 1]
+        if b"\x7d" in body:
+            body = framing.unstuff(body)
+            if body is None:
+                return False
+        if len(body) != _TELEMETRY_LEN or binascii.crc32(body) != framing.CRC_RESIDUE:
+            return False
+        st = dec.stats
+        st["bytes"] += n
+        st["frames"] += 1
+        if not math.isfinite(sum(_TELEMETRY._unpack_from(body))):
+            st["nonfinite"] += 1
+        self._telemetry_body = body
+        self.telemetry_count += 1
+        counts = self.counts
+        counts["TELEMETRY"] = counts.get("TELEMETRY", 0) + 1
+        return True
+
     def stats(self):
         """Decoder counters plus message counts (what a client's link statistics show)."""
         d = dict(self.decoder.stats)
         d["messages"] = dict(self.counts)
         return d
+
+
+# What ``poll`` returns for a lazily kept TELEMETRY (one message arrived; see the class doc)
+_LAZY_TELEMETRY = ("TELEMETRY",)
 
 
 class _LatenessLog:
