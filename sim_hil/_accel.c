@@ -387,6 +387,27 @@ static int list_double(PyObject *list, Py_ssize_t k, double *out)
     return as_double(PyList_GET_ITEM(list, k), out);
 }
 
+/* Per-motor values read by index: a Python list (the kernels' Python signature) or a C
+ * array (the fused step, straight from MuJoCo's buffers); the same IndexError/TypeError
+ * where the list would raise. */
+typedef struct {
+    PyObject *list;
+    const double *arr;
+    Py_ssize_t n;
+} Vec;
+
+static int vec_get(const Vec *v, Py_ssize_t k, double *out)
+{
+    if (v->arr == NULL)
+        return list_double(v->list, k, out);
+    if (k < 0 || k >= v->n) {
+        PyErr_SetString(PyExc_IndexError, "list index out of range");
+        return -1;
+    }
+    *out = v->arr[k];
+    return 0;
+}
+
 static PyObject *make_frame_tuple(long key_id, long pos, PyObject *id_obj, PyObject *data,
                                   PyObject *sink, PyObject *mailbox, long nb)
 {
@@ -495,14 +516,32 @@ static int end_stream(PyObject *tb, PyObject *t0_obj, PyObject *t1_obj, long pos
 
 /* bus_stream(tb, t0, t1, sent, fb_min, plan, q, dq, cur, memo, cmd_sink, routes, u1s, tds,
  *            extra, dt_s, max_ma) */
-static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+/* Whether bus_stream streams these command frames (else it returns None, nothing changed):
+ * at most MAX_STREAM_CMDS (int, bytes) pairs, IDs 0..0x7FF below fb_min, at most 8 bytes. */
+static int stream_frames_ok(PyObject *const *items, Py_ssize_t n_cmd, long fb_min)
 {
-    if (nargs != 17) {
-        PyErr_SetString(PyExc_TypeError, "bus_stream takes 17 arguments");
-        return NULL;
+    if (n_cmd > MAX_STREAM_CMDS)
+        return 0;
+    for (Py_ssize_t i = 0; i < n_cmd; i++) {
+        PyObject *f = items[i];
+        if (!PyTuple_Check(f) || PyTuple_GET_SIZE(f) != 2 || !PyLong_CheckExact(PyTuple_GET_ITEM(f, 0))
+            || !PyBytes_CheckExact(PyTuple_GET_ITEM(f, 1)))
+            return 0;
+        long id = PyLong_AsLong(PyTuple_GET_ITEM(f, 0));
+        Py_ssize_t len = PyBytes_GET_SIZE(PyTuple_GET_ITEM(f, 1));
+        if (id < 0 || id > 0x7FF || len > 8 || id >= fb_min) {
+            PyErr_Clear();
+            return 0;
+        }
     }
+    return 1;
+}
+
+static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec *dq,
+                                 const Vec *cur)
+{
     PyObject *tb = args[0], *t0_obj = args[1], *t1_obj = args[2], *sent = args[3];
-    PyObject *plan = args[5], *q = args[6], *dq = args[7], *cur = args[8], *memo = args[9];
+    PyObject *plan = args[5], *memo = args[9];
     PyObject *cmd_sink = args[10];
     PyObject *rng = NULL;
     double t0d, t1d, ws = 0.0, upb = 0.0, late_after = 0.0, drop = 0.0;
@@ -526,6 +565,8 @@ static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t
         goto cannot;
     /* Anything the streamed path does not cover goes back to the caller (None) before any
      * state has changed. */
+    if (!stream_frames_ok(items, n_cmd, fb_min))
+        goto cannot;
     for (Py_ssize_t i = 0; i < n_cmd; i++) {
         PyObject *f = items[i];
         if (!PyTuple_Check(f) || PyTuple_GET_SIZE(f) != 2 || !PyLong_CheckExact(PyTuple_GET_ITEM(f, 0))
@@ -676,8 +717,8 @@ static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t
         }
         if (as_double(PyTuple_GET_ITEM(e, 3), &sign) < 0
             || as_double(PyTuple_GET_ITEM(e, 4), &mount) < 0
-            || list_double(q, k, &qk) < 0 || list_double(dq, k, &dqk) < 0
-            || list_double(cur, k, &ck) < 0)
+            || vec_get(q, k, &qk) < 0 || vec_get(dq, k, &dqk) < 0
+            || vec_get(cur, k, &ck) < 0)
             goto fail;
         if (quantise(sign, mount, qk, dqk, ck, &count, &rpm, &ma) < 0)
             goto fail;
@@ -787,22 +828,30 @@ cannot:
     Py_RETURN_NONE;
 }
 
+static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 17) {
+        PyErr_SetString(PyExc_TypeError, "bus_stream takes 17 arguments");
+        return NULL;
+    }
+    Vec q = {args[6], NULL, 0}, dq = {args[7], NULL, 0}, cur = {args[8], NULL, 0};
+    return bus_stream_impl(args, &q, &dq, &cur);
+}
+
 /* ---- M2006 bank: one step of n current loops (see accel.bank_advance) ----------------- */
 enum { P_H, P_TAU, P_E, P_G, P_KT, P_GEAR, P_FC, P_FL, P_STICK, P_STICTION, P_R, P_KEMF,
        P_WFREE, P_VLIM, P_INVR, P_ILIM, N_PARAMS };
 
-static PyObject *py_bank_advance(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+/* bank_advance with the signs and speeds as Vecs of n values (args[5], args[6] unused). */
+static PyObject *bank_advance_impl(PyObject *const *args, const Vec *signs, const Vec *speeds,
+                                   Py_ssize_t n)
 {
-    if (nargs != 9) {
-        PyErr_SetString(PyExc_TypeError, "bank_advance takes 9 arguments");
-        return NULL;
-    }
     PyObject *u0s = args[0], *i0s = args[1], *tds = args[2], *u1s = args[3];
-    PyObject *enabled = args[4], *signs = args[5], *speeds = args[6], *multi = args[7];
+    PyObject *enabled = args[4], *multi = args[7];
     PyObject *params = args[8];
     double P[N_PARAMS];
     if (!PyList_Check(u0s) || !PyList_Check(i0s) || !PyList_Check(tds) || !PyList_Check(u1s)
-        || !PyList_Check(enabled) || !PyList_Check(signs) || !PyList_Check(speeds)) {
+        || !PyList_Check(enabled)) {
         PyErr_SetString(PyExc_TypeError, "bank_advance: the per-motor values must be lists");
         return NULL;
     }
@@ -820,9 +869,6 @@ static PyObject *py_bank_advance(PyObject *self, PyObject *const *args, Py_ssize
             return NULL;
     const double h = P[P_H], tau = P[P_TAU], E = P[P_E], G = P[P_G];
     const double inv_tau = 1.0 / tau, inv_h = 1.0 / h;
-    Py_ssize_t n = PyList_GET_SIZE(signs);
-    if (PyList_GET_SIZE(speeds) < n)
-        n = PyList_GET_SIZE(speeds);
     if (PyList_GET_SIZE(u0s) < n || PyList_GET_SIZE(i0s) < n || PyList_GET_SIZE(tds) < n
         || PyList_GET_SIZE(u1s) < n || PyList_GET_SIZE(enabled) < n) {
         PyErr_SetString(PyExc_IndexError, "list index out of range");
@@ -842,8 +888,7 @@ static PyObject *py_bank_advance(PyObject *self, PyObject *const *args, Py_ssize
     PyObject *zero = NULL;
     for (Py_ssize_t k = 0; k < n; k++) {
         double sgn, speed, u0, i0, i_end, mean;
-        if (as_double(PyList_GET_ITEM(signs, k), &sgn) < 0
-            || as_double(PyList_GET_ITEM(speeds, k), &speed) < 0
+        if (vec_get(signs, k, &sgn) < 0 || vec_get(speeds, k, &speed) < 0
             || as_double(PyList_GET_ITEM(u0s, k), &u0) < 0
             || as_double(PyList_GET_ITEM(i0s, k), &i0) < 0)
             goto fail;
@@ -932,6 +977,23 @@ fail:
     return NULL;
 }
 
+static PyObject *py_bank_advance(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "bank_advance takes 9 arguments");
+        return NULL;
+    }
+    if (!PyList_Check(args[5]) || !PyList_Check(args[6])) {
+        PyErr_SetString(PyExc_TypeError, "bank_advance: the per-motor values must be lists");
+        return NULL;
+    }
+    Vec signs = {args[5], NULL, 0}, speeds = {args[6], NULL, 0};
+    Py_ssize_t n = PyList_GET_SIZE(args[5]);
+    if (PyList_GET_SIZE(args[6]) < n)
+        n = PyList_GET_SIZE(args[6]);
+    return bank_advance_impl(args, &signs, &speeds, n);
+}
+
 /* ---- put_f64(buffer, values): buffer[:] = values for a contiguous float64 buffer ------- */
 static PyObject *py_put_f64(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -978,6 +1040,428 @@ fail:
     return NULL;
 }
 
+/* ---- the fused millisecond of a robot plant on direct CAN (see accel.direct_step) ----- */
+#define DS_MAX_MOTORS 64
+#define DS_MAX_BUSES 8
+
+typedef struct {
+    PyObject_HEAD
+    PyObject *plant, *bank, *imu, *mj_step, *model, *data, *ports, *timings, *fb_min, *bus_fb,
+        *memo, *cmd_sink, *routes, *dt_s, *max_ma, *signs, *step_us;
+    Py_buffer q, dq, ctrl, fric, imu_view;
+    int n_views;                  /* buffers held (released at dealloc) */
+    Py_ssize_t n, n_bus;
+    double sign_d[DS_MAX_MOTORS];
+} DirectStep;
+
+static PyObject *s_pending, *s_in_flight, *s_tx, *s_rx, *s_rx_capacity, *s_rx_overflow,
+    *s_clear, *s_extend, *s_popleft, *s_current_a, *s_mean_current_a, *s_drive_torque_nm,
+    *s_friction_level_nm, *s_power_w, *s_setpoint_a, *s_td, *s_u1, *s_extra, *s_enabled,
+    *s_params, *s_advance, *s_unknown_frames, *s_steps, *s_failed, *s_noise, *s_update_list,
+    *s_sample, *s_orientation_wxyz, *s_samples, *s_new;
+
+static void ds_dealloc(DirectStep *self)
+{
+    Py_buffer *views[5] = {&self->q, &self->dq, &self->ctrl, &self->fric, &self->imu_view};
+    for (int i = 0; i < self->n_views; i++)
+        PyBuffer_Release(views[i]);
+    PyObject **refs[] = {&self->plant, &self->bank, &self->imu, &self->mj_step, &self->model,
+                         &self->data, &self->ports, &self->timings, &self->fb_min,
+                         &self->bus_fb, &self->memo, &self->cmd_sink, &self->routes,
+                         &self->dt_s, &self->max_ma, &self->signs, &self->step_us};
+    for (size_t i = 0; i < sizeof(refs) / sizeof(refs[0]); i++)
+        Py_CLEAR(*refs[i]);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* Owned references of one run, released together. */
+#define DS_OWN_MAX 96
+typedef struct {
+    PyObject *o[DS_OWN_MAX];
+    int n;
+} Owned;
+
+static PyObject *own(Owned *w, PyObject *o)
+{
+    if (o != NULL) {
+        if (w->n >= DS_OWN_MAX) {
+            Py_DECREF(o);
+            PyErr_SetString(PyExc_SystemError, "direct_step: too many temporaries");
+            return NULL;
+        }
+        w->o[w->n++] = o;
+    }
+    return o;
+}
+
+static void own_release(Owned *w)
+{
+    while (w->n > 0)
+        Py_DECREF(w->o[--w->n]);
+}
+
+static int put_doubles(Py_buffer *view, PyObject *list, const char *what)
+{
+    Py_ssize_t n = view->len / 8;
+    if (!PyList_Check(list) || PyList_GET_SIZE(list) != n) {
+        PyErr_Format(PyExc_ValueError, "direct_step: %s must be a list of %zd floats", what, n);
+        return -1;
+    }
+    double *dst = (double *)view->buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *it = PyList_GET_ITEM(list, i);
+        double v;
+        if (PyFloat_CheckExact(it))
+            v = PyFloat_AS_DOUBLE(it);
+        else if (as_double(it, &v) < 0)
+            return -1;
+        dst[i] = v;
+    }
+    return 0;
+}
+
+static PyObject *float_list(const double *v, Py_ssize_t n)
+{
+    PyObject *l = PyList_New(n);
+    if (l == NULL)
+        return NULL;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *f = PyFloat_FromDouble(v[i]);
+        if (f == NULL) {
+            Py_DECREF(l);
+            return NULL;
+        }
+        PyList_SET_ITEM(l, i, f);
+    }
+    return l;
+}
+
+/* run(t0_us) -> True after the whole millisecond (Plant.step's work), False when it does not
+ * apply (a bus not idle at t0, or command frames bus_stream does not stream): then nothing
+ * has changed and the caller takes the Python path. */
+static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
+{
+    Owned w;
+    w.n = 0;
+    PyObject *sent[DS_MAX_BUSES], *txs[DS_MAX_BUSES];
+    double qa[DS_MAX_MOTORS], dqa[DS_MAX_MOTORS], imu[10];
+    const Py_ssize_t n = self->n, n_bus = self->n_bus;
+    double t0d;
+    if (!PyLong_CheckExact(t0_obj)) {
+        PyErr_SetString(PyExc_TypeError, "direct_step.run: t0_us must be an int");
+        return NULL;
+    }
+    if (as_double(t0_obj, &t0d) < 0)
+        return NULL;
+    /* 1. does the fused step apply? (no state changes before this is settled) */
+    for (Py_ssize_t b = 0; b < n_bus; b++) {
+        PyObject *tb = PyList_GET_ITEM(self->timings, b);
+        PyObject *pend = own(&w, PyObject_GetAttr(tb, s_pending));
+        if (pend == NULL)
+            goto fail;
+        int busy = PyObject_IsTrue(pend);
+        if (busy < 0)
+            goto fail;
+        PyObject *fl = own(&w, PyObject_GetAttr(tb, s_in_flight));
+        if (fl == NULL)
+            goto fail;
+        double free_us;
+        if (get_double_attr(tb, s_free_us, &free_us) < 0)
+            goto fail;
+        if (busy || fl != Py_None || free_us > t0d)
+            goto decline;
+        PyObject *tx = own(&w, PyObject_GetAttr(PyList_GET_ITEM(self->ports, b), s_tx));
+        if (tx == NULL)
+            goto fail;
+        Py_ssize_t len = PyObject_Size(tx);
+        if (len < 0)
+            goto fail;
+        txs[b] = tx;
+        if (len == 0) {
+            sent[b] = NULL;
+            continue;
+        }
+        PyObject *lst = own(&w, PySequence_List(tx));
+        if (lst == NULL)
+            goto fail;
+        long fb_min = PyLong_AsLong(PyList_GET_ITEM(self->fb_min, b));
+        if (fb_min == -1 && PyErr_Occurred())
+            goto fail;
+        if (!stream_frames_ok(PySequence_Fast_ITEMS(lst), PyList_GET_SIZE(lst), fb_min))
+            goto decline;
+        sent[b] = lst;
+    }
+    /* 2. the state at t0 */
+    memcpy(qa, self->q.buf, (size_t)n * sizeof(double));
+    memcpy(dqa, self->dq.buf, (size_t)n * sizeof(double));
+    PyObject *bank = self->bank;
+    PyObject *cur = own(&w, PyObject_GetAttr(bank, s_current_a));
+    PyObject *u1s = own(&w, PyObject_GetAttr(bank, s_u1));
+    PyObject *tds = own(&w, PyObject_GetAttr(bank, s_td));
+    PyObject *extra = own(&w, PyObject_GetAttr(bank, s_extra));
+    PyObject *t1_obj = own(&w, PyNumber_Add(t0_obj, self->step_us));
+    if (cur == NULL || u1s == NULL || tds == NULL || extra == NULL || t1_obj == NULL)
+        goto fail;
+    Vec qv = {NULL, qa, n}, dqv = {NULL, dqa, n}, curv = {cur, NULL, 0};
+    /* 3. each bus's millisecond (bus_stream), the feedback into the firmware's rx queue */
+    for (Py_ssize_t b = 0; b < n_bus; b++) {
+        PyObject *port = PyList_GET_ITEM(self->ports, b);
+        PyObject *empty = NULL;
+        if (sent[b] != NULL) {
+            PyObject *r = PyObject_CallMethodNoArgs(txs[b], s_clear);
+            if (r == NULL)
+                goto fail;
+            Py_DECREF(r);
+        } else {
+            empty = own(&w, PyTuple_New(0));
+            if (empty == NULL)
+                goto fail;
+        }
+        PyObject *args[17] = {PyList_GET_ITEM(self->timings, b), t0_obj, t1_obj,
+                              sent[b] != NULL ? sent[b] : empty,
+                              PyList_GET_ITEM(self->fb_min, b), PyList_GET_ITEM(self->bus_fb, b),
+                              NULL, NULL, NULL, self->memo, self->cmd_sink,
+                              PyList_GET_ITEM(self->routes, b), u1s, tds, extra, self->dt_s,
+                              self->max_ma};
+        PyObject *res = own(&w, bus_stream_impl(args, &qv, &dqv, &curv));
+        if (res == NULL)
+            goto fail;
+        if (res == Py_None) {
+            PyErr_SetString(PyExc_SystemError, "direct_step: bus_stream declined a checked bus");
+            goto fail;
+        }
+        PyObject *to_fw = PyTuple_GET_ITEM(res, 0);
+        long unknown = PyLong_AsLong(PyTuple_GET_ITEM(res, 1));
+        if (unknown == -1 && PyErr_Occurred())
+            goto fail;
+        if (unknown && add_attr(self->plant, s_unknown_frames, PyLong_FromLong(unknown)) < 0)
+            goto fail;
+        if (PyList_GET_SIZE(to_fw) > 0) {
+            /* DirectTransport.deliver_many */
+            PyObject *rx = own(&w, PyObject_GetAttr(port, s_rx));
+            if (rx == NULL)
+                goto fail;
+            PyObject *r = PyObject_CallMethodOneArg(rx, s_extend, to_fw);
+            if (r == NULL)
+                goto fail;
+            Py_DECREF(r);
+            Py_ssize_t len = PyObject_Size(rx);
+            if (len < 0)
+                goto fail;
+            PyObject *cap_o = own(&w, PyObject_GetAttr(port, s_rx_capacity));
+            if (cap_o == NULL)
+                goto fail;
+            Py_ssize_t cap = PyLong_AsSsize_t(cap_o);
+            if (cap == -1 && PyErr_Occurred())
+                goto fail;
+            Py_ssize_t over = len - cap;
+            if (over > 0) {
+                for (Py_ssize_t i = 0; i < over; i++) {
+                    r = PyObject_CallMethodNoArgs(rx, s_popleft);
+                    if (r == NULL)
+                        goto fail;
+                    Py_DECREF(r);
+                }
+                if (add_attr(port, s_rx_overflow, PyLong_FromSsize_t(over)) < 0)
+                    goto fail;
+            }
+        }
+    }
+    /* 4. the M2006 bank (M2006Bank._advance with joint-side speeds and the signs) */
+    PyObject *joint, *level;
+    if (PyList_GET_SIZE(extra) > 0) {
+        PyObject *dq_l = own(&w, float_list(dqa, n));
+        if (dq_l == NULL)
+            goto fail;
+        joint = own(&w, PyObject_CallMethodObjArgs(bank, s_advance, dq_l, self->signs, NULL));
+        level = joint ? own(&w, PyObject_GetAttr(bank, s_friction_level_nm)) : NULL;
+        if (joint == NULL || level == NULL)
+            goto fail;
+    } else {
+        PyObject *bargs[9] = {own(&w, PyObject_GetAttr(bank, s_setpoint_a)), cur, tds, u1s,
+                              own(&w, PyObject_GetAttr(bank, s_enabled)), NULL, NULL, Py_None,
+                              own(&w, PyObject_GetAttr(bank, s_params))};
+        if (bargs[0] == NULL || bargs[4] == NULL || bargs[8] == NULL)
+            goto fail;
+        Vec sv = {NULL, self->sign_d, n};
+        PyObject *out = own(&w, bank_advance_impl(bargs, &sv, &dqv, n));
+        if (out == NULL)
+            goto fail;
+        if (PyObject_SetAttr(bank, s_current_a, PyTuple_GET_ITEM(out, 0)) < 0
+            || PyObject_SetAttr(bank, s_mean_current_a, PyTuple_GET_ITEM(out, 1)) < 0
+            || PyObject_SetAttr(bank, s_drive_torque_nm, PyTuple_GET_ITEM(out, 2)) < 0
+            || PyObject_SetAttr(bank, s_friction_level_nm, PyTuple_GET_ITEM(out, 3)) < 0
+            || PyObject_SetAttr(bank, s_power_w, PyTuple_GET_ITEM(out, 4)) < 0)
+            goto fail;
+        level = PyTuple_GET_ITEM(out, 3);
+        joint = PyTuple_GET_ITEM(out, 5);
+    }
+    /* 5. RobotPhysics.step: ctrl and dof_frictionloss, then mj_step */
+    if (put_doubles(&self->ctrl, joint, "the joint torques") < 0
+        || put_doubles(&self->fric, level, "the friction levels") < 0)
+        goto fail;
+    {
+        PyObject *margs[2] = {self->model, self->data};
+        PyObject *r = PyObject_Vectorcall(self->mj_step, margs, 2, NULL);
+        if (r == NULL)
+            goto fail;
+        Py_DECREF(r);
+    }
+    /* 6. the plant's clock */
+    if (PyObject_SetAttr(self->plant, s_t_us, t1_obj) < 0
+        || add_attr(self->plant, s_steps, PyLong_FromLong(1)) < 0)
+        goto fail;
+    /* 7. Plant._sample_imu: SimImu.update_list(imu_sample_list()) */
+    {
+        PyObject *imu_o = self->imu;
+        PyObject *failed = own(&w, PyObject_GetAttr(imu_o, s_failed));
+        if (failed == NULL)
+            goto fail;
+        int is_failed = PyObject_IsTrue(failed);
+        if (is_failed < 0)
+            goto fail;
+        if (!is_failed) {
+            memcpy(imu, self->imu_view.buf, sizeof(imu));
+            PyObject *noise = own(&w, PyObject_GetAttr(imu_o, s_noise));
+            int noisy = noise ? PyObject_IsTrue(noise) : -1;
+            if (noisy < 0)
+                goto fail;
+            if (noisy) {
+                PyObject *v = own(&w, float_list(imu, 10));
+                PyObject *r = v ? PyObject_CallMethodOneArg(imu_o, s_update_list, v) : NULL;
+                if (r == NULL)
+                    goto fail;
+                Py_DECREF(r);
+            } else {
+                PyObject *sample = own(&w, float_list(imu, 6));
+                PyObject *quat = own(&w, Py_BuildValue("(dddd)", imu[6], imu[7], imu[8],
+                                                       imu[9]));
+                if (sample == NULL || quat == NULL
+                    || PyObject_SetAttr(imu_o, s_sample, sample) < 0
+                    || PyObject_SetAttr(imu_o, s_orientation_wxyz, quat) < 0
+                    || add_attr(imu_o, s_samples, PyLong_FromLong(1)) < 0
+                    || PyObject_SetAttr(imu_o, s_new, Py_True) < 0)
+                    goto fail;
+            }
+        }
+    }
+    own_release(&w);
+    Py_RETURN_TRUE;
+decline:
+    own_release(&w);
+    Py_RETURN_FALSE;
+fail:
+    own_release(&w);
+    return NULL;
+}
+
+static PyMethodDef ds_methods[] = {
+    {"run", (PyCFunction)ds_run, METH_O,
+     "run(t0_us) -> True after the plant's whole millisecond, False (nothing changed) when "
+     "the fused step does not apply."},
+    {NULL, NULL, 0, NULL}};
+
+static PyTypeObject DirectStepType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "sim_hil._accel.DirectStep",
+    .tp_basicsize = sizeof(DirectStep),
+    .tp_dealloc = (destructor)ds_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "The fused millisecond of a robot plant on direct CAN (accel.direct_step).",
+    .tp_methods = ds_methods,
+};
+
+static int get_view(PyObject *o, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
+{
+    if (PyObject_GetBuffer(o, view, (writable ? PyBUF_WRITABLE : 0) | PyBUF_FORMAT
+                                        | PyBUF_C_CONTIGUOUS) < 0)
+        return -1;
+    if (view->itemsize != 8 || view->format == NULL || strcmp(view->format, "d") != 0
+        || view->len != n * 8) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_ValueError, "direct_step: %s must be %zd contiguous float64", what, n);
+        return -1;
+    }
+    return 0;
+}
+
+/* direct_step(plant, q, dq, ctrl, frictionloss, imu_view, mj_step, model, data, imu, bank,
+ *             ports, timings, fb_min, bus_fb, memo, cmd_sink, routes, dt_s, max_ma, signs,
+ *             step_us) -> DirectStep */
+static PyObject *py_direct_step(PyObject *self_mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 22) {
+        PyErr_SetString(PyExc_TypeError, "direct_step takes 22 arguments");
+        return NULL;
+    }
+    PyObject *signs = args[20];
+    if (!PyList_Check(signs) || PyList_GET_SIZE(signs) < 1
+        || PyList_GET_SIZE(signs) > DS_MAX_MOTORS) {
+        PyErr_Format(PyExc_ValueError, "direct_step: signs must be a list of 1..%d floats",
+                     DS_MAX_MOTORS);
+        return NULL;
+    }
+    Py_ssize_t n = PyList_GET_SIZE(signs);
+    PyObject *lists[5] = {args[11], args[12], args[13], args[14], args[17]};
+    for (int i = 0; i < 5; i++) {
+        if (!PyList_Check(lists[i]) || PyList_GET_SIZE(lists[i]) != PyList_GET_SIZE(args[11])) {
+            PyErr_SetString(PyExc_ValueError,
+                            "direct_step: ports, timings, fb_min, bus_fb and routes must be "
+                            "lists of one entry per bus");
+            return NULL;
+        }
+    }
+    if (PyList_GET_SIZE(args[11]) > DS_MAX_BUSES) {
+        PyErr_Format(PyExc_ValueError, "direct_step: at most %d buses", DS_MAX_BUSES);
+        return NULL;
+    }
+    if (!PyList_Check(args[15])) {
+        PyErr_SetString(PyExc_TypeError, "direct_step: memo must be a list");
+        return NULL;
+    }
+    if (!PyCallable_Check(args[6])) {
+        PyErr_SetString(PyExc_TypeError, "direct_step: mj_step must be callable");
+        return NULL;
+    }
+    DirectStep *ds = PyObject_New(DirectStep, &DirectStepType);
+    if (ds == NULL)
+        return NULL;
+    ds->n_views = 0;
+    PyObject **refs[] = {&ds->plant, &ds->bank, &ds->imu, &ds->mj_step, &ds->model, &ds->data,
+                         &ds->ports, &ds->timings, &ds->fb_min, &ds->bus_fb, &ds->memo,
+                         &ds->cmd_sink, &ds->routes, &ds->dt_s, &ds->max_ma, &ds->signs,
+                         &ds->step_us};
+    const int idx[] = {0, 10, 9, 6, 7, 8, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21};
+    for (size_t i = 0; i < sizeof(refs) / sizeof(refs[0]); i++) {
+        Py_INCREF(args[idx[i]]);
+        *refs[i] = args[idx[i]];
+    }
+    ds->n = n;
+    ds->n_bus = PyList_GET_SIZE(args[11]);
+    for (Py_ssize_t k = 0; k < n; k++)
+        if (as_double(PyList_GET_ITEM(signs, k), &ds->sign_d[k]) < 0)
+            goto fail;
+    if (get_view(args[1], &ds->q, 0, n, "q") < 0)
+        goto fail;
+    ds->n_views++;
+    if (get_view(args[2], &ds->dq, 0, n, "dq") < 0)
+        goto fail;
+    ds->n_views++;
+    if (get_view(args[3], &ds->ctrl, 1, n, "ctrl") < 0)
+        goto fail;
+    ds->n_views++;
+    if (get_view(args[4], &ds->fric, 1, n, "frictionloss") < 0)
+        goto fail;
+    ds->n_views++;
+    if (get_view(args[5], &ds->imu_view, 0, 10, "imu_view") < 0)
+        goto fail;
+    ds->n_views++;
+    return (PyObject *)ds;
+fail:
+    Py_DECREF(ds);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"frame_bits", (PyCFunction)(void (*)(void))py_frame_bits, METH_FASTCALL,
      "frame_bits(can_id, data) -> bits on the wire of a standard data frame (0..8 bytes)."},
@@ -991,6 +1475,8 @@ static PyMethodDef methods[] = {
      "One step of the M2006 current loops (see sim_hil.accel.bank_advance)."},
     {"put_f64", (PyCFunction)(void (*)(void))py_put_f64, METH_FASTCALL,
      "put_f64(buffer, values): buffer[:] = values for a C-contiguous float64 buffer."},
+    {"direct_step", (PyCFunction)(void (*)(void))py_direct_step, METH_FASTCALL,
+     "The fused millisecond of a robot plant on direct CAN (see sim_hil.accel.direct_step)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, "sim_hil._accel",
@@ -1023,9 +1509,41 @@ PyMODINIT_FUNC PyInit__accel(void)
     INTERN(s_last_window_load, "last_window_load");
     INTERN(s_peak_window_load, "peak_window_load");
     INTERN(s_t_us, "_t_us");
+    INTERN(s_pending, "_pending");
+    INTERN(s_in_flight, "_in_flight");
+    INTERN(s_tx, "tx");
+    INTERN(s_rx, "rx");
+    INTERN(s_rx_capacity, "rx_capacity");
+    INTERN(s_rx_overflow, "rx_overflow");
+    INTERN(s_clear, "clear");
+    INTERN(s_extend, "extend");
+    INTERN(s_popleft, "popleft");
+    INTERN(s_current_a, "current_a");
+    INTERN(s_mean_current_a, "mean_current_a");
+    INTERN(s_drive_torque_nm, "drive_torque_nm");
+    INTERN(s_friction_level_nm, "friction_level_nm");
+    INTERN(s_power_w, "power_w");
+    INTERN(s_setpoint_a, "setpoint_a");
+    INTERN(s_td, "_td");
+    INTERN(s_u1, "_u1");
+    INTERN(s_extra, "_extra");
+    INTERN(s_enabled, "enabled");
+    INTERN(s_params, "_params");
+    INTERN(s_advance, "_advance");
+    INTERN(s_unknown_frames, "unknown_frames");
+    INTERN(s_steps, "steps");
+    INTERN(s_failed, "failed");
+    INTERN(s_noise, "noise");
+    INTERN(s_update_list, "update_list");
+    INTERN(s_sample, "sample");
+    INTERN(s_orientation_wxyz, "orientation_wxyz");
+    INTERN(s_samples, "samples");
+    INTERN(s_new, "_new");
 #undef INTERN
     str_commands = PyUnicode_InternFromString("commands");
     if (str_last_count == NULL || str_setpoint_ma == NULL || str_commands == NULL)
+        return NULL;
+    if (PyType_Ready(&DirectStepType) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&moduledef);
     if (m == NULL)

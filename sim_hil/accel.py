@@ -27,6 +27,10 @@ Kernels:
 - ``bank_advance(...)``: one step of the M2006 current loops (``M2006Bank._advance``).
 - ``put_f64(buffer, values)``: ``buffer[:] = values`` for a float64 buffer (MuJoCo's ctrl and
   dof_frictionloss).
+- ``direct_step(...)`` (C only; None in the references): the whole millisecond of a robot
+  plant on direct CAN in one call when both buses are idle at t and no controller is
+  faulted (``Plant._make_direct_step`` builds it; its reference is ``Plant.step``'s own
+  Python path, which also runs whenever ``run(t0)`` returns False).
 """
 import hashlib
 import math
@@ -326,7 +330,7 @@ def put_f64(buffer, values):
 reference = types.SimpleNamespace(
     name="python", frame_bits=frame_bits, feedback_values=feedback_values,
     bus_stream=bus_stream, apply_commands=apply_commands, bank_advance=bank_advance,
-    put_f64=put_f64)
+    put_f64=put_f64, direct_step=None)
 
 
 # ---- loader -------------------------------------------------------------------------------
@@ -357,7 +361,8 @@ def _load_native():
     ns = types.SimpleNamespace(
         name="c", frame_bits=_accel.frame_bits, feedback_values=_accel.feedback_values,
         bus_stream=_accel.bus_stream, apply_commands=_accel.apply_commands,
-        bank_advance=_accel.bank_advance, put_f64=_accel.put_f64)
+        bank_advance=_accel.bank_advance, put_f64=_accel.put_f64,
+        direct_step=_accel.direct_step)
     return ns, None
 
 

@@ -229,13 +229,34 @@ class Plant:
         self.accel_backend = self._k.name
         self._fault_epoch = None
         self._bus_clean = [True] * robot.NUM_BUSES
+        self._all_clean = True
         self._sample_imu()
         self._closed = False
+        self._direct = self._make_direct_step()
+
+    def _make_direct_step(self):
+        """``run(t0_us)`` of the fused C millisecond (``accel.direct_step``: the whole of
+        ``step`` in one call while both buses are idle at t0 and no controller is faulted;
+        False when it does not apply), or None: dyno scene, another transport, or the
+        Python references."""
+        k = self._k
+        r = self._robot
+        t = self._transport
+        if (getattr(k, "direct_step", None) is None or r is None
+                or type(t) is not canbus.DirectTransport
+                or self._bank._bank_advance is not k.bank_advance or r._put is not k.put_f64):
+            return None
+        return k.direct_step(
+            self, r.q, r.dq, r._ctrl, r._frictionloss, r._imu_view, physics.mujoco.mj_step,
+            r.model, r.data, self.imu, self._bank, list(t.firmware_buses), self._timing,
+            self._fb_min, self._bus_fb, self._fb_memo, _CMD, self._routes, self._bank.dt_s,
+            _MAX_MA, self._sign_l, STEP_US).run
 
     def _check_faults(self):
         self._fault_epoch = c610_virtual.fault_epoch()
         self._bus_clean = [not any(c.encoder_stuck or c.feedback_stopped
                                    for _, c in self._bus_c610s[b]) for b in self._bus_range]
+        self._all_clean = all(self._bus_clean)
 
     # ---- lockstep ---------------------------------------------------------------------
     @property
@@ -251,6 +272,10 @@ class Plant:
         """Advance the plant by 1 ms (see the module docstring for the order)."""
         if self._closed:
             raise SimError("step on a closed plant")
+        direct = self._direct
+        if direct is not None and self._all_clean and \
+                self._fault_epoch == c610_virtual.fault_epoch() and direct(self._t_us):
+            return          # the fused C millisecond (see _make_direct_step)
         t0 = self._t_us
         t1 = t0 + STEP_US
         timing = self._timing

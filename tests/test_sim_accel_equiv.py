@@ -35,19 +35,22 @@ class _Recorder:
         self.items = []
         self.digests = []
         transport = plant._transport
-        take = transport.take_sent
+        ports = getattr(transport, "firmware_buses", None)
+        if getattr(transport, "kind", None) == "direct":
+            # The frames the firmware queued before each step and the firmware's rx queues
+            # after it (what was delivered, in order, plus what the firmware left unread),
+            # observed at the ports, not by hooking the plant's calls: the fused C step
+            # (accel.direct_step) takes and delivers frames without them.
+            step = plant.step
 
-        def take_sent(bus):
-            out = take(bus)
-            self.items.append(("sent", bus, [(i, bytes(d)) for i, d in out]))
-            return out
-        transport.take_sent = take_sent
-        deliver_many = plant._deliver_many
-
-        def deliver(bus, frames):
-            self.items.append(("fw", bus, [(i, bytes(d)) for i, d in frames]))
-            return deliver_many(bus, frames)
-        plant._deliver_many = deliver
+            def stepped():
+                self.items.append(("tx", [[(i, bytes(d)) for i, d in p.tx] for p in ports]))
+                step()
+                self.items.append(("rx", [[(i, bytes(d)) for i, d in p.rx] for p in ports],
+                                   [(p.rx_overflow, p.tx_rejected) for p in ports]))
+            plant.step = stepped
+        else:
+            self._hook_calls(plant)
         self.host_bytes = []
         if host is not None:
             # the bytes the host read from the firmware (however the host reads them)
@@ -63,6 +66,23 @@ class _Recorder:
                     self.host_bytes.append(bytes(data))
                 return data
             setattr(obj, attr, take_host)
+
+    def _hook_calls(self, plant):
+        """Record the frames at the plant's take_sent/deliver_many calls (python-can)."""
+        transport = plant._transport
+        take = transport.take_sent
+
+        def take_sent(bus):
+            out = take(bus)
+            self.items.append(("sent", bus, [(i, bytes(d)) for i, d in out]))
+            return out
+        transport.take_sent = take_sent
+        deliver_many = plant._deliver_many
+
+        def deliver(bus, frames):
+            self.items.append(("fw", bus, [(i, bytes(d)) for i, d in frames]))
+            return deliver_many(bus, frames)
+        plant._deliver_many = deliver
 
     def tick(self):
         p = self.plant
@@ -251,6 +271,65 @@ def test_plants_use_the_selected_backend():
             assert p._bank._bank_advance is accel.kernels(name).bank_advance
             assert p.physics._put is accel.kernels(name).put_f64
             p.close()
+    finally:
+        accel.set_backend(prev)
+
+
+def test_the_fused_step_applies_in_the_common_case_only():
+    """accel.direct_step runs the robot's direct-CAN millisecond (both buses idle, no fault)
+    and declines, changing nothing, otherwise; other plants have none."""
+    accel = _need_native()
+    from sim_hil.plant import Plant
+    prev = accel.BACKEND
+    try:
+        accel.set_backend("c")
+        p = Plant(initial="standing", seed=2)
+        run = p._direct
+        assert run is not None
+        fused = []
+        p._direct = lambda t0: fused.append(run(t0)) or fused[-1]
+        cmd = struct.pack(">hhhh", 300, -200, 100, 0)
+        for _ in range(30):
+            for bus in p.firmware_buses:
+                bus.send(0x200, cmd)
+                bus.send(0x1FF, cmd)
+                while bus.recv() is not None:
+                    pass
+            p.step()
+        # the first step checks the fault flags in Python; then every step is fused
+        assert fused == [True] * 29
+        assert p.steps == 30 and p.time_us == 30000 and p.imu.samples == 31
+        assert [c.commands for c in p._c610s] == [30] * 12
+        assert [c.setpoint_ma for c in p._c610s[:4]] == [300, -200, 100, 0]
+        # a frame above the feedback IDs: declined before any change
+        bus = p.firmware_buses[1]
+        bus.send(0x300, bytes(8))
+        before = (p.steps, p.time_us, list(p._bank.current_a), p.physics.data.qpos.tolist(),
+                  list(bus.tx), p.imu.samples, [t.frames for t in p._timing])
+        assert run(p.time_us) is False
+        assert before == (p.steps, p.time_us, list(p._bank.current_a),
+                          p.physics.data.qpos.tolist(), list(bus.tx), p.imu.samples,
+                          [t.frames for t in p._timing])
+        p.step()                      # the Python path takes it
+        assert p.steps == 31 and fused[-1] is False and not bus.tx
+        # a faulted controller: Python path, no call
+        n = len(fused)
+        p.faults.stop_feedback(4)
+        p.step()
+        assert len(fused) == n
+        p.faults.clear()
+        p.step()
+        p.step()
+        assert fused[-1] is True
+        p.close()
+        for kw in ({"scene": "dyno"}, {"can": "virtual"}):
+            q = Plant(**kw)
+            assert q._direct is None
+            q.close()
+        accel.set_backend("python")
+        q = Plant(initial="standing")
+        assert q._direct is None
+        q.close()
     finally:
         accel.set_backend(prev)
 
