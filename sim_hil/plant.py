@@ -30,7 +30,11 @@ with no faulted controller (feedback, its frame lengths, the bus run in arbitrat
 the commands reaching the C610s), the M2006 step and the MuJoCo buffer writes are kernels of
 ``sim_hil.accel``: compiled C when ``sim_hil._accel`` is built, else their Python references,
 bit for bit the same (``plant.accel_backend``). Faults and the general arbitration path of
-``CanBusTiming`` run in Python here (``_bus_general``).
+``CanBusTiming`` run in Python here (``_bus_general``). With the C kernels, the robot scene on
+direct CAN runs the whole millisecond in one call (``accel.direct_step``: both buses, the rx
+delivery, the bank, the MuJoCo writes, mj_step and the IMU sample) whenever both buses are
+idle at t and no controller is faulted; it declines (changing nothing) otherwise, and the
+Python path above runs.
 
 Dyno scene: one actuator (ESC ID 1 on bus 0, joint 0's direction sign) on the test rig of
 ``sim_hil.physics.DynoPhysics``: ``set_load_speed``, ``set_load_torque``, ``set_load_free``,

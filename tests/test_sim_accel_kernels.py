@@ -505,3 +505,37 @@ def test_virtual_transport_delivers_python_can_messages():
         assert port.recv() is None
     finally:
         t.close()
+
+
+def test_direct_step_refuses_bad_construction():
+    """accel.direct_step checks its buffers and per-bus lists (clear errors, no crash)."""
+    from sim_hil import accel
+    if accel.native is None:
+        pytest.skip("C kernels not built: %s" % accel.NATIVE_ERROR)
+    import numpy as np
+    from sim_hil.plant import Plant, _CMD, _MAX_MA, STEP_US
+    p = Plant(initial="standing")
+    r = p.physics
+
+    def args(**over):
+        a = dict(plant=p, q=r.q, dq=r.dq, ctrl=r._ctrl, fric=r._frictionloss,
+                 imu=r._imu_view, mj_step=len, model=r.model, data=r.data, simu=p.imu,
+                 bank=p._bank, ports=list(p.firmware_buses), timings=p._timing,
+                 fb_min=p._fb_min, bus_fb=p._bus_fb, memo=p._fb_memo, sink=_CMD,
+                 routes=p._routes, dt=p._bank.dt_s, max_ma=_MAX_MA, signs=p._sign_l,
+                 step=STEP_US)
+        a.update(over)
+        return list(a.values())
+    accel.native.direct_step(*args())            # the plant's own arguments are accepted
+    for over, exc, text in (
+            ({"q": np.zeros(12, dtype=np.float32)}, ValueError, "q must be 12"),
+            ({"ctrl": np.zeros(11)}, ValueError, "ctrl must be 12"),
+            ({"imu": np.zeros(9)}, ValueError, "imu_view must be 10"),
+            ({"timings": p._timing[:1]}, ValueError, "one entry per bus"),
+            ({"signs": []}, ValueError, "signs must be a list"),
+            ({"mj_step": 3}, TypeError, "mj_step must be callable")):
+        with pytest.raises(exc, match=text):
+            accel.native.direct_step(*args(**over))
+    with pytest.raises(TypeError, match="22 arguments"):
+        accel.native.direct_step(*args()[:-1])
+    p.close()
