@@ -294,6 +294,54 @@ class Link:
             v.extend(arr)
         self._write(self._telemetry.encode(seq, v))
 
+    def _send_telemetry_state_struct(self, tick, ts, mode, status, q, dq, cur, tau, quat,
+                                     imu, tick_us_max):
+        """``send_telemetry_state`` for runtimes with ``struct.Struct`` (CPython): the same
+        frame, packed, checked and stuffed here in one step (``TelemetryWriter._encode_struct``
+        inlined)."""
+        st = self.stats
+        seq = self.tx_seq
+        self.tx_seq = (seq + 1) & 0xFFFF
+        w = self._tw
+        if w is None:
+            c = self._cnt
+            c[0] = st["frames"] & 0xFFFFFFFF
+            c[1] = st["crc_errors"] & 0xFFFFFFFF
+            c[2] = st["malformed"] & 0xFFFFFFFF
+            c[3] = st["oversize"] & 0xFFFFFFFF
+            c[4] = st["unknown"] & 0xFFFFFFFF
+            c[5] = self.rejected & 0xFFFFFFFF
+            c[6] = self.seq_gaps & 0xFFFFFFFF
+            c[7] = tick_us_max
+            v = [tick & 0xFFFFFFFF, ts & 0xFFFFFFFF, mode, status, self.last_accepted_seq]
+            for arr in (q, dq, cur, tau, quat, imu, c):
+                v.extend(arr)
+            self._write(self._telemetry.encode(seq, v))
+            return
+        raw = w.raw
+        _S_TELEMETRY.pack_into(raw, 0, w.id, seq, tick & 0xFFFFFFFF, ts & 0xFFFFFFFF, mode,
+                               status, self.last_accepted_seq, *q, *dq, *cur, *tau,
+                               quat[0], quat[1], quat[2], quat[3], *imu,
+                               st["frames"] & 0xFFFFFFFF, st["crc_errors"] & 0xFFFFFFFF,
+                               st["malformed"] & 0xFFFFFFFF, st["oversize"] & 0xFFFFFFFF,
+                               st["unknown"] & 0xFFFFFFFF, self.rejected & 0xFFFFFFFF,
+                               self.seq_gaps & 0xFFFFFFFF, tick_us_max)
+        n = w.n
+        _S_CRC.pack_into(raw, n, _crc32(w.body) & 0xFFFFFFFF)
+        body = bytes(raw)
+        if b"\x7d" in body:                   # (framing.stuff, inlined)
+            body = body.replace(b"\x7d", b"\x7d\x5d")
+        if b"\x7e" in body:
+            body = body.replace(b"\x7e", b"\x7d\x5e")
+        try:
+            self.host.write(b"\x7e" + body + b"\x7e")
+        except Exception:
+            self.write_errors += 1
+
+    _send_telemetry_state_args = send_telemetry_state
+    if _S_TELEMETRY is not None:
+        send_telemetry_state = _send_telemetry_state_struct
+
     # ---- input --------------------------------------------------------------------
     def poll(self):
         """Read what the host stream has and handle every complete frame; returns the

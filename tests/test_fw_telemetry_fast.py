@@ -1,0 +1,64 @@
+"""The CPython TELEMETRY send (``Link._send_telemetry_state_struct``: pack, CRC and stuffing
+in one step) writes exactly the bytes of the portable one (``_send_telemetry_state_args``,
+what MicroPython runs), counters and stuffing included, and keeps the sequence counter."""
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_py import link
+from protocol import wire
+
+
+class _Sink:
+    def __init__(self):
+        self.out = []
+
+    def write(self, data):
+        self.out.append(bytes(data))
+
+
+class _Handler:
+    pass
+
+
+_f32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
+_arr = st.lists(_f32, min_size=12, max_size=12)
+_big = st.integers(0, (1 << 40))
+
+
+@settings(max_examples=200)
+@given(tick=st.integers(0, 1 << 40), ts=st.integers(0, 1 << 40), mode=st.integers(0, 4),
+       status=st.integers(0, 0xFFF), arrays=st.lists(_arr, min_size=4, max_size=4),
+       quat=st.lists(_f32, min_size=4, max_size=4), imu=st.lists(_f32, min_size=6, max_size=6),
+       counters=st.lists(_big, min_size=7, max_size=7), tick_us=st.integers(0, 65535),
+       seq=st.integers(0, 0xFFFF), last=st.integers(0, 0xFFFF),
+       writer=st.booleans())
+def test_struct_send_equals_the_portable_send(tick, ts, mode, status, arrays, quat, imu,
+                                              counters, tick_us, seq, last, writer):
+    sinks = []
+    links = []
+    for _ in range(2):
+        s = _Sink()
+        lk = link.Link(s, _Handler())
+        if not writer:
+            lk._tw = None                    # the FrameWriter fallback
+        lk.tx_seq = seq
+        lk.last_accepted_seq = last
+        for k, name in enumerate(("frames", "crc_errors", "malformed", "oversize", "unknown")):
+            lk.stats[name] = counters[k]
+        lk.rejected = counters[5]
+        lk.seq_gaps = counters[6]
+        sinks.append(s)
+        links.append(lk)
+    args = (tick, ts, mode, status, arrays[0], arrays[1], arrays[2], arrays[3], quat, imu,
+            tick_us)
+    link.Link._send_telemetry_state_struct(links[0], *args)
+    link.Link._send_telemetry_state_args(links[1], *args)
+    assert sinks[0].out == sinks[1].out and len(sinks[0].out) == 1
+    assert links[0].tx_seq == links[1].tx_seq == (seq + 1) & 0xFFFF
+    m = wire.Decoder().feed(sinks[0].out[0])
+    assert len(m) == 1 and m[0].name == "TELEMETRY" and m[0].seq == seq
+    assert m[0].tick == tick & 0xFFFFFFFF and m[0].tick_us_max == tick_us
+
+
+def test_cpython_sends_telemetry_the_struct_way():
+    assert link.Link.send_telemetry_state is link.Link._send_telemetry_state_struct
