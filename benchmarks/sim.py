@@ -7,8 +7,9 @@ ratios from one run, not absolute times across machines):
 
 - lockstep real-time factor (simulated s / wall s) with MuJoCo + 12 virtual C610s + the
   CPython firmware core, over python-can virtual buses (target >= 5x) and over the direct
-  in-process CAN path (target >= 20x), while the robot stands and holds under JOINT_PD;
-  with a per-tick split into host, firmware tick and plant step (where the time goes);
+  in-process CAN path (target >= 20x), while the robot stands and holds under JOINT_PD,
+  and (direct CAN) while it trots forward with the host's trot planner (legs moving, every
+  frame new); with a per-tick split into host, firmware tick and plant step;
 - real-time mode (1 kHz against the wall clock): tick lateness median/p99/max and missed
   ticks, idle and with the SDK client commanding JOINT_PD at 100 Hz through the pty, next
   to an empty loop on the same schedule (what the machine alone does);
@@ -23,6 +24,7 @@ import sys
 import time
 
 TARGETS = {"lockstep_virtual_rtf": 5.0, "lockstep_direct_rtf": 20.0,
+           "lockstep_direct_trot_rtf": 20.0,
            "lockstep_micropython_rtf": 1.0}
 
 
@@ -39,12 +41,24 @@ def _stand_emulator(can, firmware, seed=0):
                     initial="lying")
 
 
-def lockstep_once(can, firmware, seconds, breakdown=True):
-    """One lockstep run: stand up (0.5 s) and hold; returns RTF and the per-tick split."""
+def _controller(scenario):
+    """``stand``: stand up (0.5 s) and hold; ``trot``: stand up, hold 0.2 s, then trot
+    forward at 0.3 m/s with the trot planner on the host (``pupper sim run``'s scenario)."""
     from sim_hil.runner import StandController
+    if scenario == "stand":
+        return StandController(stand_s=0.5)
+    if scenario == "trot":
+        from host_sdk.cli_cmds.sim import TrotAfterStand
+        return StandController(stand_s=0.5, hold_s=0.2, after=TrotAfterStand(vx=0.3))
+    raise ValueError("scenario must be stand or trot, got %r" % (scenario,))
+
+
+def lockstep_once(can, firmware, seconds, breakdown=True, scenario="stand"):
+    """One lockstep run of ``scenario`` (see ``_controller``); returns RTF and the per-tick
+    split."""
     emu = _stand_emulator(can, firmware)
     try:
-        ctl = StandController(stand_s=0.5)
+        ctl = _controller(scenario)
         fw = emu.firmware
         plant = emu.plant
         host = emu.host
@@ -73,7 +87,8 @@ def lockstep_once(can, firmware, seconds, breakdown=True):
             emu.run_for(seconds, ctl)
         wall = perf() - t0
         out = {"sim_s": n * 1e-3, "wall_s": wall, "rtf": n * 1e-3 / wall,
-               "phase": ctl.phase, "mode": emu.mode_name}
+               "phase": ctl.phase, "mode": emu.mode_name, "scenario": scenario,
+               "base_x_m": float(emu.plant.state().base_pos[0])}
         if breakdown:
             for name, vals in (("host", t_host), ("firmware", t_fw), ("plant", t_plant)):
                 vals.sort()
@@ -89,11 +104,12 @@ def lockstep_once(can, firmware, seconds, breakdown=True):
         emu.close()
 
 
-def lockstep(can, firmware, seconds, repeats):
-    runs = [lockstep_once(can, firmware, seconds) for _ in range(repeats)]
+def lockstep(can, firmware, seconds, repeats, scenario="stand"):
+    runs = [lockstep_once(can, firmware, seconds, scenario=scenario) for _ in range(repeats)]
     rtfs = [r["rtf"] for r in runs]
     best = sorted(runs, key=lambda r: r["rtf"])[len(runs) // 2]
-    res = {"can": can, "firmware": firmware, "rtf_median": statistics.median(rtfs),
+    res = {"can": can, "firmware": firmware, "scenario": scenario,
+           "rtf_median": statistics.median(rtfs),
            "rtf_runs": rtfs, "median_run": best,
            "rtf_from_medians": statistics.median(r["rtf_from_medians"] for r in runs)}
     return res
@@ -186,9 +202,9 @@ def profile_direct(seconds):
 
 def _fmt_lockstep(r):
     m = r["median_run"]
-    return ("  %-8s %-11s RTF %5.1fx (runs %s; from tick medians %.1fx)   per tick: host "
-            "%5.1f us, firmware %6.1f us, plant %6.1f us (medians)" % (
-                r["can"], r["firmware"], r["rtf_median"],
+    return ("  %-5s %-8s %-11s RTF %5.1fx (runs %s; from tick medians %.1fx)   per tick: "
+            "host %5.1f us, firmware %6.1f us, plant %6.1f us (medians)" % (
+                r.get("scenario", "stand"), r["can"], r["firmware"], r["rtf_median"],
                 ", ".join("%.1f" % x for x in r["rtf_runs"]), r["rtf_from_medians"],
                 m["host_median_us"], m["firmware_median_us"], m["plant_median_us"]))
 
@@ -228,11 +244,15 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     results = {"python": sys.version.split()[0]}
-    print("lockstep (stand up and hold, JOINT_PD at 200 Hz, CPython core):")
+    print("lockstep (stand: stand up and hold, JOINT_PD at 200 Hz; trot: stand up, then the "
+          "trot planner at 0.3 m/s, JOINT_PD at 100 Hz; CPython core):")
     for can in ("virtual", "direct"):
         r = lockstep(can, "cpython", args.seconds, args.repeats)
         results["lockstep_%s" % can] = r
         print(_fmt_lockstep(r))
+    r = lockstep("direct", "cpython", args.seconds, args.repeats, scenario="trot")
+    results["lockstep_direct_trot"] = r
+    print(_fmt_lockstep(r))
     if not args.skip_micropython:
         r = lockstep("direct", "micropython", args.seconds, args.repeats)
         results["lockstep_micropython"] = r

@@ -399,6 +399,7 @@ def _other_rows(report, b):
         rows.append(_failed_row("emulator", b, "sim"))
     for key, label in (("lockstep_virtual", "lockstep RTF, python-can virtual CAN"),
                        ("lockstep_direct", "lockstep RTF, direct CAN"),
+                       ("lockstep_direct_trot", "lockstep RTF, direct CAN, trotting"),
                        ("lockstep_micropython", "lockstep RTF, MicroPython firmware")):
         r = sim.get(key)
         if not r:
