@@ -287,15 +287,6 @@ class MotorArray:
     def _drain_struct(self, bus, dev, limit):
         """``drain`` for runtimes with ``struct.Struct`` (CPython): the same decoding,
         one C call per frame."""
-        if bus > 1 or not self._fb_on[bus]:
-            n = self._drain_plain(bus, dev, limit)
-            if bus < 2:                # (retry the check after _MEMO_RETRY batches)
-                c = self._fb_idle[bus] + 1
-                if c >= _MEMO_RETRY:
-                    self._memo_state(bus, False, 0)
-                else:
-                    self._fb_idle[bus] = c
-            return n
         base = bus * 6
         seen = self.seen
         last = self.last
@@ -311,6 +302,7 @@ class MotorArray:
         unpack = _S_FB.unpack_from
         bad = _StructError
         mem = self._fb_data
+        on = bus < 2 and self._fb_on[bus]
         hits = 0
         recv = dev.recv
         kmax = 12 - base if base > 6 else 6       # ESC ids 1..6 on buses 0 and 1
@@ -326,7 +318,7 @@ class MotorArray:
                 self.unknown_frames += 1
                 continue
             j = base + k
-            if data == mem[j]:  # the same bytes as last decoded: nothing changes
+            if on and data == mem[j]:  # the same bytes as last decoded: nothing changes
                 fresh |= 1 << j
                 hits += 1
                 continue
@@ -362,27 +354,17 @@ class MotorArray:
             dqs[j] = rpm * kdq[j]
             cur[j] = ma * ki[j]
             fresh |= 1 << j
-            mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
+            if on:
+                mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
         self.fresh = fresh
         self.frames += n
-        if not hits:
-            self._memo_state(bus, True, 0)
-        elif self._fb_idle[bus]:
-            self._fb_idle[bus] = 0
+        if bus < 2:
+            self._memo_state(bus, on, hits)
         return n
 
     def _apply_frames_struct(self, bus, frames):
         """``apply_frames`` for runtimes with ``struct.Struct`` (CPython), decoding as
         ``_drain_struct``."""
-        if bus > 1 or not self._fb_on[bus]:
-            n = self._apply_frames_plain(bus, frames)
-            if bus < 2:                # (retry the check after _MEMO_RETRY batches)
-                c = self._fb_idle[bus] + 1
-                if c >= _MEMO_RETRY:
-                    self._memo_state(bus, False, 0)
-                else:
-                    self._fb_idle[bus] = c
-            return n
         base = bus * 6
         seen = self.seen
         last = self.last
@@ -398,6 +380,7 @@ class MotorArray:
         unpack = _S_FB.unpack_from
         bad = _StructError
         mem = self._fb_data
+        on = bus < 2 and self._fb_on[bus]
         hits = 0
         kmax = 12 - base if base > 6 else 6
         n = 0
@@ -409,7 +392,7 @@ class MotorArray:
                 self.unknown_frames += 1
                 continue
             j = base + k
-            if data == mem[j]:
+            if on and data == mem[j]:
                 fresh |= 1 << j
                 hits += 1
                 continue
@@ -445,141 +428,12 @@ class MotorArray:
             dqs[j] = rpm * kdq[j]
             cur[j] = ma * ki[j]
             fresh |= 1 << j
-            mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
+            if on:
+                mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
         self.fresh = fresh
         self.frames += n
-        if not hits:
-            self._memo_state(bus, True, 0)
-        elif self._fb_idle[bus]:
-            self._fb_idle[bus] = 0
-        return n
-
-    def _drain_plain(self, bus, dev, limit):
-        """``_drain_struct`` without the repeat check (a bus whose frames keep changing)."""
-        base = bus * 6
-        seen = self.seen
-        last = self.last
-        tot = self.total
-        qs = self.q
-        dqs = self.dq
-        cur = self.current
-        kq = self.k_q
-        kdq = self.k_dq
-        ki = self.k_i
-        zero = self.zero_offset
-        fresh = self.fresh
-        unpack = _S_FB.unpack_from
-        bad = _StructError
-        recv = dev.recv
-        kmax = 12 - base if base > 6 else 6       # ESC ids 1..6 on buses 0 and 1
-        n = 0
-        while n < limit:
-            fr = recv()
-            if fr is None:
-                break
-            n += 1
-            data = fr[1]
-            k = fr[0] - 0x201
-            if k < 0 or k >= kmax:
-                self.unknown_frames += 1
-                continue
-            j = base + k
-            try:
-                count, rpm, ma = unpack(data)
-            except bad:                # shorter than 6 bytes
-                self.unknown_frames += 1
-                continue
-            except TypeError:          # not a buffer (a list of byte values)
-                if len(data) < 6:
-                    self.unknown_frames += 1
-                    continue
-                count = (data[0] << 8) | data[1]
-                rpm = (data[2] << 8) | data[3]
-                if rpm >= 0x8000:
-                    rpm -= 0x10000
-                ma = (data[4] << 8) | data[5]
-                if ma >= 0x8000:
-                    ma -= 0x10000
-            if seen[j]:
-                d = count - last[j]
-                if d > 4096:
-                    d -= 8192
-                elif d < -4096:
-                    d += 8192
-                total = tot[j] + d
-            else:
-                total = count
-                seen[j] = 1
-            tot[j] = total
-            last[j] = count
-            qs[j] = total * kq[j] - zero[j]
-            dqs[j] = rpm * kdq[j]
-            cur[j] = ma * ki[j]
-            fresh |= 1 << j
-        self.fresh = fresh
-        self.frames += n
-        return n
-
-    def _apply_frames_plain(self, bus, frames):
-        """``_apply_frames_struct`` without the repeat check."""
-        base = bus * 6
-        seen = self.seen
-        last = self.last
-        tot = self.total
-        qs = self.q
-        dqs = self.dq
-        cur = self.current
-        kq = self.k_q
-        kdq = self.k_dq
-        ki = self.k_i
-        zero = self.zero_offset
-        fresh = self.fresh
-        unpack = _S_FB.unpack_from
-        bad = _StructError
-        kmax = 12 - base if base > 6 else 6
-        n = 0
-        for fr in frames:
-            n += 1
-            data = fr[1]
-            k = fr[0] - 0x201
-            if k < 0 or k >= kmax:
-                self.unknown_frames += 1
-                continue
-            j = base + k
-            try:
-                count, rpm, ma = unpack(data)
-            except bad:
-                self.unknown_frames += 1
-                continue
-            except TypeError:
-                if len(data) < 6:
-                    self.unknown_frames += 1
-                    continue
-                count = (data[0] << 8) | data[1]
-                rpm = (data[2] << 8) | data[3]
-                if rpm >= 0x8000:
-                    rpm -= 0x10000
-                ma = (data[4] << 8) | data[5]
-                if ma >= 0x8000:
-                    ma -= 0x10000
-            if seen[j]:
-                d = count - last[j]
-                if d > 4096:
-                    d -= 8192
-                elif d < -4096:
-                    d += 8192
-                total = tot[j] + d
-            else:
-                total = count
-                seen[j] = 1
-            tot[j] = total
-            last[j] = count
-            qs[j] = total * kq[j] - zero[j]
-            dqs[j] = rpm * kdq[j]
-            cur[j] = ma * ki[j]
-            fresh |= 1 << j
-        self.fresh = fresh
-        self.frames += n
+        if bus < 2:
+            self._memo_state(bus, on, hits)
         return n
 
     def _memo_state(self, bus, on, hits):
