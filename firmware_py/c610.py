@@ -55,8 +55,6 @@ try:
 except AttributeError:
     _S_FB = _S_CMD = None
 _StructError = getattr(struct, "error", ValueError)
-_MEMO_OFF_AFTER = const(8)
-_MEMO_RETRY = const(64)
 
 
 def command_id(esc_id):
@@ -159,12 +157,8 @@ class MotorArray:
         self._sp = [0] * 6
         self.k_ma = [s * 1000.0 for s in self.signs]
         # CPython paths: the data (bytes) last decoded per joint; a frame equal to it leaves
-        # the joint's state as it is (the unwrap step is 0), so it only counts as fresh.
-        # Per bus: comparing is switched off after _MEMO_OFF_AFTER batches without a repeat
-        # (a moving robot; the bus's entries are cleared) and on again _MEMO_RETRY later.
+        # the joint's state as it is (the unwrap step is 0), so it only counts as fresh
         self._fb_data = [None] * NJ
-        self._fb_on = [True, True]
-        self._fb_idle = [0, 0]
 
     def feed(self, bus, can_id, data):
         """Apply one received frame; returns the joint index, or -1 if not a feedback
@@ -302,8 +296,6 @@ class MotorArray:
         unpack = _S_FB.unpack_from
         bad = _StructError
         mem = self._fb_data
-        on = bus < 2 and self._fb_on[bus]
-        hits = 0
         recv = dev.recv
         kmax = 12 - base if base > 6 else 6       # ESC ids 1..6 on buses 0 and 1
         n = 0
@@ -318,9 +310,8 @@ class MotorArray:
                 self.unknown_frames += 1
                 continue
             j = base + k
-            if on and data == mem[j]:  # the same bytes as last decoded: nothing changes
+            if data == mem[j]:         # the same bytes as last decoded: nothing changes
                 fresh |= 1 << j
-                hits += 1
                 continue
             try:
                 count, rpm, ma = unpack(data)
@@ -354,12 +345,9 @@ class MotorArray:
             dqs[j] = rpm * kdq[j]
             cur[j] = ma * ki[j]
             fresh |= 1 << j
-            if on:
-                mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
+            mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
         self.fresh = fresh
         self.frames += n
-        if bus < 2:
-            self._memo_state(bus, on, hits)
         return n
 
     def _apply_frames_struct(self, bus, frames):
@@ -380,8 +368,6 @@ class MotorArray:
         unpack = _S_FB.unpack_from
         bad = _StructError
         mem = self._fb_data
-        on = bus < 2 and self._fb_on[bus]
-        hits = 0
         kmax = 12 - base if base > 6 else 6
         n = 0
         for fr in frames:
@@ -392,9 +378,8 @@ class MotorArray:
                 self.unknown_frames += 1
                 continue
             j = base + k
-            if on and data == mem[j]:
+            if data == mem[j]:
                 fresh |= 1 << j
-                hits += 1
                 continue
             try:
                 count, rpm, ma = unpack(data)
@@ -428,36 +413,10 @@ class MotorArray:
             dqs[j] = rpm * kdq[j]
             cur[j] = ma * ki[j]
             fresh |= 1 << j
-            if on:
-                mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
+            mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
         self.fresh = fresh
         self.frames += n
-        if bus < 2:
-            self._memo_state(bus, on, hits)
         return n
-
-    def _memo_state(self, bus, on, hits):
-        """After a batch of bus ``bus``: keep comparing while frames repeat; stop (clearing
-        the bus's entries) after _MEMO_OFF_AFTER batches without a repeat; try again after
-        _MEMO_RETRY batches."""
-        c = self._fb_idle[bus]
-        if on:
-            if hits:
-                c = 0
-            else:
-                c += 1
-                if c >= _MEMO_OFF_AFTER:
-                    self._fb_on[bus] = False
-                    mem = self._fb_data
-                    for j in range(6 * bus, 6 * bus + 6):
-                        mem[j] = None
-                    c = 0
-        else:
-            c += 1
-            if c >= _MEMO_RETRY:
-                self._fb_on[bus] = True
-                c = 0
-        self._fb_idle[bus] = c
 
     _drain_index = drain
     _apply_frames_index = apply_frames

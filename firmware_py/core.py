@@ -153,7 +153,6 @@ class Core:
         # stores none. MicroPython (no struct.Struct) always computes.
         self._memo = c610._S_FB is not None
         self._m_tick = -1
-        self._m_miss = 0
         self._m_mode = -1
         self._m_gen = 0
         self._cmd_gen = 0
@@ -294,14 +293,13 @@ class Core:
             q = motors.q
             dq = motors.dq
             bad = sfty.missing | self._unseen
-            if (self._memo and self._m_tick == n - 1 and q == self._m_q and dq == self._m_dq
-                    and mode == self._m_mode and self._cmd_gen == self._m_gen
-                    and self.config is self._m_cfg and bad == self._m_bad
+            if (self._memo and self._m_tick == n - 1 and mode == self._m_mode
+                    and self._cmd_gen == self._m_gen and self.config is self._m_cfg
+                    and bad == self._m_bad and q == self._m_q and dq == self._m_dq
                     and sfty.i_lim == self._m_ilim):
                 memo = True                   # tau, cur and _scale hold this tick's values
                 sat = self._m_sat
                 self._m_tick = n
-                self._m_miss = 0
             else:
                 if mode == MODE_CARTESIAN_IMPEDANCE:
                     control.cartesian_impedance(q, dq, self._c_c0, self._c_kp, self._c_kd, tau)
@@ -325,10 +323,7 @@ class Core:
                         if (bad >> j) & 1:
                             cur[j] = 0.0
                 if self._memo:
-                    # (a moving robot: after 8 ticks without a reuse, a snapshot every 32nd)
-                    miss = self._m_miss + 1
-                    self._m_miss = miss
-                    if limited or (miss > 8 and n & 31):
+                    if limited:
                         self._m_tick = -1
                     else:
                         self._m_tick = n

@@ -88,29 +88,3 @@ def test_a_repeated_frame_still_counts_as_fresh_feedback():
     assert m.take_fresh() == 1 << 8
     assert (m.q[8], m.dq[8], m.current[8], m.frames) == (q, dq, cur, 2)
     assert m.dq[8] != 0.0 and m.current[8] != 0.0
-
-
-def test_comparing_switches_off_while_frames_change_and_back_on_when_they_repeat():
-    """A moving robot (no repeats) stops the comparing on that bus after a few batches; a
-    still one turns it on again; the state stays that of decoding every frame."""
-    cls = c610.MotorArray
-    a = cls()
-    b = cls()
-    x = 1
-    on = []
-    for t in range(400):
-        moving = (t // 100) % 2 == 0
-        frames = []
-        for k in range(6):
-            if moving or t % 100 == 0:
-                x = (x * 1103515245 + 12345) & 0x7FFFFFFF
-            frames.append((0x201 + k, c610.pack_feedback(x % 8192 + 7 * k, (x >> 13) % 200 - 100,
-                                                         (x >> 5) % 5000 - 2500)))
-        if not moving and t % 7 == 3:
-            frames = frames[:3]                      # some motors silent now and then
-        assert cls._apply_frames_struct(a, 1, frames) == cls._apply_frames_index(b, 1, frames)
-        assert _state(a) == _state(b), t
-        on.append(a._fb_on[1])
-    assert on[99] is False and on[299] is False         # off while moving
-    assert on[199] is True and on[399] is True          # on again while still
-    assert a._fb_on[0] is True                          # the other bus untouched
