@@ -145,24 +145,6 @@ class Core:
         self._c_c0 = [0.0] * NJ
         self._tele_left = 0
         self._tick_us_max = 0
-        # CPython: the control step's inputs of the last tick (mode, command generation,
-        # config, bad-joint mask, q, dq, current limits) with its outputs (tau, current_cmd,
-        # the leg scales and the command frames still in their lists); equal inputs on the
-        # next tick give equal outputs, so they are reused. ``_m_tick`` = the tick they
-        # belong to (-1: none); a tick with a joint beyond its position limit (which latches)
-        # stores none. MicroPython (no struct.Struct) always computes.
-        self._memo = c610._S_FB is not None
-        self._m_tick = -1
-        self._m_mode = -1
-        self._m_gen = 0
-        self._cmd_gen = 0
-        self._m_cfg = None
-        self._m_bad = 0
-        self._m_sat = 0
-        self._m_q = [0.0] * NJ
-        self._m_dq = [0.0] * NJ
-        self._m_ilim = [0.0] * NJ
-        self._m_frames = [None] * len(self.buses)
 
     # ---- public state -------------------------------------------------------------
     @property
@@ -193,7 +175,6 @@ class Core:
             self.safety.internal_error()
         except Exception:
             pass
-        self._m_tick = -1
         try:
             cur = self.current_cmd
             tau = self.tau
@@ -284,7 +265,6 @@ class Core:
         mode = sfty.mode
         tau = self.tau
         cur = self.current_cmd
-        memo = False
         if mode == MODE_IDLE:
             for j in range(NJ):
                 tau[j] = 0.0
@@ -292,49 +272,23 @@ class Core:
         else:
             q = motors.q
             dq = motors.dq
-            bad = sfty.missing | self._unseen
-            if (self._memo and self._m_tick == n - 1 and mode == self._m_mode
-                    and self._cmd_gen == self._m_gen and self.config is self._m_cfg
-                    and bad == self._m_bad and q == self._m_q and dq == self._m_dq
-                    and sfty.i_lim == self._m_ilim):
-                memo = True                   # tau, cur and _scale hold this tick's values
-                sat = self._m_sat
-                self._m_tick = n
+            if mode == MODE_CARTESIAN_IMPEDANCE:
+                control.cartesian_impedance(q, dq, self._c_c0, self._c_kp, self._c_kd, tau)
+            elif mode == MODE_JOINT_PD:
+                control.joint_pd(q, dq, self._p_q, self._p_dq, self._p_kp, self._p_kd,
+                                 self._p_ff, tau)
+            elif mode == MODE_TORQUE:
+                control.torque(self._t_tau, tau)
             else:
-                if mode == MODE_CARTESIAN_IMPEDANCE:
-                    control.cartesian_impedance(q, dq, self._c_c0, self._c_kp, self._c_kd, tau)
-                elif mode == MODE_JOINT_PD:
-                    control.joint_pd(q, dq, self._p_q, self._p_dq, self._p_kp, self._p_kd,
-                                     self._p_ff, tau)
-                elif mode == MODE_TORQUE:
-                    control.torque(self._t_tau, tau)
-                else:
-                    control.damping(dq, self.config.damping_kd, tau)
-                limited = 0
-                if mode >= MODE_TORQUE:
-                    limited = sfty.limit_positions(q, dq, tau)
-                if bad:
-                    for j in range(NJ):
-                        if (bad >> j) & 1:
-                            tau[j] = 0.0
-                sat = actuator.all_currents(tau, dq, sfty.i_lim, cur, self._scale)
-                if bad:
-                    for j in range(NJ):
-                        if (bad >> j) & 1:
-                            cur[j] = 0.0
-                if self._memo:
-                    if limited:
-                        self._m_tick = -1
-                    else:
-                        self._m_tick = n
-                        self._m_mode = mode
-                        self._m_gen = self._cmd_gen
-                        self._m_cfg = self.config
-                        self._m_bad = bad
-                        self._m_sat = sat
-                        self._m_q[:] = q
-                        self._m_dq[:] = dq
-                        self._m_ilim[:] = sfty.i_lim
+                control.damping(dq, self.config.damping_kd, tau)
+            if mode >= MODE_TORQUE:
+                sfty.limit_positions(q, dq, tau)
+            bad = sfty.missing | self._unseen
+            if bad:
+                for j in range(NJ):
+                    if (bad >> j) & 1:
+                        tau[j] = 0.0
+            sat = actuator.all_currents(tau, dq, sfty.i_lim, cur, self._scale)
             if sat:
                 # latch() is a no-op for a leg already reported while the bit is set
                 # (the common case of a leg that stays saturated): skip the call then.
@@ -343,16 +297,16 @@ class Core:
                 for leg in range(4):
                     if (sat >> leg) & 1 and not (reported >> (3 * leg)) & 1:
                         sfty.latch(safety.STATUS_LEG_SATURATED, 3 * leg, self._scale[leg])
+            if bad:
+                for j in range(NJ):
+                    if (bad >> j) & 1:
+                        cur[j] = 0.0
 
-        # 6. C610 command frames (the last tick's when its currents are reused)
+        # 6. C610 command frames
         failed = -1
         b = 0
-        frames = self._m_frames
         for bus in self.buses:
-            if memo:
-                lo, hi = frames[b]
-            else:
-                lo, hi = frames[b] = motors.command_frames(b, cur)
+            lo, hi = motors.command_frames(b, cur)
             try:
                 if not bus.send(0x200, lo):
                     failed = b
@@ -399,7 +353,6 @@ class Core:
         was = s.armed
         code, detail = s.arm(self.link.session, self._unseen)
         if code == ERR_OK and not was:
-            self._cmd_gen += 1
             zeros = (0.0,) * NJ
             self._t_tau = zeros
             self._p_q = self._p_dq = self._p_kp = self._p_kd = self._p_ff = zeros
@@ -465,7 +418,6 @@ class Core:
                 return r
             self._t_tau = t
             s.command_accepted(MODE_TORQUE)
-            self._cmd_gen += 1
             return ERR_OK, ""
         if mid == _ID_JPD:
             qr = msg.q_ref
@@ -487,7 +439,6 @@ class Core:
             self._p_kd = msg.kd
             self._p_ff = msg.tau_ff
             s.command_accepted(MODE_JOINT_PD)
-            self._cmd_gen += 1
             return ERR_OK, ""
         rr = msg.r_ref
         origins = robot.LEG_ORIGINS_M
@@ -512,5 +463,4 @@ class Core:
         self._c_kp = msg.kp
         self._c_kd = msg.kd
         s.command_accepted(MODE_CARTESIAN_IMPEDANCE)
-        self._cmd_gen += 1
         return ERR_OK, ""

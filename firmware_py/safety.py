@@ -372,12 +372,10 @@ class Safety:
     @micropython.native
     def limit_positions(self, q, dq, tau):
         """Position limits in the active modes: beyond a limit the outward torque is
-        removed and a restoring spring-damper added; latches POSITION_LIMIT per joint.
-        Returns the number of joints beyond a limit."""
+        removed and a restoring spring-damper added; latches POSITION_LIMIT per joint."""
         cfg = self.config
         qmin = cfg.q_min
         qmax = cfg.q_max
-        n = 0
         for j in range(12):
             x = q[j]
             hi = qmax[j]
@@ -390,7 +388,6 @@ class Safety:
                     v = 0.0
                 tau[j] = t - LIMIT_STIFFNESS_NM_PER_RAD * (x - hi) - LIMIT_DAMPING_NM_S_PER_RAD * v
                 self.latch(STATUS_POSITION_LIMIT, j, x)
-                n += 1
             else:
                 lo = qmin[j]
                 if x < lo:
@@ -402,8 +399,6 @@ class Safety:
                         v = 0.0
                     tau[j] = t + LIMIT_STIFFNESS_NM_PER_RAD * (lo - x) - LIMIT_DAMPING_NM_S_PER_RAD * v
                     self.latch(STATUS_POSITION_LIMIT, j, x)
-                    n += 1
-        return n
 
     def take_faults(self):
         """Number of queued FAULT reports (read fq_* [0:n]); the queue is then empty."""
