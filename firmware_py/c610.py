@@ -133,10 +133,7 @@ class MotorArray:
     Joint-side state in preallocated lists: ``q`` (rad), ``dq`` (rad/s), ``current``
     (A), ``seen`` (1 once a frame arrived), ``total`` (unwrapped rotor counts), ``frames``
     (frames read, all joints). ``fresh`` is a bit mask of joints that reported since the last
-    ``take_fresh()``. ``zero_offset`` is a list the configuration owns (read each decoded
-    frame; call ``requalify()`` after replacing it). Under CPython a frame whose data
-    equals the bytes last decoded for its joint is not decoded again (its unwrap step is
-    0: the joint's state would be recomputed to the same values); it only counts as fresh.
+    ``take_fresh()``. ``zero_offset`` is a list the configuration owns (read each frame).
     """
 
     def __init__(self, zero_offset=None, signs=robot.DIRECTION_SIGNS):
@@ -156,9 +153,6 @@ class MotorArray:
         self.unknown_frames = 0
         self._sp = [0] * 6
         self.k_ma = [s * 1000.0 for s in self.signs]
-        # CPython paths: the data (bytes) last decoded per joint; a frame equal to it leaves
-        # the joint's state as it is (the unwrap step is 0), so it only counts as fresh
-        self._fb_data = [None] * NJ
 
     def feed(self, bus, can_id, data):
         """Apply one received frame; returns the joint index, or -1 if not a feedback
@@ -295,7 +289,6 @@ class MotorArray:
         fresh = self.fresh
         unpack = _S_FB.unpack_from
         bad = _StructError
-        mem = self._fb_data
         recv = dev.recv
         kmax = 12 - base if base > 6 else 6       # ESC ids 1..6 on buses 0 and 1
         n = 0
@@ -310,9 +303,6 @@ class MotorArray:
                 self.unknown_frames += 1
                 continue
             j = base + k
-            if data == mem[j]:         # the same bytes as last decoded: nothing changes
-                fresh |= 1 << j
-                continue
             try:
                 count, rpm, ma = unpack(data)
             except bad:                # shorter than 6 bytes
@@ -345,7 +335,6 @@ class MotorArray:
             dqs[j] = rpm * kdq[j]
             cur[j] = ma * ki[j]
             fresh |= 1 << j
-            mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
         self.fresh = fresh
         self.frames += n
         return n
@@ -367,7 +356,6 @@ class MotorArray:
         fresh = self.fresh
         unpack = _S_FB.unpack_from
         bad = _StructError
-        mem = self._fb_data
         kmax = 12 - base if base > 6 else 6
         n = 0
         for fr in frames:
@@ -378,9 +366,6 @@ class MotorArray:
                 self.unknown_frames += 1
                 continue
             j = base + k
-            if data == mem[j]:
-                fresh |= 1 << j
-                continue
             try:
                 count, rpm, ma = unpack(data)
             except bad:
@@ -413,7 +398,6 @@ class MotorArray:
             dqs[j] = rpm * kdq[j]
             cur[j] = ma * ki[j]
             fresh |= 1 << j
-            mem[j] = data if type(data) is bytes else None     # (a reused buffer: no memo)
         self.fresh = fresh
         self.frames += n
         return n
