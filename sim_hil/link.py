@@ -206,12 +206,9 @@ class _FirmwareSide:
 
     def __init__(self, link):
         self._link = link
-
-    def read(self):
-        return self._link._fw_read()
-
-    def write(self, data):
-        self._link._fw_write(data)
+        # the link's own bound methods: one Python call less per read/write in the tick
+        self.read = link._fw_read
+        self.write = link._fw_write
 
 
 class PtyLink(Link):
