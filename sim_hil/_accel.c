@@ -204,6 +204,193 @@ static int as_double(PyObject *o, double *out)
     return 0;
 }
 
+/* ---- instance attributes straight in the instance __dict__ (the fused step) ----------
+ * The fused step reads and writes a few attributes of plain Python objects (CanBusTiming's
+ * counters, the C610s' set-points, the bank, the IMU, the plant's clock) every millisecond.
+ * When the object's type has generic attribute access and no data descriptor (property,
+ * slot) for any of those names, ``o.name`` is the instance dict's entry, so the step uses
+ * the dict directly; otherwise (ft_dict() NULL) PyObject_GetAttr/SetAttr. */
+#define FT_MAX 48
+typedef struct {
+    PyObject *obj[FT_MAX];       /* owned */
+    PyObject *dict[FT_MAX];      /* owned, or NULL: no direct access for this object */
+    int n;
+} FastTab;
+
+static PyObject *ft_dict(const FastTab *ft, PyObject *o)
+{
+    if (ft == NULL)
+        return NULL;
+    for (int i = 0; i < ft->n; i++)
+        if (ft->obj[i] == o)
+            return ft->dict[i];
+    return NULL;
+}
+
+/* Adds o to the table with its dict if every name in names (NULL-terminated) is a plain
+ * instance attribute of its type; 0 on success (also when it is not eligible), -1 on error. */
+static int ft_add(FastTab *ft, PyObject *o, PyObject *const *names)
+{
+    for (int i = 0; i < ft->n; i++)
+        if (ft->obj[i] == o)
+            return 0;
+    if (ft->n >= FT_MAX)
+        return 0;
+    PyTypeObject *tp = Py_TYPE(o);
+    PyObject *dict = NULL;
+    int ok = tp->tp_getattro == PyObject_GenericGetAttr
+             && tp->tp_setattro == PyObject_GenericSetAttr && tp->tp_dictoffset != 0;
+    for (int i = 0; ok && names[i] != NULL; i++) {
+        PyObject *attr = _PyType_Lookup(tp, names[i]);
+        if (attr != NULL && Py_TYPE(attr)->tp_descr_set != NULL)
+            ok = 0;
+    }
+    if (ok) {
+        dict = PyObject_GenericGetDict(o, NULL);
+        if (dict == NULL)
+            return -1;
+        if (!PyDict_CheckExact(dict))
+            Py_CLEAR(dict);
+    }
+    Py_INCREF(o);
+    ft->obj[ft->n] = o;
+    ft->dict[ft->n] = dict;
+    ft->n++;
+    return 0;
+}
+
+static void ft_clear(FastTab *ft)
+{
+    for (int i = 0; i < ft->n; i++) {
+        Py_CLEAR(ft->obj[i]);
+        Py_CLEAR(ft->dict[i]);
+    }
+    ft->n = 0;
+}
+
+/* o.name (new reference) */
+static PyObject *fa_get(PyObject *dict, PyObject *o, PyObject *name)
+{
+    if (dict != NULL) {
+        PyObject *v = PyDict_GetItemWithError(dict, name);
+        if (v != NULL) {
+            Py_INCREF(v);
+            return v;
+        }
+        if (PyErr_Occurred())
+            return NULL;
+    }
+    return PyObject_GetAttr(o, name);
+}
+
+/* o.name = v */
+static int fa_set(PyObject *dict, PyObject *o, PyObject *name, PyObject *v)
+{
+    if (dict != NULL)
+        return PyDict_SetItem(dict, name, v);
+    return PyObject_SetAttr(o, name, v);
+}
+
+/* o.name = v (steals v) */
+static int fa_set_new(PyObject *dict, PyObject *o, PyObject *name, PyObject *v)
+{
+    if (v == NULL)
+        return -1;
+    int rc = fa_set(dict, o, name, v);
+    Py_DECREF(v);
+    return rc;
+}
+
+/* o.name = value for a C long, skipped when o.name already is an int of that value */
+static int fa_set_long_if_changed(PyObject *dict, PyObject *o, PyObject *name, long value)
+{
+    if (dict != NULL) {
+        PyObject *v = PyDict_GetItemWithError(dict, name);
+        if (v != NULL && PyLong_CheckExact(v)) {
+            int overflow;
+            long old = PyLong_AsLongAndOverflow(v, &overflow);
+            if (!overflow && old == value && !(old == -1 && PyErr_Occurred()))
+                return 0;
+            PyErr_Clear();
+        } else if (v == NULL && PyErr_Occurred()) {
+            return -1;
+        }
+    }
+    return fa_set_new(dict, o, name, PyLong_FromLong(value));
+}
+
+static int add_attr(PyObject *o, PyObject *name, PyObject *value);
+
+/* o.name += inc for an int attribute (an int plus 0 is the same int: no write) */
+static int fa_add_long(PyObject *dict, PyObject *o, PyObject *name, long inc)
+{
+    if (dict != NULL) {
+        PyObject *v = PyDict_GetItemWithError(dict, name);
+        if (v != NULL && PyLong_CheckExact(v)) {
+            if (inc == 0)
+                return 0;
+            int overflow;
+            long long old = PyLong_AsLongLongAndOverflow(v, &overflow);
+            if (!overflow && old < (1LL << 62) && old > -(1LL << 62))
+                return fa_set_new(dict, o, name, PyLong_FromLongLong(old + inc));
+            PyErr_Clear();
+        } else if (v == NULL && PyErr_Occurred()) {
+            return -1;
+        }
+    }
+    return add_attr(o, name, PyLong_FromLong(inc));
+}
+
+/* o.name += x for a float attribute (the same double addition as Python's) */
+static int fa_add_double(PyObject *dict, PyObject *o, PyObject *name, double x)
+{
+    if (dict != NULL) {
+        PyObject *v = PyDict_GetItemWithError(dict, name);
+        if (v != NULL && PyFloat_CheckExact(v))
+            return fa_set_new(dict, o, name, PyFloat_FromDouble(PyFloat_AS_DOUBLE(v) + x));
+        if (v == NULL && PyErr_Occurred())
+            return -1;
+    }
+    return add_attr(o, name, PyFloat_FromDouble(x));
+}
+
+/* o.name as a double */
+static int fa_get_double(PyObject *dict, PyObject *o, PyObject *name, double *out)
+{
+    PyObject *v = fa_get(dict, o, name);
+    if (v == NULL)
+        return -1;
+    int rc;
+    if (PyFloat_CheckExact(v)) {
+        *out = PyFloat_AS_DOUBLE(v);
+        rc = 0;
+    } else {
+        rc = as_double(v, out);
+    }
+    Py_DECREF(v);
+    return rc;
+}
+
+/* Python's float floor division a // b (floatobject.c's _float_div_mod), for b != 0 */
+static double py_floordiv(double vx, double wx)
+{
+    double mod = fmod(vx, wx);
+    double div = (vx - mod) / wx;
+    double floordiv;
+    if (mod) {
+        if ((wx < 0) != (mod < 0))
+            div -= 1.0;
+    }
+    if (div) {
+        floordiv = floor(div);
+        if (div - floordiv > 0.5)
+            floordiv += 1.0;
+    } else {
+        floordiv = copysign(0.0, vx / wx);
+    }
+    return floordiv;
+}
+
 static PyObject *py_feedback_values(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     double v[5];
@@ -227,7 +414,7 @@ static PyObject *str_setpoint_ma, *str_commands;
 /* Returns the number of unknown frames, or -1 with an exception set. */
 static long apply_commands_impl(PyObject *commands, PyObject *routes, PyObject *u1s,
                                 PyObject *tds, PyObject *extra, PyObject *dt_obj,
-                                PyObject *max_ma_obj)
+                                PyObject *max_ma_obj, const FastTab *ft)
 {
     double dt;
     long max_ma = PyLong_AsLong(max_ma_obj);
@@ -307,24 +494,32 @@ static long apply_commands_impl(PyObject *commands, PyObject *routes, PyObject *
                 ma = max_ma;
             else if (ma < -max_ma)
                 ma = -max_ma;
-            PyObject *mao = PyLong_FromLong(ma);
-            if (mao == NULL || PyObject_SetAttr(c, str_setpoint_ma, mao) < 0) {
-                Py_XDECREF(mao);
-                goto target_fail;
+            PyObject *cd = ft_dict(ft, c);
+            if (cd != NULL) {
+                /* c.setpoint_ma = ma (kept when equal); c.commands += 1 */
+                if (fa_set_long_if_changed(cd, c, str_setpoint_ma, ma) < 0
+                    || fa_add_long(cd, c, str_commands, 1) < 0)
+                    goto target_fail;
+            } else {
+                PyObject *mao = PyLong_FromLong(ma);
+                if (mao == NULL || PyObject_SetAttr(c, str_setpoint_ma, mao) < 0) {
+                    Py_XDECREF(mao);
+                    goto target_fail;
+                }
+                Py_DECREF(mao);
+                PyObject *cnt = PyObject_GetAttr(c, str_commands);
+                if (cnt == NULL)
+                    goto target_fail;
+                PyObject *one = PyLong_FromLong(1);
+                PyObject *cnt1 = one ? PyNumber_InPlaceAdd(cnt, one) : NULL;
+                Py_DECREF(cnt);
+                Py_XDECREF(one);
+                if (cnt1 == NULL || PyObject_SetAttr(c, str_commands, cnt1) < 0) {
+                    Py_XDECREF(cnt1);
+                    goto target_fail;
+                }
+                Py_DECREF(cnt1);
             }
-            Py_DECREF(mao);
-            PyObject *cnt = PyObject_GetAttr(c, str_commands);
-            if (cnt == NULL)
-                goto target_fail;
-            PyObject *one = PyLong_FromLong(1);
-            PyObject *cnt1 = one ? PyNumber_InPlaceAdd(cnt, one) : NULL;
-            Py_DECREF(cnt);
-            Py_XDECREF(one);
-            if (cnt1 == NULL || PyObject_SetAttr(c, str_commands, cnt1) < 0) {
-                Py_XDECREF(cnt1);
-                goto target_fail;
-            }
-            Py_DECREF(cnt1);
             PyObject *amps = PyFloat_FromDouble((double)ma * 1e-3);
             if (amps == NULL)
                 goto target_fail;
@@ -366,7 +561,7 @@ static PyObject *py_apply_commands(PyObject *self, PyObject *const *args, Py_ssi
         return NULL;
     }
     long unknown = apply_commands_impl(args[0], args[1], args[2], args[3], args[4], args[5],
-                                       args[6]);
+                                       args[6], NULL);
     return unknown < 0 ? NULL : PyLong_FromLong(unknown);
 }
 
@@ -457,7 +652,8 @@ static PyObject *s_window_start, *s_us_per_bit, *s_window_us, *s_drop_rate, *s_r
  * (the same operations on the same Python objects), else the method itself. */
 static int end_stream(PyObject *tb, PyObject *t0_obj, PyObject *t1_obj, long pos,
                       PyObject *t_obj, long started, long n_bits, long n_late, long n_drop,
-                      double busy, double upb, PyObject *flight, PyObject *rest)
+                      double busy, double upb, PyObject *flight, PyObject *rest,
+                      PyObject *td)
 {
     if (flight != NULL || PyList_GET_SIZE(rest) > 0) {
         PyObject *r = PyObject_CallMethod(tb, "_end_stream", "OOlOlllldOO", t0_obj, t1_obj,
@@ -467,49 +663,93 @@ static int end_stream(PyObject *tb, PyObject *t0_obj, PyObject *t1_obj, long pos
         return r == NULL ? -1 : 0;
     }
     if (pos) {
-        if (PyObject_SetAttr(tb, s_free_us, t_obj) < 0
-            || add_attr(tb, s_frames, PyLong_FromLong(started)) < 0
-            || add_attr(tb, s_bits, PyLong_FromLong(n_bits)) < 0
-            || add_attr(tb, s_busy_us, PyFloat_FromDouble((double)n_bits * upb)) < 0
-            || add_attr(tb, s_late_frames, PyLong_FromLong(n_late)) < 0
-            || add_attr(tb, s_dropped_frames, PyLong_FromLong(n_drop)) < 0)
+        if (fa_set(td, tb, s_free_us, t_obj) < 0
+            || fa_add_long(td, tb, s_frames, started) < 0
+            || fa_add_long(td, tb, s_bits, n_bits) < 0
+            || fa_add_double(td, tb, s_busy_us, (double)n_bits * upb) < 0
+            || fa_add_long(td, tb, s_late_frames, n_late) < 0
+            || fa_add_long(td, tb, s_dropped_frames, n_drop) < 0)
             return -1;
     }
     /* _close_window(t1, busy) */
-    PyObject *ws = PyObject_GetAttr(tb, s_window_start);
+    PyObject *ws = fa_get(td, tb, s_window_start);
     if (ws == NULL)
         return -1;
-    PyObject *span = PyNumber_Subtract(t1_obj, ws);
-    Py_DECREF(ws);
-    if (span == NULL)
-        return -1;
-    double spand;
-    if (as_double(span, &spand) < 0) {
-        Py_DECREF(span);
-        return -1;
+    int ws_float = PyFloat_CheckExact(ws);
+    long long t1ll = 0, wsll = 0;
+    int fast = td != NULL && PyLong_CheckExact(t1_obj) && (ws_float || PyLong_CheckExact(ws));
+    if (fast) {
+        int o1 = 0, o2 = 0;
+        t1ll = PyLong_AsLongLongAndOverflow(t1_obj, &o1);
+        if (!ws_float)
+            wsll = PyLong_AsLongLongAndOverflow(ws, &o2);
+        if (PyErr_Occurred())
+            return Py_DECREF(ws), -1;
+        const long long lim = 1LL << 52;
+        fast = !o1 && !o2 && t1ll < lim && t1ll > -lim && wsll < lim && wsll > -lim;
     }
-    if (spand > 0.0) {
-        PyObject *busy_obj = PyFloat_FromDouble(busy);
-        PyObject *load = busy_obj ? PyNumber_TrueDivide(busy_obj, span) : NULL;
-        Py_XDECREF(busy_obj);
-        if (load == NULL || PyObject_SetAttr(tb, s_last_window_load, load) < 0) {
-            Py_XDECREF(load);
-            Py_DECREF(span);
-            return -1;
-        }
-        PyObject *peak = PyObject_GetAttr(tb, s_peak_window_load);
-        int gt = peak ? PyObject_RichCompareBool(load, peak, Py_GT) : -1;
-        Py_XDECREF(peak);
-        if (gt < 0 || (gt && PyObject_SetAttr(tb, s_peak_window_load, load) < 0)) {
+    if (fast) {
+        /* span = t1 - ws: int - float is the int as a double minus the float; int - int is
+         * exact (then the float division converts it to a double) */
+        double spand = ws_float ? (double)t1ll - PyFloat_AS_DOUBLE(ws) : (double)(t1ll - wsll);
+        Py_DECREF(ws);
+        if (spand > 0.0) {
+            double loadd = busy / spand;
+            PyObject *load = PyFloat_FromDouble(loadd);
+            if (load == NULL || PyDict_SetItem(td, s_last_window_load, load) < 0) {
+                Py_XDECREF(load);
+                return -1;
+            }
+            PyObject *peak = PyDict_GetItemWithError(td, s_peak_window_load);
+            int gt;
+            if (peak != NULL && PyFloat_CheckExact(peak))
+                gt = loadd > PyFloat_AS_DOUBLE(peak);
+            else if (peak != NULL)
+                gt = PyObject_RichCompareBool(load, peak, Py_GT);
+            else {
+                Py_DECREF(load);
+                if (!PyErr_Occurred())
+                    PyErr_SetString(PyExc_AttributeError, "peak_window_load");
+                return -1;
+            }
+            if (gt < 0 || (gt && PyDict_SetItem(td, s_peak_window_load, load) < 0)) {
+                Py_DECREF(load);
+                return -1;
+            }
             Py_DECREF(load);
+        }
+    } else {
+        PyObject *span = PyNumber_Subtract(t1_obj, ws);
+        Py_DECREF(ws);
+        if (span == NULL)
+            return -1;
+        double spand;
+        if (as_double(span, &spand) < 0) {
             Py_DECREF(span);
             return -1;
         }
-        Py_DECREF(load);
+        if (spand > 0.0) {
+            PyObject *busy_obj = PyFloat_FromDouble(busy);
+            PyObject *load = busy_obj ? PyNumber_TrueDivide(busy_obj, span) : NULL;
+            Py_XDECREF(busy_obj);
+            if (load == NULL || fa_set(td, tb, s_last_window_load, load) < 0) {
+                Py_XDECREF(load);
+                Py_DECREF(span);
+                return -1;
+            }
+            PyObject *peak = fa_get(td, tb, s_peak_window_load);
+            int gt = peak ? PyObject_RichCompareBool(load, peak, Py_GT) : -1;
+            Py_XDECREF(peak);
+            if (gt < 0 || (gt && fa_set(td, tb, s_peak_window_load, load) < 0)) {
+                Py_DECREF(load);
+                Py_DECREF(span);
+                return -1;
+            }
+            Py_DECREF(load);
+        }
+        Py_DECREF(span);
     }
-    Py_DECREF(span);
-    if (PyObject_SetAttr(tb, s_window_start, t1_obj) < 0
-        || PyObject_SetAttr(tb, s_t_us, t1_obj) < 0)
+    if (fa_set(td, tb, s_window_start, t1_obj) < 0 || fa_set(td, tb, s_t_us, t1_obj) < 0)
         return -1;
     return 0;
 }
@@ -538,7 +778,7 @@ static int stream_frames_ok(PyObject *const *items, Py_ssize_t n_cmd, long fb_mi
 }
 
 static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec *dq,
-                                 const Vec *cur)
+                                 const Vec *cur, const FastTab *ft)
 {
     PyObject *tb = args[0], *t0_obj = args[1], *t1_obj = args[2], *sent = args[3];
     PyObject *plan = args[5], *memo = args[9];
@@ -601,21 +841,45 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
         goto fail;
     {
         /* CanBusTiming._stream_state(t0): late_after = t0 // window * window + window */
-        PyObject *window = PyObject_GetAttr(tb, s_window_us);
+        PyObject *td = ft_dict(ft, tb);
+        if (td != NULL) {
+            double window = 0.0;
+            PyObject *wo = PyDict_GetItemWithError(td, s_window_us);
+            int wfloat = wo != NULL && PyFloat_CheckExact(wo);
+            if (wfloat)
+                window = PyFloat_AS_DOUBLE(wo);
+            else if (PyErr_Occurred())
+                goto fail;
+            if (fa_get_double(td, tb, s_window_start, &ws) < 0
+                || fa_get_double(td, tb, s_us_per_bit, &upb) < 0
+                || fa_get_double(td, tb, s_drop_rate, &drop) < 0)
+                goto fail;
+            if (!wfloat || window == 0.0 || !PyLong_CheckExact(t0_obj)) {
+                td = NULL;        /* Python's own arithmetic (and its errors) below */
+            } else {
+                double t0f = PyLong_AsDouble(t0_obj);
+                if (t0f == -1.0 && PyErr_Occurred())
+                    goto fail;
+                late_after = py_floordiv(t0f, window) * window + window;
+            }
+        }
+        PyObject *window = td != NULL ? NULL : PyObject_GetAttr(tb, s_window_us);
         PyObject *a = window ? PyNumber_FloorDivide(t0_obj, window) : NULL;
         PyObject *b = a ? PyNumber_Multiply(a, window) : NULL;
         PyObject *c = b ? PyNumber_Add(b, window) : NULL;
-        int rc = c ? as_double(c, &late_after) : -1;
-        Py_XDECREF(window);
-        Py_XDECREF(a);
-        Py_XDECREF(b);
-        Py_XDECREF(c);
-        if (rc < 0 || get_double_attr(tb, s_window_start, &ws) < 0
-            || get_double_attr(tb, s_us_per_bit, &upb) < 0
-            || get_double_attr(tb, s_drop_rate, &drop) < 0)
-            goto fail;
+        if (td == NULL) {
+            int rc = c ? as_double(c, &late_after) : -1;
+            Py_XDECREF(window);
+            Py_XDECREF(a);
+            Py_XDECREF(b);
+            Py_XDECREF(c);
+            if (rc < 0 || get_double_attr(tb, s_window_start, &ws) < 0
+                || get_double_attr(tb, s_us_per_bit, &upb) < 0
+                || get_double_attr(tb, s_drop_rate, &drop) < 0)
+                goto fail;
+        }
         if (drop > 0.0) {
-            PyObject *r = PyObject_GetAttr(tb, s_rng);
+            PyObject *r = fa_get(ft_dict(ft, tb), tb, s_rng);
             rng = r ? PyObject_GetAttr(r, s_random) : NULL;
             Py_XDECREF(r);
             if (rng == NULL)
@@ -722,13 +986,19 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
             goto fail;
         if (quantise(sign, mount, qk, dqk, ck, &count, &rpm, &ma) < 0)
             goto fail;
-        PyObject *cnt = PyLong_FromLong(count);
-        if (cnt == NULL)
-            goto fail;
-        int rc = PyObject_SetAttr(c610, str_last_count, cnt);
-        Py_DECREF(cnt);
-        if (rc < 0)
-            goto fail;
+        PyObject *cd = ft_dict(ft, c610);
+        if (cd != NULL) {
+            if (fa_set_long_if_changed(cd, c610, str_last_count, count) < 0)
+                goto fail;
+        } else {
+            PyObject *cnt = PyLong_FromLong(count);
+            if (cnt == NULL)
+                goto fail;
+            int rc = PyObject_SetAttr(c610, str_last_count, cnt);
+            Py_DECREF(cnt);
+            if (rc < 0)
+                goto fail;
+        }
         long long key = ((long long)count << 32) | ((rpm & 0xFFFF) << 16) | (ma & 0xFFFF);
         if (k >= PyList_GET_SIZE(memo)) {
             PyErr_SetString(PyExc_IndexError, "list index out of range");
@@ -799,7 +1069,7 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
         if (t_obj == NULL)
             goto fail;
         int rc = end_stream(tb, t0_obj, t1_obj, pos, t_obj, started, n_bits, n_late, n_drop,
-                            busy, upb, flight, rest);
+                            busy, upb, flight, rest, ft_dict(ft, tb));
         Py_DECREF(t_obj);
         if (rc < 0)
             goto fail;
@@ -809,7 +1079,7 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
         long unknown = 0;
         if (PyList_GET_SIZE(cmds_out) > 0) {
             unknown = apply_commands_impl(cmds_out, args[11], args[12], args[13], args[14],
-                                          args[15], args[16]);
+                                          args[15], args[16], ft);
             if (unknown < 0)
                 goto fail;
         }
@@ -835,7 +1105,7 @@ static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     }
     Vec q = {args[6], NULL, 0}, dq = {args[7], NULL, 0}, cur = {args[8], NULL, 0};
-    return bus_stream_impl(args, &q, &dq, &cur);
+    return bus_stream_impl(args, &q, &dq, &cur, NULL);
 }
 
 /* ---- M2006 bank: one step of n current loops (see accel.bank_advance) ----------------- */
@@ -1052,6 +1322,7 @@ typedef struct {
     int n_views;                  /* buffers held (released at dealloc) */
     Py_ssize_t n, n_bus;
     double sign_d[DS_MAX_MOTORS];
+    FastTab ft;                   /* the objects whose attributes the step reads and writes */
 } DirectStep;
 
 static PyObject *s_pending, *s_in_flight, *s_tx, *s_rx, *s_rx_capacity, *s_rx_overflow,
@@ -1065,6 +1336,7 @@ static void ds_dealloc(DirectStep *self)
     Py_buffer *views[5] = {&self->q, &self->dq, &self->ctrl, &self->fric, &self->imu_view};
     for (int i = 0; i < self->n_views; i++)
         PyBuffer_Release(views[i]);
+    ft_clear(&self->ft);
     PyObject **refs[] = {&self->plant, &self->bank, &self->imu, &self->mj_step, &self->model,
                          &self->data, &self->ports, &self->timings, &self->fb_min,
                          &self->bus_fb, &self->memo, &self->cmd_sink, &self->routes,
@@ -1143,6 +1415,7 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
 {
     Owned w;
     w.n = 0;
+    const FastTab *ft = &self->ft;
     PyObject *sent[DS_MAX_BUSES], *txs[DS_MAX_BUSES];
     double qa[DS_MAX_MOTORS], dqa[DS_MAX_MOTORS], imu[10];
     const Py_ssize_t n = self->n, n_bus = self->n_bus;
@@ -1156,21 +1429,23 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
     /* 1. does the fused step apply? (no state changes before this is settled) */
     for (Py_ssize_t b = 0; b < n_bus; b++) {
         PyObject *tb = PyList_GET_ITEM(self->timings, b);
-        PyObject *pend = own(&w, PyObject_GetAttr(tb, s_pending));
+        PyObject *td = ft_dict(ft, tb);
+        PyObject *pend = own(&w, fa_get(td, tb, s_pending));
         if (pend == NULL)
             goto fail;
-        int busy = PyObject_IsTrue(pend);
+        int busy = PyList_CheckExact(pend) ? PyList_GET_SIZE(pend) > 0 : PyObject_IsTrue(pend);
         if (busy < 0)
             goto fail;
-        PyObject *fl = own(&w, PyObject_GetAttr(tb, s_in_flight));
+        PyObject *fl = own(&w, fa_get(td, tb, s_in_flight));
         if (fl == NULL)
             goto fail;
         double free_us;
-        if (get_double_attr(tb, s_free_us, &free_us) < 0)
+        if (fa_get_double(td, tb, s_free_us, &free_us) < 0)
             goto fail;
         if (busy || fl != Py_None || free_us > t0d)
             goto decline;
-        PyObject *tx = own(&w, PyObject_GetAttr(PyList_GET_ITEM(self->ports, b), s_tx));
+        PyObject *port_b = PyList_GET_ITEM(self->ports, b);
+        PyObject *tx = own(&w, fa_get(ft_dict(ft, port_b), port_b, s_tx));
         if (tx == NULL)
             goto fail;
         Py_ssize_t len = PyObject_Size(tx);
@@ -1195,10 +1470,11 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
     memcpy(qa, self->q.buf, (size_t)n * sizeof(double));
     memcpy(dqa, self->dq.buf, (size_t)n * sizeof(double));
     PyObject *bank = self->bank;
-    PyObject *cur = own(&w, PyObject_GetAttr(bank, s_current_a));
-    PyObject *u1s = own(&w, PyObject_GetAttr(bank, s_u1));
-    PyObject *tds = own(&w, PyObject_GetAttr(bank, s_td));
-    PyObject *extra = own(&w, PyObject_GetAttr(bank, s_extra));
+    PyObject *bd = ft_dict(ft, bank);
+    PyObject *cur = own(&w, fa_get(bd, bank, s_current_a));
+    PyObject *u1s = own(&w, fa_get(bd, bank, s_u1));
+    PyObject *tds = own(&w, fa_get(bd, bank, s_td));
+    PyObject *extra = own(&w, fa_get(bd, bank, s_extra));
     PyObject *t1_obj = own(&w, PyNumber_Add(t0_obj, self->step_us));
     if (cur == NULL || u1s == NULL || tds == NULL || extra == NULL || t1_obj == NULL)
         goto fail;
@@ -1223,7 +1499,7 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
                               NULL, NULL, NULL, self->memo, self->cmd_sink,
                               PyList_GET_ITEM(self->routes, b), u1s, tds, extra, self->dt_s,
                               self->max_ma};
-        PyObject *res = own(&w, bus_stream_impl(args, &qv, &dqv, &curv));
+        PyObject *res = own(&w, bus_stream_impl(args, &qv, &dqv, &curv, ft));
         if (res == NULL)
             goto fail;
         if (res == Py_None) {
@@ -1234,11 +1510,13 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
         long unknown = PyLong_AsLong(PyTuple_GET_ITEM(res, 1));
         if (unknown == -1 && PyErr_Occurred())
             goto fail;
-        if (unknown && add_attr(self->plant, s_unknown_frames, PyLong_FromLong(unknown)) < 0)
+        if (unknown && fa_add_long(ft_dict(ft, self->plant), self->plant, s_unknown_frames,
+                                   unknown) < 0)
             goto fail;
         if (PyList_GET_SIZE(to_fw) > 0) {
             /* DirectTransport.deliver_many */
-            PyObject *rx = own(&w, PyObject_GetAttr(port, s_rx));
+            PyObject *pd = ft_dict(ft, port);
+            PyObject *rx = own(&w, fa_get(pd, port, s_rx));
             if (rx == NULL)
                 goto fail;
             PyObject *r = PyObject_CallMethodOneArg(rx, s_extend, to_fw);
@@ -1248,7 +1526,7 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
             Py_ssize_t len = PyObject_Size(rx);
             if (len < 0)
                 goto fail;
-            PyObject *cap_o = own(&w, PyObject_GetAttr(port, s_rx_capacity));
+            PyObject *cap_o = own(&w, fa_get(pd, port, s_rx_capacity));
             if (cap_o == NULL)
                 goto fail;
             Py_ssize_t cap = PyLong_AsSsize_t(cap_o);
@@ -1262,7 +1540,7 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
                         goto fail;
                     Py_DECREF(r);
                 }
-                if (add_attr(port, s_rx_overflow, PyLong_FromSsize_t(over)) < 0)
+                if (fa_add_long(pd, port, s_rx_overflow, (long)over) < 0)
                     goto fail;
             }
         }
@@ -1278,20 +1556,20 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
         if (joint == NULL || level == NULL)
             goto fail;
     } else {
-        PyObject *bargs[9] = {own(&w, PyObject_GetAttr(bank, s_setpoint_a)), cur, tds, u1s,
-                              own(&w, PyObject_GetAttr(bank, s_enabled)), NULL, NULL, Py_None,
-                              own(&w, PyObject_GetAttr(bank, s_params))};
+        PyObject *bargs[9] = {own(&w, fa_get(bd, bank, s_setpoint_a)), cur, tds, u1s,
+                              own(&w, fa_get(bd, bank, s_enabled)), NULL, NULL, Py_None,
+                              own(&w, fa_get(bd, bank, s_params))};
         if (bargs[0] == NULL || bargs[4] == NULL || bargs[8] == NULL)
             goto fail;
         Vec sv = {NULL, self->sign_d, n};
         PyObject *out = own(&w, bank_advance_impl(bargs, &sv, &dqv, n));
         if (out == NULL)
             goto fail;
-        if (PyObject_SetAttr(bank, s_current_a, PyTuple_GET_ITEM(out, 0)) < 0
-            || PyObject_SetAttr(bank, s_mean_current_a, PyTuple_GET_ITEM(out, 1)) < 0
-            || PyObject_SetAttr(bank, s_drive_torque_nm, PyTuple_GET_ITEM(out, 2)) < 0
-            || PyObject_SetAttr(bank, s_friction_level_nm, PyTuple_GET_ITEM(out, 3)) < 0
-            || PyObject_SetAttr(bank, s_power_w, PyTuple_GET_ITEM(out, 4)) < 0)
+        if (fa_set(bd, bank, s_current_a, PyTuple_GET_ITEM(out, 0)) < 0
+            || fa_set(bd, bank, s_mean_current_a, PyTuple_GET_ITEM(out, 1)) < 0
+            || fa_set(bd, bank, s_drive_torque_nm, PyTuple_GET_ITEM(out, 2)) < 0
+            || fa_set(bd, bank, s_friction_level_nm, PyTuple_GET_ITEM(out, 3)) < 0
+            || fa_set(bd, bank, s_power_w, PyTuple_GET_ITEM(out, 4)) < 0)
             goto fail;
         level = PyTuple_GET_ITEM(out, 3);
         joint = PyTuple_GET_ITEM(out, 5);
@@ -1308,13 +1586,17 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
         Py_DECREF(r);
     }
     /* 6. the plant's clock */
-    if (PyObject_SetAttr(self->plant, s_t_us, t1_obj) < 0
-        || add_attr(self->plant, s_steps, PyLong_FromLong(1)) < 0)
-        goto fail;
+    {
+        PyObject *pd = ft_dict(ft, self->plant);
+        if (fa_set(pd, self->plant, s_t_us, t1_obj) < 0
+            || fa_add_long(pd, self->plant, s_steps, 1) < 0)
+            goto fail;
+    }
     /* 7. Plant._sample_imu: SimImu.update_list(imu_sample_list()) */
     {
         PyObject *imu_o = self->imu;
-        PyObject *failed = own(&w, PyObject_GetAttr(imu_o, s_failed));
+        PyObject *id = ft_dict(ft, imu_o);
+        PyObject *failed = own(&w, fa_get(id, imu_o, s_failed));
         if (failed == NULL)
             goto fail;
         int is_failed = PyObject_IsTrue(failed);
@@ -1322,7 +1604,7 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
             goto fail;
         if (!is_failed) {
             memcpy(imu, self->imu_view.buf, sizeof(imu));
-            PyObject *noise = own(&w, PyObject_GetAttr(imu_o, s_noise));
+            PyObject *noise = own(&w, fa_get(id, imu_o, s_noise));
             int noisy = noise ? PyObject_IsTrue(noise) : -1;
             if (noisy < 0)
                 goto fail;
@@ -1337,10 +1619,10 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
                 PyObject *quat = own(&w, Py_BuildValue("(dddd)", imu[6], imu[7], imu[8],
                                                        imu[9]));
                 if (sample == NULL || quat == NULL
-                    || PyObject_SetAttr(imu_o, s_sample, sample) < 0
-                    || PyObject_SetAttr(imu_o, s_orientation_wxyz, quat) < 0
-                    || add_attr(imu_o, s_samples, PyLong_FromLong(1)) < 0
-                    || PyObject_SetAttr(imu_o, s_new, Py_True) < 0)
+                    || fa_set(id, imu_o, s_sample, sample) < 0
+                    || fa_set(id, imu_o, s_orientation_wxyz, quat) < 0
+                    || fa_add_long(id, imu_o, s_samples, 1) < 0
+                    || fa_set(id, imu_o, s_new, Py_True) < 0)
                     goto fail;
             }
         }
@@ -1370,6 +1652,42 @@ static PyTypeObject DirectStepType = {
     .tp_doc = "The fused millisecond of a robot plant on direct CAN (accel.direct_step).",
     .tp_methods = ds_methods,
 };
+
+/* The fast table of a DirectStep: the plant, the bank, the IMU, each bus's port and timing,
+ * and every C610 of the plans, each with the names the step uses. */
+static int ds_fast_table(DirectStep *ds)
+{
+    PyObject *plant_names[] = {s_unknown_frames, s_t_us, s_steps, NULL};
+    PyObject *bank_names[] = {s_current_a, s_u1, s_td, s_extra, s_setpoint_a, s_enabled,
+                              s_params, s_mean_current_a, s_drive_torque_nm,
+                              s_friction_level_nm, s_power_w, NULL};
+    PyObject *imu_names[] = {s_failed, s_noise, s_sample, s_orientation_wxyz, s_samples, s_new,
+                             NULL};
+    PyObject *port_names[] = {s_tx, s_rx, s_rx_capacity, s_rx_overflow, NULL};
+    PyObject *timing_names[] = {s_pending, s_in_flight, s_free_us, s_window_us, s_window_start,
+                                s_us_per_bit, s_drop_rate, s_rng, s_frames, s_bits, s_busy_us,
+                                s_late_frames, s_dropped_frames, s_last_window_load,
+                                s_peak_window_load, s_t_us, NULL};
+    PyObject *c610_names[] = {str_last_count, str_setpoint_ma, str_commands, NULL};
+    if (ft_add(&ds->ft, ds->plant, plant_names) < 0 || ft_add(&ds->ft, ds->bank, bank_names) < 0
+        || ft_add(&ds->ft, ds->imu, imu_names) < 0)
+        return -1;
+    for (Py_ssize_t b = 0; b < ds->n_bus; b++) {
+        if (ft_add(&ds->ft, PyList_GET_ITEM(ds->ports, b), port_names) < 0
+            || ft_add(&ds->ft, PyList_GET_ITEM(ds->timings, b), timing_names) < 0)
+            return -1;
+        PyObject *plan = PyList_GET_ITEM(ds->bus_fb, b);
+        if (!PyList_Check(plan))
+            continue;
+        for (Py_ssize_t i = 0; i < PyList_GET_SIZE(plan); i++) {
+            PyObject *e = PyList_GET_ITEM(plan, i);
+            if (PyTuple_Check(e) && PyTuple_GET_SIZE(e) >= 2
+                && ft_add(&ds->ft, PyTuple_GET_ITEM(e, 1), c610_names) < 0)
+                return -1;
+        }
+    }
+    return 0;
+}
 
 static int get_view(PyObject *o, Py_buffer *view, int writable, Py_ssize_t n, const char *what)
 {
@@ -1427,6 +1745,7 @@ static PyObject *py_direct_step(PyObject *self_mod, PyObject *const *args, Py_ss
     if (ds == NULL)
         return NULL;
     ds->n_views = 0;
+    ds->ft.n = 0;
     PyObject **refs[] = {&ds->plant, &ds->bank, &ds->imu, &ds->mj_step, &ds->model, &ds->data,
                          &ds->ports, &ds->timings, &ds->fb_min, &ds->bus_fb, &ds->memo,
                          &ds->cmd_sink, &ds->routes, &ds->dt_s, &ds->max_ma, &ds->signs,
@@ -1438,6 +1757,9 @@ static PyObject *py_direct_step(PyObject *self_mod, PyObject *const *args, Py_ss
     }
     ds->n = n;
     ds->n_bus = PyList_GET_SIZE(args[11]);
+    ds->ft.n = 0;
+    if (ds_fast_table(ds) < 0)
+        goto fail;
     for (Py_ssize_t k = 0; k < n; k++)
         if (as_double(PyList_GET_ITEM(signs, k), &ds->sign_d[k]) < 0)
             goto fail;
