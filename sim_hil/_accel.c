@@ -217,6 +217,14 @@ typedef struct {
     int n;
 } FastTab;
 
+/* The fused step's own feedback memo per motor (a cache like the plant's memo list, which it
+ * leaves alone: an entry depends on its key only, so either cache gives the same frames). */
+typedef struct {
+    long long key;     /* -1: empty */
+    long nb;
+    PyObject *fr;      /* owned (can_id, data), or NULL */
+} CMemo;
+
 static PyObject *ft_dict(const FastTab *ft, PyObject *o)
 {
     if (ft == NULL)
@@ -414,7 +422,8 @@ static PyObject *str_setpoint_ma, *str_commands;
 /* Returns the number of unknown frames, or -1 with an exception set. */
 static long apply_commands_impl(PyObject *commands, PyObject *routes, PyObject *u1s,
                                 PyObject *tds, PyObject *extra, PyObject *dt_obj,
-                                PyObject *max_ma_obj, const FastTab *ft)
+                                PyObject *max_ma_obj, const FastTab *ft,
+                                PyObject *const *triples, Py_ssize_t n_triples)
 {
     double dt;
     long max_ma = PyLong_AsLong(max_ma_obj);
@@ -428,22 +437,40 @@ static long apply_commands_impl(PyObject *commands, PyObject *routes, PyObject *
                         "apply_commands: routes must be a dict; u1s, tds, extra lists");
         return -1;
     }
-    PyObject *seq = PySequence_Fast(commands, "apply_commands: commands must be a sequence");
-    if (seq == NULL)
-        return -1;
+    /* commands: a sequence of (can_id, data, at_s), or (commands NULL) the C array triples
+     * of n_triples such triples */
+    PyObject *seq = NULL;
+    Py_ssize_t n = n_triples;
+    PyObject **items = NULL;
+    if (commands != NULL) {
+        seq = PySequence_Fast(commands, "apply_commands: commands must be a sequence");
+        if (seq == NULL)
+            return -1;
+        n = PySequence_Fast_GET_SIZE(seq);
+        items = PySequence_Fast_ITEMS(seq);
+    }
     long unknown = 0;
-    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
-    PyObject **items = PySequence_Fast_ITEMS(seq);
     for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *f = items[i];
-        if (!PyTuple_Check(f) || PyTuple_GET_SIZE(f) != 3) {
-            PyErr_SetString(PyExc_TypeError, "apply_commands: (can_id, data, at_s) expected");
-            goto fail;
+        PyObject *f_id, *f_data, *f_at;
+        if (seq != NULL) {
+            PyObject *f = items[i];
+            if (!PyTuple_Check(f) || PyTuple_GET_SIZE(f) != 3) {
+                PyErr_SetString(PyExc_TypeError,
+                                "apply_commands: (can_id, data, at_s) expected");
+                goto fail;
+            }
+            f_id = PyTuple_GET_ITEM(f, 0);
+            f_data = PyTuple_GET_ITEM(f, 1);
+            f_at = PyTuple_GET_ITEM(f, 2);
+        } else {
+            f_id = triples[3 * i];
+            f_data = triples[3 * i + 1];
+            f_at = triples[3 * i + 2];
         }
-        PyObject *targets = PyDict_GetItemWithError(routes, PyTuple_GET_ITEM(f, 0));
+        PyObject *targets = PyDict_GetItemWithError(routes, f_id);
         if (targets == NULL && PyErr_Occurred())
             goto fail;
-        Py_ssize_t len = PyObject_Length(PyTuple_GET_ITEM(f, 1));
+        Py_ssize_t len = PyObject_Length(f_data);
         if (len < 0)
             goto fail;
         if (targets == NULL || len != 8) {
@@ -451,7 +478,7 @@ static long apply_commands_impl(PyObject *commands, PyObject *routes, PyObject *
             continue;
         }
         Py_buffer view;
-        if (PyObject_GetBuffer(PyTuple_GET_ITEM(f, 1), &view, PyBUF_SIMPLE) < 0)
+        if (PyObject_GetBuffer(f_data, &view, PyBUF_SIMPLE) < 0)
             goto fail;
         const unsigned char *d = (const unsigned char *)view.buf;
         long vals[4];
@@ -460,7 +487,7 @@ static long apply_commands_impl(PyObject *commands, PyObject *routes, PyObject *
             vals[j] = v >= 0x8000 ? v - 0x10000 : v;
         }
         PyBuffer_Release(&view);
-        PyObject *at = PyTuple_GET_ITEM(f, 2);
+        PyObject *at = f_at;
         double atv;
         if (as_double(at, &atv) < 0)
             goto fail;
@@ -547,10 +574,10 @@ static long apply_commands_impl(PyObject *commands, PyObject *routes, PyObject *
         Py_DECREF(tl);
         Py_DECREF(at);
     }
-    Py_DECREF(seq);
+    Py_XDECREF(seq);
     return unknown;
 fail:
-    Py_DECREF(seq);
+    Py_XDECREF(seq);
     return -1;
 }
 
@@ -561,7 +588,7 @@ static PyObject *py_apply_commands(PyObject *self, PyObject *const *args, Py_ssi
         return NULL;
     }
     long unknown = apply_commands_impl(args[0], args[1], args[2], args[3], args[4], args[5],
-                                       args[6], NULL);
+                                       args[6], NULL, NULL, 0);
     return unknown < 0 ? NULL : PyLong_FromLong(unknown);
 }
 
@@ -777,8 +804,12 @@ static int stream_frames_ok(PyObject *const *items, Py_ssize_t n_cmd, long fb_mi
     return 1;
 }
 
+/* Returns (to_fw, unknown), or with unknown_out the list to_fw (new reference; to_fw_reuse
+ * itself, emptied first, when given) and the number of unknown frames in *unknown_out;
+ * None when it does not apply. */
 static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec *dq,
-                                 const Vec *cur, const FastTab *ft)
+                                 const Vec *cur, const FastTab *ft, CMemo *cmemo,
+                                 Py_ssize_t n_cmemo, PyObject *to_fw_reuse, long *unknown_out)
 {
     PyObject *tb = args[0], *t0_obj = args[1], *t1_obj = args[2], *sent = args[3];
     PyObject *plan = args[5], *memo = args[9];
@@ -835,9 +866,23 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
         cmds[j + 1] = c;
     }
 
-    PyObject *cmds_out = PyList_New(0), *to_fw = PyList_New(0), *rest = PyList_New(0);
+    /* the delivered command frames: (can_id, data, at_s) triples, at_s owned */
+    PyObject *cmds_out[3 * MAX_STREAM_CMDS];
+    Py_ssize_t n_out = 0;
+    PyObject *to_fw, *rest = PyList_New(0);
+    if (to_fw_reuse != NULL && PyList_CheckExact(to_fw_reuse)) {
+        to_fw = to_fw_reuse;
+        Py_INCREF(to_fw);
+        if (PyList_GET_SIZE(to_fw) > 0 && PyList_SetSlice(to_fw, 0, PyList_GET_SIZE(to_fw),
+                                                          NULL) < 0) {
+            Py_DECREF(to_fw);
+            to_fw = NULL;
+        }
+    } else {
+        to_fw = PyList_New(0);
+    }
     PyObject *flight = NULL, *result = NULL;
-    if (cmds_out == NULL || to_fw == NULL || rest == NULL)
+    if (to_fw == NULL || rest == NULL)
         goto fail;
     {
         /* CanBusTiming._stream_state(t0): late_after = t0 // window * window + window */
@@ -950,13 +995,12 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
                      Py_BuildValue("[OiOOOO]", t0_obj, -1, id_obj, c->data, cmd_sink, Py_None),
                      {
                          PyObject *at_ = PyFloat_FromDouble((done_ - t0d) * 1e-6);
-                         PyObject *d_ = at_ ? PyTuple_Pack(3, id_obj, c->data, at_) : NULL;
-                         Py_XDECREF(at_);
-                         if (d_ == NULL || PyList_Append(cmds_out, d_) < 0) {
-                             Py_XDECREF(d_);
+                         if (at_ == NULL)
                              goto fail;
-                         }
-                         Py_DECREF(d_);
+                         cmds_out[3 * n_out] = id_obj;
+                         cmds_out[3 * n_out + 1] = c->data;
+                         cmds_out[3 * n_out + 2] = at_;
+                         n_out++;
                      });
     }
 
@@ -1000,6 +1044,31 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
                 goto fail;
         }
         long long key = ((long long)count << 32) | ((rpm & 0xFFFF) << 16) | (ma & 0xFFFF);
+        PyObject *fr;
+        long nb;
+        if (cmemo != NULL) {
+            if (k < 0 || k >= n_cmemo) {
+                PyErr_SetString(PyExc_IndexError, "list index out of range");
+                goto fail;
+            }
+            CMemo *cm = &cmemo[k];
+            if (cm->fr == NULL || cm->key != key) {
+                unsigned char b[8] = {(unsigned char)(count >> 8), (unsigned char)count,
+                                      (unsigned char)(rpm >> 8), (unsigned char)rpm,
+                                      (unsigned char)(ma >> 8), (unsigned char)ma, 0, 0};
+                PyObject *data_o = PyBytes_FromStringAndSize((const char *)b, 8);
+                PyObject *fr_new = data_o ? PyTuple_Pack(2, fid_obj, data_o) : NULL;
+                Py_XDECREF(data_o);
+                if (fr_new == NULL)
+                    goto fail;
+                Py_XSETREF(cm->fr, fr_new);
+                cm->key = key;
+                cm->nb = frame_bits_raw(fid, b, 8);
+            }
+            fr = cm->fr;
+            nb = cm->nb;
+            goto have_frame;
+        }
         if (k >= PyList_GET_SIZE(memo)) {
             PyErr_SetString(PyExc_IndexError, "list index out of range");
             goto fail;
@@ -1045,14 +1114,15 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
             PyList_SetItem(memo, k, nm);       /* steals nm, drops the old entry */
             m = nm;
         }
-        PyObject *fr = PyTuple_GET_ITEM(m, 1);
-        long nb = PyLong_AsLong(PyTuple_GET_ITEM(m, 2));
+        fr = PyTuple_GET_ITEM(m, 1);
+        nb = PyLong_AsLong(PyTuple_GET_ITEM(m, 2));
         if (nb == -1 && PyErr_Occurred())
             goto fail;
         if (!PyTuple_Check(fr) || PyTuple_GET_SIZE(fr) != 2) {
             PyErr_SetString(PyExc_TypeError, "bus_stream: bad memo entry");
             goto fail;
         }
+    have_frame:;
         PyObject *fdata = PyTuple_GET_ITEM(fr, 1);
         STREAM_FRAME(nb,
                      make_frame_tuple(fid, pos, fid_obj, fdata, fr, k_obj, nb),
@@ -1077,16 +1147,23 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
 #undef T_OBJ
     {
         long unknown = 0;
-        if (PyList_GET_SIZE(cmds_out) > 0) {
-            unknown = apply_commands_impl(cmds_out, args[11], args[12], args[13], args[14],
-                                          args[15], args[16], ft);
+        if (n_out > 0) {
+            unknown = apply_commands_impl(NULL, args[11], args[12], args[13], args[14],
+                                          args[15], args[16], ft, cmds_out, n_out);
             if (unknown < 0)
                 goto fail;
         }
-        result = Py_BuildValue("(Ol)", to_fw, unknown);
+        if (unknown_out != NULL) {
+            *unknown_out = unknown;
+            result = to_fw;
+            Py_INCREF(result);
+        } else {
+            result = Py_BuildValue("(Ol)", to_fw, unknown);
+        }
     }
 fail:
-    Py_XDECREF(cmds_out);
+    for (Py_ssize_t i = 0; i < n_out; i++)
+        Py_DECREF(cmds_out[3 * i + 2]);
     Py_XDECREF(to_fw);
     Py_XDECREF(rest);
     Py_XDECREF(flight);
@@ -1105,7 +1182,7 @@ static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     }
     Vec q = {args[6], NULL, 0}, dq = {args[7], NULL, 0}, cur = {args[8], NULL, 0};
-    return bus_stream_impl(args, &q, &dq, &cur, NULL);
+    return bus_stream_impl(args, &q, &dq, &cur, NULL, NULL, 0, NULL, NULL);
 }
 
 /* ---- M2006 bank: one step of n current loops (see accel.bank_advance) ----------------- */
@@ -1323,6 +1400,8 @@ typedef struct {
     Py_ssize_t n, n_bus;
     double sign_d[DS_MAX_MOTORS];
     FastTab ft;                   /* the objects whose attributes the step reads and writes */
+    CMemo cmemo[DS_MAX_MOTORS];   /* its feedback memo */
+    PyObject *to_fw[DS_MAX_BUSES];  /* per bus, the reused list of frames to deliver */
 } DirectStep;
 
 static PyObject *s_pending, *s_in_flight, *s_tx, *s_rx, *s_rx_capacity, *s_rx_overflow,
@@ -1337,6 +1416,10 @@ static void ds_dealloc(DirectStep *self)
     for (int i = 0; i < self->n_views; i++)
         PyBuffer_Release(views[i]);
     ft_clear(&self->ft);
+    for (int k = 0; k < DS_MAX_MOTORS; k++)
+        Py_CLEAR(self->cmemo[k].fr);
+    for (int b = 0; b < DS_MAX_BUSES; b++)
+        Py_CLEAR(self->to_fw[b]);
     PyObject **refs[] = {&self->plant, &self->bank, &self->imu, &self->mj_step, &self->model,
                          &self->data, &self->ports, &self->timings, &self->fb_min,
                          &self->bus_fb, &self->memo, &self->cmd_sink, &self->routes,
@@ -1499,17 +1582,15 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
                               NULL, NULL, NULL, self->memo, self->cmd_sink,
                               PyList_GET_ITEM(self->routes, b), u1s, tds, extra, self->dt_s,
                               self->max_ma};
-        PyObject *res = own(&w, bus_stream_impl(args, &qv, &dqv, &curv, ft));
-        if (res == NULL)
+        long unknown = 0;
+        PyObject *to_fw = own(&w, bus_stream_impl(args, &qv, &dqv, &curv, ft, self->cmemo, n,
+                                                  self->to_fw[b], &unknown));
+        if (to_fw == NULL)
             goto fail;
-        if (res == Py_None) {
+        if (to_fw == Py_None) {
             PyErr_SetString(PyExc_SystemError, "direct_step: bus_stream declined a checked bus");
             goto fail;
         }
-        PyObject *to_fw = PyTuple_GET_ITEM(res, 0);
-        long unknown = PyLong_AsLong(PyTuple_GET_ITEM(res, 1));
-        if (unknown == -1 && PyErr_Occurred())
-            goto fail;
         if (unknown && fa_add_long(ft_dict(ft, self->plant), self->plant, s_unknown_frames,
                                    unknown) < 0)
             goto fail;
@@ -1523,6 +1604,9 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
             if (r == NULL)
                 goto fail;
             Py_DECREF(r);
+            /* the reused list lets go of the frames now (the rx queue holds them) */
+            if (PyList_SetSlice(to_fw, 0, PyList_GET_SIZE(to_fw), NULL) < 0)
+                goto fail;
             Py_ssize_t len = PyObject_Size(rx);
             if (len < 0)
                 goto fail;
@@ -1746,6 +1830,13 @@ static PyObject *py_direct_step(PyObject *self_mod, PyObject *const *args, Py_ss
         return NULL;
     ds->n_views = 0;
     ds->ft.n = 0;
+    for (int k = 0; k < DS_MAX_MOTORS; k++) {
+        ds->cmemo[k].key = -1;
+        ds->cmemo[k].nb = 0;
+        ds->cmemo[k].fr = NULL;
+    }
+    for (int b = 0; b < DS_MAX_BUSES; b++)
+        ds->to_fw[b] = NULL;
     PyObject **refs[] = {&ds->plant, &ds->bank, &ds->imu, &ds->mj_step, &ds->model, &ds->data,
                          &ds->ports, &ds->timings, &ds->fb_min, &ds->bus_fb, &ds->memo,
                          &ds->cmd_sink, &ds->routes, &ds->dt_s, &ds->max_ma, &ds->signs,
@@ -1760,6 +1851,9 @@ static PyObject *py_direct_step(PyObject *self_mod, PyObject *const *args, Py_ss
     ds->ft.n = 0;
     if (ds_fast_table(ds) < 0)
         goto fail;
+    for (Py_ssize_t b = 0; b < ds->n_bus; b++)
+        if ((ds->to_fw[b] = PyList_New(0)) == NULL)
+            goto fail;
     for (Py_ssize_t k = 0; k < n; k++)
         if (as_double(PyList_GET_ITEM(signs, k), &ds->sign_d[k]) < 0)
             goto fail;

@@ -64,6 +64,7 @@ _RPM_PER_OUTPUT_RAD_S = c610_virtual._RPM_PER_OUTPUT_RAD_S
 _MAX_MA = c610_virtual.MAX_SETPOINT_MA
 _NJ = robot.NUM_JOINTS
 _SIGNS_ALL = np.array(robot.DIRECTION_SIGNS, dtype=float)
+_FAULT_EPOCH = c610_virtual._fault_epoch     # [n]: c610_virtual.fault_epoch() without a call
 
 
 class PlantState:
@@ -278,7 +279,7 @@ class Plant:
             raise SimError("step on a closed plant")
         direct = self._direct
         if direct is not None and self._all_clean and \
-                self._fault_epoch == c610_virtual.fault_epoch() and direct(self._t_us):
+                self._fault_epoch == _FAULT_EPOCH[0] and direct(self._t_us):
             return          # the fused C millisecond (see _make_direct_step)
         t0 = self._t_us
         t1 = t0 + STEP_US
