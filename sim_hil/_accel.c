@@ -309,6 +309,38 @@ static int fa_set_new(PyObject *dict, PyObject *o, PyObject *name, PyObject *v)
     return rc;
 }
 
+/* Python ints of -INT_CACHE_LIM..INT_CACHE_LIM (set-points in mA, encoder counts), made once
+ * and kept: the step stores these without allocating (an int's identity is not part of
+ * the state). */
+#define INT_CACHE_LIM 10240
+static PyObject *int_cache[2 * INT_CACHE_LIM + 1];
+
+static PyObject *cached_long(long v)      /* new reference */
+{
+    if (v < -INT_CACHE_LIM || v > INT_CACHE_LIM)
+        return PyLong_FromLong(v);
+    PyObject **slot = &int_cache[v + INT_CACHE_LIM];
+    if (*slot == NULL && (*slot = PyLong_FromLong(v)) == NULL)
+        return NULL;
+    Py_INCREF(*slot);
+    return *slot;
+}
+
+/* The floats ma * 1e-3 for ma in -INT_CACHE_LIM..INT_CACHE_LIM (a set-point in A), made once
+ * and kept, like int_cache. */
+static PyObject *amps_cache[2 * INT_CACHE_LIM + 1];
+
+static PyObject *cached_amps(long ma)     /* new reference */
+{
+    if (ma < -INT_CACHE_LIM || ma > INT_CACHE_LIM)
+        return PyFloat_FromDouble((double)ma * 1e-3);
+    PyObject **slot = &amps_cache[ma + INT_CACHE_LIM];
+    if (*slot == NULL && (*slot = PyFloat_FromDouble((double)ma * 1e-3)) == NULL)
+        return NULL;
+    Py_INCREF(*slot);
+    return *slot;
+}
+
 /* o.name = value for a C long, skipped when o.name already is an int of that value */
 static int fa_set_long_if_changed(PyObject *dict, PyObject *o, PyObject *name, long value)
 {
@@ -324,7 +356,7 @@ static int fa_set_long_if_changed(PyObject *dict, PyObject *o, PyObject *name, l
             return -1;
         }
     }
-    return fa_set_new(dict, o, name, PyLong_FromLong(value));
+    return fa_set_new(dict, o, name, cached_long(value));
 }
 
 static int add_attr(PyObject *o, PyObject *name, PyObject *value);
@@ -547,7 +579,7 @@ static long apply_commands_impl(PyObject *commands, PyObject *routes, PyObject *
                 }
                 Py_DECREF(cnt1);
             }
-            PyObject *amps = PyFloat_FromDouble((double)ma * 1e-3);
+            PyObject *amps = cached_amps(ma);
             if (amps == NULL)
                 goto target_fail;
             if (PyList_GET_ITEM(u1s, k) == Py_None) {
@@ -682,10 +714,14 @@ static int end_stream(PyObject *tb, PyObject *t0_obj, PyObject *t1_obj, long pos
                       double busy, double upb, PyObject *flight, PyObject *rest,
                       PyObject *td)
 {
-    if (flight != NULL || PyList_GET_SIZE(rest) > 0) {
+    if (flight != NULL || (rest != NULL && PyList_GET_SIZE(rest) > 0)) {
+        PyObject *rest_l = rest != NULL ? (Py_INCREF(rest), rest) : PyList_New(0);
+        if (rest_l == NULL)
+            return -1;
         PyObject *r = PyObject_CallMethod(tb, "_end_stream", "OOlOlllldOO", t0_obj, t1_obj,
                                           pos, t_obj, started, n_bits, n_late, n_drop, busy,
-                                          flight ? flight : Py_None, rest);
+                                          flight ? flight : Py_None, rest_l);
+        Py_DECREF(rest_l);
         Py_XDECREF(r);
         return r == NULL ? -1 : 0;
     }
@@ -869,7 +905,7 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
     /* the delivered command frames: (can_id, data, at_s) triples, at_s owned */
     PyObject *cmds_out[3 * MAX_STREAM_CMDS];
     Py_ssize_t n_out = 0;
-    PyObject *to_fw, *rest = PyList_New(0);
+    PyObject *to_fw, *rest = NULL;      /* the waiting frames' list, made when needed */
     if (to_fw_reuse != NULL && PyList_CheckExact(to_fw_reuse)) {
         to_fw = to_fw_reuse;
         Py_INCREF(to_fw);
@@ -882,7 +918,7 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
         to_fw = PyList_New(0);
     }
     PyObject *flight = NULL, *result = NULL;
-    if (to_fw == NULL || rest == NULL)
+    if (to_fw == NULL)
         goto fail;
     {
         /* CanBusTiming._stream_state(t0): late_after = t0 // window * window + window */
@@ -941,7 +977,8 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
     do {                                                                             \
         if (t >= t1d) {                                                              \
             PyObject *rf_ = MAKE_REST;                                               \
-            if (rf_ == NULL || PyList_Append(rest, rf_) < 0) {                       \
+            if (rf_ == NULL || (rest == NULL && (rest = PyList_New(0)) == NULL)     \
+                || PyList_Append(rest, rf_) < 0) {                                   \
                 Py_XDECREF(rf_);                                                     \
                 goto fail;                                                           \
             }                                                                        \
