@@ -1227,8 +1227,11 @@ enum { P_H, P_TAU, P_E, P_G, P_KT, P_GEAR, P_FC, P_FL, P_STICK, P_STICTION, P_R,
        P_WFREE, P_VLIM, P_INVR, P_ILIM, N_PARAMS };
 
 /* bank_advance with the signs and speeds as Vecs of n values (args[5], args[6] unused). */
+/* prev: NULL, or 6 lists (entries may be NULL) of the previous step's outputs: a value equal
+ * bit for bit to the previous one at its index is that same float object (no allocation; a
+ * standing robot repeats most of them). */
 static PyObject *bank_advance_impl(PyObject *const *args, const Vec *signs, const Vec *speeds,
-                                   Py_ssize_t n)
+                                   Py_ssize_t n, PyObject *const *prev)
 {
     PyObject *u0s = args[0], *i0s = args[1], *tds = args[2], *u1s = args[3];
     PyObject *enabled = args[4], *multi = args[7];
@@ -1346,8 +1349,19 @@ static PyObject *bank_advance_impl(PyObject *const *args, const Vec *signs, cons
             level *= P[P_STICTION];
         double vals[6] = {i_end, mean, t_out, level, mean * (P[P_R] * mean + emf), sgn * t_out};
         for (int j = 0; j < 6; j++) {
-            PyObject *f = PyFloat_FromDouble(vals[j]);
-            if (f == NULL)
+            PyObject *f = NULL;
+            if (prev != NULL && prev[j] != NULL && PyList_CheckExact(prev[j])
+                && k < PyList_GET_SIZE(prev[j])) {
+                PyObject *old = PyList_GET_ITEM(prev[j], k);
+                if (PyFloat_CheckExact(old)) {
+                    double ov = PyFloat_AS_DOUBLE(old);
+                    if (memcmp(&ov, &vals[j], sizeof(double)) == 0) {
+                        Py_INCREF(old);
+                        f = old;
+                    }
+                }
+            }
+            if (f == NULL && (f = PyFloat_FromDouble(vals[j])) == NULL)
                 goto fail;
             PyList_SET_ITEM(out[j], k, f);
         }
@@ -1375,7 +1389,7 @@ static PyObject *py_bank_advance(PyObject *self, PyObject *const *args, Py_ssize
     Py_ssize_t n = PyList_GET_SIZE(args[5]);
     if (PyList_GET_SIZE(args[6]) < n)
         n = PyList_GET_SIZE(args[6]);
-    return bank_advance_impl(args, &signs, &speeds, n);
+    return bank_advance_impl(args, &signs, &speeds, n, NULL);
 }
 
 /* ---- put_f64(buffer, values): buffer[:] = values for a contiguous float64 buffer ------- */
@@ -1439,6 +1453,7 @@ typedef struct {
     FastTab ft;                   /* the objects whose attributes the step reads and writes */
     CMemo cmemo[DS_MAX_MOTORS];   /* its feedback memo */
     PyObject *to_fw[DS_MAX_BUSES];  /* per bus, the reused list of frames to deliver */
+    PyObject *prev_joint;         /* the bank's joint torques of the last fused step, or NULL */
 } DirectStep;
 
 static PyObject *s_pending, *s_in_flight, *s_tx, *s_rx, *s_rx_capacity, *s_rx_overflow,
@@ -1457,6 +1472,7 @@ static void ds_dealloc(DirectStep *self)
         Py_CLEAR(self->cmemo[k].fr);
     for (int b = 0; b < DS_MAX_BUSES; b++)
         Py_CLEAR(self->to_fw[b]);
+    Py_CLEAR(self->prev_joint);
     PyObject **refs[] = {&self->plant, &self->bank, &self->imu, &self->mj_step, &self->model,
                          &self->data, &self->ports, &self->timings, &self->fb_min,
                          &self->bus_fb, &self->memo, &self->cmd_sink, &self->routes,
@@ -1683,9 +1699,17 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
         if (bargs[0] == NULL || bargs[4] == NULL || bargs[8] == NULL)
             goto fail;
         Vec sv = {NULL, self->sign_d, n};
-        PyObject *out = own(&w, bank_advance_impl(bargs, &sv, &dqv, n));
+        PyObject *prev[6] = {cur, own(&w, fa_get(bd, bank, s_mean_current_a)),
+                             own(&w, fa_get(bd, bank, s_drive_torque_nm)),
+                             own(&w, fa_get(bd, bank, s_friction_level_nm)),
+                             own(&w, fa_get(bd, bank, s_power_w)), self->prev_joint};
+        if (prev[1] == NULL || prev[2] == NULL || prev[3] == NULL || prev[4] == NULL)
+            goto fail;
+        PyObject *out = own(&w, bank_advance_impl(bargs, &sv, &dqv, n, prev));
         if (out == NULL)
             goto fail;
+        Py_INCREF(PyTuple_GET_ITEM(out, 5));
+        Py_XSETREF(self->prev_joint, PyTuple_GET_ITEM(out, 5));
         if (fa_set(bd, bank, s_current_a, PyTuple_GET_ITEM(out, 0)) < 0
             || fa_set(bd, bank, s_mean_current_a, PyTuple_GET_ITEM(out, 1)) < 0
             || fa_set(bd, bank, s_drive_torque_nm, PyTuple_GET_ITEM(out, 2)) < 0
@@ -1874,6 +1898,7 @@ static PyObject *py_direct_step(PyObject *self_mod, PyObject *const *args, Py_ss
     }
     for (int b = 0; b < DS_MAX_BUSES; b++)
         ds->to_fw[b] = NULL;
+    ds->prev_joint = NULL;
     PyObject **refs[] = {&ds->plant, &ds->bank, &ds->imu, &ds->mj_step, &ds->model, &ds->data,
                          &ds->ports, &ds->timings, &ds->fb_min, &ds->bus_fb, &ds->memo,
                          &ds->cmd_sink, &ds->routes, &ds->dt_s, &ds->max_ma, &ds->signs,
