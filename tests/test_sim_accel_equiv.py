@@ -334,6 +334,86 @@ def test_the_fused_step_applies_in_the_common_case_only():
         accel.set_backend(prev)
 
 
+def _fused_trace(plant, ticks):
+    rec = _Recorder(plant)
+    rnd = random.Random(11)
+    for k in range(ticks):
+        for bus in plant.firmware_buses:
+            for fid in (0x200, 0x1FF):
+                vals = [rnd.randrange(-3000, 3000) if k % 3 else 250 for _ in range(4)]
+                bus.send(fid, struct.pack(">hhhh", *vals))
+            while bus.recv() is not None:
+                pass
+        plant.step()
+        rec.tick()
+    return rec.digests
+
+
+def test_the_fused_step_uses_attribute_access_where_a_type_defines_a_descriptor():
+    """The fused step writes instance attributes straight into the instance dicts only for
+    types with plain attributes; a property (here a bus timing's ``last_window_load`` and a
+    C610's ``setpoint_ma``) is honoured through normal attribute access, same trace."""
+    accel = _need_native()
+    from sim_hil import c610_virtual, canbus
+    from sim_hil.plant import Plant
+
+    class CountingTiming(canbus.CanBusTiming):
+        sets = 0
+
+        @property
+        def last_window_load(self):
+            return self.__dict__["_load_prop"]
+
+        @last_window_load.setter
+        def last_window_load(self, v):
+            type(self).sets += 1
+            self.__dict__["_load_prop"] = v
+
+    class CountingC610(c610_virtual.VirtualC610):
+        sets = 0
+
+        @property
+        def setpoint_ma(self):
+            return self.__dict__["_setpoint_prop"]
+
+        @setpoint_ma.setter
+        def setpoint_ma(self, v):
+            type(self).sets += 1
+            self.__dict__["_setpoint_prop"] = v
+
+    prev = accel.BACKEND
+    try:
+        accel.set_backend("c")
+        ref_plant = Plant(initial="standing", seed=4)
+        ref = _fused_trace(ref_plant, 200)
+        p = Plant(initial="standing", seed=4)
+        tb = p._timing[1]
+        load = tb.__dict__.pop("last_window_load")
+        tb.__class__ = CountingTiming
+        tb.last_window_load = load
+        c = p._c610s[7]
+        sp = c.__dict__.pop("setpoint_ma")
+        c.__class__ = CountingC610
+        c.setpoint_ma = sp
+        CountingTiming.sets = CountingC610.sets = 0
+        p._direct = p._make_direct_step()
+        fused = []
+        run = p._direct
+        p._direct = lambda t0: fused.append(run(t0)) or fused[-1]
+        got = _fused_trace(p, 200)
+        assert fused.count(True) >= 190
+        # every fused step updated the property-backed attributes through their setters
+        assert CountingTiming.sets >= fused.count(True)
+        assert CountingC610.sets >= fused.count(True)
+        assert first_difference(ref, got) is None
+        assert tb.last_window_load == ref_plant._timing[1].last_window_load > 0.0
+        assert c.setpoint_ma == ref_plant._c610s[7].setpoint_ma
+        ref_plant.close()
+        p.close()
+    finally:
+        accel.set_backend(prev)
+
+
 def test_a_changed_trace_is_detected():
     """The harness sees a one-ulp change of one motor's current."""
     from sim_hil.plant import Plant
