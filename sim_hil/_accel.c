@@ -195,8 +195,12 @@ static int quantise(double sign, double mount, double q, double dq, double cur, 
     return 0;
 }
 
-static int as_double(PyObject *o, double *out)
+static inline int as_double(PyObject *o, double *out)
 {
+    if (PyFloat_CheckExact(o)) {
+        *out = PyFloat_AS_DOUBLE(o);
+        return 0;
+    }
     double v = PyFloat_AsDouble(o);
     if (v == -1.0 && PyErr_Occurred())
         return -1;
@@ -224,6 +228,41 @@ typedef struct {
     long nb;
     PyObject *fr;      /* owned (can_id, data), or NULL */
 } CMemo;
+
+/* The fused step's command frame lengths per bus: the last frame of up to CMD_MEMO IDs (a
+ * standing robot repeats ~90% of its command frames). */
+#define CMD_MEMO 4
+typedef struct {
+    long id;           /* -1: empty */
+    Py_ssize_t len;
+    long nb;
+    unsigned char data[8];
+} CmdMemo;
+
+static long cmd_frame_bits(CmdMemo *cm, long id, const unsigned char *data, Py_ssize_t len)
+{
+    if (cm == NULL)
+        return frame_bits_raw(id, data, len);
+    int slot = CMD_MEMO - 1;
+    for (int i = 0; i < CMD_MEMO; i++) {
+        if (cm[i].id == id) {
+            if (cm[i].len == len && memcmp(cm[i].data, data, (size_t)len) == 0)
+                return cm[i].nb;
+            slot = i;
+            break;
+        }
+        if (cm[i].id == -1) {
+            slot = i;
+            break;
+        }
+    }
+    long nb = frame_bits_raw(id, data, len);
+    cm[slot].id = id;
+    cm[slot].len = len;
+    cm[slot].nb = nb;
+    memcpy(cm[slot].data, data, (size_t)len);
+    return nb;
+}
 
 static PyObject *ft_dict(const FastTab *ft, PyObject *o)
 {
@@ -845,7 +884,8 @@ static int stream_frames_ok(PyObject *const *items, Py_ssize_t n_cmd, long fb_mi
  * None when it does not apply. */
 static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec *dq,
                                  const Vec *cur, const FastTab *ft, CMemo *cmemo,
-                                 Py_ssize_t n_cmemo, PyObject *to_fw_reuse, long *unknown_out)
+                                 Py_ssize_t n_cmemo, PyObject *to_fw_reuse, long *unknown_out,
+                                 CmdMemo *cmdmemo)
 {
     PyObject *tb = args[0], *t0_obj = args[1], *t1_obj = args[2], *sent = args[3];
     PyObject *plan = args[5], *memo = args[9];
@@ -888,8 +928,8 @@ static PyObject *bus_stream_impl(PyObject *const *args, const Vec *q, const Vec 
         cmds[i].id = id;
         cmds[i].pos = (long)i;
         cmds[i].data = PyTuple_GET_ITEM(f, 1);
-        cmds[i].nb = frame_bits_raw(id, (const unsigned char *)PyBytes_AS_STRING(cmds[i].data),
-                                    len);
+        cmds[i].nb = cmd_frame_bits(cmdmemo, id,
+                                    (const unsigned char *)PyBytes_AS_STRING(cmds[i].data), len);
     }
     /* arbitration order: by ID, then queue position (insertion sort is stable) */
     for (Py_ssize_t i = 1; i < n_cmd; i++) {
@@ -1219,7 +1259,7 @@ static PyObject *py_bus_stream(PyObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     }
     Vec q = {args[6], NULL, 0}, dq = {args[7], NULL, 0}, cur = {args[8], NULL, 0};
-    return bus_stream_impl(args, &q, &dq, &cur, NULL, NULL, 0, NULL, NULL);
+    return bus_stream_impl(args, &q, &dq, &cur, NULL, NULL, 0, NULL, NULL, NULL);
 }
 
 /* ---- M2006 bank: one step of n current loops (see accel.bank_advance) ----------------- */
@@ -1335,7 +1375,8 @@ static PyObject *bank_advance_impl(PyObject *const *args, const Vec *signs, cons
             i_end = i_end > hi ? hi : (i_end < lo ? lo : i_end);
             mean = mean > hi ? hi : (mean < lo ? lo : mean);
         }
-        int en = PyObject_IsTrue(PyList_GET_ITEM(enabled, k));
+        PyObject *en_o = PyList_GET_ITEM(enabled, k);
+        int en = en_o == Py_True ? 1 : (en_o == Py_False ? 0 : PyObject_IsTrue(en_o));
         if (en < 0)
             goto fail;
         if (!en) {
@@ -1454,6 +1495,7 @@ typedef struct {
     CMemo cmemo[DS_MAX_MOTORS];   /* its feedback memo */
     PyObject *to_fw[DS_MAX_BUSES];  /* per bus, the reused list of frames to deliver */
     PyObject *prev_joint;         /* the bank's joint torques of the last fused step, or NULL */
+    CmdMemo cmdm[DS_MAX_BUSES][CMD_MEMO];   /* per bus, its command frames' lengths */
 } DirectStep;
 
 static PyObject *s_pending, *s_in_flight, *s_tx, *s_rx, *s_rx_capacity, *s_rx_overflow,
@@ -1637,7 +1679,7 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
                               self->max_ma};
         long unknown = 0;
         PyObject *to_fw = own(&w, bus_stream_impl(args, &qv, &dqv, &curv, ft, self->cmemo, n,
-                                                  self->to_fw[b], &unknown));
+                                                  self->to_fw[b], &unknown, self->cmdm[b]));
         if (to_fw == NULL)
             goto fail;
         if (to_fw == Py_None) {
@@ -1899,6 +1941,9 @@ static PyObject *py_direct_step(PyObject *self_mod, PyObject *const *args, Py_ss
     for (int b = 0; b < DS_MAX_BUSES; b++)
         ds->to_fw[b] = NULL;
     ds->prev_joint = NULL;
+    for (int b = 0; b < DS_MAX_BUSES; b++)
+        for (int i = 0; i < CMD_MEMO; i++)
+            ds->cmdm[b][i].id = -1;
     PyObject **refs[] = {&ds->plant, &ds->bank, &ds->imu, &ds->mj_step, &ds->model, &ds->data,
                          &ds->ports, &ds->timings, &ds->fb_min, &ds->bus_fb, &ds->memo,
                          &ds->cmd_sink, &ds->routes, &ds->dt_s, &ds->max_ma, &ds->signs,
