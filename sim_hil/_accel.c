@@ -1634,7 +1634,9 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
             sent[b] = NULL;
             continue;
         }
-        PyObject *lst = own(&w, PySequence_List(tx));
+        /* a list (DirectPort.tx) is streamed as it is and emptied after its bus's window;
+         * another sequence is copied and cleared first */
+        PyObject *lst = PyList_CheckExact(tx) ? tx : own(&w, PySequence_List(tx));
         if (lst == NULL)
             goto fail;
         long fb_min = PyLong_AsLong(PyList_GET_ITEM(self->fb_min, b));
@@ -1661,12 +1663,12 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
     for (Py_ssize_t b = 0; b < n_bus; b++) {
         PyObject *port = PyList_GET_ITEM(self->ports, b);
         PyObject *empty = NULL;
-        if (sent[b] != NULL) {
+        if (sent[b] != NULL && sent[b] != txs[b]) {
             PyObject *r = PyObject_CallMethodNoArgs(txs[b], s_clear);
             if (r == NULL)
                 goto fail;
             Py_DECREF(r);
-        } else {
+        } else if (sent[b] == NULL) {
             empty = own(&w, PyTuple_New(0));
             if (empty == NULL)
                 goto fail;
@@ -1686,6 +1688,9 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
             PyErr_SetString(PyExc_SystemError, "direct_step: bus_stream declined a checked bus");
             goto fail;
         }
+        if (sent[b] != NULL && sent[b] == txs[b]
+            && PyList_SetSlice(txs[b], 0, PY_SSIZE_T_MAX, NULL) < 0)
+            goto fail;
         if (unknown && fa_add_long(ft_dict(ft, self->plant), self->plant, s_unknown_frames,
                                    unknown) < 0)
             goto fail;

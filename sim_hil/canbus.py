@@ -566,14 +566,15 @@ class CanBusTiming:
 # ---- transports -------------------------------------------------------------------------
 
 class DirectPort:
-    """Firmware side of one bus, in process: ``send``/``recv`` on deques.
+    """Firmware side of one bus, in process: ``send`` appends to the list ``tx`` (the plant
+    takes it whole each millisecond), ``recv`` pops from the deque ``rx``.
 
     ``send`` returns False when ``tx_capacity`` frames wait for the plant (the firmware's tx
     queue is full); the rx queue keeps the newest ``rx_capacity`` frames.
     """
 
     def __init__(self, tx_capacity=TX_QUEUE_FRAMES, rx_capacity=RX_QUEUE_FRAMES):
-        self.tx = collections.deque()
+        self.tx = []                    # (can_id, data), oldest first; the plant takes all
         self.rx = collections.deque()
         self.tx_capacity = int(tx_capacity)
         self.rx_capacity = int(rx_capacity)
@@ -618,12 +619,12 @@ class DirectTransport:
         self.firmware_buses = [DirectPort(tx_capacity, rx_capacity) for _ in range(n_buses)]
 
     def take_sent(self, bus):
-        tx = self.firmware_buses[bus].tx
+        port = self.firmware_buses[bus]
+        tx = port.tx
         if not tx:
             return ()
-        out = list(tx)
-        tx.clear()
-        return out
+        port.tx = []
+        return tx
 
     def deliver(self, bus, can_id, data):
         port = self.firmware_buses[bus]
