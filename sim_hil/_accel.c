@@ -1271,7 +1271,7 @@ enum { P_H, P_TAU, P_E, P_G, P_KT, P_GEAR, P_FC, P_FL, P_STICK, P_STICTION, P_R,
  * bit for bit to the previous one at its index is that same float object (no allocation; a
  * standing robot repeats most of them). */
 static PyObject *bank_advance_impl(PyObject *const *args, const Vec *signs, const Vec *speeds,
-                                   Py_ssize_t n, PyObject *const *prev)
+                                   Py_ssize_t n, PyObject *const *prev, PyObject **lists_out)
 {
     PyObject *u0s = args[0], *i0s = args[1], *tds = args[2], *u1s = args[3];
     PyObject *enabled = args[4], *multi = args[7];
@@ -1408,6 +1408,11 @@ static PyObject *bank_advance_impl(PyObject *const *args, const Vec *signs, cons
         }
     }
     Py_XDECREF(zero);
+    if (lists_out != NULL) {      /* the six lists (owned) in lists_out; returns True */
+        for (int j = 0; j < 6; j++)
+            lists_out[j] = out[j];
+        Py_RETURN_TRUE;
+    }
     return Py_BuildValue("(NNNNNN)", out[0], out[1], out[2], out[3], out[4], out[5]);
 fail:
     Py_XDECREF(zero);
@@ -1430,7 +1435,7 @@ static PyObject *py_bank_advance(PyObject *self, PyObject *const *args, Py_ssize
     Py_ssize_t n = PyList_GET_SIZE(args[5]);
     if (PyList_GET_SIZE(args[6]) < n)
         n = PyList_GET_SIZE(args[6]);
-    return bank_advance_impl(args, &signs, &speeds, n, NULL);
+    return bank_advance_impl(args, &signs, &speeds, n, NULL, NULL);
 }
 
 /* ---- put_f64(buffer, values): buffer[:] = values for a contiguous float64 buffer ------- */
@@ -1752,19 +1757,27 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
                              own(&w, fa_get(bd, bank, s_power_w)), self->prev_joint};
         if (prev[1] == NULL || prev[2] == NULL || prev[3] == NULL || prev[4] == NULL)
             goto fail;
-        PyObject *out = own(&w, bank_advance_impl(bargs, &sv, &dqv, n, prev));
-        if (out == NULL)
+        PyObject *out[6];
+        PyObject *ok = bank_advance_impl(bargs, &sv, &dqv, n, prev, out);
+        if (ok == NULL)
             goto fail;
-        Py_INCREF(PyTuple_GET_ITEM(out, 5));
-        Py_XSETREF(self->prev_joint, PyTuple_GET_ITEM(out, 5));
-        if (fa_set(bd, bank, s_current_a, PyTuple_GET_ITEM(out, 0)) < 0
-            || fa_set(bd, bank, s_mean_current_a, PyTuple_GET_ITEM(out, 1)) < 0
-            || fa_set(bd, bank, s_drive_torque_nm, PyTuple_GET_ITEM(out, 2)) < 0
-            || fa_set(bd, bank, s_friction_level_nm, PyTuple_GET_ITEM(out, 3)) < 0
-            || fa_set(bd, bank, s_power_w, PyTuple_GET_ITEM(out, 4)) < 0)
+        Py_DECREF(ok);
+        int lost = 0;
+        for (int j = 0; j < 6; j++)
+            if (own(&w, out[j]) == NULL)    /* (then released and an error set) */
+                lost = 1;
+        if (lost)
             goto fail;
-        level = PyTuple_GET_ITEM(out, 3);
-        joint = PyTuple_GET_ITEM(out, 5);
+        Py_INCREF(out[5]);
+        Py_XSETREF(self->prev_joint, out[5]);
+        if (fa_set(bd, bank, s_current_a, out[0]) < 0
+            || fa_set(bd, bank, s_mean_current_a, out[1]) < 0
+            || fa_set(bd, bank, s_drive_torque_nm, out[2]) < 0
+            || fa_set(bd, bank, s_friction_level_nm, out[3]) < 0
+            || fa_set(bd, bank, s_power_w, out[4]) < 0)
+            goto fail;
+        level = out[3];
+        joint = out[5];
     }
     /* 5. RobotPhysics.step: ctrl and dof_frictionloss, then mj_step */
     if (put_doubles(&self->ctrl, joint, "the joint torques") < 0
