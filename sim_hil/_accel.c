@@ -1858,28 +1858,24 @@ static PyTypeObject DirectStepType = {
     .tp_methods = ds_methods,
 };
 
-/* The fast table of a DirectStep: the plant, the bank, the IMU, each bus's port and timing,
- * and every C610 of the plans, each with the names the step uses. */
+/* The fast table of a DirectStep: the bank, each bus's timing and every C610 of the plans,
+ * each with the names the step uses.  The plant, the IMU and the ports stay out: Python code
+ * reads them every tick (Plant.step, the firmware's send/recv/read), and a materialised
+ * instance dict would slow those reads down more than the step gains. */
 static int ds_fast_table(DirectStep *ds)
 {
-    PyObject *plant_names[] = {s_unknown_frames, s_t_us, s_steps, NULL};
     PyObject *bank_names[] = {s_current_a, s_u1, s_td, s_extra, s_setpoint_a, s_enabled,
                               s_params, s_mean_current_a, s_drive_torque_nm,
                               s_friction_level_nm, s_power_w, NULL};
-    PyObject *imu_names[] = {s_failed, s_noise, s_sample, s_orientation_wxyz, s_samples, s_new,
-                             NULL};
-    PyObject *port_names[] = {s_tx, s_rx, s_rx_capacity, s_rx_overflow, NULL};
     PyObject *timing_names[] = {s_pending, s_in_flight, s_free_us, s_window_us, s_window_start,
                                 s_us_per_bit, s_drop_rate, s_rng, s_frames, s_bits, s_busy_us,
                                 s_late_frames, s_dropped_frames, s_last_window_load,
                                 s_peak_window_load, s_t_us, NULL};
     PyObject *c610_names[] = {str_last_count, str_setpoint_ma, str_commands, NULL};
-    if (ft_add(&ds->ft, ds->plant, plant_names) < 0 || ft_add(&ds->ft, ds->bank, bank_names) < 0
-        || ft_add(&ds->ft, ds->imu, imu_names) < 0)
+    if (ft_add(&ds->ft, ds->bank, bank_names) < 0)
         return -1;
     for (Py_ssize_t b = 0; b < ds->n_bus; b++) {
-        if (ft_add(&ds->ft, PyList_GET_ITEM(ds->ports, b), port_names) < 0
-            || ft_add(&ds->ft, PyList_GET_ITEM(ds->timings, b), timing_names) < 0)
+        if (ft_add(&ds->ft, PyList_GET_ITEM(ds->timings, b), timing_names) < 0)
             return -1;
         PyObject *plan = PyList_GET_ITEM(ds->bus_fb, b);
         if (!PyList_Check(plan))
