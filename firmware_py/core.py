@@ -58,6 +58,67 @@ DQ_REF_MAX_RAD_S = robot.MAX_OUTPUT_SPEED_RAD_S
 FOOT_REACH_MAX_M = 0.25         # |r_ref - abduction origin| (the leg reaches ~0.194 m)
 V_REF_MAX_M_S = 10.0
 F_FF_MAX_N = 100.0
+_ACCEPTED = (ERR_OK, "")        # on_command's answer to a valid command (no new tuple)
+# Reach pre-test of CARTESIAN commands: a foot inside this box about its leg's origin
+# (half-widths x, y, z) is within the reach sphere, with margin: the box's corner lies at
+# sqrt(0.12^2 + 0.1^2 + 0.19^2) = 0.246 m < 0.25 m, far beyond float rounding.
+REACH_BOX_HALF_M = (0.12, 0.1, 0.19)
+_REACH_BOX_LO = []
+_REACH_BOX_HI = []
+for _o in robot.LEG_ORIGINS_M:
+    for _k in range(3):
+        _REACH_BOX_LO.append(_o[_k] - REACH_BOX_HALF_M[_k])
+        _REACH_BOX_HI.append(_o[_k] + REACH_BOX_HALF_M[_k])
+del _o, _k
+assert (REACH_BOX_HALF_M[0] ** 2 + REACH_BOX_HALF_M[1] ** 2 + REACH_BOX_HALF_M[2] ** 2
+        < 0.99 * FOOT_REACH_MAX_M * FOOT_REACH_MAX_M)
+
+
+def _gen_accept(name, arrays, extra, consts):
+    """A generated straight-line test ``name(*arrays, *extra) -> bool``: True only if every
+    element of every array lies within its bounds (chained comparisons, no allocation).
+    ``arrays``: (arg, lo, hi) with lo/hi expressions, ``%d`` standing for the element
+    index; ``extra``: further parameters (``x=NAME`` takes a default from ``consts``).
+    A NaN element makes it False (the exact scans then decide). Compiled with the native
+    emitter on MicroPython where available; None without ``exec``."""
+    terms = []
+    for arg, lo, hi in arrays:
+        for i in range(NJ):
+            terms.append("%s <= %s[%d] <= %s" % (lo.replace("%d", str(i)), arg, i,
+                                                 hi.replace("%d", str(i))))
+    args = [x[0] for x in arrays] + list(extra)
+    src = "def %s(%s):\n    return (%s)\n" % (name, ", ".join(args),
+                                               "\n            and ".join(terms))
+    decos = ("",)
+    if hasattr(micropython, "mem_info"):        # the real MicroPython (not the shim)
+        decos = ("@micropython.native\n", "")
+    for deco in decos:
+        g = {"micropython": micropython}
+        for k in consts:
+            g[k] = consts[k]
+        try:
+            exec(deco + src, g)
+            return g[name]
+        except Exception:   # no native emitter: plain bytecode; no exec at all: None
+            pass
+    return None
+
+
+_BOUNDS = {"_NT": -TAU_CMD_MAX_NM, "_PT": TAU_CMD_MAX_NM, "_NDQ": -DQ_REF_MAX_RAD_S,
+           "_PDQ": DQ_REF_MAX_RAD_S, "_NV": -V_REF_MAX_M_S, "_PV": V_REF_MAX_M_S,
+           "_NF": -F_FF_MAX_N, "_PF": F_FF_MAX_N, "_RL": tuple(_REACH_BOX_LO),
+           "_RH": tuple(_REACH_BOX_HI)}
+# accept tests of the motion commands (bounds as default arguments: fast locals)
+_accept_torque = _gen_accept("_accept_torque", [("t", "nt", "pt")], ["nt=_NT", "pt=_PT"],
+                             _BOUNDS)
+_accept_jpd = _gen_accept(
+    "_accept_jpd", [("q", "ql[%d]", "qh[%d]"), ("dq", "ndq", "pdq"), ("kp", "0.0", "kpm"),
+                    ("kd", "0.0", "kdm"), ("ff", "nt", "pt")],
+    ["ql", "qh", "kpm", "kdm", "ndq=_NDQ", "pdq=_PDQ", "nt=_NT", "pt=_PT"], _BOUNDS)
+_accept_cart = _gen_accept(
+    "_accept_cart", [("r", "rl[%d]", "rh[%d]"), ("v", "nv", "pv"), ("f", "nf", "pf"),
+                     ("kp", "0.0", "kpm"), ("kd", "0.0", "kdm")],
+    ["kpm", "kdm", "rl=_RL", "rh=_RH", "nv=_NV", "pv=_PV", "nf=_NF", "pf=_PF"], _BOUNDS)
 
 
 @micropython.native
@@ -406,40 +467,82 @@ class Core:
 
     def on_command(self, msg):
         s = self.safety
-        code, detail = s.command_allowed()
-        if code:
-            return code, detail
+        if s.estop or not s.armed:
+            return s.command_allowed()
         cfg = self.config
         mid = msg.msg_id
-        if mid == _ID_TORQUE:
-            t = msg.tau
-            r = _range_detail("tau", t, -TAU_CMD_MAX_NM, TAU_CMD_MAX_NM)
-            if r is not None:
-                return r
-            self._t_tau = t
-            s.command_accepted(MODE_TORQUE)
-            return ERR_OK, ""
+        # The common case, a valid command, is accepted by one generated straight-line
+        # test (_accept_*); anything else takes the exact per-element scans, which find
+        # and describe the first violation (or accept: a NaN fails the quick test but is
+        # outside no bound of the scans; NaN/inf never get here, the link refuses them).
         if mid == _ID_JPD:
             qr = msg.q_ref
-            i = _first_outside_per(qr, cfg.q_min, cfg.q_max)
-            if i >= 0:
-                x = qr[i]
-                if x < cfg.q_min[i]:
-                    return _bad("q_ref", i, x, "< q_min %s" % config_mod.fmt_value(cfg.q_min[i]))
-                return _bad("q_ref", i, x, "> q_max %s" % config_mod.fmt_value(cfg.q_max[i]))
-            r = (_range_detail("dq_ref", msg.dq_ref, -DQ_REF_MAX_RAD_S, DQ_REF_MAX_RAD_S)
-                 or _range_detail("kp", msg.kp, 0.0, cfg.kp_max)
-                 or _range_detail("kd", msg.kd, 0.0, cfg.kd_max)
-                 or _range_detail("tau_ff", msg.tau_ff, -TAU_CMD_MAX_NM, TAU_CMD_MAX_NM))
+            dq = msg.dq_ref
+            kp = msg.kp
+            kd = msg.kd
+            ff = msg.tau_ff
+            acc = _accept_jpd
+            if acc is None or not acc(qr, dq, kp, kd, ff, cfg.q_min, cfg.q_max, cfg.kp_max,
+                                      cfg.kd_max):
+                r = self._jpd_violation(msg)
+                if r is not None:
+                    return r
+            self._p_q = qr
+            self._p_dq = dq
+            self._p_kp = kp
+            self._p_kd = kd
+            self._p_ff = ff
+            s.mode = MODE_JOINT_PD            # (s.command_accepted, inlined)
+            s.cmd_age_us = 0
+            return _ACCEPTED
+        if mid == _ID_TORQUE:
+            t = msg.tau
+            acc = _accept_torque
+            if acc is None or not acc(t):
+                r = _range_detail("tau", t, -TAU_CMD_MAX_NM, TAU_CMD_MAX_NM)
+                if r is not None:
+                    return r
+            self._t_tau = t
+            s.mode = MODE_TORQUE
+            s.cmd_age_us = 0
+            return _ACCEPTED
+        rr = msg.r_ref
+        v = msg.v_ref
+        f = msg.f_ff
+        kp = msg.kp
+        kd = msg.kd
+        # (reach: every foot inside its box, REACH_BOX_HALF_M, is within reach)
+        acc = _accept_cart
+        if acc is None or not acc(rr, v, f, kp, kd, cfg.cart_kp_max, cfg.cart_kd_max):
+            r = self._cart_violation(msg)
             if r is not None:
                 return r
-            self._p_q = qr
-            self._p_dq = msg.dq_ref
-            self._p_kp = msg.kp
-            self._p_kd = msg.kd
-            self._p_ff = msg.tau_ff
-            s.command_accepted(MODE_JOINT_PD)
-            return ERR_OK, ""
+        control.cartesian_prepare(rr, v, f, kp, kd, self._c_c0)
+        self._c_kp = kp
+        self._c_kd = kd
+        s.mode = MODE_CARTESIAN_IMPEDANCE
+        s.cmd_age_us = 0
+        return _ACCEPTED
+
+    def _jpd_violation(self, msg):
+        """The NACK (code, detail) of the first out-of-range JOINT_PD value, or None."""
+        cfg = self.config
+        qr = msg.q_ref
+        i = _first_outside_per(qr, cfg.q_min, cfg.q_max)
+        if i >= 0:
+            x = qr[i]
+            if x < cfg.q_min[i]:
+                return _bad("q_ref", i, x, "< q_min %s" % config_mod.fmt_value(cfg.q_min[i]))
+            return _bad("q_ref", i, x, "> q_max %s" % config_mod.fmt_value(cfg.q_max[i]))
+        return (_range_detail("dq_ref", msg.dq_ref, -DQ_REF_MAX_RAD_S, DQ_REF_MAX_RAD_S)
+                or _range_detail("kp", msg.kp, 0.0, cfg.kp_max)
+                or _range_detail("kd", msg.kd, 0.0, cfg.kd_max)
+                or _range_detail("tau_ff", msg.tau_ff, -TAU_CMD_MAX_NM, TAU_CMD_MAX_NM))
+
+    def _cart_violation(self, msg):
+        """The NACK (code, detail) of the first out-of-range CARTESIAN_IMPEDANCE value
+        (foot reach first), or None."""
+        cfg = self.config
         rr = msg.r_ref
         origins = robot.LEG_ORIGINS_M
         lim2 = FOOT_REACH_MAX_M * FOOT_REACH_MAX_M
@@ -453,14 +556,7 @@ class Core:
             if d2 > lim2:
                 return ERR_OUT_OF_RANGE, "r_ref[%d]: reach %.3g m > %.3g" % (
                     b, math.sqrt(d2), FOOT_REACH_MAX_M)
-        r = (_range_detail("v_ref", msg.v_ref, -V_REF_MAX_M_S, V_REF_MAX_M_S)
-             or _range_detail("f_ff", msg.f_ff, -F_FF_MAX_N, F_FF_MAX_N)
-             or _range_detail("kp", msg.kp, 0.0, cfg.cart_kp_max)
-             or _range_detail("kd", msg.kd, 0.0, cfg.cart_kd_max))
-        if r is not None:
-            return r
-        control.cartesian_prepare(rr, msg.v_ref, msg.f_ff, msg.kp, msg.kd, self._c_c0)
-        self._c_kp = msg.kp
-        self._c_kd = msg.kd
-        s.command_accepted(MODE_CARTESIAN_IMPEDANCE)
-        return ERR_OK, ""
+        return (_range_detail("v_ref", msg.v_ref, -V_REF_MAX_M_S, V_REF_MAX_M_S)
+                or _range_detail("f_ff", msg.f_ff, -F_FF_MAX_N, F_FF_MAX_N)
+                or _range_detail("kp", msg.kp, 0.0, cfg.cart_kp_max)
+                or _range_detail("kd", msg.kd, 0.0, cfg.cart_kd_max))

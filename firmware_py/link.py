@@ -47,6 +47,8 @@ ERR_NON_FINITE = const(4)
 _ID_TORQUE = const(0x10)
 _ID_JPD = const(0x11)
 _ID_CART = const(0x12)
+assert (schema.BY_NAME["TORQUE_COMMAND"].id, schema.BY_NAME["JOINT_PD_COMMAND"].id,
+        schema.BY_NAME["CARTESIAN_IMPEDANCE_COMMAND"].id) == (_ID_TORQUE, _ID_JPD, _ID_CART)
 
 _C_HELLO_ACK = wire.codec("HELLO_ACK")
 _C_ACK = wire.codec("ACK")
@@ -369,12 +371,17 @@ class Link:
         if mid == 0x01:
             self.last_rx_seq = seq
         else:
-            self._count_seq(seq)
+            last = self.last_rx_seq           # (_count_seq, inlined)
+            if last >= 0:
+                gap = (seq - last - 1) & 0xFFFF
+                if 0 < gap < 0x8000:
+                    self.seq_gaps += gap
+            self.last_rx_seq = seq
         if m.nonfinite is not None:
             self.send_nack(seq, mid, ERR_NON_FINITE, nonfinite_detail(m))
             return
         h = self.handler
-        if mid == _ID_TORQUE or mid == _ID_JPD or mid == _ID_CART:
+        if _ID_TORQUE <= mid <= _ID_CART:     # the motion commands (ids 0x10..0x12)
             code, detail = h.on_command(m)
             if code:
                 self.send_nack(seq, mid, code, detail)

@@ -1,0 +1,272 @@
+"""Motion-command validation: the generated accept tests (``core._accept_*``) only ever let
+through what the exact per-element scans accept, and take every valid command.
+
+``Core.on_command`` answers a valid command from one straight-line test and falls back to
+the exact scans (which find and describe the first violation) otherwise. Pinned here
+against a reference written from the rules (bounds, field order, NACK texts), on edge
+values (exact bounds, the next float beyond, -0.0, NaN, inf) and random commands, in both
+interpreters.
+"""
+import math
+
+from _fw_fakes import Rig
+from firmware_py import config as config_mod
+from firmware_py import core as core_mod
+from firmware_py import robot
+
+ERR_OUT_OF_RANGE = 3
+INF = float("inf")
+NAN = float("nan")
+JPD_FIELDS = ("q_ref", "dq_ref", "kp", "kd", "tau_ff")
+CART_FIELDS = ("r_ref", "v_ref", "f_ff", "kp", "kd")
+
+
+class Msg:
+    """What on_command reads of a decoded command (NaN may reach it here, as it cannot
+    through the link)."""
+
+    def __init__(self, msg_id, **fields):
+        self.msg_id = msg_id
+        for k in fields:
+            setattr(self, k, tuple(fields[k]))
+
+
+class Lcg:
+    def __init__(self, seed):
+        self.x = seed
+
+    def u(self):
+        self.x = (self.x * 1103515245 + 12345) & 0x7FFFFFFF
+        return self.x / 2147483648.0
+
+    def pick(self, seq):
+        return seq[int(self.u() * len(seq)) % len(seq)]
+
+
+def _fmt(v):
+    return config_mod.fmt_value(v)
+
+
+def _scan(name, v, lo, hi, lo_txt="", hi_txt=""):
+    """Reference: NACK of the first element outside [lo_i, hi_i] (NaN is outside nothing)."""
+    for i in range(12):
+        a = lo[i] if isinstance(lo, (list, tuple)) else lo
+        b = hi[i] if isinstance(hi, (list, tuple)) else hi
+        x = v[i]
+        if x < a:
+            return ERR_OUT_OF_RANGE, ("%s[%d]=%s < %s%s" % (name, i, _fmt(x), lo_txt, _fmt(a)))[:32]
+        if x > b:
+            return ERR_OUT_OF_RANGE, ("%s[%d]=%s > %s%s" % (name, i, _fmt(x), hi_txt, _fmt(b)))[:32]
+    return None
+
+
+def ref_jpd(cfg, m):
+    return (_scan("q_ref", m.q_ref, cfg.q_min, cfg.q_max, "q_min ", "q_max ")
+            or _scan("dq_ref", m.dq_ref, -robot.MAX_OUTPUT_SPEED_RAD_S, robot.MAX_OUTPUT_SPEED_RAD_S)
+            or _scan("kp", m.kp, 0.0, cfg.kp_max)
+            or _scan("kd", m.kd, 0.0, cfg.kd_max)
+            or _scan("tau_ff", m.tau_ff, -4.0, 4.0))
+
+
+def ref_cart(cfg, m):
+    for leg in range(4):
+        o = robot.LEG_ORIGINS_M[leg]
+        b = 3 * leg
+        d2 = ((m.r_ref[b] - o[0]) ** 2 + (m.r_ref[b + 1] - o[1]) ** 2
+              + (m.r_ref[b + 2] - o[2]) ** 2)
+        if d2 > 0.25 * 0.25:
+            return ERR_OUT_OF_RANGE, "r_ref[%d]: reach %.3g m > 0.25" % (b, math.sqrt(d2))
+    return (_scan("v_ref", m.v_ref, -10.0, 10.0)
+            or _scan("f_ff", m.f_ff, -100.0, 100.0)
+            or _scan("kp", m.kp, 0.0, cfg.cart_kp_max)
+            or _scan("kd", m.kd, 0.0, cfg.cart_kd_max))
+
+
+def _cut(r):
+    return None if r is None else (r[0], r[1][:32])
+
+
+def _armed():
+    r = Rig()
+    r.start()
+    return r.core
+
+
+def _next_up(x):
+    """A float just above x (not exactly representable steps: close enough to test)."""
+    return x + max(abs(x), 1.0) * 1e-12
+
+
+def _edges(lo, hi):
+    return (lo, hi, 0.5 * (lo + hi), _next_up(hi), lo - max(abs(lo), 1.0) * 1e-12, -0.0,
+            hi * 3.0 + 1.0, NAN)
+
+
+def _valid_jpd(cfg, rng):
+    q = [cfg.q_min[j] + (cfg.q_max[j] - cfg.q_min[j]) * rng.u() for j in range(12)]
+    return {"q_ref": q, "dq_ref": [20.0 * (rng.u() - 0.5) for _ in range(12)],
+            "kp": [cfg.kp_max * rng.u() for _ in range(12)],
+            "kd": [cfg.kd_max * rng.u() for _ in range(12)],
+            "tau_ff": [8.0 * (rng.u() - 0.5) for _ in range(12)]}
+
+
+def _valid_cart(cfg, rng):
+    r = []
+    for leg in range(4):
+        o = robot.LEG_ORIGINS_M[leg]
+        r.extend((o[0] + 0.1 * (rng.u() - 0.5), o[1] + 0.1 * (rng.u() - 0.5),
+                  o[2] - 0.1 - 0.08 * rng.u()))
+    return {"r_ref": r, "v_ref": [20.0 * (rng.u() - 0.5) for _ in range(12)],
+            "f_ff": [200.0 * (rng.u() - 0.5) for _ in range(12)],
+            "kp": [cfg.cart_kp_max * rng.u() for _ in range(12)],
+            "kd": [cfg.cart_kd_max * rng.u() for _ in range(12)]}
+
+
+def _check(core, mid, fields, ref, names, expect_mode):
+    m = Msg(mid, **fields)
+    before = core.mode
+    want = _cut(ref(core.config, m))
+    got = core.on_command(m)
+    if want is None:
+        assert got == (0, ""), (names, fields, got)
+        assert core.mode == expect_mode
+        assert core.safety.cmd_age_us == 0
+    else:
+        assert (got[0], got[1][:32]) == want, (fields, got, want)
+        assert core.mode == before
+    return want is None
+
+
+def test_the_accept_tests_are_generated_here():
+    # (exec exists on both interpreters used here: the quick path is what is measured)
+    assert core_mod._accept_jpd is not None
+    assert core_mod._accept_cart is not None
+    assert core_mod._accept_torque is not None
+
+
+def test_valid_random_commands_take_the_quick_path_and_are_accepted():
+    core = _armed()
+    cfg = core.config
+    rng = Lcg(7)
+    for _ in range(150):
+        f = _valid_jpd(cfg, rng)
+        assert core_mod._accept_jpd(f["q_ref"], f["dq_ref"], f["kp"], f["kd"], f["tau_ff"],
+                                    cfg.q_min, cfg.q_max, cfg.kp_max, cfg.kd_max)
+        assert _check(core, 0x11, f, ref_jpd, JPD_FIELDS, 3)
+        c = _valid_cart(cfg, rng)
+        assert core_mod._accept_cart(c["r_ref"], c["v_ref"], c["f_ff"], c["kp"], c["kd"],
+                                     cfg.cart_kp_max, cfg.cart_kd_max)
+        assert _check(core, 0x12, c, ref_cart, CART_FIELDS, 4)
+        t = [8.0 * (rng.u() - 0.5) for _ in range(12)]
+        assert core_mod._accept_torque(t)
+        assert _check(core, 0x10, {"tau": t}, lambda cfg, m: _scan("tau", m.tau, -4.0, 4.0),
+                      ("tau",), 2)
+
+
+def test_edge_values_in_every_element_match_the_exact_rules():
+    core = _armed()
+    cfg = core.config
+    rng = Lcg(11)
+    n_ok = 0
+    n_bad = 0
+    jpd_bounds = (lambda j: (cfg.q_min[j], cfg.q_max[j]),
+                  lambda j: (-robot.MAX_OUTPUT_SPEED_RAD_S, robot.MAX_OUTPUT_SPEED_RAD_S),
+                  lambda j: (0.0, cfg.kp_max), lambda j: (0.0, cfg.kd_max),
+                  lambda j: (-4.0, 4.0))
+    for k in range(5):
+        for j in range(12):
+            lo, hi = jpd_bounds[k](j)
+            for x in _edges(lo, hi):
+                f = _valid_jpd(cfg, rng)
+                f[JPD_FIELDS[k]][j] = x
+                if rng.u() < 0.3:              # sometimes a second violation further on
+                    k2 = rng.pick((0, 1, 2, 3, 4))
+                    f[JPD_FIELDS[k2]][rng.pick(range(12))] = -1e6
+                if _check(core, 0x11, f, ref_jpd, JPD_FIELDS, 3):
+                    n_ok += 1
+                else:
+                    n_bad += 1
+    cart_bounds = (None, (-10.0, 10.0), (-100.0, 100.0), (0.0, cfg.cart_kp_max),
+                   (0.0, cfg.cart_kd_max))
+    for k in range(1, 5):
+        for j in range(12):
+            lo, hi = cart_bounds[k]
+            for x in _edges(lo, hi):
+                c = _valid_cart(cfg, rng)
+                c[CART_FIELDS[k]][j] = x
+                if _check(core, 0x12, c, ref_cart, CART_FIELDS, 4):
+                    n_ok += 1
+                else:
+                    n_bad += 1
+    for x in _edges(-4.0, 4.0):
+        t = [0.1] * 12
+        t[rng.pick(range(12))] = x
+        _check(core, 0x10, {"tau": t}, lambda cfg, m: _scan("tau", m.tau, -4.0, 4.0),
+               ("tau",), 2)
+    assert n_ok > 300 and n_bad > 300, (n_ok, n_bad)
+
+
+def test_reach_near_and_beyond_the_sphere_and_the_quick_box():
+    core = _armed()
+    cfg = core.config
+    rng = Lcg(5)
+    half = core_mod.REACH_BOX_HALF_M
+    assert half[0] ** 2 + half[1] ** 2 + half[2] ** 2 < 0.25 ** 2
+    seen = [0, 0]
+    for n in range(400):
+        c = _valid_cart(cfg, rng)
+        leg = n % 4
+        o = robot.LEG_ORIGINS_M[leg]
+        # a direction and a radius around the sphere (0.25 m) or the box's corner
+        d = [rng.u() - 0.5, rng.u() - 0.5, rng.u() - 0.5]
+        s = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2) or 1.0
+        rad = rng.pick((0.2499999999, 0.25, 0.2500000001, 0.26, 0.1, 0.246, 1e3))
+        corner = rng.u() < 0.25
+        for k in range(3):
+            if corner:                          # on the box's corners (quick test's edge)
+                c["r_ref"][3 * leg + k] = o[k] + (half[k] if d[k] > 0 else -half[k])
+            else:
+                c["r_ref"][3 * leg + k] = o[k] + rad * d[k] / s
+        if rng.u() < 0.1:
+            c["r_ref"][3 * leg + n % 3] = NAN
+        if _check(core, 0x12, c, ref_cart, CART_FIELDS, 4):
+            seen[0] += 1
+        else:
+            seen[1] += 1
+    assert seen[0] > 50 and seen[1] > 50, seen
+
+
+def test_a_lowered_gain_cap_is_enforced_by_the_quick_path_too():
+    core = _armed()
+    rng = Lcg(3)
+    f = _valid_jpd(core.config, rng)
+    f["kp"] = [5.0] * 12
+    assert _check(core, 0x11, f, ref_jpd, JPD_FIELDS, 3)
+    cfg = core.config.copy()
+    cfg.kp_max = 4.0
+    core.apply_config(cfg)
+    assert not _check(core, 0x11, f, ref_jpd, JPD_FIELDS, 3)
+    got = core.on_command(Msg(0x11, **f))
+    assert got == (ERR_OUT_OF_RANGE, "kp[0]=5 > 4"), got
+    c = _valid_cart(core.config, rng)
+    c["kd"] = [50.0] * 12
+    c["kd"][7] = 100.0
+    assert _check(core, 0x12, c, ref_cart, CART_FIELDS, 4)
+    cfg = core.config.copy()
+    cfg.cart_kd_max = 99.5
+    core.apply_config(cfg)
+    assert core.on_command(Msg(0x12, **c)) == (ERR_OUT_OF_RANGE, "kd[7]=100 > 99.5")
+
+
+def test_a_refused_command_keeps_the_previous_one():
+    core = _armed()
+    rng = Lcg(9)
+    f = _valid_jpd(core.config, rng)
+    assert _check(core, 0x11, f, ref_jpd, JPD_FIELDS, 3)
+    kept = core._p_q
+    g = _valid_jpd(core.config, rng)
+    g["tau_ff"][11] = 4.5
+    assert core.on_command(Msg(0x11, **g)) == (ERR_OUT_OF_RANGE, "tau_ff[11]=4.5 > 4")
+    assert core._p_q is kept and core.mode == 3
+    core.safety.disarm()
+    assert core.on_command(Msg(0x11, **f)) == (2, "not armed")
