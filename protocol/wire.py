@@ -18,9 +18,13 @@ function that unpacks a frame body and fills a per-message ``Decoded`` subclass,
 decode is one ``struct`` call plus attribute stores; the CRC is checked against the CRC-32
 residue of the whole body (no slicing or unpacking of the CRC); a chunk holding exactly one
 frame skips the stream loop, and on MicroPython such a frame without 0x7D in its body is
-decoded in place (no copy: every allocation costs there). The NaN/inf test is ``isfinite(sum(values))`` on CPython and a big-integer mask test
-on the raw float bits on MicroPython (where float additions allocate); both fall back to
-a per-value scan only when something is non-finite.
+decoded in place (no copy: every allocation costs there), and a message of arrays only
+(the motion commands) is unpacked one field at a time there (no whole-message tuple, no
+slices). The NaN/inf test (``Codec.nonfinite_test``) is ``isfinite(sum(values))`` on
+CPython, and on MicroPython (where float additions allocate) an allocation-free viper scan
+of the raw float32 words' exponents, or a big-integer mask test on the raw float bits
+where there is no viper or there are float64 fields; all fall back to a per-value scan
+only when something is non-finite.
 """
 import binascii
 import math
@@ -69,6 +73,35 @@ try:
     _exec = exec
 except NameError:  # a port built without exec: generic (slower) code paths
     _exec = None
+
+# MicroPython: a viper scan of the raw float32 words for an all-ones exponent (NaN/inf),
+# no allocation (the big-integer mask test makes four ~frame-sized integers per frame).
+# None where the port has no viper emitter (or no exec): the mask test then.
+_NF32_SRC = """
+@micropython.viper
+def _nf32(buf, start: int, end: int) -> int:
+    p = ptr8(buf)
+    i = start
+    while i < end:
+        if (p[i + 3] & 0x7F) == 0x7F and (p[i + 2] & 0x80) != 0:
+            return 1
+        i += 4
+    return 0
+"""
+_nf32 = None
+if _MICROPYTHON and _exec is not None:
+    try:
+        import micropython as _micropython
+        _g = {"micropython": _micropython}
+        _exec(_NF32_SRC, _g)
+        _nf32 = _g["_nf32"]
+        # (self-check: 1.0, then +inf, -NaN as little-endian float32)
+        if (_nf32(b"\x00\x00\x80\x3f", 0, 4) or not _nf32(b"\x00\x00\x80\x7f", 0, 4)
+                or not _nf32(b"\x00\x00\xc0\xff", 0, 4)):
+            _nf32 = None
+        del _g, _micropython
+    except Exception:  # noqa: BLE001 - no viper here
+        _nf32 = None
 
 
 def _decode_str(s):
@@ -209,6 +242,29 @@ class Codec:
                 sign |= 0x8000000000000000 << bit
         # (for a body at offset 0, and at offset 1 behind a flag byte)
         self._nf_mask = (mask, mask << 8)
+        # contiguous runs [start, end) of float32 words in the frame body, or None when
+        # there are float64 fields (the viper scan knows float32 only)
+        runs = []
+        for off, width in float_words:
+            if width != 4:
+                runs = None
+                break
+            a = _HEADER + off
+            if runs and runs[-1][1] == a:
+                runs[-1][1] = a + 4
+            else:
+                runs.append([a, a + 4])
+        self.f32_runs = None if runs is None else tuple((r[0], r[1]) for r in runs)
+        # how decode_body tests for NaN/inf: "sum" (CPython, no strings), "viper"
+        # (MicroPython with float32 fields only), "mask" (the big-integer test), or None
+        self.nonfinite_test = None
+        if float_fields:
+            if not _MICROPYTHON and not has_string:
+                self.nonfinite_test = "sum"
+            elif _nf32 is not None and self.f32_runs and len(self.f32_runs) <= 4:
+                self.nonfinite_test = "viper"
+            else:
+                self.nonfinite_test = "mask"
         self._nf_one = (one, one << 8)
         self._nf_sign = (sign, sign << 8)
         try:
@@ -243,37 +299,59 @@ class Codec:
         return _Message
 
     def _nonfinite_src(self):
-        if not self.float_fields:
+        kind = self.nonfinite_test
+        if kind is None:
             return None
-        if _MICROPYTHON or self.has_string:
+        if kind == "viper":
+            return "    if %s:\n" % " or ".join(
+                "_nf32(b, o + %d, o + %d)" % r for r in self.f32_runs)
+        if kind == "mask":
             return "    if ((_from_bytes(b, 'little') & _M[o]) + _ONE[o]) & _S[o]:\n"
         return "    if not _isfinite(_sum(t)):\n"
 
     def _generate_decoder(self):
         lines = ["def _dec(b, o=0):\n"]
-        if self._unpack_from is not None:
+        per_field = (_MICROPYTHON and self.layout
+                     and not [x for x in self.layout if x[3] != KIND_ARRAY])
+        if per_field:
+            # MicroPython, arrays only (the motion commands): one unpack per field makes
+            # the field tuples directly (no whole-message tuple, no slices)
+            lines.append("    m = _new(_cls)\n")
+            lines.append("    m.seq = b[o + 1] | (b[o + 2] << 8)\n")
+            off = _HEADER
+            for f in self.mdef.fields:
+                lines.append("    m.%s = _unpack_from(%r, b, o + %d)\n" % (
+                    f.name, "<%d%s" % (f.count, f.wtype), off))
+                off += f.count * struct.calcsize("<" + f.wtype)
+            nf = self._nonfinite_src()
+            if nf is not None:
+                lines.append(nf)
+                lines.append("        m.nonfinite = _first(_c, _unpack_from(_FMT, b, o)[2:])\n")
+            lines.append("    return m\n")
+        elif self._unpack_from is not None:
             lines.append("    t = _unpack_from(b, o)\n")
         else:
             lines.append("    t = _unpack_from(_FMT, b, o)\n")
-        lines.append("    m = _new(_cls)\n")
-        lines.append("    m.seq = t[1]\n")
-        for name, a, b, kind in self.layout:
-            if kind == KIND_SCALAR:
-                lines.append("    m.%s = t[%d]\n" % (name, a + 2))
-            elif kind == KIND_ARRAY:
-                lines.append("    m.%s = t[%d:%d]\n" % (name, a + 2, b + 2))
-            else:
-                lines.append("    m.%s = _str(t[%d])\n" % (name, a + 2))
-        nf = self._nonfinite_src()
-        if nf is not None:
-            lines.append(nf)
-            lines.append("        m.nonfinite = _first(_c, t[2:])\n")
-        lines.append("    return m\n")
+        if not per_field:
+            lines.append("    m = _new(_cls)\n")
+            lines.append("    m.seq = t[1]\n")
+            for name, a, b, kind in self.layout:
+                if kind == KIND_SCALAR:
+                    lines.append("    m.%s = t[%d]\n" % (name, a + 2))
+                elif kind == KIND_ARRAY:
+                    lines.append("    m.%s = t[%d:%d]\n" % (name, a + 2, b + 2))
+                else:
+                    lines.append("    m.%s = _str(t[%d])\n" % (name, a + 2))
+            nf = self._nonfinite_src()
+            if nf is not None:
+                lines.append(nf)
+                lines.append("        m.nonfinite = _first(_c, t[2:])\n")
+            lines.append("    return m\n")
         g = {"_unpack_from": self._unpack_from or struct.unpack_from, "_FMT": self.frame_fmt,
              "_new": object.__new__, "_cls": self.cls, "_str": _decode_str,
              "_from_bytes": int.from_bytes, "_M": self._nf_mask, "_ONE": self._nf_one,
              "_S": self._nf_sign, "_isfinite": math.isfinite, "_sum": sum,
-             "_first": _first_nonfinite, "_c": self}
+             "_first": _first_nonfinite, "_c": self, "_nf32": _nf32}
         try:
             _exec("".join(lines), g)
         except Exception:  # noqa: BLE001 - a restricted port: use the generic decoder
