@@ -106,8 +106,8 @@ def _gen_accept(name, arrays, extra, consts):
 
 _BOUNDS = {"_NT": -TAU_CMD_MAX_NM, "_PT": TAU_CMD_MAX_NM, "_NDQ": -DQ_REF_MAX_RAD_S,
            "_PDQ": DQ_REF_MAX_RAD_S, "_NV": -V_REF_MAX_M_S, "_PV": V_REF_MAX_M_S,
-           "_NF": -F_FF_MAX_N, "_PF": F_FF_MAX_N, "_RL": tuple(_REACH_BOX_LO),
-           "_RH": tuple(_REACH_BOX_HI)}
+           "_NF": -F_FF_MAX_N, "_PF": F_FF_MAX_N, "_RL": _REACH_BOX_LO,
+           "_RH": _REACH_BOX_HI}
 # accept tests of the motion commands (bounds as default arguments: fast locals)
 _accept_torque = _gen_accept("_accept_torque", [("t", "nt", "pt")], ["nt=_NT", "pt=_PT"],
                              _BOUNDS)
@@ -119,6 +119,7 @@ _accept_cart = _gen_accept(
     "_accept_cart", [("r", "rl[%d]", "rh[%d]"), ("v", "nv", "pv"), ("f", "nf", "pf"),
                      ("kp", "0.0", "kpm"), ("kd", "0.0", "kdm")],
     ["kpm", "kdm", "rl=_RL", "rh=_RH", "nv=_NV", "pv=_PV", "nf=_NF", "pf=_PF"], _BOUNDS)
+del _gen_accept, _BOUNDS, _REACH_BOX_LO, _REACH_BOX_HI      # (a small heap: not needed)
 
 
 @micropython.native

@@ -102,6 +102,7 @@ if _MICROPYTHON and _exec is not None:
         del _g, _micropython
     except Exception:  # noqa: BLE001 - no viper here
         _nf32 = None
+del _NF32_SRC
 
 
 def _decode_str(s):
@@ -347,13 +348,18 @@ class Codec:
                 lines.append(nf)
                 lines.append("        m.nonfinite = _first(_c, t[2:])\n")
             lines.append("    return m\n")
-        g = {"_unpack_from": self._unpack_from or struct.unpack_from, "_FMT": self.frame_fmt,
-             "_new": object.__new__, "_cls": self.cls, "_str": _decode_str,
-             "_from_bytes": int.from_bytes, "_M": self._nf_mask, "_ONE": self._nf_one,
-             "_S": self._nf_sign, "_isfinite": math.isfinite, "_sum": sum,
-             "_first": _first_nonfinite, "_c": self, "_nf32": _nf32}
+        src = "".join(lines)
+        allg = {"_unpack_from": self._unpack_from or struct.unpack_from,
+                "_FMT": self.frame_fmt, "_new": object.__new__, "_cls": self.cls,
+                "_str": _decode_str, "_from_bytes": int.from_bytes, "_M": self._nf_mask,
+                "_ONE": self._nf_one, "_S": self._nf_sign, "_isfinite": math.isfinite,
+                "_sum": sum, "_first": _first_nonfinite, "_c": self, "_nf32": _nf32}
+        g = {}              # only the names this decoder uses (every codec keeps its dict)
+        for k in allg:
+            if k in src:
+                g[k] = allg[k]
         try:
-            _exec("".join(lines), g)
+            _exec(src, g)
         except Exception:  # noqa: BLE001 - a restricted port: use the generic decoder
             return None
         return g["_dec"]
