@@ -7,6 +7,10 @@ CAN bus (one object per physical bus; bus 0 = FR, FL with ESC ids 1..6, bus 1 = 
     send(can_id, data) -> bool      queue one standard frame (8 data bytes); False when the
                                     transmit queue is full (the core latches CAN_TX_ERROR)
     recv() -> (can_id, data) | None the next received frame, non-blocking
+    recv_many(limit) -> sequence    optional batch read: at most ``limit`` frames, oldest
+                                    first, removed from the queue (what ``limit`` recv()
+                                    calls would return; empty if none). Looked up once when
+                                    the core is built; the emulator's ports have it
 
 Host byte stream (USB CDC serial on the robot, a pty or an in-process pipe in the emulator):
     read() -> bytes | None          whatever arrived, non-blocking (None or b"" if nothing)
