@@ -441,18 +441,14 @@ class CanBusTiming:
             self._close_window(t1_us, 0.0)
             return out
         frames.sort()
-        ws = self._window_start
-        upb = self.us_per_bit
-        window = self.window_us
-        late_after = t0_us // window * window + window
-        drop = self.drop_rate
+        ws, upb, late_after, drop, rng = self._stream_state(t0_us)
         busy = 0.0
         n_bits = 0
         n_late = 0
         n_drop = 0
         t = t0_us                       # the bus is idle: arbitration starts at t0
-        n = len(frames)
         i = 0                           # frames started
+        flight = None
         append = out.append
         for f in frames:
             if t >= t1_us:
@@ -463,38 +459,25 @@ class CanBusTiming:
             i += 1
             if done > t1_us:
                 busy += t1_us - (t if t > ws else ws)
-                self._in_flight = (t, done, [t0_us, -1, f[1], f[2], f[3], f[4]])
+                flight = (t, done, [t0_us, -1, f[1], f[2], f[3], f[4]])
                 t = done
                 break
             busy += done - (t if t > ws else ws)
             t = done
             if done > late_after:
                 n_late += 1
-            if drop > 0.0 and self._rng.random() < drop:
+            if drop > 0.0 and rng() < drop:
                 n_drop += 1
             else:
                 append((done, f[1], f[2], f[3]))
-        if i < n:                       # still waiting: pending, in their queue order
-            rest = sorted(frames[i:], key=_queue_position)
-            seq = self._seq
-            pending = self._pending
-            for f in rest:
-                e = [t0_us, next(seq), f[1], f[2], f[3], f[4]]
-                pending.append(e)
-                if f[4] is not None:
-                    self._mailboxes[f[4]] = e
-        self._free_us = t
-        self.frames += i
-        self.bits += n_bits
-        self.busy_us += n_bits * upb
-        self.late_frames += n_late
-        self.dropped_frames += n_drop
-        self._close_window(t1_us, busy)
+        # the frames not started wait (pending, in their queue order)
+        self._end_stream(t0_us, t1_us, len(frames), t, i, n_bits, n_late, n_drop, busy,
+                         flight, frames[i:])
         return out
 
-    # The plant streams its frames through the loop of ``transmit_window`` itself when it
-    # knows their arbitration order (the bus idle at t0, nothing pending): these two calls
-    # bracket that loop, so the state and statistics stay exactly ``transmit_window``'s.
+    # ``transmit_window``'s loop, and the plant's streamed windows (``accel.bus_stream``, when
+    # the arbitration order is known), run between these two calls, so the state and
+    # statistics are the same whichever ran.
     def _stream_state(self, t0_us):
         """(window start, us per bit, late threshold, drop rate, rng.random) for a window
         from ``t0_us``."""

@@ -56,7 +56,6 @@ SCENES = ("flat", "dyno")
 STEP_US = 1000
 _CMD_STRUCT = struct.Struct(">hhhh")
 _FB_STRUCT = struct.Struct(">HhhH")
-_WORDS_STRUCT = struct.Struct(">HHHH")   # an 8-byte frame as four 16-bit words
 _CMD = "command"     # sink of command frames in the bus timing model (feedback: its frame)
 _COUNTS = c610_virtual.COUNTS_PER_TURN
 _COUNTS_PER_OUTPUT_RAD = c610_virtual._COUNTS_PER_OUTPUT_RAD
@@ -213,11 +212,10 @@ class Plant:
             ids = [e[2] for e in plan]
             self._fb_min.append(ids[0] if ids and ids == sorted(set(ids)) else
                                 (0x800 if not ids else -1))
-        self._bit_tables = canbus.frame_bits_tables()      # built now, not in a step
+        canbus.frame_bits_tables()       # the frame-length tables: built now, not in a step
         # Per motor: the last fault-free feedback frame (count << 32 | rpm << 16 | mA, its
         # (ID, data), its length in bits).
         self._fb_memo = [(-1, None, 0)] * n
-        self._cmd_memo = [{} for _ in self._bus_range]
         # Command frame ID -> [(motor index, controller, slot)] per bus; frames whose ID is a
         # C610 command ID but address nobody here (e.g. 0x1FF on the dyno) are accepted.
         self._routes = []
@@ -333,96 +331,25 @@ class Plant:
         self._sample_imu()
 
     def _bus_general(self, b, t0, t1, sent, q, dq, cur):
-        """Bus ``b``'s millisecond in Python: any fault, any bus state (the reference of the
-        bus_stream kernel's case, and the only path for the rest)."""
+        """Bus ``b``'s millisecond in Python when the ``bus_stream`` kernel does not apply
+        (a faulted controller on the bus, or frames still pending or in flight at t0):
+        every frame through ``CanBusTiming.transmit_window``, which arbitrates from any
+        bus state (and gives ``bus_stream``'s result where both apply)."""
         tb = self._timing[b]
         transport = self._transport
         memo = self._fb_memo
         floor = math.floor
         pack = _FB_STRUCT.pack
-        S16, S15, C16, bits_fixed = self._bit_tables
-        deliver_many = self._deliver_many
         routes = self._routes[b]
+        frame_bits = canbus.frame_bits
         # The firmware's command frames (ready at t0), with their lengths; key = the
         # arbitration order (ID, then queue position).
-        cmds = []
+        frames = []
         pos = 0
-        stream = not tb._pending and tb._in_flight is None and tb._free_us <= t0
-        fb_min = self._fb_min[b]
-        last = self._cmd_memo[b]       # can_id -> (data, bits, header) of its last frame
         for can_id, data in sent:
-            m = last.get(can_id)
-            if m is not None and m[0] == data:
-                nb = m[1]
-            else:
-                if len(data) == 8:
-                    # canbus.frame_bits_words(can_id, *words), inlined; the ID's header
-                    # state is kept in the memo
-                    hdr = m[2] if m is not None else None
-                    if hdr is None:
-                        hdr = canbus.frame_header(can_id, 8)
-                    w0, w1, w2, w3 = _WORDS_STRUCT.unpack(data)
-                    crc, nb, s = hdr
-                    crc = C16[(crc << 1) ^ w0]
-                    x = S16[(s << 16) | w0]
-                    crc = C16[(crc << 1) ^ w1]
-                    y = S16[((x & 7) << 16) | w1]
-                    crc = C16[(crc << 1) ^ w2]
-                    z = S16[((y & 7) << 16) | w2]
-                    crc = C16[(crc << 1) ^ w3]
-                    s = S16[((z & 7) << 16) | w3]
-                    nb += (bits_fixed + (x >> 3) + (y >> 3) + (z >> 3) + (s >> 3)
-                           + (S15[((s & 7) << 15) | crc] >> 3))
-                else:
-                    hdr = None
-                    nb = canbus.frame_bits(can_id, data)
-                if len(last) > 64:
-                    last.clear()
-                last[can_id] = (data, nb, hdr)
-            if can_id >= fb_min:
-                stream = False
-            cmds.append(((can_id << 32) | pos, can_id, data, _CMD, None, nb))
+            frames.append(((can_id << 32) | pos, can_id, data, _CMD, None,
+                           frame_bits(can_id, data)))
             pos += 1
-        if stream:
-            # The bus is idle at t0 and every command ID is below the feedback IDs
-            # (ascending in plan order), so the arbitration order is known without
-            # sorting: stream the frames through CanBusTiming.transmit_window's loop
-            # (same arithmetic, same state; see CanBusTiming._stream_state/_end_stream).
-            ws, upb, late_after, drop, rng = tb._stream_state(t0)
-            if len(cmds) > 1:
-                cmds.sort()
-            t = t0
-            busy = 0.0
-            n_bits = 0
-            started = 0
-            n_late = 0
-            n_drop = 0
-            flight = None
-            rest = []
-            for f in cmds:
-                if t >= t1:
-                    rest.append(f)
-                    continue
-                nb = f[5]
-                done = t + nb * upb
-                n_bits += nb
-                started += 1
-                if done > t1:
-                    busy += t1 - (t if t > ws else ws)
-                    flight = (t, done, [t0, -1, f[1], f[2], _CMD, None])
-                    t = done
-                    continue
-                busy += done - (t if t > ws else ws)
-                t = done
-                if done > late_after:
-                    n_late += 1
-                if drop > 0.0 and rng() < drop:
-                    n_drop += 1
-                else:
-                    self._command(routes, f[1], f[2], (done - t0) * 1e-6)
-            to_fw = []
-        else:
-            frames = cmds
         for k, c, fid, sign, mount, ka, hdr in self._bus_fb[b]:
             # VirtualC610.feedback, inlined (same arithmetic)
             count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
@@ -436,7 +363,7 @@ class Plant:
                 fr = c.feedback_from(count, rpm, ma)
                 if fr is None:
                     continue
-                nb = canbus.frame_bits(fid, fr[1])
+                nb = frame_bits(fid, fr[1])
             else:
                 c._last_count = count
                 w1 = rpm & 0xFFFF
@@ -444,55 +371,20 @@ class Plant:
                 key = (count << 32) | (w1 << 16) | w2
                 m = memo[k]          # the frame is often the same as a millisecond ago
                 if m[0] != key:
-                    # canbus.frame_bits_words(fid, count, w1, w2, 0, hdr), inlined
-                    crc, nb, s = hdr
-                    crc = C16[(crc << 1) ^ count]
-                    x = S16[(s << 16) | count]
-                    crc = C16[(crc << 1) ^ w1]
-                    y = S16[((x & 7) << 16) | w1]
-                    crc = C16[(crc << 1) ^ w2]
-                    z = S16[((y & 7) << 16) | w2]
-                    crc = C16[crc << 1]
-                    s = S16[(z & 7) << 16]
-                    nb += (bits_fixed + (x >> 3) + (y >> 3) + (z >> 3) + (s >> 3)
-                           + (S15[((s & 7) << 15) | crc] >> 3))
-                    m = memo[k] = (key, (fid, pack(count, rpm, ma, 0)), nb)
+                    m = memo[k] = (key, (fid, pack(count, rpm, ma, 0)),
+                                   canbus.frame_bits_words(fid, count, w1, w2, 0, hdr))
                 _, fr, nb = m
-            if not stream:
-                frames.append((ka | pos, fid, fr[1], fr, k, nb))
-            elif t >= t1:
-                rest.append((ka | pos, fid, fr[1], fr, k, nb))
-            else:
-                done = t + nb * upb
-                n_bits += nb
-                started += 1
-                if done > t1:
-                    busy += t1 - (t if t > ws else ws)
-                    flight = (t, done, [t0, -1, fid, fr[1], fr, k])
-                    t = done
-                else:
-                    busy += done - (t if t > ws else ws)
-                    t = done
-                    if done > late_after:
-                        n_late += 1
-                    if drop > 0.0 and rng() < drop:
-                        n_drop += 1
-                    else:
-                        to_fw.append(fr)
+            frames.append((ka | pos, fid, fr[1], fr, k, nb))
             pos += 1
-        if stream:
-            tb._end_stream(t0, t1, pos, t, started, n_bits, n_late, n_drop, busy, flight,
-                           rest)
-        else:
-            to_fw = []
-            for t_done, can_id, data, sink in tb.transmit_window(t0, t1, frames):
-                if sink is _CMD:
-                    self._command(routes, can_id, data, (t_done - t0) * 1e-6)
-                else:
-                    to_fw.append(sink)
+        to_fw = []
+        for t_done, can_id, data, sink in tb.transmit_window(t0, t1, frames):
+            if sink is _CMD:
+                self._command(routes, can_id, data, (t_done - t0) * 1e-6)
+            else:
+                to_fw.append(sink)
         if to_fw:
-            if deliver_many is not None:
-                deliver_many(b, to_fw)
+            if self._deliver_many is not None:
+                self._deliver_many(b, to_fw)
             else:
                 for can_id, data in to_fw:
                     transport.deliver(b, can_id, data)
