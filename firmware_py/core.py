@@ -493,8 +493,7 @@ class Core:
             self._p_kp = kp
             self._p_kd = kd
             self._p_ff = ff
-            s.mode = MODE_JOINT_PD            # (s.command_accepted, inlined)
-            s.cmd_age_us = 0
+            s.command_accepted(MODE_JOINT_PD)
             return _ACCEPTED
         if mid == _ID_TORQUE:
             t = msg.tau
@@ -504,8 +503,7 @@ class Core:
                 if r is not None:
                     return r
             self._t_tau = t
-            s.mode = MODE_TORQUE
-            s.cmd_age_us = 0
+            s.command_accepted(MODE_TORQUE)
             return _ACCEPTED
         rr = msg.r_ref
         v = msg.v_ref
@@ -521,8 +519,7 @@ class Core:
         control.cartesian_prepare(rr, v, f, kp, kd, self._c_c0)
         self._c_kp = kp
         self._c_kd = kd
-        s.mode = MODE_CARTESIAN_IMPEDANCE
-        s.cmd_age_us = 0
+        s.command_accepted(MODE_CARTESIAN_IMPEDANCE)
         return _ACCEPTED
 
     def _jpd_violation(self, msg):

@@ -301,25 +301,14 @@ class Link:
         """``send_telemetry_state`` for runtimes with ``struct.Struct`` (CPython): the same
         frame, packed, checked and stuffed here in one step (``TelemetryWriter._encode_struct``
         inlined)."""
+        w = self._tw
+        if w is None:                         # a schema this writer does not know
+            self._send_telemetry_state_args(tick, ts, mode, status, q, dq, cur, tau, quat,
+                                            imu, tick_us_max)
+            return
         st = self.stats
         seq = self.tx_seq
         self.tx_seq = (seq + 1) & 0xFFFF
-        w = self._tw
-        if w is None:
-            c = self._cnt
-            c[0] = st["frames"] & 0xFFFFFFFF
-            c[1] = st["crc_errors"] & 0xFFFFFFFF
-            c[2] = st["malformed"] & 0xFFFFFFFF
-            c[3] = st["oversize"] & 0xFFFFFFFF
-            c[4] = st["unknown"] & 0xFFFFFFFF
-            c[5] = self.rejected & 0xFFFFFFFF
-            c[6] = self.seq_gaps & 0xFFFFFFFF
-            c[7] = tick_us_max
-            v = [tick & 0xFFFFFFFF, ts & 0xFFFFFFFF, mode, status, self.last_accepted_seq]
-            for arr in (q, dq, cur, tau, quat, imu, c):
-                v.extend(arr)
-            self._write(self._telemetry.encode(seq, v))
-            return
         raw = w.raw
         _S_TELEMETRY.pack_into(raw, 0, w.id, seq, tick & 0xFFFFFFFF, ts & 0xFFFFFFFF, mode,
                                status, self.last_accepted_seq, *q, *dq, *cur, *tau,
