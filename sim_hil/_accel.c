@@ -1999,6 +1999,119 @@ fail:
     return NULL;
 }
 
+/* ---- the lockstep host's TELEMETRY frame check ------------------------------------------- */
+/* CRC-32 (IEEE 802.3, reflected, as zlib/binascii.crc32), table built at import. */
+static uint32_t CRC32_TAB[256];
+
+static void build_crc32_table(void)
+{
+    for (uint32_t i = 0; i < 256; i++) {
+        uint32_t c = i;
+        for (int k = 0; k < 8; k++)
+            c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+        CRC32_TAB[i] = c;
+    }
+}
+
+static uint32_t crc32_raw(const unsigned char *p, Py_ssize_t n)
+{
+    uint32_t c = 0xFFFFFFFFu;
+    for (Py_ssize_t i = 0; i < n; i++)
+        c = CRC32_TAB[(c ^ p[i]) & 0xFF] ^ (c >> 8);
+    return c ^ 0xFFFFFFFFu;
+}
+
+#define FB_MAX_BODY 4096
+
+/* frame_body(data, body_len, max_stuffed, crc_residue, f32_start, f32_end) -> None or
+ * (body, finite); see sim_hil.accel.frame_body. */
+static PyObject *py_frame_body(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "frame_body takes 6 arguments");
+        return NULL;
+    }
+    if (!PyBytes_CheckExact(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "frame_body: data must be bytes");
+        return NULL;
+    }
+    Py_ssize_t body_len = PyLong_AsSsize_t(args[1]);
+    Py_ssize_t max_stuffed = PyLong_AsSsize_t(args[2]);
+    long long residue = PyLong_AsLongLong(args[3]);
+    Py_ssize_t f0 = PyLong_AsSsize_t(args[4]), f1 = PyLong_AsSsize_t(args[5]);
+    if ((body_len == -1 || max_stuffed == -1 || residue == -1 || f0 == -1 || f1 == -1)
+        && PyErr_Occurred())
+        return NULL;
+    if (body_len < 0 || body_len > FB_MAX_BODY || f0 < 0 || f1 < f0 || f1 > body_len
+        || (f1 - f0) % 4 != 0) {
+        PyErr_Format(PyExc_ValueError,
+                     "frame_body: need 0 <= f32_start <= f32_end <= body_len <= %d and whole "
+                     "float32 fields, got body_len=%zd f32=[%zd, %zd)", FB_MAX_BODY, body_len,
+                     f0, f1);
+        return NULL;
+    }
+    const unsigned char *d = (const unsigned char *)PyBytes_AS_STRING(args[0]);
+    const Py_ssize_t n = PyBytes_GET_SIZE(args[0]);
+    /* one whole frame: a flag, no flag inside, a flag at the end, not oversize */
+    if (n < 3 || d[0] != 0x7E || d[n - 1] != 0x7E || n - 2 > max_stuffed)
+        Py_RETURN_NONE;
+    if (memchr(d + 1, 0x7E, (size_t)(n - 2)) != NULL)
+        Py_RETURN_NONE;
+    const unsigned char *seg = d + 1;
+    const Py_ssize_t m = n - 2;
+    PyObject *body;
+    if (memchr(seg, 0x7D, (size_t)m) == NULL) {
+        if (m != body_len)
+            Py_RETURN_NONE;
+        body = PyBytes_FromStringAndSize((const char *)seg, m);
+        if (body == NULL)
+            return NULL;
+    } else {
+        /* framing.unstuff: every escape followed by 0x5D or 0x5E, else not a frame */
+        unsigned char buf[FB_MAX_BODY];
+        Py_ssize_t k = 0;
+        for (Py_ssize_t i = 0; i < m; i++) {
+            unsigned char c = seg[i];
+            if (c == 0x7D) {
+                if (i + 1 >= m || (seg[i + 1] != 0x5D && seg[i + 1] != 0x5E))
+                    Py_RETURN_NONE;
+                c = seg[++i] ^ 0x20;
+            }
+            if (k >= body_len)
+                Py_RETURN_NONE;          /* longer than a TELEMETRY body */
+            buf[k++] = c;
+        }
+        if (k != body_len)
+            Py_RETURN_NONE;
+        body = PyBytes_FromStringAndSize((const char *)buf, k);
+        if (body == NULL)
+            return NULL;
+    }
+    const unsigned char *b = (const unsigned char *)PyBytes_AS_STRING(body);
+    if ((long long)crc32_raw(b, body_len) != residue) {
+        Py_DECREF(body);
+        Py_RETURN_NONE;
+    }
+    /* NaN or infinity: a float32 (little-endian) whose exponent bits are all ones */
+    int finite = 1;
+    for (Py_ssize_t o = f0; o < f1; o += 4) {
+        if ((b[o + 3] & 0x7F) == 0x7F && (b[o + 2] & 0x80)) {
+            finite = 0;
+            break;
+        }
+    }
+    PyObject *res = PyTuple_New(2);
+    if (res == NULL) {
+        Py_DECREF(body);
+        return NULL;
+    }
+    PyTuple_SET_ITEM(res, 0, body);
+    PyObject *fin = finite ? Py_True : Py_False;
+    Py_INCREF(fin);
+    PyTuple_SET_ITEM(res, 1, fin);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"frame_bits", (PyCFunction)(void (*)(void))py_frame_bits, METH_FASTCALL,
      "frame_bits(can_id, data) -> bits on the wire of a standard data frame (0..8 bytes)."},
@@ -2014,6 +2127,9 @@ static PyMethodDef methods[] = {
      "put_f64(buffer, values): buffer[:] = values for a C-contiguous float64 buffer."},
     {"direct_step", (PyCFunction)(void (*)(void))py_direct_step, METH_FASTCALL,
      "The fused millisecond of a robot plant on direct CAN (see sim_hil.accel.direct_step)."},
+    {"frame_body", (PyCFunction)(void (*)(void))py_frame_body, METH_FASTCALL,
+     "frame_body(data, body_len, max_stuffed, crc_residue, f32_start, f32_end) -> None or "
+     "(body, finite) (see sim_hil.accel.frame_body)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, "sim_hil._accel",
@@ -2026,6 +2142,7 @@ PyMODINIT_FUNC PyInit__accel(void)
     COUNTS_PER_OUTPUT_RAD = 36.0 * 8192 / two_pi;
     RPM_PER_OUTPUT_RAD_S = 36.0 * 60.0 / two_pi;
     build_tables();
+    build_crc32_table();
     str_last_count = PyUnicode_InternFromString("_last_count");
     str_setpoint_ma = PyUnicode_InternFromString("setpoint_ma");
 #define INTERN(var, text)                                   \

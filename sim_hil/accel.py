@@ -27,20 +27,26 @@ Kernels:
 - ``bank_advance(...)``: one step of the M2006 current loops (``M2006Bank._advance``).
 - ``put_f64(buffer, values)``: ``buffer[:] = values`` for a float64 buffer (MuJoCo's ctrl and
   dof_frictionloss).
+- ``frame_body(data, body_len, max_stuffed, crc_residue, f32_start, f32_end)``: the lockstep
+  host's check of one whole frame (flags, unstuffing, length, CRC-32, NaN/inf floats).
 - ``direct_step(...)`` (C only; None in the references): the whole millisecond of a robot
   plant on direct CAN in one call when both buses are idle at t and no controller is
   faulted (``Plant._make_direct_step`` builds it; its reference is ``Plant.step``'s own
   Python path, which also runs whenever ``run(t0)`` returns False).
 """
+import binascii
 import hashlib
 import math
 import os
 import struct
 import types
 
+from protocol import framing
+
 from . import canbus, c610_virtual
 from .errors import SimError
 
+_FB_MAX_BODY = 4096          # frame_body: the longest body it checks
 _FB_STRUCT = struct.Struct(">HhhH")
 _CMD_STRUCT = struct.Struct(">hhhh")
 _WORDS_STRUCT = struct.Struct(">HHHH")
@@ -322,6 +328,32 @@ def bank_advance(u0s, i0s, tds, u1s, enabled, signs, speeds, multi, params):
     return cur, mean_l, drive, level_l, power, joint
 
 
+def frame_body(data, body_len, max_stuffed, crc_residue, f32_start, f32_end):
+    """The lockstep host's per-tick frame check: if ``data`` (bytes) is exactly one whole
+    frame (a flag, a segment without flags of at most ``max_stuffed`` bytes, a flag) whose
+    unstuffed body is ``body_len`` bytes with an intact CRC-32 (``crc_residue``), returns
+    ``(body, finite)``, ``finite`` False when a float32 (little-endian) in body[f32_start:
+    f32_end] is NaN or infinite; else None. The same tests, in the same sense, as
+    ``protocol.wire.Decoder`` applies to a frame."""
+    if (body_len < 0 or body_len > _FB_MAX_BODY or f32_start < 0 or f32_end < f32_start
+            or f32_end > body_len or (f32_end - f32_start) % 4):
+        raise ValueError("frame_body: need 0 <= f32_start <= f32_end <= body_len <= %d and "
+                         "whole float32 fields, got body_len=%r f32=[%r, %r)" % (
+                             _FB_MAX_BODY, body_len, f32_start, f32_end))
+    n = len(data)
+    if n < 3 or data[0] != 0x7E or data.find(b"\x7e", 1) != n - 1 or n - 2 > max_stuffed:
+        return None
+    body = data[1:n - 1]
+    if b"\x7d" in body:
+        body = framing.unstuff(body)
+        if body is None:
+            return None
+    if len(body) != body_len or binascii.crc32(body) != crc_residue:
+        return None
+    k = (f32_end - f32_start) // 4
+    return body, math.isfinite(sum(struct.unpack_from("<%df" % k, body, f32_start)))
+
+
 def put_f64(buffer, values):
     """``buffer[:] = values`` (a float64 numpy array or view)."""
     buffer[:] = values
@@ -330,7 +362,7 @@ def put_f64(buffer, values):
 reference = types.SimpleNamespace(
     name="python", frame_bits=frame_bits, feedback_values=feedback_values,
     bus_stream=bus_stream, apply_commands=apply_commands, bank_advance=bank_advance,
-    put_f64=put_f64, direct_step=None)
+    put_f64=put_f64, direct_step=None, frame_body=frame_body)
 
 
 # ---- loader -------------------------------------------------------------------------------
@@ -362,7 +394,7 @@ def _load_native():
         name="c", frame_bits=_accel.frame_bits, feedback_values=_accel.feedback_values,
         bus_stream=_accel.bus_stream, apply_commands=_accel.apply_commands,
         bank_advance=_accel.bank_advance, put_f64=_accel.put_f64,
-        direct_step=_accel.direct_step)
+        direct_step=_accel.direct_step, frame_body=_accel.frame_body)
     return ns, None
 
 

@@ -25,13 +25,14 @@ Faults: ``emu.faults`` (``EmulatorFaults``) covers serial corruption and stoppin
 host's command stream (link side) and passes motor/CAN faults to ``plant.faults``.
 """
 import array
-import binascii
 import collections
 import math
+import re
 import threading
 import time
 
 from protocol import framing, schema, wire
+from sim_hil import accel
 from sim_hil import board as board_mod
 from sim_hil.errors import SimError
 from sim_hil.faults import EmulatorFaults
@@ -65,6 +66,19 @@ _TELEMETRY = wire.codec("TELEMETRY")
 _TELEMETRY_LEN = _TELEMETRY.size + framing.OVERHEAD     # an unstuffed TELEMETRY frame body
 
 
+def _telemetry_f32(codec):
+    """(start, end): the bytes of a frame body of ``codec`` that hold all its float32 fields
+    (the NaN/inf test of ``accel.frame_body``); None if they are not one run."""
+    runs = codec.f32_runs
+    n_f32 = sum(int(k or 1) for k in re.findall(r"(\d*)f", codec.frame_fmt))
+    if not runs or len(runs) != 1 or (runs[0][1] - runs[0][0]) != 4 * n_f32:
+        return None
+    return runs[0]
+
+
+_TELEMETRY_F32 = _telemetry_f32(_TELEMETRY)
+
+
 class LockstepHost:
     """A synchronous host for lockstep runs, straight on the portable protocol codec.
 
@@ -96,6 +110,7 @@ class LockstepHost:
         self._codecs = {}
         # QueueSerial.read_available: everything waiting in one call (else in_waiting+read)
         self._take = getattr(port, "read_available", None)
+        self._frame_body = accel.kernels().frame_body
 
     @property
     def telemetry(self):
@@ -168,7 +183,7 @@ class LockstepHost:
                 return ()
             data = port.read(n)
         if (data[0] == 0x7E and self.on_message is None and data[1] == _TELEMETRY.id
-                and self._telemetry_only(data)):
+                and _TELEMETRY_F32 is not None and self._telemetry_only(data)):
             return _LAZY_TELEMETRY
         msgs = self.decoder.feed(data)
         counts = self.counts
@@ -197,25 +212,21 @@ class LockstepHost:
     def _telemetry_only(self, data):
         """If ``data`` is exactly one whole TELEMETRY frame, intact and of this version's
         length, account for it as ``Decoder.feed`` would, keep its body for the lazy
-        ``telemetry`` and return True; else False (nothing changed: the decoder takes it)."""
-        n = len(data)
+        ``telemetry`` and return True; else False (nothing changed: the decoder takes it).
+        The frame test is ``accel.frame_body`` (the C kernel or its Python reference)."""
         dec = self.decoder
-        if (n < 3 or dec._pending or dec._discarding or data.find(b"\x7e", 1) != n - 1
-                or n - 2 > framing.MAX_STUFFED):
+        if dec._pending or dec._discarding:
             return False
-        body = data[1:n - 1]
-        if b"\x7d" in body:
-            body = framing.unstuff(body)
-            if body is None:
-                return False
-        if len(body) != _TELEMETRY_LEN or binascii.crc32(body) != framing.CRC_RESIDUE:
+        res = self._frame_body(data, _TELEMETRY_LEN, framing.MAX_STUFFED, framing.CRC_RESIDUE,
+                               _TELEMETRY_F32[0], _TELEMETRY_F32[1])
+        if res is None:
             return False
         st = dec.stats
-        st["bytes"] += n
+        st["bytes"] += len(data)
         st["frames"] += 1
-        if not math.isfinite(sum(_TELEMETRY._unpack_from(body))):
+        if not res[1]:
             st["nonfinite"] += 1
-        self._telemetry_body = body
+        self._telemetry_body = res[0]
         self.telemetry_count += 1
         counts = self.counts
         counts["TELEMETRY"] = counts.get("TELEMETRY", 0) + 1

@@ -539,3 +539,150 @@ def test_direct_step_refuses_bad_construction():
     with pytest.raises(TypeError, match="22 arguments"):
         accel.native.direct_step(*args()[:-1])
     p.close()
+
+
+# ---- frame_body: the lockstep host's check of one whole frame ------------------------------
+
+_T = None
+
+
+def _tele_codec():
+    global _T
+    if _T is None:
+        from protocol import wire
+        _T = wire.codec("TELEMETRY")
+    return _T
+
+
+def _frame_body_args(body_len):
+    from protocol import framing
+    return body_len, framing.MAX_STUFFED, framing.CRC_RESIDUE, 18, 250
+
+
+def _independent_frame_body(data, body_len, f32):
+    """The test written from the framing rules, byte by byte (not with the library's calls)."""
+    if len(data) < 3 or data[0] != 0x7E or data[-1] != 0x7E or 0x7E in data[1:-1]:
+        return None
+    seg = data[1:-1]
+    if len(seg) > 1038:              # framing.MAX_STUFFED (checked against it below)
+        return None
+    out = bytearray()
+    i = 0
+    while i < len(seg):
+        c = seg[i]
+        if c == 0x7D:
+            if i + 1 == len(seg) or seg[i + 1] not in (0x5D, 0x5E):
+                return None
+            i += 1
+            c = seg[i] ^ 0x20
+        out.append(c)
+        i += 1
+    if len(out) != body_len:
+        return None
+    crc = 0xFFFFFFFF
+    for byte in out[:-4]:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0xEDB88320 if crc & 1 else 0)
+    if (crc ^ 0xFFFFFFFF) != int.from_bytes(out[-4:], "little"):
+        return None
+    finite = all(((out[o + 3] & 0x7F) != 0x7F or not out[o + 2] & 0x80)
+                 for o in range(f32[0], f32[1], 4))
+    return bytes(out), finite
+
+
+def _tele_frame(rnd, nonfinite=None):
+    c = _tele_codec()
+    from protocol import wire
+    vals = [rnd.randrange(0, 200) for _ in range(c.nvalues)]
+    for i in range(5, 63):
+        vals[i] = rnd.choice([rnd.uniform(-3.0, 3.0), 1.9882965087890625, 0.0, -1e30,
+                              float.fromhex("0x1.fcfa7e0000000p+0")])
+    if nonfinite is not None:
+        vals[5 + nonfinite[0]] = nonfinite[1]
+    return wire.encode_values(c, rnd.randrange(0, 65536), vals)
+
+
+@st.composite
+def _frames(draw):
+    rnd = random.Random(draw(st.integers(0, 2 ** 32)))
+    nf = draw(st.one_of(st.none(), st.tuples(st.integers(0, 57),
+                                               st.sampled_from([math.nan, math.inf, -math.inf]))))
+    f = bytearray(_tele_frame(rnd, nf))
+    for _ in range(draw(st.integers(0, 3))):
+        if not f:
+            break
+        kind = draw(st.integers(0, 5))
+        pos = draw(st.integers(0, len(f) - 1))
+        if kind == 0:
+            f[pos] ^= 1 << draw(st.integers(0, 7))
+        elif kind == 1:
+            f[pos] = draw(st.sampled_from([0x7D, 0x7E, 0x5D, 0x5E]))
+        elif kind == 2:
+            del f[pos]
+        elif kind == 3:
+            f.insert(pos, draw(st.integers(0, 255)))
+        elif kind == 4:
+            f = f[:pos] + f[-1:]
+        else:
+            f = f + bytes(draw(st.binary(max_size=4)))
+    return bytes(f)
+
+
+def test_frame_body_reference_accepts_and_refuses_by_the_rules():
+    from protocol import framing
+    assert framing.MAX_STUFFED == 1038
+    rnd = random.Random(1)
+    n = _tele_codec().size + framing.OVERHEAD
+    good = _tele_frame(rnd)
+    body, finite = accel.reference.frame_body(good, *_frame_body_args(n))
+    assert finite is True and len(body) == n and framing.check(body)
+    assert accel.reference.frame_body(good[:-1], *_frame_body_args(n)) is None
+    assert accel.reference.frame_body(good + good, *_frame_body_args(n)) is None
+    assert accel.reference.frame_body(good, *_frame_body_args(n + 1)) is None
+    bad = bytearray(good)
+    bad[30] ^= 4
+    assert accel.reference.frame_body(bytes(bad), *_frame_body_args(n)) is None
+    nan = _tele_frame(rnd, (57, math.nan))
+    assert accel.reference.frame_body(nan, *_frame_body_args(n))[1] is False
+    with pytest.raises(ValueError, match="f32"):
+        accel.reference.frame_body(good, n, framing.MAX_STUFFED, framing.CRC_RESIDUE, 18, 19)
+
+
+@settings(max_examples=600)
+@given(_frames())
+def test_frame_body_reference_equals_the_independent_rules(data):
+    from protocol import framing
+    n = _tele_codec().size + framing.OVERHEAD
+    assert accel.reference.frame_body(data, *_frame_body_args(n)) == \
+        _independent_frame_body(data, n, (18, 250))
+
+
+@needs_c
+@settings(max_examples=1500)
+@given(_frames(), st.sampled_from([0, 1, -1]))
+@example(b"\x7e\x7e", 0)
+@example(b"\x7e\x7d\x7e", 0)
+@example(b"\x7e" + b"\x7d\x5d" * 2000 + b"\x7e", 0)
+def test_frame_body_c_equals_reference(data, dlen):
+    from protocol import framing
+    n = _tele_codec().size + framing.OVERHEAD + dlen
+    args = _frame_body_args(n)
+    assert _outcome(C.frame_body, data, *args) == _outcome(accel.reference.frame_body, data,
+                                                            *args)
+
+
+@needs_c
+def test_frame_body_c_refuses_bad_arguments_like_the_reference():
+    from protocol import framing
+    good = _tele_frame(random.Random(2))
+    n = _tele_codec().size + framing.OVERHEAD
+    for args in ((n, framing.MAX_STUFFED, framing.CRC_RESIDUE, 18, 19),
+                 (n, framing.MAX_STUFFED, framing.CRC_RESIDUE, 0, n + 4),
+                 (5000, framing.MAX_STUFFED, framing.CRC_RESIDUE, 18, 250)):
+        with pytest.raises(ValueError):
+            C.frame_body(good, *args)
+        with pytest.raises(ValueError):
+            accel.reference.frame_body(good, *args)
+    with pytest.raises(TypeError):
+        C.frame_body(bytearray(good), *_frame_body_args(n))
