@@ -240,10 +240,14 @@ def scripted_run(seconds, firmware="cpython", can="direct", seed=0, vx=0.3, stan
         remaining = float(seconds)
         heights = {"min": float("inf")}
 
+        # The base height only: the physics' base position (what plant.state().base_pos
+        # is built from) instead of a whole PlantState snapshot every 10 ticks (~47 us).
+        base_pos = emu.plant.physics.base_pos
+
         def controller(e):
             ctl(e)
             if e.ticks % 10 == 0:
-                z = float(e.plant.state().base_pos[2])
+                z = float(base_pos()[2])
                 if z < heights["min"] and ctl.phase == "after":
                     heights["min"] = z
 
