@@ -317,15 +317,12 @@ class Link:
                                st["malformed"] & 0xFFFFFFFF, st["oversize"] & 0xFFFFFFFF,
                                st["unknown"] & 0xFFFFFFFF, self.rejected & 0xFFFFFFFF,
                                self.seq_gaps & 0xFFFFFFFF, tick_us_max)
-        n = w.n
-        _S_CRC.pack_into(raw, n, _crc32(w.body) & 0xFFFFFFFF)
-        body = bytes(raw)
-        if b"\x7d" in body:                   # (framing.stuff, inlined)
-            body = body.replace(b"\x7d", b"\x7d\x5d")
-        if b"\x7e" in body:
-            body = body.replace(b"\x7e", b"\x7d\x5e")
+        _S_CRC.pack_into(raw, w.n, _crc32(w.body) & 0xFFFFFFFF)
+        # (framing.stuff and the flags, inlined: the buffer's own replace, which copies
+        # once even where there is nothing to escape, and one bytes formatting)
+        frame = b"\x7e%b\x7e" % raw.replace(b"\x7d", b"\x7d\x5d").replace(b"\x7e", b"\x7d\x5e")
         try:
-            self.host.write(b"\x7e" + body + b"\x7e")
+            self.host.write(frame)
         except Exception:
             self.write_errors += 1
 

@@ -62,3 +62,26 @@ def test_struct_send_equals_the_portable_send(tick, ts, mode, status, arrays, qu
 
 def test_cpython_sends_telemetry_the_struct_way():
     assert link.Link.send_telemetry_state is link.Link._send_telemetry_state_struct
+
+
+def test_struct_send_escapes_flag_and_escape_bytes():
+    """Payload bytes 0x7D and 0x7E (here every float is one of them) are stuffed as the
+    portable send stuffs them; the frame decodes to the same floats."""
+    import struct
+    vals = [struct.unpack("<f", b)[0] for b in (b"\x7e\x7d\x7e\x7d", b"\x7d\x7d\x7e\x3f",
+                                                 b"\x7e\x7e\x7e\x3e")]
+    arr = [vals[k % 3] for k in range(12)]
+    outs = []
+    for fn in (link.Link._send_telemetry_state_struct, link.Link._send_telemetry_state_args):
+        s = _Sink()
+        lk = link.Link(s, _Handler())
+        lk.tx_seq = 0x7E7D
+        lk.last_accepted_seq = 0x7D7E
+        fn(lk, 0x7E7E7D7D, 0x7D7D7E7E, 0, 0x7E, arr, arr, arr, arr, vals + [0.0], arr[:6],
+           0x7E7D)
+        outs.append(s.out)
+    assert outs[0] == outs[1] and len(outs[0]) == 1
+    frame = outs[0][0]
+    assert frame[0] == 0x7E and frame[-1] == 0x7E and 0x7E not in frame[1:-1]
+    m = wire.Decoder().feed(frame)
+    assert len(m) == 1 and m[0].seq == 0x7E7D and m[0].q == tuple(arr)

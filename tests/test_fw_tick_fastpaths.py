@@ -43,7 +43,8 @@ def test_fused_saturation_path_equals_leg_currents_bit_for_bit(tau, dq, lim):
 
 @settings(max_examples=300)
 @given(st.lists(st.one_of(st.floats(-12.0, 12.0), st.floats(allow_nan=True),
-                          st.sampled_from([0.0005, -0.0005, 10.0, -10.0, 9.9995])),
+                          st.sampled_from([0.0005, -0.0005, 10.0, -10.0, 9.9995, 0.0, -0.0,
+                                           0.0015, -0.0025, 9.9994999, -9.9995])),
                 min_size=12, max_size=12),
        st.lists(st.sampled_from([1, -1]), min_size=12, max_size=12), st.integers(0, 1))
 def test_unrolled_command_frames_equal_the_loop_form(cur, signs, bus):
@@ -56,7 +57,11 @@ def test_unrolled_command_frames_equal_the_loop_form(cur, signs, bus):
         sys.path.pop(0)
     from firmware_py import c610
     m = c610.MotorArray(signs=signs)
-    assert m.command_frames(bus, cur) == command_frames_loop(m, bus, cur)
+    want = command_frames_loop(m, bus, cur)
+    assert m.command_frames(bus, cur) == want
+    # both forms: CPython's (math.floor, precompiled pack) and the portable one (int)
+    assert c610.MotorArray._command_frames_struct(m, bus, cur) == want
+    assert c610.MotorArray._command_frames_index(m, bus, cur) == want
 
 
 _can_ids = st.one_of(st.integers(0x201, 0x206), st.integers(0x1F0, 0x210))
@@ -96,3 +101,4 @@ def test_apply_frames_equals_drain(bus, batches, offsets):
 def test_cpython_uses_the_struct_batch_path():
     from firmware_py import c610
     assert c610.MotorArray.apply_frames is c610.MotorArray._apply_frames_struct
+    assert c610.MotorArray.command_frames is c610.MotorArray._command_frames_struct
