@@ -285,3 +285,134 @@ def all_currents(tau, dq, i_lim, i_out, scale):
                 elif i < -m:
                     i_out[j] = -m
     return sat
+
+
+# CPython (the shim stands in for ``micropython``): ``all_currents`` with its joints written
+# out, generated from the templates below - the loop form's statements, with constant
+# indices and without the loop (and with f and the one divisor a torque's sign needs, as
+# the scan's t > 0 / t < 0 branches use them). CPython runs it ~25 % faster; MicroPython
+# keeps the native loop form (nothing of this is defined there). The tests pin both forms
+# to ``leg_currents`` bit for bit.
+if micropython.__name__ != "micropython":
+    _all_currents_loop = all_currents
+
+    _AC_FIRST = """
+    w = dq[%(j)d]
+    if w >= band:
+        g = tau[%(j)d] + c_nm + b_nm * w
+        i = g / kml if g >= 0.0 else g / kpl
+    elif w <= nband:
+        g = tau[%(j)d] - c_nm + b_nm * w
+        i = g / kpl if g >= 0.0 else g / kml
+    else:
+        s = w * inv_band
+        g = tau[%(j)d] + c_nm * s + b_nm * w
+        if g >= 0.0:
+            i = g / (k - el * s)
+        else:
+            i = g / (k + el * s)
+    i_out[%(j)d] = i
+    m = i_lim[%(j)d]
+    if i > m or i < -m:
+        over |= %(bit)d
+"""
+    _AC_SCAN = """
+        t = tau[%(j)d]
+        if t > 0.0:
+            w = dq[%(j)d]
+            if w >= band:
+                f = c_nm + b_nm * w
+                x = i_lim[%(j)d] * kml
+            elif w <= nband:
+                f = -c_nm + b_nm * w
+                x = i_lim[%(j)d] * kpl
+            else:
+                s = w * inv_band
+                f = c_nm * s + b_nm * w
+                x = i_lim[%(j)d] * (k - el * s)
+            if (t + f) > x:
+                x = (x - f) / t
+                if x < a:
+                    a = x if x >= 0.0 else 0.0
+        elif t < 0.0:
+            w = dq[%(j)d]
+            if w >= band:
+                f = c_nm + b_nm * w
+                x = i_lim[%(j)d] * kpl
+            elif w <= nband:
+                f = -c_nm + b_nm * w
+                x = i_lim[%(j)d] * kml
+            else:
+                s = w * inv_band
+                f = c_nm * s + b_nm * w
+                x = i_lim[%(j)d] * (k + el * s)
+            if (t + f) < -x:
+                x = (x + f) / -t
+                if x < a:
+                    a = x if x >= 0.0 else 0.0
+"""
+    _AC_SCALED = """
+            t = tau[%(j)d] * a
+            tau[%(j)d] = t
+            w = dq[%(j)d]
+            if w >= band:
+                g = t + c_nm + b_nm * w
+                i = g / kml if g >= 0.0 else g / kpl
+            elif w <= nband:
+                g = t - c_nm + b_nm * w
+                i = g / kpl if g >= 0.0 else g / kml
+            else:
+                s = w * inv_band
+                g = t + c_nm * s + b_nm * w
+                if g >= 0.0:
+                    i = g / (k - el * s)
+                else:
+                    i = g / (k + el * s)
+            m = i_lim[%(j)d]
+            if i > m:
+                i = m
+            elif i < -m:
+                i = -m
+            i_out[%(j)d] = i
+"""
+    _AC_CLAMP = """
+            i = i_out[%(j)d]
+            m = i_lim[%(j)d]
+            if i > m:
+                i_out[%(j)d] = m
+            elif i < -m:
+                i_out[%(j)d] = -m
+"""
+
+    def _gen_all_currents():
+        src = ["def all_currents(tau, dq, i_lim, i_out, scale):\n"
+               "    inv_band = _INV_BAND\n    c_nm = C_NM\n    b_nm = B_NM_S\n"
+               "    k = K_NM_PER_A\n    el = L_NM_PER_A\n    band = SIGN_BAND_RAD_S\n"
+               "    nband = _NEG_BAND\n    kml = _K_MINUS_L\n    kpl = _K_PLUS_L\n"
+               "    over = 0\n"]
+        for j in range(12):
+            src.append(_AC_FIRST % {"j": j, "bit": 1 << (j // 3)})
+        src.append("    if not over:\n" + "".join("        scale[%d] = 1.0\n" % leg
+                                                   for leg in range(4))
+                   + "        return 0\n    sat = 0\n")
+        for leg in range(4):
+            js = range(3 * leg, 3 * leg + 3)
+            src.append("    if not over & %d:\n        scale[%d] = 1.0\n    else:\n"
+                       "        a = 1.0\n" % (1 << leg, leg))
+            src.extend(_AC_SCAN % {"j": j} for j in js)
+            src.append("        scale[%d] = a\n        if a < 1.0:\n            sat |= %d\n"
+                       % (leg, 1 << leg))
+            src.extend(_AC_SCALED % {"j": j} for j in js)
+            src.append("        else:\n")
+            src.extend(_AC_CLAMP % {"j": j} for j in js)
+        src.append("    return sat\n")
+        g = {"__name__": __name__, "_INV_BAND": _INV_BAND, "C_NM": C_NM, "B_NM_S": B_NM_S, "K_NM_PER_A": K_NM_PER_A,
+             "L_NM_PER_A": L_NM_PER_A, "SIGN_BAND_RAD_S": SIGN_BAND_RAD_S,
+             "_NEG_BAND": _NEG_BAND, "_K_MINUS_L": _K_MINUS_L, "_K_PLUS_L": _K_PLUS_L}
+        exec("".join(src), g)
+        f = g["all_currents"]
+        f.__doc__ = _all_currents_loop.__doc__
+        return f
+
+    all_currents = _gen_all_currents()
+    del _gen_all_currents, _AC_FIRST, _AC_SCAN, _AC_SCALED, _AC_CLAMP

@@ -25,20 +25,42 @@ def _bits(xs):
 @given(st.lists(_tau, min_size=12, max_size=12), st.lists(_dq, min_size=12, max_size=12),
        st.lists(_lim, min_size=12, max_size=12))
 def test_fused_saturation_path_equals_leg_currents_bit_for_bit(tau, dq, lim):
-    tau_a, out_a, scale = list(tau), [0.0] * 12, [0.0] * 4
-    mask = actuator.all_currents(tau_a, dq, lim, out_a, scale)
     tau_b, out_b = list(tau), [0.0] * 12
     want, scales = 0, []
     for leg in range(4):
         a = actuator.leg_currents(tau_b, dq, lim, out_b, 3 * leg)
         scales.append(a)
         want |= (a < 1.0) << leg
-    assert mask == want
-    assert _bits(scale) == _bits(scales)
-    assert _bits(tau_a) == _bits(tau_b)
-    assert _bits(out_a) == _bits(out_b)
-    for j in range(12):
-        assert abs(out_a[j]) <= lim[j]
+    # both forms: CPython's (joints written out) and the loop form (what MicroPython runs)
+    for fn in (actuator.all_currents, actuator._all_currents_loop):
+        tau_a, out_a, scale = list(tau), [0.0] * 12, [0.0] * 4
+        mask = fn(tau_a, dq, lim, out_a, scale)
+        assert mask == want
+        assert _bits(scale) == _bits(scales)
+        assert _bits(tau_a) == _bits(tau_b)
+        assert _bits(out_a) == _bits(out_b)
+        for j in range(12):
+            assert abs(out_a[j]) <= lim[j]
+
+
+@settings(max_examples=300)
+@given(st.lists(st.one_of(_tau, st.floats(allow_nan=True)), min_size=12, max_size=12),
+       st.lists(st.one_of(_dq, st.floats(allow_nan=True)), min_size=12, max_size=12),
+       st.lists(st.one_of(_lim, st.floats(allow_nan=True)), min_size=12, max_size=12))
+def test_written_out_saturation_path_equals_the_loop_form_for_any_floats(tau, dq, lim):
+    """NaN, infinities and huge values included (where leg_currents' reference may differ
+    from the fused path, the two fused forms must still agree bit for bit)."""
+    res = []
+    for fn in (actuator.all_currents, actuator._all_currents_loop):
+        tau_a, out_a, scale = list(tau), [0.0] * 12, [0.0] * 4
+        mask = fn(tau_a, dq, lim, out_a, scale)
+        res.append((mask, _bits(scale), _bits(tau_a), _bits(out_a)))
+    assert res[0] == res[1]
+
+
+def test_cpython_uses_the_written_out_saturation_path():
+    assert actuator.all_currents is not actuator._all_currents_loop
+    assert actuator.all_currents.__module__ == "firmware_py.actuator"
 
 
 @settings(max_examples=300)
