@@ -337,7 +337,7 @@ class QueueSerial:
 
     @property
     def in_waiting(self):
-        with self._link._cond:
+        with self._link._lock:
             return len(self._link._to_host)
 
     def read_available(self):
@@ -348,7 +348,7 @@ class QueueSerial:
             raise LinkError("QueueSerial: read on a closed port")
         if not link._to_host:
             return b""
-        with link._cond:
+        with link._lock:
             data = bytes(link._to_host)
             link._to_host.clear()
         return data
@@ -385,7 +385,7 @@ class QueueSerial:
         if not self.is_open:
             raise LinkError("QueueSerial: write on a closed port")
         data = bytes(data)
-        with self._link._cond:
+        with self._link._lock:
             self._link._to_fw.append(data)
         return len(data)
 
@@ -430,7 +430,10 @@ class QueueLink(Link):
 
     def __init__(self, seed=0, timeout=0.02, host_buffer_limit=1 << 20):
         Link.__init__(self, seed)
-        self._cond = threading.Condition()
+        # the queues' lock, taken directly on the hot paths (a C-level ``with``; the
+        # Condition's own ``with`` is a Python method around it); readers wait on _cond
+        self._lock = threading.RLock()
+        self._cond = threading.Condition(self._lock)
         self._to_fw = collections.deque()
         self._to_host = bytearray()
         self._waiting = 0         # readers blocked in QueueSerial.read (under _cond)
@@ -443,7 +446,7 @@ class QueueLink(Link):
         q = self._to_fw
         if not q:
             return None
-        with self._cond:
+        with self._lock:
             if len(q) == 1:
                 data = q.popleft()
             else:
@@ -460,7 +463,7 @@ class QueueLink(Link):
         if not data:
             return
         self.counters.bytes_to_host += len(data)
-        with self._cond:
+        with self._lock:
             room = self._limit - len(self._to_host)
             if room < len(data):
                 self.counters.bytes_to_host_dropped += len(data) - max(room, 0)
