@@ -10,8 +10,12 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <pthread.h>
+#include <sched.h>
+#include <stdatomic.h>
 #include <stdint.h>
 #include <string.h>
+#include <unistd.h>
 
 #ifndef ACCEL_SOURCE_SHA256
 #define ACCEL_SOURCE_SHA256 ""
@@ -1484,6 +1488,219 @@ fail:
     return NULL;
 }
 
+/* ---- the physics worker: MuJoCo's mj_step on the second core ------------------------------ */
+/* One thread and one request slot, no Python in it: a request is a call of the C function
+ * mj_step(m, d) of the libmujoco the mujoco package loaded (its address, and the raw mjModel*
+ * and mjData*, come from Python: ctypes and MjModel._address / MjData._address).
+ *
+ * The slot is one atomic word, generation << 2 | state (FREE, POSTED, RUNNING). Posting writes
+ * the request and publishes POSTED with the next generation. Whoever moves POSTED to RUNNING
+ * (a compare-and-swap) runs the request and publishes FREE: the worker, or the thread that
+ * needs the result (join) when the worker has not picked it up yet. So on a machine whose other
+ * core is busy the step simply runs in the caller, as it would without the worker; a join only
+ * waits for a step the worker is running. Between requests the worker spins (a lockstep run
+ * posts one every few tens of microseconds), yielding its CPU now and then, and after
+ * PW_SPIN_NS without a request it sleeps on a condition variable.
+ *
+ * The worker only touches the mjData of the request it runs; every reader of that plant's
+ * physics joins first (Plant, RobotPhysics and SimImu do; see sim_hil/plant.py). */
+typedef void (*pw_step_fn)(const void *m, void *d);
+
+#define PW_FREE 0ULL
+#define PW_POSTED 1ULL
+#define PW_RUNNING 2ULL
+#define PW_SPIN_NS 1000000LL     /* the worker sleeps after 1 ms without a request */
+#define PW_NICE_NS 20000LL       /* a spinning thread yields its CPU every 20 us */
+
+static struct {
+    pthread_mutex_t mu;
+    pthread_cond_t cv;
+    atomic_ullong word;          /* generation << 2 | state */
+    atomic_int sleeping;
+    pw_step_fn fn;               /* the request: written while FREE, read by its runner */
+    const void *m;
+    void *d;
+    int started;                 /* the thread exists (in this process) */
+    int atfork;                  /* the fork handlers are registered */
+    /* contention (the posting thread's, under the GIL): of the last PW_WINDOW requests, how
+     * many the joiner ran itself because the worker had not started them; at PW_STEALS or
+     * more, steps run in the caller for the next PW_BACKOFF requests (the worker sleeps) */
+    unsigned window_posts, window_steals;
+    unsigned long backoff_left;
+    unsigned long long posts, steals, backoffs;   /* totals (stats()) */
+} PW = {PTHREAD_MUTEX_INITIALIZER, PTHREAD_COND_INITIALIZER};
+
+#define PW_WINDOW 64
+#define PW_STEALS 16
+#define PW_BACKOFF 4096
+
+static long long pw_now_ns(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
+}
+
+static inline void pw_relax(void)
+{
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_ia32_pause();
+#elif defined(__aarch64__)
+    __asm__ __volatile__("yield");
+#endif
+}
+
+/* Run the posted request of word w if this thread wins it; 1 if it ran it, 0 if not. */
+static int pw_try_run(unsigned long long w)
+{
+    if ((w & 3ULL) != PW_POSTED)
+        return 0;
+    unsigned long long gen = w >> 2;
+    if (!atomic_compare_exchange_strong(&PW.word, &w, (gen << 2) | PW_RUNNING))
+        return 0;
+    PW.fn(PW.m, PW.d);
+    atomic_store(&PW.word, (gen << 2) | PW_FREE);
+    return 1;
+}
+
+static void *pw_main(void *arg)
+{
+    (void)arg;
+    for (;;) {
+        long long idle_since = pw_now_ns(), nice_at = idle_since + PW_NICE_NS;
+        int k = 0;
+        for (;;) {
+            unsigned long long w = atomic_load(&PW.word);
+            if ((w & 3ULL) == PW_POSTED) {
+                pw_try_run(w);
+                break;
+            }
+            pw_relax();
+            if (++k == 128) {
+                k = 0;
+                long long now = pw_now_ns();
+                if (now - idle_since > PW_SPIN_NS) {
+                    pthread_mutex_lock(&PW.mu);
+                    atomic_store(&PW.sleeping, 1);
+                    while ((atomic_load(&PW.word) & 3ULL) != PW_POSTED)
+                        pthread_cond_wait(&PW.cv, &PW.mu);
+                    atomic_store(&PW.sleeping, 0);
+                    pthread_mutex_unlock(&PW.mu);
+                    idle_since = pw_now_ns();
+                    nice_at = idle_since + PW_NICE_NS;
+                } else if (now > nice_at) {
+                    sched_yield();
+                    nice_at = now + PW_NICE_NS;
+                }
+            }
+        }
+    }
+    return NULL;
+}
+
+/* Until the request of generation gen (or any, gen == 0) is no longer in the slot: run it
+ * here if nobody has started it, else wait for its runner. */
+static int pw_finish(unsigned long long gen)
+{
+    long long t0 = 0;
+    int k = 0;
+    for (;;) {
+        unsigned long long w = atomic_load(&PW.word);
+        if ((gen != 0 && (w >> 2) != gen) || (w & 3ULL) == PW_FREE)
+            return 0;
+        if ((w & 3ULL) == PW_POSTED) {
+            if (pw_try_run(w)) {
+                PW.window_steals++;
+                PW.steals++;
+                return 1;
+            }
+            continue;
+        }
+        pw_relax();                  /* RUNNING: the worker has it */
+        if (++k == 64) {
+            k = 0;
+            long long now = pw_now_ns();
+            if (t0 == 0)
+                t0 = now;
+            else if (now - t0 > PW_NICE_NS)
+                sched_yield();       /* the worker may have been descheduled */
+        }
+    }
+}
+
+/* The step runs in the caller now (the machine's other CPU is busy: see PW_STEALS)? */
+static int pw_backing_off(void)
+{
+    if (PW.backoff_left == 0)
+        return 0;
+    PW.backoff_left--;
+    return 1;
+}
+
+/* fork(): nothing in the slot while the parent forks (the child's copy of the mjData is
+ * whole), and the child, which has no worker thread, starts its own when it needs one. */
+static void pw_prepare(void) { pw_finish(0); }
+static void pw_parent(void) {}
+static void pw_child(void)
+{
+    pthread_mutex_init(&PW.mu, NULL);
+    pthread_cond_init(&PW.cv, NULL);
+    atomic_store(&PW.sleeping, 0);
+    PW.started = 0;
+}
+
+static int pw_start(void)
+{
+    if (PW.started)
+        return 0;
+    if (!PW.atfork) {
+        if (pthread_atfork(pw_prepare, pw_parent, pw_child) != 0) {
+            PyErr_SetString(PyExc_OSError, "physics worker: pthread_atfork failed");
+            return -1;
+        }
+        PW.atfork = 1;
+    }
+    pthread_t th;
+    pthread_attr_t attr;
+    pthread_attr_init(&attr);
+    pthread_attr_setdetachstate(&attr, PTHREAD_CREATE_DETACHED);
+    int rc = pthread_create(&th, &attr, pw_main, NULL);
+    pthread_attr_destroy(&attr);
+    if (rc != 0) {
+        PyErr_Format(PyExc_OSError, "physics worker: pthread_create failed (%d)", rc);
+        return -1;
+    }
+    PW.started = 1;
+    return 0;
+}
+
+/* Post mj_step(m, d); returns its generation (> 0), or 0 with an exception set. */
+static unsigned long long pw_post(pw_step_fn fn, const void *m, void *d)
+{
+    if (pw_start() < 0)
+        return 0;
+    pw_finish(0);                /* one request at a time (another plant's, if any) */
+    if (++PW.window_posts == PW_WINDOW) {
+        if (PW.window_steals >= PW_STEALS) {
+            PW.backoff_left = PW_BACKOFF;
+            PW.backoffs++;
+        }
+        PW.window_posts = PW.window_steals = 0;
+    }
+    PW.posts++;
+    unsigned long long gen = (atomic_load(&PW.word) >> 2) + 1;
+    PW.fn = fn;
+    PW.m = m;
+    PW.d = d;
+    atomic_store(&PW.word, (gen << 2) | PW_POSTED);
+    if (atomic_load(&PW.sleeping)) {
+        pthread_mutex_lock(&PW.mu);
+        pthread_cond_signal(&PW.cv);
+        pthread_mutex_unlock(&PW.mu);
+    }
+    return gen;
+}
+
 /* ---- the fused millisecond of a robot plant on direct CAN (see accel.direct_step) ----- */
 #define DS_MAX_MOTORS 64
 #define DS_MAX_BUSES 8
@@ -1501,6 +1718,11 @@ typedef struct {
     PyObject *to_fw[DS_MAX_BUSES];  /* per bus, the reused list of frames to deliver */
     PyObject *prev_joint;         /* the bank's joint torques of the last fused step, or NULL */
     CmdMemo cmdm[DS_MAX_BUSES][CMD_MEMO];   /* per bus, its command frames' lengths */
+    pw_step_fn step_fn;           /* libmujoco's mj_step, or NULL: no asynchronous step */
+    const void *m_raw;            /* the raw mjModel* and mjData* */
+    void *d_raw;
+    int async_on;                 /* post mj_step to the worker (set_async) */
+    unsigned long long pending;   /* generation of this plant's step in the slot, or 0 */
 } DirectStep;
 
 static PyObject *s_pending, *s_in_flight, *s_tx, *s_rx, *s_rx_capacity, *s_rx_overflow,
@@ -1511,6 +1733,8 @@ static PyObject *s_pending, *s_in_flight, *s_tx, *s_rx, *s_rx_capacity, *s_rx_ov
 
 static void ds_dealloc(DirectStep *self)
 {
+    if (self->pending)           /* the worker must be done with this mjData */
+        pw_finish(self->pending);
     Py_buffer *views[5] = {&self->q, &self->dq, &self->ctrl, &self->fric, &self->imu_view};
     for (int i = 0; i < self->n_views; i++)
         PyBuffer_Release(views[i]);
@@ -1591,6 +1815,84 @@ static PyObject *float_list(const double *v, Py_ssize_t n)
     return l;
 }
 
+/* What the IMU sample after a step is: IMU_PLAIN (the plain copy of the sensors), IMU_NOISY
+ * (SimImu.update_list draws noise), IMU_NONE (the IMU has failed), or -1 on error. */
+enum { IMU_NONE = 0, IMU_PLAIN = 1, IMU_NOISY = 2 };
+
+static int ds_imu_kind(DirectStep *self)
+{
+    PyObject *imu_o = self->imu;
+    PyObject *id = ft_dict(&self->ft, imu_o);
+    PyObject *failed = fa_get(id, imu_o, s_failed);
+    if (failed == NULL)
+        return -1;
+    int is_failed = PyObject_IsTrue(failed);
+    Py_DECREF(failed);
+    if (is_failed)
+        return is_failed < 0 ? -1 : IMU_NONE;
+    PyObject *noise = fa_get(id, imu_o, s_noise);
+    if (noise == NULL)
+        return -1;
+    int noisy = PyObject_IsTrue(noise);
+    Py_DECREF(noise);
+    if (noisy < 0)
+        return -1;
+    return noisy ? IMU_NOISY : IMU_PLAIN;
+}
+
+/* The plain IMU sample from the sensors (SimImu.update_list without noise): sample,
+ * orientation_wxyz, samples += 1, _new. */
+static int ds_imu_copy(DirectStep *self)
+{
+    double imu[10];
+    PyObject *imu_o = self->imu;
+    PyObject *id = ft_dict(&self->ft, imu_o);
+    memcpy(imu, self->imu_view.buf, sizeof(imu));
+    PyObject *sample = float_list(imu, 6);
+    PyObject *quat = Py_BuildValue("(dddd)", imu[6], imu[7], imu[8], imu[9]);
+    int rc = 0;
+    if (sample == NULL || quat == NULL
+        || fa_set(id, imu_o, s_sample, sample) < 0
+        || fa_set(id, imu_o, s_orientation_wxyz, quat) < 0
+        || fa_add_long(id, imu_o, s_samples, 1) < 0
+        || fa_set(id, imu_o, s_new, Py_True) < 0)
+        rc = -1;
+    Py_XDECREF(sample);
+    Py_XDECREF(quat);
+    return rc;
+}
+
+/* Plant._sample_imu after the step: SimImu.update_list(imu_sample_list()). */
+static int ds_imu(DirectStep *self)
+{
+    int kind = ds_imu_kind(self);
+    if (kind == IMU_PLAIN)
+        return ds_imu_copy(self);
+    if (kind == IMU_NOISY) {
+        double imu[10];
+        memcpy(imu, self->imu_view.buf, sizeof(imu));
+        PyObject *v = float_list(imu, 10);
+        PyObject *r = v ? PyObject_CallMethodOneArg(self->imu, s_update_list, v) : NULL;
+        Py_XDECREF(v);
+        if (r == NULL)
+            return -1;
+        Py_DECREF(r);
+        return 0;
+    }
+    return kind;          /* IMU_NONE (0) or -1 */
+}
+
+/* Wait for this plant's step in flight, then make its IMU sample (the plain copy). */
+static int ds_join(DirectStep *self)
+{
+    unsigned long long t = self->pending;
+    if (t == 0)
+        return 0;
+    pw_finish(t);
+    self->pending = 0;
+    return ds_imu_copy(self);
+}
+
 /* run(t0_us) -> True after the whole millisecond (Plant.step's work), False when it does not
  * apply (a bus not idle at t0, or command frames bus_stream does not stream): then nothing
  * has changed and the caller takes the Python path. */
@@ -1600,7 +1902,7 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
     w.n = 0;
     const FastTab *ft = &self->ft;
     PyObject *sent[DS_MAX_BUSES], *txs[DS_MAX_BUSES];
-    double qa[DS_MAX_MOTORS], dqa[DS_MAX_MOTORS], imu[10];
+    double qa[DS_MAX_MOTORS], dqa[DS_MAX_MOTORS];
     const Py_ssize_t n = self->n, n_bus = self->n_bus;
     double t0d;
     if (!PyLong_CheckExact(t0_obj)) {
@@ -1608,6 +1910,8 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
         return NULL;
     }
     if (as_double(t0_obj, &t0d) < 0)
+        return NULL;
+    if (self->pending && ds_join(self) < 0)      /* the last step, if still in flight */
         return NULL;
     /* 1. does the fused step apply? (no state changes before this is settled) */
     for (Py_ssize_t b = 0; b < n_bus; b++) {
@@ -1784,6 +2088,28 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
         || put_doubles(&self->fric, level, "the friction levels") < 0)
         goto fail;
     {
+        /* asynchronous when enabled and the IMU sample that follows is the plain copy (IMU
+         * not failed, no noise): that copy is then made when the step is joined */
+        int plain = 0;
+        if (self->async_on && !pw_backing_off()) {
+            int kind = ds_imu_kind(self);
+            if (kind < 0)
+                goto fail;
+            plain = kind == IMU_PLAIN;
+        }
+        if (plain) {
+            /* 6. the plant's clock (before the step is posted: nothing fails after it) */
+            PyObject *pd = ft_dict(ft, self->plant);
+            if (fa_set(pd, self->plant, s_t_us, t1_obj) < 0
+                || fa_add_long(pd, self->plant, s_steps, 1) < 0)
+                goto fail;
+            unsigned long long ticket = pw_post(self->step_fn, self->m_raw, self->d_raw);
+            if (ticket == 0)
+                goto fail;
+            self->pending = ticket;
+            own_release(&w);
+            Py_RETURN_TRUE;
+        }
         PyObject *margs[2] = {self->model, self->data};
         PyObject *r = PyObject_Vectorcall(self->mj_step, margs, 2, NULL);
         if (r == NULL)
@@ -1798,40 +2124,8 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
             goto fail;
     }
     /* 7. Plant._sample_imu: SimImu.update_list(imu_sample_list()) */
-    {
-        PyObject *imu_o = self->imu;
-        PyObject *id = ft_dict(ft, imu_o);
-        PyObject *failed = own(&w, fa_get(id, imu_o, s_failed));
-        if (failed == NULL)
-            goto fail;
-        int is_failed = PyObject_IsTrue(failed);
-        if (is_failed < 0)
-            goto fail;
-        if (!is_failed) {
-            memcpy(imu, self->imu_view.buf, sizeof(imu));
-            PyObject *noise = own(&w, fa_get(id, imu_o, s_noise));
-            int noisy = noise ? PyObject_IsTrue(noise) : -1;
-            if (noisy < 0)
-                goto fail;
-            if (noisy) {
-                PyObject *v = own(&w, float_list(imu, 10));
-                PyObject *r = v ? PyObject_CallMethodOneArg(imu_o, s_update_list, v) : NULL;
-                if (r == NULL)
-                    goto fail;
-                Py_DECREF(r);
-            } else {
-                PyObject *sample = own(&w, float_list(imu, 6));
-                PyObject *quat = own(&w, Py_BuildValue("(dddd)", imu[6], imu[7], imu[8],
-                                                       imu[9]));
-                if (sample == NULL || quat == NULL
-                    || fa_set(id, imu_o, s_sample, sample) < 0
-                    || fa_set(id, imu_o, s_orientation_wxyz, quat) < 0
-                    || fa_add_long(id, imu_o, s_samples, 1) < 0
-                    || fa_set(id, imu_o, s_new, Py_True) < 0)
-                    goto fail;
-            }
-        }
-    }
+    if (ds_imu(self) < 0)
+        goto fail;
     own_release(&w);
     Py_RETURN_TRUE;
 decline:
@@ -1842,10 +2136,56 @@ fail:
     return NULL;
 }
 
+static PyObject *ds_join_py(DirectStep *self, PyObject *unused)
+{
+    if (self->pending && ds_join(self) < 0)
+        return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *ds_set_async(DirectStep *self, PyObject *on_obj)
+{
+    int on = PyObject_IsTrue(on_obj);
+    if (on < 0)
+        return NULL;
+    if (on && self->step_fn == NULL) {
+        PyErr_SetString(PyExc_ValueError,
+                        "direct_step.set_async: built without the mj_step address");
+        return NULL;
+    }
+    int prev = self->async_on;
+    if (!on && self->pending && ds_join(self) < 0)
+        return NULL;
+    self->async_on = on;
+    return PyBool_FromLong(prev);
+}
+
+static PyObject *ds_get_pending(DirectStep *self, void *closure)
+{
+    return PyBool_FromLong(self->pending != 0);
+}
+
+static PyObject *ds_get_async_capable(DirectStep *self, void *closure)
+{
+    return PyBool_FromLong(self->step_fn != NULL);
+}
+
+static PyGetSetDef ds_getset[] = {
+    {"pending", (getter)ds_get_pending, NULL,
+     "True while this plant's last mj_step is still running on the worker.", NULL},
+    {"async_capable", (getter)ds_get_async_capable, NULL,
+     "True if built with the mj_step address (set_async can be turned on).", NULL},
+    {NULL, NULL, NULL, NULL, NULL}};
+
 static PyMethodDef ds_methods[] = {
     {"run", (PyCFunction)ds_run, METH_O,
      "run(t0_us) -> True after the plant's whole millisecond, False (nothing changed) when "
      "the fused step does not apply."},
+    {"join", (PyCFunction)ds_join_py, METH_NOARGS,
+     "join(): wait for the step in flight, if any, and make its IMU sample."},
+    {"set_async", (PyCFunction)ds_set_async, METH_O,
+     "set_async(on) -> previous: post mj_step to the physics worker (on) or run it in the "
+     "call (off; joins first)."},
     {NULL, NULL, 0, NULL}};
 
 static PyTypeObject DirectStepType = {
@@ -1856,6 +2196,7 @@ static PyTypeObject DirectStepType = {
     .tp_flags = Py_TPFLAGS_DEFAULT,
     .tp_doc = "The fused millisecond of a robot plant on direct CAN (accel.direct_step).",
     .tp_methods = ds_methods,
+    .tp_getset = ds_getset,
 };
 
 /* The fast table of a DirectStep: the bank, each bus's timing and every C610 of the plans,
@@ -1909,8 +2250,21 @@ static int get_view(PyObject *o, Py_buffer *view, int writable, Py_ssize_t n, co
  *             step_us) -> DirectStep */
 static PyObject *py_direct_step(PyObject *self_mod, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 22) {
-        PyErr_SetString(PyExc_TypeError, "direct_step takes 22 arguments");
+    if (nargs != 22 && nargs != 25) {
+        PyErr_SetString(PyExc_TypeError, "direct_step takes 22 or 25 arguments");
+        return NULL;
+    }
+    /* optional: the addresses of libmujoco's mj_step and of the raw mjModel / mjData (the
+     * asynchronous step; 0: none) */
+    void *addr[3] = {NULL, NULL, NULL};
+    for (int i = 0; nargs == 25 && i < 3; i++) {
+        addr[i] = PyLong_AsVoidPtr(args[22 + i]);
+        if (addr[i] == NULL && PyErr_Occurred())
+            return NULL;
+    }
+    if ((addr[0] == NULL) != (addr[1] == NULL) || (addr[0] == NULL) != (addr[2] == NULL)) {
+        PyErr_SetString(PyExc_ValueError,
+                        "direct_step: mj_step, model and data addresses: all or none");
         return NULL;
     }
     PyObject *signs = args[20];
@@ -1955,6 +2309,11 @@ static PyObject *py_direct_step(PyObject *self_mod, PyObject *const *args, Py_ss
     for (int b = 0; b < DS_MAX_BUSES; b++)
         ds->to_fw[b] = NULL;
     ds->prev_joint = NULL;
+    ds->step_fn = (pw_step_fn)addr[0];
+    ds->m_raw = addr[1];
+    ds->d_raw = addr[2];
+    ds->async_on = 0;
+    ds->pending = 0;
     for (int b = 0; b < DS_MAX_BUSES; b++)
         for (int i = 0; i < CMD_MEMO; i++)
             ds->cmdm[b][i].id = -1;
@@ -2112,6 +2471,21 @@ static PyObject *py_frame_body(PyObject *self, PyObject *const *args, Py_ssize_t
     return res;
 }
 
+static PyObject *py_async_stats(PyObject *self, PyObject *unused)
+{
+    return Py_BuildValue("{s:K,s:K,s:K,s:k,s:i}", "posts", PW.posts, "steals", PW.steals,
+                         "backoffs", PW.backoffs, "backoff_left", PW.backoff_left,
+                         "worker", PW.started);
+}
+
+static PyObject *py_async_reset(PyObject *self, PyObject *unused)
+{
+    pw_finish(0);
+    PW.window_posts = PW.window_steals = 0;
+    PW.backoff_left = 0;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"frame_bits", (PyCFunction)(void (*)(void))py_frame_bits, METH_FASTCALL,
      "frame_bits(can_id, data) -> bits on the wire of a standard data frame (0..8 bytes)."},
@@ -2127,6 +2501,11 @@ static PyMethodDef methods[] = {
      "put_f64(buffer, values): buffer[:] = values for a C-contiguous float64 buffer."},
     {"direct_step", (PyCFunction)(void (*)(void))py_direct_step, METH_FASTCALL,
      "The fused millisecond of a robot plant on direct CAN (see sim_hil.accel.direct_step)."},
+    {"async_stats", (PyCFunction)py_async_stats, METH_NOARGS,
+     "async_stats() -> the physics worker's counters: posts, steals (run by the joiner), "
+     "backoffs, backoff_left, worker (the thread exists)."},
+    {"async_reset", (PyCFunction)py_async_reset, METH_NOARGS,
+     "async_reset(): forget the contention window and any backoff (for tests)."},
     {"frame_body", (PyCFunction)(void (*)(void))py_frame_body, METH_FASTCALL,
      "frame_body(data, body_len, max_stuffed, crc_residue, f32_start, f32_end) -> None or "
      "(body, finite) (see sim_hil.accel.frame_body)."},

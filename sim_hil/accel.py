@@ -13,6 +13,8 @@ scenarios). Policy stays in the callers: fault paths, the general arbitration pa
     accel.kernels()          # the namespace in use: frame_bits, feedback_values,
                              # bus_stream, apply_commands, bank_advance, put_f64
     accel.set_backend("python" | "c")   # for tests and benchmarks; returns the previous
+    accel.async_step_address()          # libmujoco's mj_step for the physics worker, or None
+                                        # (accel.ASYNC_ERROR says why)
 
 ``PUPPER_SIM_ACCEL=0`` in the environment selects the references at import.
 
@@ -406,6 +408,64 @@ if native is not None and not ENV_DISABLED:
 else:
     BACKEND = "python"
     _active = reference
+
+
+def _mujoco_step_address():
+    """(address of the C function mj_step in the libmujoco the mujoco package loaded, None),
+    or (None, why not)."""
+    try:
+        import ctypes
+        import glob
+
+        import mujoco
+        libs = sorted(glob.glob(os.path.join(os.path.dirname(mujoco.__file__), "libmujoco.so*")))
+        if not libs:
+            return None, "no libmujoco.so beside the mujoco package"
+        lib = ctypes.CDLL(libs[-1])      # the library mujoco loaded: the same handle
+        lib.mj_version.restype = ctypes.c_int
+        if lib.mj_version() != mujoco.mj_version():
+            return None, "%s is not the libmujoco the bindings use" % libs[-1]
+        return ctypes.cast(lib.mj_step, ctypes.c_void_p).value, None
+    except (ImportError, OSError, AttributeError) as e:
+        return None, "mj_step not found (%s)" % e
+
+
+def async_step_address():
+    """The physics worker's mj_step address, or None: then ``Plant.set_async`` does
+    nothing. None without the C kernels, with ``PUPPER_SIM_ASYNC=0``, or with fewer than
+    two CPUs to run on (the worker would only take turns with the main thread);
+    ``ASYNC_ERROR`` says why."""
+    global ASYNC_ERROR
+    if BACKEND != "c":
+        ASYNC_ERROR = "the C kernels are not in use"
+        return None
+    if os.environ.get("PUPPER_SIM_ASYNC", "").strip() == "0":
+        ASYNC_ERROR = "PUPPER_SIM_ASYNC=0"
+        return None
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    if cpus < 2:
+        ASYNC_ERROR = "one CPU to run on"
+        return None
+    if _STEP_ADDR[0] is None and _STEP_ADDR[1] is None:
+        _STEP_ADDR[:] = _mujoco_step_address()
+    ASYNC_ERROR = _STEP_ADDR[1]
+    return _STEP_ADDR[0]
+
+
+_STEP_ADDR = [None, None]     # (address, why not), looked up once
+ASYNC_ERROR = None
+
+
+def native_module():
+    """The compiled module ``sim_hil._accel`` (None when not available): the physics
+    worker's ``async_stats()`` and ``async_reset()``."""
+    if native is None:
+        return None
+    from . import _accel
+    return _accel
 
 
 def kernels(backend=None):

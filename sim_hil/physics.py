@@ -240,12 +240,47 @@ class RobotPhysics:
     ``q``/``dq`` are views of the 12 joint positions/velocities (physical convention of
     ``firmware_py.robot``); ``step(joint_torque_nm, friction_level_nm)`` applies the motor
     torques (actuator ctrl) and the dry-friction limits (joint frictionloss) and advances 1 ms.
+
+    ``model``, ``data``, ``q`` and ``dq`` first call ``_sync`` when the plant has set it: the
+    plant's asynchronous step (``Plant.set_async``) may still be running MuJoCo's mj_step on
+    another thread, and ``_sync`` waits for it. Do not keep views of ``data`` across plant
+    steps; take them anew (the methods here do).
     """
 
+    _sync = None        # set by the plant: waits for a step in flight (see the class doc)
+
+    @property
+    def model(self):
+        s = self._sync
+        if s is not None:
+            s()
+        return self._model
+
+    @property
+    def data(self):
+        s = self._sync
+        if s is not None:
+            s()
+        return self._data
+
+    @property
+    def q(self):
+        s = self._sync
+        if s is not None:
+            s()
+        return self._q
+
+    @property
+    def dq(self):
+        s = self._sync
+        if s is not None:
+            s()
+        return self._dq
+
     def __init__(self, initial="lying", floor_tilt_rad=(0.0, 0.0), obstacles=()):
-        self.model = mujoco.MjModel.from_xml_string(robot_mjcf(floor_tilt_rad, obstacles))
-        _speed_flags(self.model)
-        self.data = mujoco.MjData(self.model)
+        self._model = mujoco.MjModel.from_xml_string(robot_mjcf(floor_tilt_rad, obstacles))
+        _speed_flags(self._model)
+        self._data = mujoco.MjData(self._model)
         m = self.model
         self.qadr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]
                               for n in JOINT_NAMES])
@@ -255,8 +290,8 @@ class RobotPhysics:
         if not (np.array_equal(self.qadr, np.arange(7, 19))
                 and np.array_equal(self.dadr, np.arange(6, 18))):
             raise SimError("unexpected joint layout in the generated MJCF")
-        self.q = self.data.qpos[7:19]
-        self.dq = self.data.qvel[6:18]
+        self._q = self._data.qpos[7:19]
+        self._dq = self._data.qvel[6:18]
         self._frictionloss = self.model.dof_frictionloss[6:18]
         self._ctrl = self.data.ctrl
         self._put = accel.kernels().put_f64
@@ -358,6 +393,9 @@ class RobotPhysics:
 
     def imu_sample_list(self):
         """[gyro x3, specific force x3, quat w,x,y,z] as floats (see ``imu_sample``)."""
+        s = self._sync
+        if s is not None:
+            s()
         return self._imu_view.tolist()
 
     def joint_friction_nm(self):
@@ -549,8 +587,13 @@ class SimImu:
         self.samples += 1
         self._new = True
 
+    _sync = None        # set by the plant: waits for its step in flight (Plant.set_async)
+
     def read(self, out):
         """Fill out[0:6] with the latest sample; True if it is new since the last read."""
+        s = self._sync
+        if s is not None:
+            s()
         if not self._new:
             return False
         s = self.sample

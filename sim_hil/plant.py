@@ -164,7 +164,7 @@ class Plant:
         self._deliver_many = getattr(self._transport, "deliver_many", None)
         self._timing = [canbus.CanBusTiming(b, seed=int(seeds[1]) + b)
                         for b in range(robot.NUM_BUSES)]
-        self.imu = physics.SimImu(seed=int(seeds[2]), noise=imu_noise)
+        self._imu = physics.SimImu(seed=int(seeds[2]), noise=imu_noise)
         self._t_us = 0
         self.steps = 0
         self.unknown_frames = 0
@@ -235,13 +235,24 @@ class Plant:
         self._all_clean = True
         self._sample_imu()
         self._closed = False
-        self._direct = self._make_direct_step()
+        self._install_direct_step(self._make_direct_step())
+
+    def _install_direct_step(self, ds):
+        """Use ``ds`` (a ``_make_direct_step`` result, or None) for ``step``; with the
+        asynchronous step possible, its ``join`` becomes the physics' and the IMU's sync."""
+        self._ds = ds
+        self._direct = ds.run if ds is not None else None
+        self._sync = ds.join if ds is not None and ds.async_capable else None
+        if self._robot is not None:
+            self._robot._sync = self._sync
+        self._imu._sync = self._sync
 
     def _make_direct_step(self):
-        """``run(t0_us)`` of the fused C millisecond (``accel.direct_step``: the whole of
-        ``step`` in one call while both buses are idle at t0 and no controller is faulted;
-        False when it does not apply), or None: dyno scene, another transport, or the
-        Python references."""
+        """The fused C millisecond (``accel.direct_step``; its ``run(t0_us)`` does the whole
+        of ``step`` in one call while both buses are idle at t0 and no controller is
+        faulted, False when it does not apply), or None: dyno scene, another transport, or
+        the Python references. With ``accel.async_step_address()`` it can also post mj_step
+        to the physics worker (``set_async``)."""
         k = self._k
         r = self._robot
         t = self._transport
@@ -249,11 +260,41 @@ class Plant:
                 or type(t) is not canbus.DirectTransport
                 or self._bank._bank_advance is not k.bank_advance or r._put is not k.put_f64):
             return None
-        return k.direct_step(
-            self, r.q, r.dq, r._ctrl, r._frictionloss, r._imu_view, physics.mujoco.mj_step,
-            r.model, r.data, self.imu, self._bank, list(t.firmware_buses), self._timing,
-            self._fb_min, self._bus_fb, self._fb_memo, _CMD, self._routes, self._bank.dt_s,
-            _MAX_MA, self._sign_l, STEP_US).run
+        args = [self, r.q, r.dq, r._ctrl, r._frictionloss, r._imu_view, physics.mujoco.mj_step,
+                r.model, r.data, self._imu, self._bank, list(t.firmware_buses), self._timing,
+                self._fb_min, self._bus_fb, self._fb_memo, _CMD, self._routes, self._bank.dt_s,
+                _MAX_MA, self._sign_l, STEP_US]
+        addr = accel.async_step_address()
+        if addr is not None:
+            args += [addr, r.model._address, r.data._address]
+        return k.direct_step(*args)
+
+    # ---- the asynchronous step ---------------------------------------------------------
+    def set_async(self, on):
+        """Let ``step`` return while MuJoCo's mj_step of that millisecond still runs on the
+        physics worker thread (the second core), so that what comes next (the host, the
+        firmware's CAN feedback, which was sampled before the step) overlaps it; returns the
+        previous setting. Everything that reads the physics waits for it first: ``state``,
+        ``physics`` (and the ``RobotPhysics`` accessors), ``imu`` and the IMU's ``read``, the
+        next ``step``, ``close``; so results are bit for bit those of the synchronous step.
+        A no-op returning False when the fused C step or ``accel.async_step_address()`` is
+        unavailable. ``Emulator.run_for`` turns it on for its lockstep loop."""
+        ds = self._ds
+        if ds is None or not ds.async_capable:
+            return False
+        return ds.set_async(bool(on))
+
+    def join(self):
+        """Wait for the asynchronous step in flight, if any (see ``set_async``)."""
+        if self._sync is not None:
+            self._sync()
+
+    @property
+    def imu(self):
+        """The firmware's IMU interface (``SimImu``: ``read(out) -> bool``)."""
+        if self._sync is not None:
+            self._sync()
+        return self._imu
 
     def _check_faults(self):
         self._fault_epoch = c610_virtual.fault_epoch()
@@ -279,6 +320,8 @@ class Plant:
         if direct is not None and self._all_clean and \
                 self._fault_epoch == _FAULT_EPOCH[0] and direct(self._t_us):
             return          # the fused C millisecond (see _make_direct_step)
+        if self._sync is not None:
+            self._sync()    # (run() joined already; a fault or a busy bus skips it)
         t0 = self._t_us
         t1 = t0 + STEP_US
         timing = self._timing
@@ -420,9 +463,9 @@ class Plant:
 
     def _sample_imu(self):
         if self._robot is not None:
-            self.imu.update_list(self._robot.imu_sample_list())
+            self._imu.update_list(self._robot.imu_sample_list())
         else:
-            self.imu.update((0.0, 0.0, 0.0), (0.0, 0.0, physics.GRAVITY_M_S2))
+            self._imu.update((0.0, 0.0, 0.0), (0.0, 0.0, physics.GRAVITY_M_S2))
 
     def run(self, seconds):
         """Advance ``seconds`` of simulated time with no firmware (the motors hold their
@@ -433,6 +476,8 @@ class Plant:
     # ---- observation ------------------------------------------------------------------
     def state(self):
         """A ``PlantState`` snapshot (see its docstring for frames and conventions)."""
+        if self._sync is not None:
+            self._sync()
         bank = self._bank
         cur = [0.0] * _NJ
         setp = [0.0] * _NJ
@@ -524,10 +569,13 @@ class Plant:
     @property
     def physics(self):
         """The ``RobotPhysics`` (flat) or ``DynoPhysics`` (dyno) underneath."""
+        if self._sync is not None:
+            self._sync()
         return self._robot if self._robot is not None else self._dyno
 
     def close(self):
         if not self._closed:
+            self.set_async(False)         # (joins a step in flight)
             self._closed = True
             self._transport.close()
 

@@ -307,6 +307,9 @@ class Emulator:
         self._rt = _LatenessLog()
         self._rt_error = None
         self.wall_s = 0.0
+        # run_for lets MuJoCo's step overlap the next tick on the second core when it can
+        # (Plant.set_async; the same results); False: always step synchronously
+        self.async_step = True
         self.started_at = None
         # (tick, mode name, status) at every change; bounded for long real-time sessions
         self.mode_changes = collections.deque(maxlen=MODE_LOG_LENGTH)
@@ -407,24 +410,48 @@ class Emulator:
     def run_for(self, seconds, controller=None):
         """Lockstep for ``seconds`` of simulated time. Before each tick the lockstep host
         (queue link) is polled and ``controller(emu)`` called; it may return True to stop
-        early. Returns the number of ticks run."""
+        early. Returns the number of ticks run.
+
+        With ``async_step`` (the default) and a plant that can (``Plant.set_async``: the C
+        kernels and two CPUs), MuJoCo's step of each millisecond runs on the second core
+        while the host is polled, the controller called and the firmware's next tick reads
+        its CAN feedback; whatever reads the physics waits for it, so the results are those
+        of the synchronous step bit for bit. The controller is called during the step only
+        if it has ``async_safe = True``: it promises to read the plant only through its
+        accessors (``emu.plant.state()``, ``emu.plant.physics...`` taken anew each tick),
+        never through MuJoCo arrays it kept from an earlier tick; otherwise the step is
+        joined before each call."""
         n = int(round(float(seconds) / TICK_S))
         if n < 0:
             raise EmulatorError("run_for: seconds must be >= 0, got %r" % (seconds,))
         if self._thread is not None:
             raise EmulatorError("run_for: the real-time runner is going; stop() it first")
         host = self.host
+        plant = self.plant
+        # the plant's asynchronous step: MuJoCo's mj_step of each millisecond on the second
+        # core while the host and the firmware's next tick start (Plant.set_async; results
+        # are the same bit for bit)
+        async_prev = plant.set_async(self.async_step) if hasattr(plant, "set_async") else None
         t0 = time.perf_counter()
         done = 0
         try:
+            # a controller not marked async_safe may read the physics any way it likes (also
+            # through MuJoCo arrays it kept): the step in flight is joined before it runs
+            join = None if getattr(controller, "async_safe", False) else getattr(
+                plant, "join", None)
             for _ in range(n):
                 if host is not None:
                     host.poll()
-                if controller is not None and controller(self):
-                    break
+                if controller is not None:
+                    if join is not None:
+                        join()
+                    if controller(self):
+                        break
                 self.step()
                 done += 1
         finally:
+            if async_prev is not None:
+                plant.set_async(async_prev)         # (joins the last step)
             self.wall_s += time.perf_counter() - t0
         if host is not None:
             host.poll()
@@ -603,6 +630,13 @@ class StandController:
         self._sent_ms = -10 ** 9
         self._deadline = None
         self.stop_commanding = False
+
+    @property
+    def async_safe(self):
+        """True when ``after`` is None or async_safe itself: this controller reads the
+        emulator only through the host and the tick count, so ``Emulator.run_for`` may call
+        it while the plant's last step is still in flight (see ``Plant.set_async``)."""
+        return True if self.after is None else bool(getattr(self.after, "async_safe", False))
 
     def _event(self, emu, what):
         self.log.append((emu.ticks, what))

@@ -396,7 +396,7 @@ def test_the_fused_step_uses_attribute_access_where_a_type_defines_a_descriptor(
         c.__class__ = CountingC610
         c.setpoint_ma = sp
         CountingTiming.sets = CountingC610.sets = 0
-        p._direct = p._make_direct_step()
+        p._install_direct_step(p._make_direct_step())
         fused = []
         run = p._direct
         p._direct = lambda t0: fused.append(run(t0)) or fused[-1]

@@ -536,7 +536,7 @@ def test_direct_step_refuses_bad_construction():
             ({"mj_step": 3}, TypeError, "mj_step must be callable")):
         with pytest.raises(exc, match=text):
             accel.native.direct_step(*args(**over))
-    with pytest.raises(TypeError, match="22 arguments"):
+    with pytest.raises(TypeError, match="22 or 25 arguments"):
         accel.native.direct_step(*args()[:-1])
     p.close()
 
