@@ -124,3 +124,50 @@ def test_cpython_uses_the_struct_batch_path():
     from firmware_py import c610
     assert c610.MotorArray.apply_frames is c610.MotorArray._apply_frames_struct
     assert c610.MotorArray.command_frames is c610.MotorArray._command_frames_struct
+
+
+_q = st.one_of(st.floats(-3.0, 3.0), st.floats(allow_nan=True),
+               st.sampled_from([0.0, -0.0, -1.5, 1.5]))
+_arr12 = st.lists(_q, min_size=12, max_size=12)
+
+
+@settings(max_examples=300)
+@given(st.lists(_arr12, min_size=7, max_size=7))
+def test_written_out_joint_pd_equals_the_loop_form(a):
+    from firmware_py import control
+    tau_a, tau_b = [0.0] * 12, [0.0] * 12
+    control.joint_pd(a[0], a[1], tuple(a[2]), tuple(a[3]), tuple(a[4]), tuple(a[5]),
+                     tuple(a[6]), tau_a)
+    control._joint_pd_loop(a[0], a[1], tuple(a[2]), tuple(a[3]), tuple(a[4]), tuple(a[5]),
+                           tuple(a[6]), tau_b)
+    assert _bits(tau_a) == _bits(tau_b)
+
+
+@settings(max_examples=300)
+@given(q=_arr12, dq=_arr12, tau=_arr12,
+       lims=st.lists(st.tuples(st.floats(-2.0, 0.5), st.floats(-0.5, 2.0)), min_size=12,
+                     max_size=12),
+       inside=st.booleans())
+def test_limit_positions_pretest_equals_the_loop(q, dq, tau, lims, inside):
+    """CPython's limit_positions (a straight-line in-limits test, then the loop) changes the
+    torques and latches POSITION_LIMIT faults exactly as the loop alone."""
+    from firmware_py import config, safety
+    if inside:                       # mostly inside: the common case, and at the bounds
+        q = [min(max(x, lo), hi) if x == x else x for x, (lo, hi) in zip(q, lims)]
+    out = []
+    for fn in (safety.Safety.limit_positions, safety.Safety._limit_positions_loop):
+        s = safety.Safety(config.Config())
+        s.config.q_min = [lo for lo, _ in lims]
+        s.config.q_max = [hi for _, hi in lims]
+        t = list(tau)
+        fn(s, q, dq, t)
+        fn(s, q, dq, t)              # a second call: faults already reported
+        out.append((_bits(t), s.status, s.fq_n, s.fq_joint[:s.fq_n],
+                    _bits(s.fq_value[:s.fq_n]), list(s.joint_masks)))
+    assert out[0] == out[1]
+
+
+def test_cpython_uses_the_written_out_control_paths():
+    from firmware_py import control, safety
+    assert control.joint_pd is not control._joint_pd_loop
+    assert safety.Safety.limit_positions is not safety.Safety._limit_positions_loop
