@@ -197,6 +197,11 @@ class TrotAfterStand:
     """Lockstep host behaviour after the stand: the trot planner's JOINT_PD targets at its
     own period (default 10 ms), forward speed ``vx``."""
 
+    #: It reads the emulator only through the tick count, the host and ``plant.state()``
+    #: (which waits for a plant step in flight), so ``Emulator.run_for`` may call it while
+    #: the plant's last step is still running (see ``StandController.async_safe``).
+    async_safe = True
+
     def __init__(self, vx=0.3, kp=14.0, kd=0.5):
         from host_sdk.planner.trot import MotionCommand, TrotPlanner
         self.planner = TrotPlanner()
@@ -240,16 +245,18 @@ def scripted_run(seconds, firmware="cpython", can="direct", seed=0, vx=0.3, stan
         remaining = float(seconds)
         heights = {"min": float("inf")}
 
-        # The base height only: the physics' base position (what plant.state().base_pos
-        # is built from) instead of a whole PlantState snapshot every 10 ticks (~47 us).
-        base_pos = emu.plant.physics.base_pos
-
         def controller(e):
             ctl(e)
             if e.ticks % 10 == 0:
-                z = float(base_pos()[2])
+                # The base height only: the physics' base position (what
+                # plant.state().base_pos is built from) instead of a whole PlantState
+                # snapshot (~47 us); plant.physics waits for a plant step in flight.
+                z = float(e.plant.physics.base_pos()[2])
                 if z < heights["min"] and ctl.phase == "after":
                     heights["min"] = z
+
+        # It reads the plant only through plant.physics taken anew (see Emulator.run_for).
+        controller.async_safe = getattr(ctl, "async_safe", False)
 
         while remaining > 1e-9:
             step = min(chunk, remaining)
