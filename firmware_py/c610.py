@@ -446,36 +446,8 @@ class MotorArray:
               else (-int(0.5 - v) if v > -10000.0 else -10000))
         return struct.pack(">hhhh", s0, s1, s2, s3), struct.pack(">hhhh", s4, s5, 0, 0)
 
-    # CPython's variant (defined only there: nothing more on a MicroPython heap)
+    # CPython: its form (``firmware_py._cpython``, which MicroPython never compiles)
     if _S_CMD is not None:
+        from firmware_py._cpython import command_frames as _command_frames_struct
         _command_frames_index = command_frames
-
-        def _command_frames_struct(self, bus, current_a):
-            """``command_frames`` for runtimes with ``struct.Struct`` (CPython): the same
-            frames; ``math.floor`` of the positive ``v + 0.5`` / ``0.5 - v`` (equal to ``int``
-            there, and a cheaper call) and the precompiled pack."""
-            b = bus * 6
-            km = self.k_ma
-            fl = math.floor
-            v = current_a[b] * km[b]
-            s0 = ((fl(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-                  else (-fl(0.5 - v) if v > -10000.0 else -10000))
-            v = current_a[b + 1] * km[b + 1]
-            s1 = ((fl(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-                  else (-fl(0.5 - v) if v > -10000.0 else -10000))
-            v = current_a[b + 2] * km[b + 2]
-            s2 = ((fl(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-                  else (-fl(0.5 - v) if v > -10000.0 else -10000))
-            v = current_a[b + 3] * km[b + 3]
-            s3 = ((fl(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-                  else (-fl(0.5 - v) if v > -10000.0 else -10000))
-            v = current_a[b + 4] * km[b + 4]
-            s4 = ((fl(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-                  else (-fl(0.5 - v) if v > -10000.0 else -10000))
-            v = current_a[b + 5] * km[b + 5]
-            s5 = ((fl(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-                  else (-fl(0.5 - v) if v > -10000.0 else -10000))
-            pack = _S_CMD.pack
-            return pack(s0, s1, s2, s3), pack(s4, s5, 0, 0)
-
         command_frames = _command_frames_struct

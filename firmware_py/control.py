@@ -61,24 +61,14 @@ def joint_pd(q, dq, q_ref, dq_ref, kp, kd, tau_ff, tau):
         tau[j] = kp[j] * (q_ref[j] - q[j]) + kd[j] * (dq_ref[j] - dq[j]) + tau_ff[j]
 
 
-# CPython (the shim stands in for ``micropython``): the same law with the joints written
-# out (constant indices, no loop: ~15 % faster there); MicroPython keeps the native loop.
+# CPython (the shim stands in for ``micropython``): the law with the joints written out
+# (``firmware_py._cpython``, which MicroPython never compiles); MicroPython: the native loop.
 if micropython.__name__ != "micropython":
-    _joint_pd_loop = joint_pd
+    from firmware_py._cpython import joint_pd as _joint_pd_written_out
 
-    def joint_pd(q, dq, q_ref, dq_ref, kp, kd, tau_ff, tau):
-        tau[0] = kp[0] * (q_ref[0] - q[0]) + kd[0] * (dq_ref[0] - dq[0]) + tau_ff[0]
-        tau[1] = kp[1] * (q_ref[1] - q[1]) + kd[1] * (dq_ref[1] - dq[1]) + tau_ff[1]
-        tau[2] = kp[2] * (q_ref[2] - q[2]) + kd[2] * (dq_ref[2] - dq[2]) + tau_ff[2]
-        tau[3] = kp[3] * (q_ref[3] - q[3]) + kd[3] * (dq_ref[3] - dq[3]) + tau_ff[3]
-        tau[4] = kp[4] * (q_ref[4] - q[4]) + kd[4] * (dq_ref[4] - dq[4]) + tau_ff[4]
-        tau[5] = kp[5] * (q_ref[5] - q[5]) + kd[5] * (dq_ref[5] - dq[5]) + tau_ff[5]
-        tau[6] = kp[6] * (q_ref[6] - q[6]) + kd[6] * (dq_ref[6] - dq[6]) + tau_ff[6]
-        tau[7] = kp[7] * (q_ref[7] - q[7]) + kd[7] * (dq_ref[7] - dq[7]) + tau_ff[7]
-        tau[8] = kp[8] * (q_ref[8] - q[8]) + kd[8] * (dq_ref[8] - dq[8]) + tau_ff[8]
-        tau[9] = kp[9] * (q_ref[9] - q[9]) + kd[9] * (dq_ref[9] - dq[9]) + tau_ff[9]
-        tau[10] = kp[10] * (q_ref[10] - q[10]) + kd[10] * (dq_ref[10] - dq[10]) + tau_ff[10]
-        tau[11] = kp[11] * (q_ref[11] - q[11]) + kd[11] * (dq_ref[11] - dq[11]) + tau_ff[11]
+    _joint_pd_loop = joint_pd
+    joint_pd = _joint_pd_written_out
+    del _joint_pd_written_out
 
 
 @micropython.native

@@ -400,25 +400,12 @@ class Safety:
                     tau[j] = t + LIMIT_STIFFNESS_NM_PER_RAD * (lo - x) - LIMIT_DAMPING_NM_S_PER_RAD * v
                     self.latch(STATUS_POSITION_LIMIT, j, x)
 
-    # CPython (the shim stands in for ``micropython``): a straight-line test that every
-    # joint is within its limits (the common case: nothing to do) in front of the loop,
-    # which runs only otherwise (a NaN fails the test; the loop then leaves it alone, as
-    # it would have); ~40 % less there. MicroPython keeps the native loop alone.
+    # CPython (the shim stands in for ``micropython``): a straight-line in-limits test in
+    # front of the loop (``firmware_py._cpython``, which MicroPython never compiles).
     if micropython.__name__ != "micropython":
+        from firmware_py._cpython import limit_positions as _limit_positions_pretest
         _limit_positions_loop = limit_positions
-
-        def limit_positions(self, q, dq, tau):
-            cfg = self.config
-            lo = cfg.q_min
-            hi = cfg.q_max
-            if (lo[0] <= q[0] <= hi[0] and lo[1] <= q[1] <= hi[1] and lo[2] <= q[2] <= hi[2]
-                    and lo[3] <= q[3] <= hi[3] and lo[4] <= q[4] <= hi[4]
-                    and lo[5] <= q[5] <= hi[5] and lo[6] <= q[6] <= hi[6]
-                    and lo[7] <= q[7] <= hi[7] and lo[8] <= q[8] <= hi[8]
-                    and lo[9] <= q[9] <= hi[9] and lo[10] <= q[10] <= hi[10]
-                    and lo[11] <= q[11] <= hi[11]):
-                return
-            self._limit_positions_loop(q, dq, tau)
+        limit_positions = _limit_positions_pretest
 
     def take_faults(self):
         """Number of queued FAULT reports (read fq_* [0:n]); the queue is then empty."""
