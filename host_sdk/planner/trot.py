@@ -10,7 +10,7 @@ The outputs feed either firmware mode: ``foot_positions`` / ``foot_velocities`` 
 CARTESIAN_IMPEDANCE ``r_ref`` / ``v_ref``, or ``joint_targets()`` (q_ref, dq_ref) for
 JOINT_PD.
 
-Pure float math on tuples and lists (no numpy): about 20x faster than the numpy reference
+Pure float math on tuples and lists (no numpy): about 25x faster than the numpy reference
 at this size (see ``python -m benchmarks.planner``).
 
 Body attitude convention: ``pitch`` and ``roll`` are the body's attitude relative to the
