@@ -87,8 +87,14 @@ def _gen_accept(name, arrays, extra, consts):
             terms.append("%s <= %s[%d] <= %s" % (lo.replace("%d", str(i)), arg, i,
                                                  hi.replace("%d", str(i))))
     args = [x[0] for x in arrays] + list(extra)
-    src = "def %s(%s):\n    return (%s)\n" % (name, ", ".join(args),
-                                               "\n            and ".join(terms))
+    if micropython.__name__ != "micropython":
+        # CPython: one ``if`` per term (a comparison that feeds a branch is the one its
+        # interpreter specialises; inside an ``and`` chain's value half of them are not)
+        body = "".join("    if not %s:\n        return False\n" % t for t in terms)
+        src = "def %s(%s):\n%s    return True\n" % (name, ", ".join(args), body)
+    else:
+        src = "def %s(%s):\n    return (%s)\n" % (name, ", ".join(args),
+                                                   "\n            and ".join(terms))
     decos = ("",)
     if hasattr(micropython, "mem_info"):        # the real MicroPython (not the shim)
         decos = ("@micropython.native\n", "")

@@ -171,3 +171,46 @@ def test_cpython_uses_the_written_out_control_paths():
     from firmware_py import control, safety
     assert control.joint_pd is not control._joint_pd_loop
     assert safety.Safety.limit_positions is not safety.Safety._limit_positions_loop
+
+
+
+_inside = st.lists(st.lists(st.floats(0.0, 1.0), min_size=12, max_size=12), min_size=5,
+                   max_size=5)
+_probe = st.one_of(st.floats(allow_nan=True), st.sampled_from(
+    [0.0, -0.0, 4.0, -4.0, 10.0, -10.0, 100.0, 4.000001, -4.000001, 30.0, 1e300]))
+
+
+def _within(v, lo, hi):
+    return all(lo(i) <= v[i] <= hi(i) for i in range(12))
+
+
+@settings(max_examples=600)
+@given(_inside, st.lists(st.tuples(st.integers(0, 4), st.integers(0, 11), _probe),
+                         max_size=3),
+       st.floats(0.0, 60.0), st.floats(0.0, 5.0))
+def test_generated_accept_tests_are_exactly_the_bounds(u, probes, kpm, kdm):
+    """``core._accept_*`` (on CPython one ``if`` per element) is True exactly when every
+    element lies within its bounds (False for NaN): valid commands with up to three elements
+    replaced by probe values (bounds, just beyond, NaN, inf, random floats)."""
+    from firmware_py import config, core, robot
+    cfg = config.Config()
+    vmax = robot.MAX_OUTPUT_SPEED_RAD_S
+    org, half = robot.LEG_ORIGINS_M, core.REACH_BOX_HALF_M
+    jpd = [(lambda i: cfg.q_min[i], lambda i: cfg.q_max[i]), (lambda i: -vmax, lambda i: vmax),
+           (lambda i: 0.0, lambda i: kpm), (lambda i: 0.0, lambda i: kdm),
+           (lambda i: -4.0, lambda i: 4.0)]
+    cart = [(lambda i: org[i // 3][i % 3] - half[i % 3],
+             lambda i: org[i // 3][i % 3] + half[i % 3]),
+            (lambda i: -10.0, lambda i: 10.0), (lambda i: -100.0, lambda i: 100.0),
+            (lambda i: 0.0, lambda i: kpm), (lambda i: 0.0, lambda i: kdm)]
+    for bounds, fn, extra in ((jpd, core._accept_jpd, (cfg.q_min, cfg.q_max, kpm, kdm)),
+                              (cart, core._accept_cart, (kpm, kdm))):
+        # inside: lo + u * (hi - lo), clamped against rounding
+        v = [[min(max(lo(i) + x * (hi(i) - lo(i)), lo(i)), hi(i)) for i, x in enumerate(r)]
+             for r, (lo, hi) in zip(u, bounds)]
+        for k, j, x in probes:
+            v[k][j] = x
+        want = all(_within(r, lo, hi) for r, (lo, hi) in zip(v, bounds))
+        assert fn(*([tuple(r) for r in v] + list(extra))) is want
+        if fn is core._accept_jpd:
+            assert core._accept_torque(tuple(v[4])) is _within(v[4], *bounds[4])
