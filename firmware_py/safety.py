@@ -269,9 +269,17 @@ class Safety:
         lim = cfg.current_limit_a
         over_lim = lim + OVERCURRENT_MARGIN_A
         cur = motors.current
-        # (no count running and no current beyond the limit: every count stays 0; max/min
-        # either return NaN, which takes the full loop, or bound every number in cur)
-        if fresh and (self._over_any or not (max(cur) <= over_lim and min(cur) >= -over_lim)):
+        # (no count running and every current within the band: every count stays 0. A NaN
+        # fails the test and takes the loop, which leaves its count at 0. One straight-line
+        # test: cheaper than max() and min() in both interpreters.)
+        nlim = -over_lim
+        if fresh and (self._over_any or not (
+                nlim <= cur[0] <= over_lim and nlim <= cur[1] <= over_lim
+                and nlim <= cur[2] <= over_lim and nlim <= cur[3] <= over_lim
+                and nlim <= cur[4] <= over_lim and nlim <= cur[5] <= over_lim
+                and nlim <= cur[6] <= over_lim and nlim <= cur[7] <= over_lim
+                and nlim <= cur[8] <= over_lim and nlim <= cur[9] <= over_lim
+                and nlim <= cur[10] <= over_lim and nlim <= cur[11] <= over_lim)):
             over = self.over_frames
             for j in range(12):
                 if (fresh >> j) & 1:

@@ -476,3 +476,47 @@ def test_safety_unit_transitions():
     s.arm(True)
     s.disarm()
     assert s.mode == IDLE
+
+
+class _Cur:
+    def __init__(self):
+        self.current = [0.0] * 12
+
+
+def test_overcurrent_pretest_skips_only_what_the_loop_would_leave_alone():
+    """Safety.update skips its over-current loop when no count runs and every current is
+    within the band (a straight-line test): the counts, faults and mode equal those of the
+    loop run on every tick, for currents within, at, just beyond the band and NaN."""
+    from firmware_py import config
+    x = 12345
+
+    def rnd():
+        nonlocal x
+        x = (x * 1103515245 + 12345) & 0x7FFFFFFF
+        return x / 2147483648.0
+
+    cfg = config.Config()
+    lim = cfg.current_limit_a + S.OVERCURRENT_MARGIN_A
+    values = (0.0, -0.0, lim, -lim, lim + 1e-9, -lim - 1e-9, 30.0, -30.0, float("nan"))
+    for seq in range(60):
+        a = S.Safety(cfg)
+        b = S.Safety(cfg)
+        for s in (a, b):
+            s.armed = True
+            s.mode = JPD
+        m = _Cur()
+        for tick in range(40):
+            c = m.current
+            for j in range(12):
+                r = rnd()
+                c[j] = (rnd() - 0.5) * 2.0 * lim if r < 0.97 else values[int(rnd() * 9) % 9]
+            if seq % 3 == 0:             # sometimes a long run beyond the band
+                c[seq % 12] = lim * 1.5
+            fresh = 0xFFF if rnd() < 0.8 else int(rnd() * 4096)
+            b._over_any = True           # the reference: the loop on every tick
+            a.update(1000, m, fresh)
+            b.update(1000, m, fresh)
+            assert a.over_frames == b.over_frames
+            assert (a.status, a.mode, a.armed, a.fq_n) == (b.status, b.mode, b.armed, b.fq_n)
+            assert a.fq_joint[:a.fq_n] == b.fq_joint[:b.fq_n]
+            a.cmd_age_us = b.cmd_age_us = 0
