@@ -446,8 +446,9 @@ class MotorArray:
               else (-int(0.5 - v) if v > -10000.0 else -10000))
         return struct.pack(">hhhh", s0, s1, s2, s3), struct.pack(">hhhh", s4, s5, 0, 0)
 
-    # CPython: its form (``firmware_py._cpython``, which MicroPython never compiles)
-    if _S_CMD is not None:
+    # CPython (the shim stands in for ``micropython``): its form (``firmware_py._cpython``,
+    # which MicroPython never compiles and board images leave out)
+    if micropython.__name__ != "micropython":
         from firmware_py._cpython import command_frames as _command_frames_struct
         _command_frames_index = command_frames
         command_frames = _command_frames_struct
