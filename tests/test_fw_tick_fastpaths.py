@@ -1,7 +1,10 @@
-"""Hypothesis: the tick's fused saturation path (``actuator.all_currents``) equals the
-reference ``leg_currents`` (``current_for_torque`` + ``torque_scale_for_limit``) bit for bit,
-with inputs concentrated where the paths branch: zero and signed-zero torques, speeds at and
-inside the sign band, limits low enough that friction compensation alone exceeds them."""
+"""Hypothesis: the tick's fused saturation path (``actuator.all_currents``, CPython's
+written-out form and the loop form MicroPython runs) equals the reference ``leg_currents``
+(``current_for_torque`` + ``torque_scale_for_limit``) bit for bit, with inputs concentrated
+where the paths branch: zero and signed-zero torques, speeds at and inside the sign band,
+limits low enough that friction compensation alone exceeds them. Likewise every other
+CPython form of a tick path (``firmware_py._cpython``: command frames, joint PD, position
+limits; the batch feedback decode; the generated accept tests) against its portable form."""
 import struct
 
 from hypothesis import given, settings
