@@ -13,6 +13,7 @@
 #include <pthread.h>
 #include <sched.h>
 #include <stdatomic.h>
+#include <stddef.h>
 #include <stdint.h>
 #include <string.h>
 #include <unistd.h>
@@ -1498,7 +1499,10 @@ fail:
  * (a compare-and-swap) runs the request and publishes FREE: the worker, or the thread that
  * needs the result (join) when the worker has not picked it up yet. So on a machine whose other
  * core is busy the step simply runs in the caller, as it would without the worker; a join only
- * waits for a step the worker is running. Between requests the worker spins (a lockstep run
+ * waits for a step the worker is running. When the joiner had to run 16 of the last 64 steps
+ * (not counting those posted while the worker was still waking from its sleep), the next
+ * 256 steps run in the caller without the worker, 512 if the window after that is as bad,
+ * and so on up to 8192. Between requests the worker spins (a lockstep run
  * posts one every few tens of microseconds), yielding its CPU now and then, and after
  * PW_SPIN_NS without a request it sleeps on a condition variable.
  *
@@ -1524,15 +1528,18 @@ static struct {
     int atfork;                  /* the fork handlers are registered */
     /* contention (the posting thread's, under the GIL): of the last PW_WINDOW requests, how
      * many the joiner ran itself because the worker had not started them; at PW_STEALS or
-     * more, steps run in the caller for the next PW_BACKOFF requests (the worker sleeps) */
+     * more, steps run in the caller for a while (the worker sleeps): PW_BACKOFF_MIN steps,
+     * doubling while the windows after it stay bad, up to PW_BACKOFF_MAX */
     unsigned window_posts, window_steals;
-    unsigned long backoff_left;
+    int woke;                    /* the last post had to wake the worker */
+    unsigned long backoff_left, backoff_len;
     unsigned long long posts, steals, backoffs;   /* totals (stats()) */
 } PW = {PTHREAD_MUTEX_INITIALIZER, PTHREAD_COND_INITIALIZER};
 
 #define PW_WINDOW 64
 #define PW_STEALS 16
-#define PW_BACKOFF 4096
+#define PW_BACKOFF_MIN 256       /* steps in the caller after a bad window; doubling on each */
+#define PW_BACKOFF_MAX 8192      /* bad window that follows a backoff, up to this */
 
 static long long pw_now_ns(void)
 {
@@ -1610,8 +1617,9 @@ static int pw_finish(unsigned long long gen)
             return 0;
         if ((w & 3ULL) == PW_POSTED) {
             if (pw_try_run(w)) {
-                PW.window_steals++;
                 PW.steals++;
+                if (!PW.woke)        /* (a worker waking from its sleep is not contention) */
+                    PW.window_steals++;
                 return 1;
             }
             continue;
@@ -1682,8 +1690,16 @@ static unsigned long long pw_post(pw_step_fn fn, const void *m, void *d)
     pw_finish(0);                /* one request at a time (another plant's, if any) */
     if (++PW.window_posts == PW_WINDOW) {
         if (PW.window_steals >= PW_STEALS) {
-            PW.backoff_left = PW_BACKOFF;
+            /* a stall (this VM's vCPU descheduled a moment) costs a short backoff; steals
+             * window after window (another process owns the other CPU) a longer one */
+            if (PW.backoff_len < PW_BACKOFF_MIN)
+                PW.backoff_len = PW_BACKOFF_MIN;
+            PW.backoff_left = PW.backoff_len;
+            if (PW.backoff_len < PW_BACKOFF_MAX)
+                PW.backoff_len *= 2;
             PW.backoffs++;
+        } else {
+            PW.backoff_len = PW_BACKOFF_MIN;
         }
         PW.window_posts = PW.window_steals = 0;
     }
@@ -1693,7 +1709,8 @@ static unsigned long long pw_post(pw_step_fn fn, const void *m, void *d)
     PW.m = m;
     PW.d = d;
     atomic_store(&PW.word, (gen << 2) | PW_POSTED);
-    if (atomic_load(&PW.sleeping)) {
+    PW.woke = atomic_load(&PW.sleeping);
+    if (PW.woke) {
         pthread_mutex_lock(&PW.mu);
         pthread_cond_signal(&PW.cv);
         pthread_mutex_unlock(&PW.mu);
@@ -2471,6 +2488,122 @@ static PyObject *py_frame_body(PyObject *self, PyObject *const *args, Py_ssize_t
     return res;
 }
 
+/* ---- the firmware's CAN send on a direct port ----------------------------------------------- */
+/* port_sender(port, slow) -> a callable for port.send: DirectPort.send's common case (an int
+ * ID 0..0x7FF, bytes of at most 8, room in port.tx: append (can_id, data), True) in C, and
+ * everything else (checks that copy or refuse, a full queue) by slow(can_id, data), the
+ * Python method itself. port.tx and port.tx_capacity are looked up on every call. */
+typedef struct {
+    PyObject_HEAD
+    vectorcallfunc vectorcall;
+    PyObject *port, *slow, *dict;     /* dict: the port's instance dict */
+} PortSender;
+
+static PyObject *s_tx_capacity;
+
+static void psend_dealloc(PortSender *self)
+{
+    Py_CLEAR(self->port);
+    Py_CLEAR(self->slow);
+    Py_CLEAR(self->dict);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *psend_vectorcall(PyObject *callable, PyObject *const *args, size_t nargsf,
+                                  PyObject *kwnames)
+{
+    PortSender *self = (PortSender *)callable;
+    Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
+    if (nargs == 2 && kwnames == NULL && PyLong_CheckExact(args[0])
+        && PyBytes_CheckExact(args[1]) && PyBytes_GET_SIZE(args[1]) <= 8) {
+        long id = PyLong_AsLong(args[0]);
+        if (id >= 0 && id <= 0x7FF) {
+            PyObject *d = self->dict;
+            PyObject *tx = PyDict_GetItemWithError(d, s_tx);
+            PyObject *cap = tx != NULL ? PyDict_GetItemWithError(d, s_tx_capacity) : NULL;
+            if (tx != NULL && cap != NULL && PyList_CheckExact(tx) && PyLong_CheckExact(cap)) {
+                Py_ssize_t c = PyLong_AsSsize_t(cap);
+                if (c == -1 && PyErr_Occurred())
+                    return NULL;
+                if (PyList_GET_SIZE(tx) < c) {
+                    PyObject *fr = PyTuple_Pack(2, args[0], args[1]);
+                    if (fr == NULL)
+                        return NULL;
+                    int rc = PyList_Append(tx, fr);
+                    Py_DECREF(fr);
+                    if (rc < 0)
+                        return NULL;
+                    Py_RETURN_TRUE;
+                }
+            }
+            if (PyErr_Occurred())
+                return NULL;
+        } else if (id == -1 && PyErr_Occurred()) {
+            PyErr_Clear();           /* (the slow path words the error) */
+        }
+    }
+    return PyObject_Vectorcall(self->slow, args, nargsf, kwnames);
+}
+
+static PyObject *psend_call(PyObject *self, PyObject *args, PyObject *kw)
+{
+    return PyVectorcall_Call(self, args, kw);
+}
+
+static PyTypeObject PortSenderType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "sim_hil._accel.PortSender",
+    .tp_basicsize = sizeof(PortSender),
+    .tp_dealloc = (destructor)psend_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_VECTORCALL,
+    .tp_vectorcall_offset = offsetof(PortSender, vectorcall),
+    .tp_call = psend_call,
+    .tp_doc = "DirectPort.send's common case in C (see sim_hil.accel.port_sender).",
+};
+
+static PyObject *py_port_sender(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2 || !PyCallable_Check(args[1])) {
+        PyErr_SetString(PyExc_TypeError, "port_sender(port, slow): slow must be callable");
+        return NULL;
+    }
+    /* tx and tx_capacity must be plain instance attributes (read from the instance dict) */
+    PyTypeObject *tp = Py_TYPE(args[0]);
+    PyObject *names[2] = {s_tx, s_tx_capacity};
+    int ok = tp->tp_getattro == PyObject_GenericGetAttr
+             && tp->tp_setattro == PyObject_GenericSetAttr && tp->tp_dictoffset != 0;
+    for (int i = 0; ok && i < 2; i++) {
+        PyObject *attr = _PyType_Lookup(tp, names[i]);
+        if (attr != NULL && Py_TYPE(attr)->tp_descr_set != NULL)
+            ok = 0;
+    }
+    if (!ok) {
+        PyErr_SetString(PyExc_TypeError,
+                        "port_sender: tx and tx_capacity must be plain instance attributes");
+        return NULL;
+    }
+    PyObject *dict = PyObject_GenericGetDict(args[0], NULL);
+    if (dict == NULL)
+        return NULL;
+    if (!PyDict_CheckExact(dict)) {
+        Py_DECREF(dict);
+        PyErr_SetString(PyExc_TypeError, "port_sender: the port's __dict__ is not a dict");
+        return NULL;
+    }
+    PortSender *ps = PyObject_New(PortSender, &PortSenderType);
+    if (ps == NULL) {
+        Py_DECREF(dict);
+        return NULL;
+    }
+    ps->dict = dict;
+    ps->vectorcall = psend_vectorcall;
+    Py_INCREF(args[0]);
+    ps->port = args[0];
+    Py_INCREF(args[1]);
+    ps->slow = args[1];
+    return (PyObject *)ps;
+}
+
 static PyObject *py_async_stats(PyObject *self, PyObject *unused)
 {
     return Py_BuildValue("{s:K,s:K,s:K,s:k,s:i}", "posts", PW.posts, "steals", PW.steals,
@@ -2483,6 +2616,7 @@ static PyObject *py_async_reset(PyObject *self, PyObject *unused)
     pw_finish(0);
     PW.window_posts = PW.window_steals = 0;
     PW.backoff_left = 0;
+    PW.backoff_len = PW_BACKOFF_MIN;
     Py_RETURN_NONE;
 }
 
@@ -2501,6 +2635,9 @@ static PyMethodDef methods[] = {
      "put_f64(buffer, values): buffer[:] = values for a C-contiguous float64 buffer."},
     {"direct_step", (PyCFunction)(void (*)(void))py_direct_step, METH_FASTCALL,
      "The fused millisecond of a robot plant on direct CAN (see sim_hil.accel.direct_step)."},
+    {"port_sender", (PyCFunction)(void (*)(void))py_port_sender, METH_FASTCALL,
+     "port_sender(port, slow) -> DirectPort.send's common case in C, else slow(can_id, data) "
+     "(see sim_hil.accel.port_sender)."},
     {"async_stats", (PyCFunction)py_async_stats, METH_NOARGS,
      "async_stats() -> the physics worker's counters: posts, steals (run by the joiner), "
      "backoffs, backoff_left, worker (the thread exists)."},
@@ -2547,6 +2684,7 @@ PyMODINIT_FUNC PyInit__accel(void)
     INTERN(s_tx, "tx");
     INTERN(s_rx, "rx");
     INTERN(s_rx_capacity, "rx_capacity");
+    INTERN(s_tx_capacity, "tx_capacity");
     INTERN(s_rx_overflow, "rx_overflow");
     INTERN(s_clear, "clear");
     INTERN(s_extend, "extend");
@@ -2576,7 +2714,7 @@ PyMODINIT_FUNC PyInit__accel(void)
     str_commands = PyUnicode_InternFromString("commands");
     if (str_last_count == NULL || str_setpoint_ma == NULL || str_commands == NULL)
         return NULL;
-    if (PyType_Ready(&DirectStepType) < 0)
+    if (PyType_Ready(&DirectStepType) < 0 || PyType_Ready(&PortSenderType) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&moduledef);
     if (m == NULL)

@@ -29,6 +29,7 @@ Kernels:
 - ``bank_advance(...)``: one step of the M2006 current loops (``M2006Bank._advance``).
 - ``put_f64(buffer, values)``: ``buffer[:] = values`` for a float64 buffer (MuJoCo's ctrl and
   dof_frictionloss).
+- ``port_sender(port, slow)``: the firmware's ``send`` on a direct CAN port.
 - ``frame_body(data, body_len, max_stuffed, crc_residue, f32_start, f32_end)``: the lockstep
   host's check of one whole frame (flags, unstuffing, length, CRC-32, NaN/inf floats).
 - ``direct_step(...)`` (C only; None in the references): the whole millisecond of a robot
@@ -356,6 +357,13 @@ def frame_body(data, body_len, max_stuffed, crc_residue, f32_start, f32_end):
     return body, math.isfinite(sum(struct.unpack_from("<%df" % k, body, f32_start)))
 
 
+def port_sender(port, slow):
+    """``port.send`` for a ``canbus.DirectPort``: ``slow`` (its ``DirectPort.send``) itself.
+    The C one does the common case (an int ID 0..0x7FF, bytes of at most 8, room in
+    ``port.tx``: append ``(can_id, data)``, True) and calls ``slow`` for everything else."""
+    return slow
+
+
 def put_f64(buffer, values):
     """``buffer[:] = values`` (a float64 numpy array or view)."""
     buffer[:] = values
@@ -364,7 +372,7 @@ def put_f64(buffer, values):
 reference = types.SimpleNamespace(
     name="python", frame_bits=frame_bits, feedback_values=feedback_values,
     bus_stream=bus_stream, apply_commands=apply_commands, bank_advance=bank_advance,
-    put_f64=put_f64, direct_step=None, frame_body=frame_body)
+    put_f64=put_f64, direct_step=None, frame_body=frame_body, port_sender=port_sender)
 
 
 # ---- loader -------------------------------------------------------------------------------
@@ -396,7 +404,8 @@ def _load_native():
         name="c", frame_bits=_accel.frame_bits, feedback_values=_accel.feedback_values,
         bus_stream=_accel.bus_stream, apply_commands=_accel.apply_commands,
         bank_advance=_accel.bank_advance, put_f64=_accel.put_f64,
-        direct_step=_accel.direct_step, frame_body=_accel.frame_body)
+        direct_step=_accel.direct_step, frame_body=_accel.frame_body,
+        port_sender=_accel.port_sender)
     return ns, None
 
 

@@ -230,6 +230,9 @@ class Plant:
         # c610_virtual.fault_epoch() changes.
         self._k = accel.kernels()
         self.accel_backend = self._k.name
+        for port in self.firmware_buses:     # the firmware's send: its common case in C
+            if type(port) is canbus.DirectPort:
+                port.send = self._k.port_sender(port, port.send)
         self._fault_epoch = None
         self._bus_clean = [True] * robot.NUM_BUSES
         self._all_clean = True

@@ -686,3 +686,66 @@ def test_frame_body_c_refuses_bad_arguments_like_the_reference():
             accel.reference.frame_body(good, *args)
     with pytest.raises(TypeError):
         C.frame_body(bytearray(good), *_frame_body_args(n))
+
+
+# ---- port_sender: the firmware's send on a direct port ---------------------------------------
+
+_ids = st.one_of(st.integers(-5, 0x805), st.sampled_from([True, False, 2 ** 70, -2 ** 70, 3.0,
+                                                          "1", None]))
+_datas = st.one_of(st.binary(max_size=10), st.binary(max_size=10).map(bytearray),
+                   st.binary(max_size=10).map(memoryview), st.sampled_from([[1, 2], "ab", None,
+                                                                            7]))
+
+
+def _send_outcome(send, port, can_id, data):
+    try:
+        r = ("ok", send(can_id, data))
+    except Exception as e:
+        r = ("raise", type(e).__name__, str(e))
+    return r, [(i, bytes(d), type(d).__name__) for i, d in port.tx], port.tx_rejected
+
+
+@needs_c
+@settings(max_examples=500)
+@given(st.lists(st.tuples(_ids, _datas, st.integers(0, 9)), min_size=1, max_size=12),
+       st.integers(0, 4))
+def test_port_sender_equals_directport_send(calls, capacity):
+    ref = canbus.DirectPort(tx_capacity=capacity)
+    got = canbus.DirectPort(tx_capacity=capacity)
+    fast = C.port_sender(got, got.send)
+    for can_id, data, event in calls:
+        if event == 0:                    # the plant takes the queue (a new list)
+            ref.tx, got.tx = [], []
+        elif event == 1:                  # the capacity changes
+            ref.tx_capacity = got.tx_capacity = capacity + 1
+        assert _send_outcome(fast, got, can_id, data) == _send_outcome(ref.send, ref, can_id,
+                                                                       data)
+
+
+@needs_c
+def test_port_sender_is_installed_on_the_plants_direct_ports_and_refuses_odd_ports():
+    from sim_hil.plant import Plant
+    p = Plant(initial="standing")
+    try:
+        assert all(type(b.send).__name__ == "PortSender" for b in p.firmware_buses)
+        assert p.firmware_buses[0].send(0x200, bytes(8)) is True
+        assert p.firmware_buses[0].tx == [(0x200, bytes(8))]
+    finally:
+        p.close()
+
+    class Slotted:
+        __slots__ = ("tx", "tx_capacity")
+    with pytest.raises(TypeError, match="plain instance attributes"):
+        C.port_sender(Slotted(), print)
+
+    class Prop(canbus.DirectPort):
+        @property
+        def tx_capacity(self):
+            return 1
+
+        @tx_capacity.setter
+        def tx_capacity(self, v):
+            pass
+    with pytest.raises(TypeError, match="plain instance attributes"):
+        C.port_sender(Prop(), print)
+    assert accel.reference.port_sender(None, print) is print
