@@ -405,11 +405,14 @@ def _other_rows(report, b):
         if not r:
             continue
         m = r.get("median_run") or {}
-        note = ""
+        parts = []
+        if _num(r.get("rtf_sync_median")) is not None:
+            parts.append("synchronous step %.1fx" % r["rtf_sync_median"])
         if _num(m.get("firmware_median_us")) is not None:
-            note = "per tick: firmware %.0f us, plant %.0f us" % (
-                m["firmware_median_us"], m.get("plant_median_us") or float("nan"))
-        rows.append(("emulator", label, _num(r.get("rtf_median")), None, "x real time", note))
+            parts.append("per tick (synchronous): firmware %.0f us, plant %.0f us" % (
+                m["firmware_median_us"], m.get("plant_median_us") or float("nan")))
+        rows.append(("emulator", label, _num(r.get("rtf_median")), None, "x real time",
+                     "; ".join(parts)))
     rt = sim.get("realtime_client") or {}
     if _num(rt.get("median_us")) is not None:
         rows.append(("emulator", "real-time tick lateness, SDK client attached",

@@ -1499,12 +1499,13 @@ fail:
  * (a compare-and-swap) runs the request and publishes FREE: the worker, or the thread that
  * needs the result (join) when the worker has not picked it up yet. So on a machine whose other
  * core is busy the step simply runs in the caller, as it would without the worker; a join only
- * waits for a step the worker is running. When the joiner had to run 16 of the last 64 steps
- * (not counting those posted while the worker was still waking from its sleep), the next
+ * waits for a step the worker is running. When the joiner had to run (or wait over 100 us
+ * for) 16 of the last 64 steps (not counting those posted while the worker was still waking
+ * from its sleep), the next
  * 256 steps run in the caller without the worker, 512 if the window after that is as bad,
  * and so on up to 8192. Between requests the worker spins (a lockstep run
- * posts one every few tens of microseconds), yielding its CPU now and then, and after
- * PW_SPIN_NS without a request it sleeps on a condition variable.
+ * posts one every few tens of microseconds), yielding its CPU every 20 us, and after 200 us
+ * without a request it sleeps on a condition variable.
  *
  * The worker only touches the mjData of the request it runs; every reader of that plant's
  * physics joins first (Plant, RobotPhysics and SimImu do; see sim_hil/plant.py). */
@@ -1513,8 +1514,9 @@ typedef void (*pw_step_fn)(const void *m, void *d);
 #define PW_FREE 0ULL
 #define PW_POSTED 1ULL
 #define PW_RUNNING 2ULL
-#define PW_SPIN_NS 1000000LL     /* the worker sleeps after 1 ms without a request */
+#define PW_SPIN_NS 200000LL      /* the worker sleeps after 200 us without a request */
 #define PW_NICE_NS 20000LL       /* a spinning thread yields its CPU every 20 us */
+#define PW_STALL_NS 100000LL     /* a join waiting this long for the worker: contention */
 
 static struct {
     pthread_mutex_t mu;
@@ -1533,7 +1535,7 @@ static struct {
     unsigned window_posts, window_steals;
     int woke;                    /* the last post had to wake the worker */
     unsigned long backoff_left, backoff_len;
-    unsigned long long posts, steals, backoffs;   /* totals (stats()) */
+    unsigned long long posts, steals, stalls, backoffs;   /* totals (stats()) */
 } PW = {PTHREAD_MUTEX_INITIALIZER, PTHREAD_COND_INITIALIZER};
 
 #define PW_WINDOW 64
@@ -1610,7 +1612,7 @@ static void *pw_main(void *arg)
 static int pw_finish(unsigned long long gen)
 {
     long long t0 = 0;
-    int k = 0;
+    int k = 0, stalled = 0;
     for (;;) {
         unsigned long long w = atomic_load(&PW.word);
         if ((gen != 0 && (w >> 2) != gen) || (w & 3ULL) == PW_FREE)
@@ -1628,10 +1630,16 @@ static int pw_finish(unsigned long long gen)
         if (++k == 64) {
             k = 0;
             long long now = pw_now_ns();
-            if (t0 == 0)
+            if (t0 == 0) {
                 t0 = now;
-            else if (now - t0 > PW_NICE_NS)
+            } else if (now - t0 > PW_NICE_NS) {
                 sched_yield();       /* the worker may have been descheduled */
+                if (!stalled && now - t0 > PW_STALL_NS) {
+                    stalled = 1;     /* a step several times its length: contention too */
+                    PW.stalls++;
+                    PW.window_steals++;
+                }
+            }
         }
     }
 }
@@ -2606,9 +2614,9 @@ static PyObject *py_port_sender(PyObject *self, PyObject *const *args, Py_ssize_
 
 static PyObject *py_async_stats(PyObject *self, PyObject *unused)
 {
-    return Py_BuildValue("{s:K,s:K,s:K,s:k,s:i}", "posts", PW.posts, "steals", PW.steals,
-                         "backoffs", PW.backoffs, "backoff_left", PW.backoff_left,
-                         "worker", PW.started);
+    return Py_BuildValue("{s:K,s:K,s:K,s:K,s:k,s:i}", "posts", PW.posts, "steals", PW.steals,
+                         "stalls", PW.stalls, "backoffs", PW.backoffs, "backoff_left",
+                         PW.backoff_left, "worker", PW.started);
 }
 
 static PyObject *py_async_reset(PyObject *self, PyObject *unused)
@@ -2640,7 +2648,8 @@ static PyMethodDef methods[] = {
      "(see sim_hil.accel.port_sender)."},
     {"async_stats", (PyCFunction)py_async_stats, METH_NOARGS,
      "async_stats() -> the physics worker's counters: posts, steals (run by the joiner), "
-     "backoffs, backoff_left, worker (the thread exists)."},
+     "stalls (a join waited over 100 us), backoffs, backoff_left, worker (the thread "
+     "exists)."},
     {"async_reset", (PyCFunction)py_async_reset, METH_NOARGS,
      "async_reset(): forget the contention window and any backoff (for tests)."},
     {"frame_body", (PyCFunction)(void (*)(void))py_frame_body, METH_FASTCALL,
