@@ -467,6 +467,9 @@ class Emulator:
                 state["ok"] = True
                 return True
             return controller(emu) if controller is not None else None
+        # (called during the asynchronous step only if both say they may be: see run_for)
+        ctl.async_safe = bool(getattr(predicate, "async_safe", False)) and (
+            controller is None or bool(getattr(controller, "async_safe", False)))
         self.run_for(timeout_s, ctl)
         if not state["ok"] and predicate(self):
             state["ok"] = True
