@@ -234,6 +234,27 @@ def _lowest_point_z(model, data):
     return low
 
 
+class _Synced:
+    """A read-only attribute that first calls the owner's ``_sync`` (when set) and then
+    returns the owner's attribute ``name``: ``RobotPhysics``' model, data, q and dq."""
+
+    __slots__ = ("name",)
+
+    def __init__(self, name):
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        s = obj._sync
+        if s is not None:
+            s()
+        return getattr(obj, self.name)
+
+    def __set__(self, obj, value):
+        raise AttributeError("%s is read-only" % self.name.lstrip("_"))
+
+
 class RobotPhysics:
     """The MuJoCo Pupper: model, data and the per-step interface used by the plant.
 
@@ -248,34 +269,10 @@ class RobotPhysics:
     """
 
     _sync = None        # set by the plant: waits for a step in flight (see the class doc)
-
-    @property
-    def model(self):
-        s = self._sync
-        if s is not None:
-            s()
-        return self._model
-
-    @property
-    def data(self):
-        s = self._sync
-        if s is not None:
-            s()
-        return self._data
-
-    @property
-    def q(self):
-        s = self._sync
-        if s is not None:
-            s()
-        return self._q
-
-    @property
-    def dq(self):
-        s = self._sync
-        if s is not None:
-            s()
-        return self._dq
+    model = _Synced("_model")
+    data = _Synced("_data")
+    q = _Synced("_q")
+    dq = _Synced("_dq")
 
     def __init__(self, initial="lying", floor_tilt_rad=(0.0, 0.0), obstacles=()):
         self._model = mujoco.MjModel.from_xml_string(robot_mjcf(floor_tilt_rad, obstacles))
