@@ -725,7 +725,11 @@ def test_port_sender_equals_directport_send(calls, capacity):
 @needs_c
 def test_port_sender_is_installed_on_the_plants_direct_ports_and_refuses_odd_ports():
     from sim_hil.plant import Plant
-    p = Plant(initial="standing")
+    prev = accel.set_backend("c")
+    try:
+        p = Plant(initial="standing")
+    finally:
+        accel.set_backend(prev)
     try:
         assert all(type(b.send).__name__ == "PortSender" for b in p.firmware_buses)
         assert p.firmware_buses[0].send(0x200, bytes(8)) is True

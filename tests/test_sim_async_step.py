@@ -159,9 +159,11 @@ def test_no_asynchronous_step_without_the_c_kernels_or_on_the_dyno():
     d.close()
 
 
+@needs_async
 def test_the_env_var_turns_it_off():
     code = ("from sim_hil import accel; print(accel.async_step_address(), accel.ASYNC_ERROR)")
     env = dict(os.environ, PUPPER_SIM_ASYNC="0")
+    env.pop("PUPPER_SIM_ACCEL", None)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, check=True).stdout.strip()
     assert out == "None PUPPER_SIM_ASYNC=0"
