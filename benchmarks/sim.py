@@ -253,7 +253,7 @@ def main(argv=None):
                     help="simulated seconds per lockstep run (default: %(default)s)")
     ap.add_argument("--rt-seconds", type=float, default=3.0,
                     help="wall seconds per real-time run (default: %(default)s)")
-    ap.add_argument("--repeats", type=int, default=3, help="runs per case (default: 3)")
+    ap.add_argument("--repeats", type=int, default=5, help="runs per case (default: 5)")
     ap.add_argument("--skip-micropython", action="store_true")
     ap.add_argument("--profile", action="store_true",
                     help="print a cProfile of a direct lockstep run")
