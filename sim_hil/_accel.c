@@ -2123,17 +2123,20 @@ static PyObject *ds_run(DirectStep *self, PyObject *t0_obj)
             plain = kind == IMU_PLAIN;
         }
         if (plain) {
-            /* 6. the plant's clock (before the step is posted: nothing fails after it) */
-            PyObject *pd = ft_dict(ft, self->plant);
-            if (fa_set(pd, self->plant, s_t_us, t1_obj) < 0
-                || fa_add_long(pd, self->plant, s_steps, 1) < 0)
-                goto fail;
             unsigned long long ticket = pw_post(self->step_fn, self->m_raw, self->d_raw);
-            if (ticket == 0)
-                goto fail;
-            self->pending = ticket;
-            own_release(&w);
-            Py_RETURN_TRUE;
+            if (ticket != 0) {
+                self->pending = ticket;
+                /* 6. the plant's clock */
+                PyObject *pd = ft_dict(ft, self->plant);
+                if (fa_set(pd, self->plant, s_t_us, t1_obj) < 0
+                    || fa_add_long(pd, self->plant, s_steps, 1) < 0)
+                    goto fail;
+                own_release(&w);
+                Py_RETURN_TRUE;
+            }
+            /* no worker thread (it could not be started): this plant steps synchronously */
+            PyErr_Clear();
+            self->async_on = 0;
         }
         PyObject *margs[2] = {self->model, self->data};
         PyObject *r = PyObject_Vectorcall(self->mj_step, margs, 2, NULL);
