@@ -27,7 +27,6 @@ host's command stream (link side) and passes motor/CAN faults to ``plant.faults`
 import array
 import collections
 import math
-import re
 import threading
 import time
 
@@ -67,13 +66,11 @@ _TELEMETRY_LEN = _TELEMETRY.size + framing.OVERHEAD     # an unstuffed TELEMETRY
 
 
 def _telemetry_f32(codec):
-    """(start, end): the bytes of a frame body of ``codec`` that hold all its float32 fields
-    (the NaN/inf test of ``accel.frame_body``); None if they are not one run."""
+    """(start, end): the bytes of a frame body of ``codec`` that hold all its float fields
+    (the NaN/inf test of ``accel.frame_body``); None unless they are one run of float32
+    (``codec.f32_runs`` covers every float field, and is None with a float64 among them)."""
     runs = codec.f32_runs
-    n_f32 = sum(int(k or 1) for k in re.findall(r"(\d*)f", codec.frame_fmt))
-    if not runs or len(runs) != 1 or (runs[0][1] - runs[0][0]) != 4 * n_f32:
-        return None
-    return runs[0]
+    return runs[0] if runs is not None and len(runs) == 1 else None
 
 
 _TELEMETRY_F32 = _telemetry_f32(_TELEMETRY)
