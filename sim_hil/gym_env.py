@@ -219,15 +219,11 @@ class PupperEnv(gym.Env):
     def _advance(self):
         emu = self.emu
         step = emu.step
-        plant = emu.plant
         # MuJoCo's step overlapping the firmware's next tick on the second core (as in
         # Emulator.run_for; the same results), joined before the observation is read
-        prev = plant.set_async(emu.async_step)
-        try:
+        with emu._async_steps():
             for _ in range(self.ticks_per_step):
                 step()
-        finally:
-            plant.set_async(prev)
         emu.host.poll()
 
     def step(self, action):

@@ -295,8 +295,7 @@ class Plant:
     @property
     def imu(self):
         """The firmware's IMU interface (``SimImu``: ``read(out) -> bool``)."""
-        if self._sync is not None:
-            self._sync()
+        self.join()
         return self._imu
 
     def _check_faults(self):
@@ -323,8 +322,7 @@ class Plant:
         if direct is not None and self._all_clean and \
                 self._fault_epoch == _FAULT_EPOCH[0] and direct(self._t_us):
             return          # the fused C millisecond (see _make_direct_step)
-        if self._sync is not None:
-            self._sync()    # (run() joined already; a fault or a busy bus skips it)
+        self.join()         # (run() joined already; a fault or a busy bus skips it)
         t0 = self._t_us
         t1 = t0 + STEP_US
         timing = self._timing
@@ -479,8 +477,7 @@ class Plant:
     # ---- observation ------------------------------------------------------------------
     def state(self):
         """A ``PlantState`` snapshot (see its docstring for frames and conventions)."""
-        if self._sync is not None:
-            self._sync()
+        self.join()
         bank = self._bank
         cur = [0.0] * _NJ
         setp = [0.0] * _NJ
@@ -572,8 +569,7 @@ class Plant:
     @property
     def physics(self):
         """The ``RobotPhysics`` (flat) or ``DynoPhysics`` (dyno) underneath."""
-        if self._sync is not None:
-            self._sync()
+        self.join()
         return self._robot if self._robot is not None else self._dyno
 
     def close(self):

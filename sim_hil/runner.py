@@ -26,6 +26,7 @@ host's command stream (link side) and passes motor/CAN faults to ``plant.faults`
 """
 import array
 import collections
+import contextlib
 import math
 import threading
 import time
@@ -424,35 +425,43 @@ class Emulator:
         if self._thread is not None:
             raise EmulatorError("run_for: the real-time runner is going; stop() it first")
         host = self.host
-        plant = self.plant
-        # the plant's asynchronous step: MuJoCo's mj_step of each millisecond on the second
-        # core while the host and the firmware's next tick start (Plant.set_async; results
-        # are the same bit for bit)
-        async_prev = plant.set_async(self.async_step) if hasattr(plant, "set_async") else None
+        # a controller not marked async_safe may read the physics any way it likes (also
+        # through MuJoCo arrays it kept): the step in flight is joined before it runs
+        join = None if getattr(controller, "async_safe", False) else getattr(
+            self.plant, "join", None)
         t0 = time.perf_counter()
         done = 0
         try:
-            # a controller not marked async_safe may read the physics any way it likes (also
-            # through MuJoCo arrays it kept): the step in flight is joined before it runs
-            join = None if getattr(controller, "async_safe", False) else getattr(
-                plant, "join", None)
-            for _ in range(n):
-                if host is not None:
-                    host.poll()
-                if controller is not None:
-                    if join is not None:
-                        join()
-                    if controller(self):
-                        break
-                self.step()
-                done += 1
+            with self._async_steps():
+                for _ in range(n):
+                    if host is not None:
+                        host.poll()
+                    if controller is not None:
+                        if join is not None:
+                            join()
+                        if controller(self):
+                            break
+                    self.step()
+                    done += 1
         finally:
-            if async_prev is not None:
-                plant.set_async(async_prev)         # (joins the last step)
             self.wall_s += time.perf_counter() - t0
         if host is not None:
             host.poll()
         return done
+
+    @contextlib.contextmanager
+    def _async_steps(self):
+        """Within: the plant's asynchronous step as ``async_step`` says (MuJoCo's mj_step of
+        each millisecond on the second core while the host and the firmware's next tick
+        start; Plant.set_async, the same results bit for bit); after: as before (which
+        joins the last step). For the lockstep loops, run_for and the Gym env's step."""
+        set_async = getattr(self.plant, "set_async", None)
+        prev = set_async(self.async_step) if set_async is not None else None
+        try:
+            yield
+        finally:
+            if prev is not None:
+                set_async(prev)
 
     def run_until(self, predicate, timeout_s, controller=None):
         """Lockstep until ``predicate(emu)`` is true (checked before each tick) or
