@@ -1656,7 +1656,6 @@ static int pw_backing_off(void)
 /* fork(): nothing in the slot while the parent forks (the child's copy of the mjData is
  * whole), and the child, which has no worker thread, starts its own when it needs one. */
 static void pw_prepare(void) { pw_finish(0); }
-static void pw_parent(void) {}
 static void pw_child(void)
 {
     pthread_mutex_init(&PW.mu, NULL);
@@ -1670,7 +1669,7 @@ static int pw_start(void)
     if (PW.started)
         return 0;
     if (!PW.atfork) {
-        if (pthread_atfork(pw_prepare, pw_parent, pw_child) != 0) {
+        if (pthread_atfork(pw_prepare, NULL, pw_child) != 0) {
             PyErr_SetString(PyExc_OSError, "physics worker: pthread_atfork failed");
             return -1;
         }

@@ -38,6 +38,7 @@ Kernels:
   Python path, which also runs whenever ``run(t0)`` returns False).
 """
 import binascii
+import functools
 import hashlib
 import math
 import os
@@ -419,9 +420,10 @@ else:
     _active = reference
 
 
+@functools.lru_cache(maxsize=None)
 def _mujoco_step_address():
     """(address of the C function mj_step in the libmujoco the mujoco package loaded, None),
-    or (None, why not)."""
+    or (None, why not); looked up once."""
     try:
         import ctypes
         import glob
@@ -458,13 +460,10 @@ def async_step_address():
     if cpus < 2:
         ASYNC_ERROR = "one CPU to run on"
         return None
-    if _STEP_ADDR[0] is None and _STEP_ADDR[1] is None:
-        _STEP_ADDR[:] = _mujoco_step_address()
-    ASYNC_ERROR = _STEP_ADDR[1]
-    return _STEP_ADDR[0]
+    addr, ASYNC_ERROR = _mujoco_step_address()
+    return addr
 
 
-_STEP_ADDR = [None, None]     # (address, why not), looked up once
 ASYNC_ERROR = None
 
 

@@ -3,6 +3,7 @@ physics worker thread, joined by every reader. Results must equal the synchronou
 for bit, every reader must see the finished step, and nothing may be left running."""
 import hashlib
 import os
+import struct
 import subprocess
 import sys
 
@@ -42,7 +43,6 @@ class _Torques:
         self.buses = plant.firmware_buses
 
     def tick(self, k):
-        import struct
         for b, bus in enumerate(self.buses):
             while bus.recv() is not None:
                 pass
