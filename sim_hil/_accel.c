@@ -76,36 +76,18 @@ static void build_tables(void)
     }
     for (int id = 0; id < 2048; id++) {
         for (int dlc = 0; dlc <= 8; dlc++) {
-            int bits[19], n = 0;
-            bits[n++] = 0;
-            for (int k = 0; k < 11; k++)
-                bits[n++] = (id >> (10 - k)) & 1;
-            bits[n++] = 0;
-            bits[n++] = 0;
-            bits[n++] = 0;
-            for (int k = 0; k < 4; k++)
-                bits[n++] = (dlc >> (3 - k)) & 1;
-            int crc = 0, count = 0, last = -1, run = 0;
-            for (int i = 0; i < n; i++) {
-                int b = bits[i];
-                int nxt = b ^ ((crc >> 14) & 1);
+            /* SOF (0), the 11 ID bits, RTR, IDE, r0 (0), the 4 DLC bits: 19 bits, first
+             * bit highest */
+            int hdr = (id << 7) | dlc, crc = 0;
+            for (int k = 18; k >= 0; k--) {
+                int nxt = ((hdr >> k) & 1) ^ ((crc >> 14) & 1);
                 crc = (crc << 1) & 0x7FFF;
                 if (nxt)
                     crc ^= 0x4599;
-                if (b == last) {
-                    run++;
-                } else {
-                    last = b;
-                    run = 1;
-                }
-                if (run == 5) {
-                    count++;
-                    last = 1 - b;
-                    run = 1;
-                }
             }
-            HDR[id * 9 + dlc] = (uint32_t)crc | ((uint32_t)count << 16)
-                                | ((uint32_t)(4 * last + run - 1) << 24);
+            /* stuffing from "after a 1" (state 4: last 1, run 1): the SOF 0 starts a run */
+            stuff_step(4, hdr, 19, &c, &ns);
+            HDR[id * 9 + dlc] = (uint32_t)crc | ((uint32_t)c << 16) | ((uint32_t)ns << 24);
         }
     }
 }
