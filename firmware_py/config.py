@@ -67,6 +67,15 @@ LIMITS = {
 }
 
 
+def check_persist(value):
+    """None if ``value`` is a valid SET_CONFIG.persist flag (0: apply, 1: apply and save
+    to the config store), else the NACK detail (``"persist=7: must be 0 or 1"``, at most
+    27 bytes for a u8): a flag is validated like every field, not read as "non-zero"."""
+    if value == 0 or value == 1:
+        return None
+    return "persist=%s: must be 0 or 1" % fmt_value(value)
+
+
 class ConfigError(ValueError):
     """A configuration value is out of range; ``field`` and ``value`` say which."""
 

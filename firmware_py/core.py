@@ -442,6 +442,9 @@ class Core:
         return ERR_OK, ""
 
     def on_set_config(self, msg):
+        bad = config_mod.check_persist(msg.persist)
+        if bad is not None:
+            return ERR_OUT_OF_RANGE, bad
         new = self.config.copy().set_from(msg)
         err = new.check()
         if err is not None:

@@ -41,7 +41,7 @@ import numpy as np
 
 from protocol import schema, wire
 from host_sdk import transport as _transport
-from host_sdk.commands import COMMAND_TYPES, Config
+from host_sdk.commands import COMMAND_TYPES, Config, persist_flag
 from host_sdk.errors import (CommandRejected, ConnectionFailed, ConnectTimeout, InvalidCommand,
                              LinkLost, PupperError, Timeout, VersionMismatch, VersionWarning)
 
@@ -948,7 +948,9 @@ class Pupper:
         """Replace the firmware configuration; waits for ACK (NACK -> CommandRejected, the
         old configuration stays). Give a ``Config``, or field keywords applied to the
         current one (read with ``get_config``), or both. ``persist`` also saves it on the
-        board. Returns the ``Config`` sent."""
+        board (True/False; anything else raises ``InvalidCommand``). Returns the ``Config``
+        sent."""
+        persist_flag(persist)
         if config is None:
             if not fields:
                 raise InvalidCommand("set_config needs a Config or field keywords",

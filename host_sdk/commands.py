@@ -270,6 +270,18 @@ class CartesianImpedanceCommand(_Message):
 
 COMMAND_TYPES = (TorqueCommand, JointPDCommand, CartesianImpedanceCommand)
 
+
+def persist_flag(value):
+    """SET_CONFIG.persist on the wire (0 or 1) from True/False or 1/0 (numpy bools too);
+    anything else raises ``InvalidCommand`` naming the value, as the firmware NACKs it,
+    so ``persist=7`` is an error, not "true"."""
+    if isinstance(value, (bool, np.bool_)):
+        return 1 if value else 0
+    if isinstance(value, (int, np.integer)) and value in (0, 1):
+        return int(value)
+    raise InvalidCommand("Config.persist = %r: must be True/False (or 1/0)" % (value,),
+                         field="persist", value=value)
+
 _UINT16_FIELDS = ("watchdog_timeout_ms", "damping_timeout_ms", "feedback_timeout_ms",
                   "telemetry_decimation")
 _FLOAT_FIELDS = ("current_limit_a", "kp_max", "kd_max", "cart_kp_max", "cart_kd_max",
@@ -405,9 +417,10 @@ class Config(_Message):
         return Config(**d)
 
     def to_wire(self, persist=False):
-        """``("SET_CONFIG", fields)``; ``persist`` also writes the board's config store."""
+        """``("SET_CONFIG", fields)``; ``persist`` (True/False or 1/0, see
+        ``persist_flag``) also writes the board's config store."""
         d = self.as_dict(lists=True)
-        d["persist"] = 1 if persist else 0
+        d["persist"] = persist_flag(persist)
         return "SET_CONFIG", d
 
     @classmethod

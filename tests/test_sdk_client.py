@@ -191,6 +191,8 @@ def test_config_get_set(fw):
             r.set_config(current_limit_a=11.0)       # refused before sending
         with pytest.raises(InvalidCommand):
             r.set_config()
+        with pytest.raises(InvalidCommand, match="persist = 7"):
+            r.set_config(whole, persist=7)           # a flag, not "non-zero"
         assert fw.names().count("SET_CONFIG") == n
 
 

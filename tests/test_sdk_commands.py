@@ -129,6 +129,17 @@ def test_config_wire_roundtrip_and_from_fields():
     assert Config.from_fields(cm.as_dict()).isclose(c)
 
 
+def test_config_persist_flag_validated():
+    c = Config()
+    for ok, wire_value in ((True, 1), (False, 0), (1, 1), (0, 0), (np.bool_(True), 1),
+                           (np.int64(0), 0)):
+        assert c.to_wire(persist=ok)[1]["persist"] == wire_value, ok
+    for bad in (7, 2, -1, 0.5, 1.0, "yes", None):
+        with pytest.raises(InvalidCommand) as e:
+            c.to_wire(persist=bad)
+        assert e.value.field == "persist" and "persist = %r" % (bad,) in str(e.value)
+
+
 def test_config_replace_and_errors():
     c = Config()
     d = c.replace(current_limit_a=3.0)

@@ -295,3 +295,34 @@ def test_telemetry_writer_matches_wire_codec():
         got = bytes(w.encode(k, tick, ts, mode, status, last, q, dq, cur, tau, quat, imu, cnt))
         vals = [tick, ts, mode, status, last] + fl + cnt
         assert got == wire.encode_values(c, k, vals), k
+
+
+def test_set_config_persist_flag_validated():
+    # persist is a flag: only 0 and 1; anything else is NACKed OUT_OF_RANGE naming the value,
+    # nothing is saved and the configuration stays
+    store = MemoryStore()
+    r = Rig(store=store)
+    r.run(2)
+    r.out()
+    c = C.Config()
+    fields = {}
+    for name in C.FIELD_NAMES:
+        v = getattr(c, name)
+        fields[name] = list(v) if isinstance(v, list) else v
+    fields["telemetry_decimation"] = 4
+    for bad in (7, 2, 255):
+        fields["persist"] = bad
+        seq = r.send("SET_CONFIG", **fields)
+        r.run(1)
+        msgs = r.out()
+        n = r.named(msgs, "NACK")
+        assert len(n) == 1 and n[0].ack_seq == seq, msgs
+        assert n[0].code == schema.ERR_OUT_OF_RANGE
+        assert n[0].detail == "persist=%d: must be 0 or 1" % bad, n[0].detail
+        assert not r.named(msgs, "ACK") and not r.named(msgs, "CONFIG")
+        assert store.saves == 0 and r.core.config.telemetry_decimation == 1
+    fields["persist"] = 1
+    seq = r.send("SET_CONFIG", **fields)
+    r.run(1)
+    assert [m.name for m in r.out() if m.name in ("ACK", "CONFIG", "NACK")] == ["ACK", "CONFIG"]
+    assert store.saves == 1 and r.core.config.telemetry_decimation == 4
