@@ -1,7 +1,7 @@
 """Host link of the firmware: frames in and out over the injected byte stream (portable).
 
-Incoming bytes go through ``protocol.wire.Decoder(report_unknown=True)``; every intact
-frame is answered by the rules below, state decisions being delegated to a handler (the
+Incoming bytes go through ``protocol.wire.Decoder(report_unknown=True,
+report_malformed=True)``; every intact frame is answered by the rules below, state decisions being delegated to a handler (the
 core) whose ``on_*`` methods return ``(code, detail)`` with ``code`` a
 ``protocol.schema.ERR_*`` value (``ERR_OK`` = accepted):
 
@@ -15,6 +15,12 @@ core) whose ``on_*`` methods return ``(code, detail)`` with ``code`` a
 - a float field holding NaN/inf -> ``NACK`` ERR_NON_FINITE (``detail`` names the field);
   an unknown id, or a firmware->host message sent to the firmware -> ``NACK``
   ERR_UNKNOWN_MESSAGE. Every NACK leaves the previous state and command in force.
+- an intact frame (good CRC) of a known id whose payload length no minor version
+  produces (e.g. a short motion command) -> ``NACK`` ERR_MALFORMED, ``detail``
+  ``"payload 40 B, expected 48"`` (the NACK's ``msg_id`` names the message); counted in
+  ``rx_malformed``. Segments that cannot name a frame (shorter than id + seq + CRC, bad
+  byte stuffing, bad CRC, oversize) are only counted (``rx_malformed``,
+  ``rx_crc_errors``, ``rx_oversize``), never answered.
 
 Outgoing frames carry one sequence counter shared by all messages (as MAVLink): a host
 counts lost frames from gaps across everything it receives. Incoming sequence gaps are
@@ -43,6 +49,11 @@ ERR_OK = const(0)
 ERR_UNKNOWN_MESSAGE = const(1)
 ERR_VERSION_MISMATCH = const(5)
 ERR_NON_FINITE = const(4)
+ERR_MALFORMED = const(7)
+
+assert (schema.ERR_UNKNOWN_MESSAGE, schema.ERR_VERSION_MISMATCH, schema.ERR_NON_FINITE,
+        schema.ERR_MALFORMED) == (ERR_UNKNOWN_MESSAGE, ERR_VERSION_MISMATCH, ERR_NON_FINITE,
+                                  ERR_MALFORMED)
 
 _ID_TORQUE = const(0x10)
 _ID_JPD = const(0x11)
@@ -203,7 +214,7 @@ class Link:
         self.handler = handler
         self.board = _cut(board, 16)
         self.firmware_version = _cut(firmware_version, 16)
-        self.decoder = wire.Decoder(report_unknown=True)
+        self.decoder = wire.Decoder(report_unknown=True, report_malformed=True)
         self.stats = self.decoder.stats
         self.tx_seq = 0
         self.rejected = 0
@@ -365,6 +376,10 @@ class Link:
             self.last_rx_seq = seq
         if m.nonfinite is not None:
             self.send_nack(seq, mid, ERR_NON_FINITE, nonfinite_detail(m))
+            return
+        if m.name == "MALFORMED":
+            self.send_nack(seq, mid, ERR_MALFORMED, "payload %d B, expected %d" % (
+                m.payload_len, m.expected_len))
             return
         h = self.handler
         if _ID_TORQUE <= mid <= _ID_CART:     # the motion commands (ids 0x10..0x12)

@@ -90,7 +90,7 @@ It splits the stream at every 0x7E and classifies each non-empty segment, in thi
 | 0x7D not followed by 0x5D/0x5E, or shorter than %(overhead)d bytes unstuffed | `malformed` |
 | CRC mismatch | `crc_errors` |
 | id not in the receiver's schema | `unknown` (returned as `UNKNOWN` with `report_unknown=True`) |
-| payload length that no minor version of that message produces | `malformed` |
+| payload length that no minor version of that message produces | `malformed` (returned as `MALFORMED` with `report_malformed=True`) |
 | otherwise: delivered | `frames` (and `nonfinite` when a float is NaN/inf) |
 
 Each dropped segment is counted exactly once; bytes after the last flag wait for more

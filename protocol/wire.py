@@ -576,15 +576,21 @@ class Decoder:
     bound, or no flag within it), ``unknown`` (intact frame, unknown id), ``nonfinite``
     (delivered, but with a NaN/inf float) and ``bytes`` (fed). With ``report_unknown`` an
     intact frame of unknown id is also returned, as a Decoded named ``"UNKNOWN"``, so a
-    firmware can NACK it by seq.
+    firmware can NACK it by seq. With ``report_malformed`` an intact frame (CRC good) of a
+    known id whose payload length no minor version produces is still counted as
+    ``malformed`` and also returned, as a Decoded named ``"MALFORMED"`` with ``msg_id``
+    (the frame's id), ``payload_len`` and ``expected_len`` (this schema's payload size), so
+    a firmware can NACK it; a segment too short for id, seq and CRC, or with bad stuffing
+    or a bad CRC, names nothing trustworthy and is only counted.
     """
 
-    def __init__(self, messages=None, report_unknown=False):
+    def __init__(self, messages=None, report_unknown=False, report_malformed=False):
         if messages is None:
             self._by_id = CODECS_BY_ID
         else:
             self._by_id = build_codecs(messages)[1]
         self.report_unknown = report_unknown
+        self.report_malformed = report_malformed
         self._pending = b""
         self._discarding = False
         self.stats = {"frames": 0, "crc_errors": 0, "malformed": 0, "oversize": 0,
@@ -701,6 +707,11 @@ class Decoder:
             msg = c.decode_body(seg[:_HEADER + plen] + bytes(c.size - plen))
         else:
             stats["malformed"] += 1
+            if self.report_malformed:
+                msg = Decoded("MALFORMED", seg[1] | (seg[2] << 8), seg[0])
+                msg.payload_len = plen
+                msg.expected_len = c.size
+                return msg
             return None
         if msg.nonfinite is not None:
             stats["nonfinite"] += 1

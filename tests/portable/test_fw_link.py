@@ -106,6 +106,51 @@ def test_non_finite_command_nacked_previous_stays():
         assert abs(r.core.current_cmd[j] - before[j]) < 0.5
 
 
+def test_short_payload_nacked_malformed_previous_stays():
+    # a motion command with a good CRC but a cut payload is answered (NACK MALFORMED with
+    # the sizes; the NACK's msg_id names the message) and still counted in rx_malformed;
+    # the command in force stays
+    r = Rig()
+    r.start()
+    r.torque([0.125] * 12)
+    r.run(3)
+    r.out()
+    sizes = {}
+    for name in ("TORQUE_COMMAND", "JOINT_PD_COMMAND", "CARTESIAN_IMPEDANCE_COMMAND",
+                 "SET_CONFIG", "PING"):
+        sizes[name] = wire.codec(name).size
+    assert sizes["TORQUE_COMMAND"] == 48 and sizes["JOINT_PD_COMMAND"] == 240
+    k = 0
+    for name in sizes:
+        k += 1
+        m = schema.BY_NAME[name]
+        short = sizes[name] - 8 if sizes[name] > 8 else 1
+        seq = 100 + k
+        r.send_raw(_frame(m.id, seq, b"\x00" * short))
+        r.run(1)
+        msgs = r.out()
+        n = r.named(msgs, "NACK")
+        assert len(n) == 1, (name, msgs)
+        assert n[0].ack_seq == seq and n[0].msg_id == m.id, n[0]
+        assert n[0].code == schema.ERR_MALFORMED, n[0]
+        assert n[0].detail == "payload %d B, expected %d" % (short, sizes[name]), n[0].detail
+        t = r.telemetry(msgs)
+        assert t.rx_malformed == k and t.rx_rejected == k
+        assert r.core.mode == schema.MODE_TORQUE and r.core._t_tau == tuple([0.125] * 12)
+        assert t.last_cmd_seq != seq
+    # too short to carry id + seq + CRC, bad stuffing, bad CRC: counted, never answered
+    r.send_raw(b"\x7e\x10\x01\x7e")
+    r.send_raw(b"\x7e\x10\x01\x00\x7d\x01\x02\x03\x04\x7e")
+    bad_crc = bytearray(_frame(0x10, 200, b"\x00" * 40))
+    bad_crc[5] ^= 0x01
+    r.send_raw(bytes(bad_crc))
+    r.run(1)
+    msgs = r.out()
+    assert not r.named(msgs, "NACK"), msgs
+    t = r.telemetry(msgs)
+    assert t.rx_malformed == k + 2 and t.rx_crc_errors == 1 and t.rx_rejected == k
+
+
 def test_sequence_gaps_and_counters():
     r = Rig()
     r.run(2)

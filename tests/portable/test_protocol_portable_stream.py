@@ -312,3 +312,60 @@ def test_duplicated_delimiters_and_zeros():
     out = dec.feed(b"\x7e" * 5 + f + b"\x7e" * 3 + f + b"\x00" * 4 + f)
     assert [m.name for m in out] == ["ESTOP"] * 3
     assert dec.stats["malformed"] == 1 and dec.dropped() == 1
+
+
+def reported(stream):
+    """(name, id, seq, payload length) of every segment a firmware decoder reports but
+    does not deliver: intact frames of unknown id, and intact frames of a known id with a
+    payload length no version produces (reference classification above)."""
+    out = []
+    for part in stream.split(b"\x7e")[:-1]:
+        if not part:
+            continue
+        kind = classify(part)
+        body = ref_unstuff(part)
+        if kind == "unknown":
+            out.append(("UNKNOWN", body[0], body[1] | (body[2] << 8), len(body) - 7))
+        elif kind == "malformed" and body is not None and len(body) >= 7 and ref_crc32(
+                body[:-4]) == struct.unpack("<I", body[-4:])[0]:
+            out.append(("MALFORMED", body[0], body[1] | (body[2] << 8), len(body) - 7))
+    return out
+
+
+def test_report_malformed_returns_intact_frames_of_wrong_length_and_still_counts():
+    from protocol import framing
+    for seed in range(25):
+        rng = Rng(500 + seed)
+        stream, intact = build(rng, 4 + rng.below(8))
+        # intact frames (good CRC) whose payload was cut to a length no version produces
+        extra = b""
+        for _ in range(1 + rng.below(4)):
+            m = schema.MESSAGES[rng.below(len(schema.MESSAGES))]
+            size, short = LENGTHS[m.id]
+            cuts = [k for k in range(size) if k not in short]
+            if not cuts:
+                continue
+            plen = cuts[rng.below(len(cuts))]
+            seq = rng.below(65536)
+            extra += framing.seal(bytes([m.id, seq & 0xFF, seq >> 8]) + rng.bytes(plen))
+        stream = extra + stream
+        dec = wire.Decoder(report_unknown=True, report_malformed=True)
+        out = []
+        i = 0
+        while i < len(stream):
+            c = 1 + rng.below(60)
+            out += dec.feed(stream[i:i + c])
+            i += c
+        got = [(m.name, m.msg_id, m.seq, getattr(m, "payload_len", None)) for m in out
+               if m.name in ("UNKNOWN", "MALFORMED")]
+        want = [r if r[0] == "MALFORMED" else r[:3] + (None,) for r in reported(stream)]
+        assert got == want, (seed, got, want)
+        for m in out:
+            if m.name == "MALFORMED":
+                assert m.expected_len == LENGTHS[m.msg_id][0] and m.nonfinite is None
+        delivered = [(m.name, m.seq) for m in out if m.name not in ("UNKNOWN", "MALFORMED")]
+        assert delivered == [(n, s) for n, s, _ in intact]
+        counts = expected_counts(stream)
+        for k in COUNTERS:
+            assert dec.stats[k] == counts[k], (k, dec.stats, counts)
+        assert len([g for g in got if g[0] == "MALFORMED"]) >= (1 if extra else 0)
