@@ -52,7 +52,9 @@ _IDX_LEG_SATURATED = const(9)       # safety.bit_index(STATUS_LEG_SATURATED)
 assert safety.bit_index(safety.STATUS_LEG_SATURATED) == _IDX_LEG_SATURATED
 
 NJ = const(12)
-# Motion command bounds (besides the configured gain caps and joint limits).
+# Motion command bounds (besides the configured gain caps and joint limits). A JOINT_PD
+# q_ref within Q_LIMIT_TOLERANCE_RAD beyond a joint limit is clamped to it (robot.py).
+Q_LIMIT_TOLERANCE_RAD = robot.Q_LIMIT_TOLERANCE_RAD
 TAU_CMD_MAX_NM = 4.0            # above the actuator's 3.2 Nm negative-work peak
 DQ_REF_MAX_RAD_S = robot.MAX_OUTPUT_SPEED_RAD_S
 FOOT_REACH_MAX_M = 0.25         # |r_ref - abduction origin| (the leg reaches ~0.194 m)
@@ -139,12 +141,29 @@ def _first_outside(v, lo, hi):
 
 
 @micropython.native
-def _first_outside_per(v, lo, hi):
+def _first_outside_per(v, lo, hi, tol):
+    """Index of the first element of v outside [lo[i] - tol, hi[i] + tol], or -1."""
     for i in range(12):
         x = v[i]
-        if x < lo[i] or x > hi[i]:
+        if x < lo[i] - tol or x > hi[i] + tol:
             return i
     return -1
+
+
+@micropython.native
+def _clamp_into(v, lo, hi, out):
+    """out[i] = v[i] clamped to [lo[i], hi[i]]; returns out."""
+    for i in range(12):
+        x = v[i]
+        a = lo[i]
+        if x < a:
+            x = a
+        else:
+            a = hi[i]
+            if x > a:
+                x = a
+        out[i] = x
+    return out
 
 
 def _bad(name, i, v, bound):
@@ -211,6 +230,7 @@ class Core:
         self._p_q = self._p_dq = self._p_kp = self._p_kd = self._p_ff = zeros
         self._c_kp = self._c_kd = zeros
         self._c_c0 = [0.0] * NJ
+        self._q_clamped = [0.0] * NJ      # a JOINT_PD q_ref clamped to the limits
         self._tele_left = 0
         self._tick_us_max = 0
 
@@ -497,6 +517,9 @@ class Core:
                 r = self._jpd_violation(msg)
                 if r is not None:
                     return r
+                # valid, some q_ref maybe within the tolerance beyond a limit: the limit
+                # (written only now, after every check passed)
+                qr = _clamp_into(qr, cfg.q_min, cfg.q_max, self._q_clamped)
             self._p_q = qr
             self._p_dq = dq
             self._p_kp = kp
@@ -532,10 +555,12 @@ class Core:
         return _ACCEPTED
 
     def _jpd_violation(self, msg):
-        """The NACK (code, detail) of the first out-of-range JOINT_PD value, or None."""
+        """The NACK (code, detail) of the first out-of-range JOINT_PD value, or None. A
+        q_ref at most Q_LIMIT_TOLERANCE_RAD beyond its limit is no violation (on_command
+        clamps it to the limit)."""
         cfg = self.config
         qr = msg.q_ref
-        i = _first_outside_per(qr, cfg.q_min, cfg.q_max)
+        i = _first_outside_per(qr, cfg.q_min, cfg.q_max, Q_LIMIT_TOLERANCE_RAD)
         if i >= 0:
             x = qr[i]
             if x < cfg.q_min[i]:

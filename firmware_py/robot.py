@@ -9,6 +9,7 @@ abduction (about +x), hip (about +y), knee (about +y, relative to the upper leg)
 angles follow the right-hand rule. At q = (0, 0, 0) the leg hangs straight down. Actuator
 index = 3 * leg + joint.
 """
+import math
 
 NUM_LEGS = 4
 JOINTS_PER_LEG = 3
@@ -56,6 +57,13 @@ Q_MAX_RAD = tuple(JOINT_LIMITS_RAD[j % 3][1] for j in range(NUM_JOINTS))
 # Actuator: DJI M2006 P36 + C610 (paper's dynamometer model, output side).
 GEAR_RATIO = 36.0
 ENCODER_COUNTS_PER_ROTOR_TURN = 8192
+# A joint position target at most this far beyond a joint limit is taken as the limit
+# (clamped) by the SDK and the firmware; farther out it is refused. Four rotor counts at
+# the joint (2 pi / (8192 * 36) rad each, 8.5e-5 rad in all): a joint lying on its hard
+# stop reads a fraction of a count to a count or two past the limit (encoder quantisation
+# and float32 telemetry, whose rounding near 4.5 rad is 5e-7 rad), so holding the pose one
+# read works there, while a target a visible angle outside the limit is still refused.
+Q_LIMIT_TOLERANCE_RAD = 4 * 2.0 * math.pi / (ENCODER_COUNTS_PER_ROTOR_TURN * GEAR_RATIO)
 MOTOR_TORQUE_CONSTANT_NM_PER_A = 0.0069     # at the rotor
 FRICTION_COULOMB_NM = 0.021                  # tau_f = -c*sgn(w) - b*w - k*sgn(w)*|tau_m|
 FRICTION_VISCOUS_NM_S_PER_RAD = 0.0045

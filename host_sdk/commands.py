@@ -29,6 +29,9 @@ MAX_FOOT_DISTANCE_M = 0.5           # |r_ref| component bound (the legs reach ~0
 MAX_FOOT_SPEED_M_S = 10.0
 MAX_FOOT_FORCE_N = 200.0
 _LIMIT_SLACK_RAD = 1e-6             # float32 round-off of a limit read back from telemetry
+# A q_ref at most this far beyond a joint limit is clamped to the limit (a joint on its
+# hard stop reads a little past it); farther out it is refused. The firmware's own rule.
+Q_LIMIT_TOLERANCE_RAD = robot.Q_LIMIT_TOLERANCE_RAD
 _Q_MIN = tuple(float(x) for x in robot.Q_MIN_RAD)
 _Q_MAX = tuple(float(x) for x in robot.Q_MAX_RAD)
 
@@ -118,23 +121,25 @@ def leg_vector(value, field="value", owner="command"):
     return a
 
 
-def _check(owner, field, a, lo=None, hi=None, what=None, slack=0.0):
+def _check(owner, field, a, lo=None, hi=None, what=None, slack=0.0, clamp=False):
     """Finite and within [lo, hi] (scalars or per-entry sequences); raises naming the index.
+    An entry at most ``slack`` beyond a bound passes; with ``clamp`` it is set to the bound.
 
     The fast path works on a Python list (for 12 values far cheaper than numpy calls); the
-    slow path only runs to find and report the first offending entry."""
+    slow path only runs to find and report the first offending entry (or to clamp)."""
     vals = a.tolist()
+    s = 0.0 if clamp else slack         # clamp: the quick test is exact, the slow path clamps
     bad = not math.isfinite(sum(vals))
     if not bad and lo is not None:
         if isinstance(lo, (int, float)):
-            bad = min(vals) < lo - slack
+            bad = min(vals) < lo - s
         else:
-            bad = any(x < b - slack for x, b in zip(vals, lo))
+            bad = any(x < b - s for x, b in zip(vals, lo))
     if not bad and hi is not None:
         if isinstance(hi, (int, float)):
-            bad = max(vals) > hi + slack
+            bad = max(vals) > hi + s
         else:
-            bad = any(x > b + slack for x, b in zip(vals, hi))
+            bad = any(x > b + s for x, b in zip(vals, hi))
     if bad:
         for i, x in enumerate(vals):
             if not math.isfinite(x):
@@ -144,10 +149,14 @@ def _check(owner, field, a, lo=None, hi=None, what=None, slack=0.0):
                 b = lo if isinstance(lo, (int, float)) else lo[i]
                 if x < b - slack:
                     _fail(owner, field, what or "below the limit %r" % float(b), x, i)
+                if clamp and x < b:
+                    a[i] = b
             if hi is not None:
                 b = hi if isinstance(hi, (int, float)) else hi[i]
                 if x > b + slack:
                     _fail(owner, field, what or "above the limit %r" % float(b), x, i)
+                if clamp and x > b:
+                    a[i] = b
     a.flags.writeable = False
     return a
 
@@ -205,7 +214,9 @@ class TorqueCommand(_Message):
 class JointPDCommand(_Message):
     """JOINT_PD mode: tau = kp (q_ref - q) + kd (dq_ref - dq) + tau_ff, per joint.
 
-    ``q_ref`` joint position targets (rad, within the robot's joint limits), ``dq_ref``
+    ``q_ref`` joint position targets (rad, within the robot's joint limits; a target at
+    most ``Q_LIMIT_TOLERANCE_RAD`` (four encoder counts, 8.5e-5 rad) beyond a limit, as a
+    joint lying on its hard stop reads, is clamped to the limit), ``dq_ref``
     velocity targets (rad/s), ``kp`` (Nm/rad, >= 0), ``kd`` (Nm s/rad, >= 0) and ``tau_ff``
     feed-forward torque (Nm). Each takes 12 values or one scalar for every joint. Default
     gains are the original firmware's converted to SI.
@@ -217,8 +228,8 @@ class JointPDCommand(_Message):
     def __init__(self, q_ref, dq_ref=0.0, kp=DEFAULT_JOINT_KP_NM_PER_RAD,
                  kd=DEFAULT_JOINT_KD_NM_S_PER_RAD, tau_ff=0.0):
         n = type(self).__name__
-        self.q_ref = _check(n, "q_ref", joint_vector(q_ref, "q_ref", n),
-                            _Q_MIN, _Q_MAX, slack=_LIMIT_SLACK_RAD)
+        self.q_ref = _check(n, "q_ref", joint_vector(q_ref, "q_ref", n), _Q_MIN, _Q_MAX,
+                            slack=Q_LIMIT_TOLERANCE_RAD, clamp=True)
         self.dq_ref = _check(n, "dq_ref", joint_vector(dq_ref, "dq_ref", n),
                              -MAX_JOINT_SPEED_RAD_S, MAX_JOINT_SPEED_RAD_S)
         self.kp = _check(n, "kp", joint_vector(kp, "kp", n), 0.0, None, "must be >= 0")

@@ -92,6 +92,33 @@ def test_q_ref_at_joint_limit_read_back_as_float32_is_accepted():
     JointPDCommand(q)
 
 
+def test_q_ref_on_the_hard_stops_is_clamped_beyond_the_tolerance_refused():
+    # the case: the robot lying with its knees on the stops, telemetry q read back
+    tol = 4 * 2 * math.pi / (8192 * 36)                  # four encoder counts at the joint
+    assert robot.Q_LIMIT_TOLERANCE_RAD == pytest.approx(tol, rel=1e-15)
+    q = np.array([0.0, 0.5, -2.88000750541687] * 4)
+    q[4] = 4.451 + 0.99 * tol
+    c = JointPDCommand(q_ref=q, kp=2.0)
+    want = q.copy()
+    want[2::3] = -2.88
+    want[4] = 4.451
+    assert c.q_ref.tolist() == want.tolist()
+    assert q[2] == -2.88000750541687                     # the caller's array is untouched
+    assert not c.q_ref.flags.writeable
+    _, fields = c.to_wire()
+    assert fields["q_ref"][2] == -2.88
+    for bad, text in ((-2.88 - 1.01 * tol, "below the limit -2.88"),
+                      (2.88 + 1.01 * tol, "above the limit 2.88"), (-2.9, "below")):
+        q2 = np.zeros(12)
+        q2[8] = bad
+        with pytest.raises(InvalidCommand) as e:
+            JointPDCommand(q2)
+        assert e.value.field == "q_ref" and e.value.index == 8 and text in str(e.value)
+    # inside the limits nothing changes
+    inside = np.array(robot.Q_MIN_RAD) + 1e-3
+    assert JointPDCommand(inside).q_ref.tolist() == inside.tolist()
+
+
 def test_config_defaults_equal_firmware():
     c = Config()
     assert c.watchdog_timeout_ms == 50

@@ -60,8 +60,32 @@ def _scan(name, v, lo, hi, lo_txt="", hi_txt=""):
     return None
 
 
+# q_ref within four rotor counts (2 pi / (8192 * 36) rad each) beyond a joint limit is
+# accepted and clamped to the limit; farther out it is refused
+Q_TOL = 4 * 2 * math.pi / (8192 * 36)
+
+
+def _scan_q(m, cfg):
+    """Reference for q_ref: NACK of the first element beyond a limit by more than Q_TOL
+    (the NACK names the limit itself)."""
+    for i in range(12):
+        x = m.q_ref[i]
+        if x < cfg.q_min[i] - Q_TOL:
+            return ERR_OUT_OF_RANGE, ("q_ref[%d]=%s < q_min %s" % (
+                i, _fmt(x), _fmt(cfg.q_min[i])))[:32]
+        if x > cfg.q_max[i] + Q_TOL:
+            return ERR_OUT_OF_RANGE, ("q_ref[%d]=%s > q_max %s" % (
+                i, _fmt(x), _fmt(cfg.q_max[i])))[:32]
+    return None
+
+
+def ref_q_applied(cfg, m):
+    """The q_ref target an accepted JOINT_PD puts in force: clamped to the limits."""
+    return [min(max(m.q_ref[i], cfg.q_min[i]), cfg.q_max[i]) for i in range(12)]
+
+
 def ref_jpd(cfg, m):
-    return (_scan("q_ref", m.q_ref, cfg.q_min, cfg.q_max, "q_min ", "q_max ")
+    return (_scan_q(m, cfg)
             or _scan("dq_ref", m.dq_ref, -robot.MAX_OUTPUT_SPEED_RAD_S, robot.MAX_OUTPUT_SPEED_RAD_S)
             or _scan("kp", m.kp, 0.0, cfg.kp_max)
             or _scan("kd", m.kd, 0.0, cfg.kd_max)
@@ -102,6 +126,13 @@ def _edges(lo, hi):
             hi * 3.0 + 1.0, NAN)
 
 
+def _q_edges(lo, hi):
+    """Joint limit edges: the plain ones, and around the clamp tolerance on both sides."""
+    return _edges(lo, hi) + (lo - 0.5 * Q_TOL, hi + 0.5 * Q_TOL, lo - Q_TOL, hi + Q_TOL,
+                             lo - Q_TOL * (1 + 1e-9), hi + Q_TOL * (1 + 1e-9),
+                             lo - 2 * Q_TOL, hi + 2 * Q_TOL)
+
+
 def _valid_jpd(cfg, rng):
     q = [cfg.q_min[j] + (cfg.q_max[j] - cfg.q_min[j]) * rng.u() for j in range(12)]
     return {"q_ref": q, "dq_ref": [20.0 * (rng.u() - 0.5) for _ in range(12)],
@@ -131,6 +162,9 @@ def _check(core, mid, fields, ref, names, expect_mode):
         assert got == (0, ""), (names, fields, got)
         assert core.mode == expect_mode
         assert core.safety.cmd_age_us == 0
+        if mid == 0x11 and not any(x != x for x in m.q_ref):   # (NaN: never from a link)
+            applied = list(core._p_q)
+            assert applied == ref_q_applied(core.config, m), (fields, applied)
     else:
         assert (got[0], got[1][:32]) == want, (fields, got, want)
         assert core.mode == before
@@ -176,7 +210,7 @@ def test_edge_values_in_every_element_match_the_exact_rules():
     for k in range(5):
         for j in range(12):
             lo, hi = jpd_bounds[k](j)
-            for x in _edges(lo, hi):
+            for x in (_q_edges if k == 0 else _edges)(lo, hi):
                 f = _valid_jpd(cfg, rng)
                 f[JPD_FIELDS[k]][j] = x
                 if rng.u() < 0.3:              # sometimes a second violation further on
@@ -256,6 +290,52 @@ def test_a_lowered_gain_cap_is_enforced_by_the_quick_path_too():
     cfg.cart_kd_max = 99.5
     core.apply_config(cfg)
     assert core.on_command(Msg(0x12, **c)) == (ERR_OUT_OF_RANGE, "kd[7]=100 > 99.5")
+
+
+def test_q_ref_at_the_hard_stop_is_clamped_and_beyond_the_tolerance_refused():
+    # "hold the pose you read" with the knees on their stops: telemetry reads the knee
+    # 7.5e-6 rad past -2.88 (float32 of the measured angle)
+    core = _armed()
+    assert robot.Q_LIMIT_TOLERANCE_RAD == Q_TOL == core_mod.Q_LIMIT_TOLERANCE_RAD
+    cfg = core.config
+    rng = Lcg(21)
+    f = _valid_jpd(cfg, rng)
+    q = list(f["q_ref"])
+    for leg in range(4):
+        q[3 * leg + 2] = -2.88000750541687
+    q[1] = cfg.q_max[1] + 0.9 * Q_TOL
+    f["q_ref"] = q
+    assert core.on_command(Msg(0x11, **f)) == (0, "")
+    applied = list(core._p_q)
+    want = list(q)
+    for leg in range(4):
+        want[3 * leg + 2] = cfg.q_min[3 * leg + 2]      # -2.88 (as stored: float32)
+    want[1] = cfg.q_max[1]
+    assert applied == want, applied
+    assert core.mode == 3
+    # beyond the tolerance: refused as before, the clamped target stays in force
+    g = dict(f)
+    g["q_ref"] = list(q)
+    g["q_ref"][5] = cfg.q_min[5] - 1.01 * Q_TOL
+    got = core.on_command(Msg(0x11, **g))
+    assert got == (ERR_OUT_OF_RANGE, "q_ref[5]=-2.88009 < q_min -2.88"), got
+    assert list(core._p_q) == want
+    # a clamped command refused for another field writes nothing (the buffer in force
+    # is the one a new clamp would write into)
+    h = dict(f)
+    h["q_ref"] = [cfg.q_min[j] - 0.5 * Q_TOL for j in range(12)]
+    h["kd"] = [cfg.kd_max * 2] * 12
+    assert core.on_command(Msg(0x11, **h))[0] == ERR_OUT_OF_RANGE
+    assert list(core._p_q) == want
+    # a lowered limit is the one clamped to
+    cfg2 = core.config.copy()
+    cfg2.q_min[2] = -2.0
+    core.apply_config(cfg2)
+    k = dict(f)
+    k["q_ref"] = list(f["q_ref"])
+    k["q_ref"][2] = -2.0 - 0.5 * Q_TOL
+    assert core.on_command(Msg(0x11, **k)) == (0, "")
+    assert core._p_q[2] == -2.0 and core._p_q[5] == cfg.q_min[5]
 
 
 def test_a_refused_command_keeps_the_previous_one():

@@ -142,3 +142,27 @@ def test_tick_us_max_reported():
     r.core.report_tick_us(10 ** 6)
     r.run(1)
     assert r.telemetry().tick_us_max == 65535
+
+
+def test_hold_the_pose_you_read_with_the_knees_on_their_stops():
+    # the plant lies with every knee a count and a half beyond its -2.88 rad stop; the
+    # TELEMETRY q read back is sent as the JOINT_PD target: accepted, the knee targets
+    # clamped to the limit, the others as read
+    count = 2 * 3.141592653589793 / (8192 * 36)
+    q0 = [0.0, 0.8, -2.88 - 1.5 * count] * 4
+    r = Rig(q0=q0)
+    r.start()
+    r.run(1)
+    q = list(r.telemetry().q)
+    for leg in range(4):
+        assert q[3 * leg + 2] < r.core.config.q_min[3 * leg + 2], q
+    seq = r.jpd(q, kp=2.0)
+    r.run(2)
+    msgs = r.out()
+    assert not r.named(msgs, "NACK"), msgs
+    assert r.telemetry(msgs).last_cmd_seq == seq and r.core.mode == schema.MODE_JOINT_PD
+    for j in range(12):
+        if j % 3 == 2:
+            assert r.core._p_q[j] == r.core.config.q_min[j]
+        else:
+            assert r.core._p_q[j] == q[j]
