@@ -7,7 +7,8 @@
 ``buses``: CAN bus objects (``send(can_id, data) -> bool``, ``recv() -> (id, data) | None``,
 optionally ``recv_many(limit)`` -> a sequence of at most ``limit`` frames, oldest first),
 bus b carrying joints 6b..6b+5 (ESC ids 1..6); ``host``: byte stream (``read() -> bytes |
-None``, ``write(data)``); ``imu``: ``read(out) -> bool`` (gyro rad/s, accel m/s^2, body
+None``, ``write(data)``, optionally ``connected() -> bool | None``, asked every
+``HOST_CHECK_TICKS`` ticks: a True -> False change ends the session); ``imu``: ``read(out) -> bool`` (gyro rad/s, accel m/s^2, body
 frame); ``store``: ``load() -> bytes | None``, ``save(data) -> bool``. See
 ``firmware_py.interfaces``.
 
@@ -47,6 +48,8 @@ _TIME_MASK = const(0x3FFFFFFF)
 _MAX_FRAMES_PER_BUS = const(64)
 _ID_TORQUE = const(0x10)
 _ID_JPD = const(0x11)
+# host.connected() (USB DTR, a pty's client) is asked every this many ticks
+HOST_CHECK_TICKS = const(10)
 _IDX_LEG_SATURATED = const(9)       # safety.bit_index(STATUS_LEG_SATURATED)
 
 assert safety.bit_index(safety.STATUS_LEG_SATURATED) == _IDX_LEG_SATURATED
@@ -192,6 +195,10 @@ class Core:
         # (can_id, data) frames, oldest first, removed from its receive queue (empty: none)
         self._recv_many = [getattr(bus, "recv_many", None) for bus in self.buses]
         self.host = host
+        # optional: host.connected() -> True / False / None (unknown); see interfaces
+        self._host_connected = getattr(host, "connected", None)
+        self._host_was_connected = False
+        self._host_check_left = 0
         self.imu = imu
         self.store = store
         self.board = board
@@ -242,6 +249,11 @@ class Core:
     @property
     def status(self):
         return self.safety.status
+
+    @property
+    def session(self):
+        """True while a host session is open (``safety.session``; read by the link)."""
+        return self.safety.session
 
     def report_tick_us(self, us):
         """The board loop reports how long a tick took (TELEMETRY.tick_us_max)."""
@@ -343,8 +355,26 @@ class Core:
             else:
                 sfty.imu_sample(dt, ok, finite)
 
-        # 3. host frames
-        self.link.poll()
+        # 3. host frames; the session ends when the board reports the host gone (checked
+        # every HOST_CHECK_TICKS ticks) or no intact frame came for watchdog_timeout_ms
+        hc = self._host_connected
+        if hc is not None:
+            k = self._host_check_left - 1
+            if k <= 0:
+                k = HOST_CHECK_TICKS
+                c = hc()
+                if c is not None:
+                    if self._host_was_connected and not c and sfty.session:
+                        sfty.end_session(safety.SESSION_DISCONNECTED)
+                    self._host_was_connected = c
+            self._host_check_left = k
+        if self.link.poll():
+            sfty.host_quiet_us = 0
+        elif sfty.session:
+            a = sfty.host_quiet_us + dt
+            sfty.host_quiet_us = a
+            if a > self.config.watchdog_timeout_ms * 1000:
+                sfty.end_session(safety.SESSION_SILENT)
 
         # 4. timers and monitors
         sfty.update(dt, motors, fresh)
@@ -434,12 +464,12 @@ class Core:
 
     # ---- link handler ---------------------------------------------------------------
     def on_hello(self, accepted):
-        self.safety.hello()
+        self.safety.hello(accepted)
 
     def on_arm(self, msg):
         s = self.safety
         was = s.armed
-        code, detail = s.arm(self.link.session, self._unseen)
+        code, detail = s.arm(self._unseen)
         if code == ERR_OK and not was:
             zeros = (0.0,) * NJ
             self._t_tau = zeros
@@ -450,7 +480,9 @@ class Core:
         return code, detail
 
     def on_disarm(self, msg):
-        self.safety.disarm()
+        s = self.safety
+        s.disarm()
+        s.end_session(safety.SESSION_DISARM)     # the next ARM needs a HELLO
         return ERR_OK, ""
 
     def on_estop(self, msg):

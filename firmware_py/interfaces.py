@@ -18,6 +18,15 @@ Host byte stream (USB CDC serial on the robot, a pty or an in-process pipe in th
                                     ``data`` is bytes-like and may be a memoryview of a
                                     buffer the core reuses next tick: copy what you keep
                                     (USB CDC, UART and os.write all copy)
+    connected() -> bool | None      optional: is a host attached (USB CDC: DTR asserted;
+                                    the emulator's pty: a client has it open)? None or no
+                                    such method = unknown (ignored). The core asks every
+                                    ``core.HOST_CHECK_TICKS`` (10) ticks and ends the
+                                    session (disarming if armed) when the answer goes from
+                                    True to False, so the next client must HELLO before
+                                    ARM. Return False at least once after a disconnect even
+                                    if a host is attached again by then. Cheap, never
+                                    blocks, must not raise
 
 IMU (optional):
     read(out) -> bool               fill out[0:3] gyro (rad/s) and out[3:6] accelerometer
@@ -96,13 +105,21 @@ class FakeBus:
 
 class FakeHost:
     """The host byte stream in memory: ``feed(bytes)`` what the host sends; ``take()``
-    returns (and clears) what the firmware wrote. ``keep = False`` only counts bytes."""
+    returns (and clears) what the firmware wrote. ``keep = False`` only counts bytes.
+    ``attached`` is what ``connected()`` answers (None: unknown, the default); ``checks``
+    counts the calls."""
 
     def __init__(self, keep=True):
         self.inbox = []
         self.out = bytearray()
         self.keep = keep
         self.written = 0
+        self.attached = None
+        self.checks = 0
+
+    def connected(self):
+        self.checks += 1
+        return self.attached
 
     def feed(self, data):
         self.inbox.append(bytes(data))

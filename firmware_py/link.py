@@ -7,7 +7,10 @@ core) whose ``on_*`` methods return ``(code, detail)`` with ``code`` a
 
 - ``HELLO`` -> ``HELLO_ACK``: ``result`` ERR_OK, or ERR_VERSION_MISMATCH when the host's
   major version differs, or when major and minor agree but the schema hash does not (two
-  builds of the same version from different schemas). A refused HELLO closes the session.
+  builds of the same version from different schemas). An accepted HELLO opens a session
+  (``handler.on_hello(True)``), a refused one ends it; the handler owns the session and
+  ends it by its own rules too (``firmware_py.safety``: DISARM, watchdog, host silent,
+  host disconnected); ``Link.session`` reads it.
 - ``ARM`` / ``DISARM`` / ``ESTOP`` / ``CLEAR_ESTOP`` / ``SET_CONFIG`` -> ``ACK`` or
   ``NACK`` (``SET_CONFIG``: ``ACK`` then ``CONFIG`` with the configuration in force).
 - ``GET_CONFIG`` -> ``CONFIG``; ``PING`` -> ``PONG``.
@@ -50,10 +53,6 @@ ERR_UNKNOWN_MESSAGE = const(1)
 ERR_VERSION_MISMATCH = const(5)
 ERR_NON_FINITE = const(4)
 ERR_MALFORMED = const(7)
-
-assert (schema.ERR_UNKNOWN_MESSAGE, schema.ERR_VERSION_MISMATCH, schema.ERR_NON_FINITE,
-        schema.ERR_MALFORMED) == (ERR_UNKNOWN_MESSAGE, ERR_VERSION_MISMATCH, ERR_NON_FINITE,
-                                  ERR_MALFORMED)
 
 _ID_TORQUE = const(0x10)
 _ID_JPD = const(0x11)
@@ -207,7 +206,8 @@ class Link:
     """Host frames in and out. ``handler`` provides ``on_hello(accepted)``, ``on_arm(msg)``,
     ``on_disarm(msg)``, ``on_estop(msg)``, ``on_clear_estop(msg)``, ``on_set_config(msg)``,
     ``on_command(msg)`` (each returning ``(code, detail)``, except on_hello), ``config``
-    (for CONFIG) and ``tick_count`` / ``now_us`` (for PONG)."""
+    (for CONFIG), ``tick_count`` / ``now_us`` (for PONG) and ``session`` (True while a
+    session is open)."""
 
     def __init__(self, host, handler, board="unknown", firmware_version="0"):
         self.host = host
@@ -222,7 +222,6 @@ class Link:
         self.write_errors = 0
         self.last_rx_seq = -1
         self.last_accepted_seq = 0
-        self.session = False
         self.session_id = 0
         self.host_version = (0, 0)
         self._ack = [0, 0]
@@ -232,6 +231,11 @@ class Link:
         self._telemetry = FrameWriter(_C_TELEMETRY)
         self._tw = TelemetryWriter() if TelemetryWriter.FAST else None
         self._cnt = [0] * 8
+
+    @property
+    def session(self):
+        """True while the handler has a session open (an accepted HELLO, not yet ended)."""
+        return self.handler.session
 
     # ---- output -------------------------------------------------------------------
     def _write(self, frame):
@@ -440,12 +444,12 @@ class Link:
             result = ERR_VERSION_MISMATCH
         elif minor == schema.PROTOCOL_MINOR and m.schema_hash != schema.schema_hash():
             result = ERR_VERSION_MISMATCH
-        self.session = result == ERR_OK
+        accepted = result == ERR_OK
         self.session_id = m.session_id
-        if self.session:
+        if accepted:
             self.last_accepted_seq = m.seq
         self.send_values(_C_HELLO_ACK, [
             schema.PROTOCOL_MAJOR, schema.PROTOCOL_MINOR, schema.schema_hash(),
             self.firmware_version, self.board, schema.NUM_JOINTS, m.session_id & 0xFFFFFFFF,
             result])
-        self.handler.on_hello(self.session)
+        self.handler.on_hello(accepted)

@@ -5,9 +5,16 @@ State: ``armed``, ``estop`` (latched), ``mode`` (protocol.schema MODE_*), ``stat
 
 - Disarmed means zero current from any host command: only IDLE (zero current) and DAMPING
   (joint damping) run while disarmed, and motion commands are NACKed (WRONG_STATE).
-- ``ARM`` needs an accepted HELLO, no e-stop latch and fresh feedback from all 12 motors;
-  it clears the latched fault bits and enters DAMPING (armed) until a valid motion command
-  selects its mode. A mode changes only with a valid command for it, carrying its targets.
+- ``ARM`` needs a session (an accepted HELLO from the current client), no e-stop latch and
+  fresh feedback from all 12 motors; it clears the latched fault bits and enters DAMPING
+  (armed) until a valid motion command selects its mode. A mode changes only with a valid
+  command for it, carrying its targets.
+- A session ends (``end_session``; disarming if armed) on DISARM, on the watchdog trip,
+  when no intact host frame arrived for ``watchdog_timeout_ms`` (the host is gone, or
+  another client took the port), when the board reports the host disconnected (USB DTR
+  drop, a pty whose client closed: ``host.connected()``), and on a refused HELLO. The next
+  client, or the same one, must HELLO again before ARM: a client that never sent HELLO
+  cannot ARM, so it cannot command. (Armed implies a session.)
 - ``DISARM``, the command watchdog (no valid motion command for ``watchdog_timeout_ms``
   while armed; WATCHDOG fault), lost feedback (FEEDBACK_LOST, naming the joint), a HELLO
   while armed, and CAN transmit failing for ``feedback_timeout_ms``: disarm, DAMPING for
@@ -56,6 +63,14 @@ STATUS_IMU_ERROR = const(256)
 STATUS_LEG_SATURATED = const(512)
 STATUS_CAN_TX_ERROR = const(1024)
 STATUS_CONFIG_ERROR = const(2048)
+
+# Why the last session ended (``Safety.session_end``; named in ARM's NACK).
+SESSION_NEVER = "no session: send HELLO first"
+SESSION_DISARM = "no session (DISARM): send HELLO"
+SESSION_WATCHDOG = "no session (watchdog): HELLO"
+SESSION_SILENT = "no session (host silent): HELLO"
+SESSION_DISCONNECTED = "no session (disconnect): HELLO"
+SESSION_REFUSED = "no session (HELLO refused)"
 FAULT_BITS = const(0xFFC)          # every bit above ARMED | ESTOP
 
 ERR_OK = const(0)
@@ -101,6 +116,9 @@ class Safety:
         self.armed = False
         self.estop = False
         self.mode = MODE_IDLE
+        self.session = False              # an accepted HELLO from the current client
+        self.session_end = SESSION_NEVER  # why there is none (ARM's NACK detail)
+        self.host_quiet_us = 0            # time since the last intact host frame
         self.tick = 0
         self.damping_left_us = 0
         self.cmd_age_us = 0
@@ -160,12 +178,12 @@ class Safety:
             self.joint_masks[bit_index(STATUS_THERMAL_LIMIT)] = d
 
     # ---- transitions --------------------------------------------------------------
-    def arm(self, session, unseen=0):
+    def arm(self, unseen=0):
         """ARM request: (code, detail). ``unseen``: mask of motors that never reported."""
         if self.estop:
             return ERR_WRONG_STATE, "estop latched: CLEAR_ESTOP first"
-        if not session:
-            return ERR_WRONG_STATE, "no session: send HELLO first"
+        if not self.session:
+            return ERR_WRONG_STATE, self.session_end
         bad = self.missing | unseen
         if bad:
             j = 0
@@ -231,8 +249,22 @@ class Safety:
         self.mode = mode
         self.cmd_age_us = 0
 
-    def hello(self):
-        """A new session: an armed robot disarms (the new host must ARM)."""
+    def hello(self, accepted):
+        """A HELLO: an armed robot disarms (the new host must ARM); ``accepted`` opens a
+        new session, a refused HELLO ends the session."""
+        if self.armed:
+            self.disarm()
+        self.host_quiet_us = 0
+        if accepted:
+            self.session = True
+        else:
+            self.end_session(SESSION_REFUSED)
+
+    def end_session(self, why):
+        """End the session (``why``: a SESSION_* reason, named in ARM's NACK); an armed
+        robot disarms (DAMPING, then IDLE). ARM needs a new HELLO."""
+        self.session = False
+        self.session_end = why
         if self.armed:
             self.disarm()
 
@@ -308,7 +340,7 @@ class Safety:
             self.cmd_age_us = a
             if a > cfg.watchdog_timeout_ms * 1000:
                 self.latch(STATUS_WATCHDOG, -1, a * 1e-6)
-                self.disarm()
+                self.end_session(SESSION_WATCHDOG)      # (disarms)
         if not self.armed:
             if self.mode == MODE_DAMPING:
                 left = self.damping_left_us - dt_us

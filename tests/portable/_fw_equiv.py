@@ -192,6 +192,10 @@ def _host_bytes(rng, h, cfg, stance_r, tick, sfty):
     if sfty.estop and rng.chance(0.05):
         out += h.frame("CLEAR_ESTOP")
     if not sfty.armed and rng.chance(0.03):
+        if not getattr(sfty, "session", True):       # (ARM needs a HELLO after a session end)
+            out += h.frame("HELLO", proto_major=schema.PROTOCOL_MAJOR,
+                           proto_minor=schema.PROTOCOL_MINOR, session_id=9,
+                           schema_hash=schema.schema_hash())
         out += h.frame("ARM")
     if rng.chance(0.45):
         out += _command(rng, h, cfg, stance_r)

@@ -32,5 +32,5 @@ def test_error_codes():
     assert _same_as_schema(core, "ERR_") == ["ERR_BUSY", "ERR_OK", "ERR_OUT_OF_RANGE",
                                              "ERR_WRONG_STATE"]
     assert _same_as_schema(safety, "ERR_") == ["ERR_OK", "ERR_WRONG_STATE"]
-    assert _same_as_schema(link, "ERR_") == ["ERR_NON_FINITE", "ERR_OK",
+    assert _same_as_schema(link, "ERR_") == ["ERR_MALFORMED", "ERR_NON_FINITE", "ERR_OK",
                                              "ERR_UNKNOWN_MESSAGE", "ERR_VERSION_MISMATCH"]

@@ -3,17 +3,19 @@
 ``_fw_equiv.run`` drives the core open loop through random feedback, IMU samples, refused
 sends and host frames (saturating TORQUE / JOINT_PD / CARTESIAN commands, config changes,
 e-stops, faults, bad frames) and streams every output: CAN frames, host bytes and the exact
-float64 bits of the currents, torques and leg scales each tick. The digests below are those
-of the firmware before the tick-speed work (commit 114e252, CPython 3.11 and MicroPython
-1.29 agree); a change of any output bit changes them. A deliberate behaviour change
+float64 bits of the currents, torques and leg scales each tick. The digests below were
+first those of the firmware before the tick-speed work (commit 114e252, CPython 3.11 and
+MicroPython 1.29 agree), re-pinned for the host session rules (a session ends on DISARM,
+the watchdog trip and host silence, and ARM then needs a HELLO: the scenario sends one
+before re-arming); a change of any output bit changes them. A deliberate behaviour change
 re-pins them (``python tests/fw_equiv_compare.py --base OLD_TREE`` shows what changed).
 """
 import _fw_equiv
 
 PINNED = {
-    1: "2a130b74d494a918fa9791e49888a2c0ba72a3955808c425d42d5d675677e78b",
-    2: "06d4d96ef30320cf97cb24a015c7875a068969b2975a4b267d74e416dd1fa374",
-    3: "1cb81f5d1c1ebb40ab96d032b39e9c26d37c643e5b3c3c9f3011598b913cb71a",
+    1: "74993630db14f467571ab5665e455c30acdf1f0f0e2947af993877f63cce3133",
+    2: "30568425cb5c4c3ed053e931be2e0142aeb193c16108e8d8418cfb4302ad8a8b",
+    3: "e99ff283537b3f4e16efce3b998d1db91ff55cfa417b4284ee6123bbdadcb3a5",
 }
 
 

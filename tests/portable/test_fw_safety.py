@@ -104,6 +104,9 @@ def test_watchdog_damping_then_idle_latched_until_rearm():
     r.run(1)                               # damping_timeout_ms after the trip: IDLE
     assert r.core.mode == IDLE and zero_frames(r)
     assert r.core.status & schema.STATUS_WATCHDOG          # still latched
+    ok, bad, _ = r.arm(expect_ok=False)   # the trip ended the session: HELLO again first
+    assert bad and bad[0].detail == "no session (watchdog): HELLO", bad
+    r.hello()
     r.arm()
     assert not r.core.status & schema.STATUS_WATCHDOG and r.core.mode == DAMPING
 
@@ -171,6 +174,7 @@ def test_estop_same_tick_latched_until_clear_then_arm():
     s = r.torque([0.5] * 12)
     r.run(1)
     assert nack_for(r.out(), s).detail == "not armed"
+    r.hello()                              # (the DISARM above ended the session)
     r.arm()
     r.torque([0.5] * 12)
     r.run(1)
@@ -204,6 +208,7 @@ def test_feedback_lost_names_joint_damping_idle_and_blocks_arm():
     r.plant.silent[7] = False
     r.run(2)
     assert r.core.status & schema.STATUS_FEEDBACK_LOST   # latched until re-arm
+    r.hello()                              # (52 ms without a host frame ended the session)
     r.arm()
     assert not r.core.status & schema.STATUS_FEEDBACK_LOST
 
@@ -297,9 +302,146 @@ def test_mode_switch_needs_valid_command_no_stale_targets():
     # re-arming forgets every target: DAMPING until a new command
     r.send("DISARM")
     r.run(1)
+    r.hello()
     r.arm()
     assert r.core.mode == DAMPING and r.core._t_tau == tuple([0.0] * 12)
     assert r.core._p_q == tuple([0.0] * 12)
+
+
+def _refused_arm(r):
+    ok, bad, _ = r.arm(expect_ok=False)
+    assert bad and not ok and bad[0].code == schema.ERR_WRONG_STATE, bad
+    assert not r.core.status & schema.STATUS_ARMED
+    return bad[0].detail
+
+
+def test_disarm_ends_the_session():
+    r = Rig()
+    r.start()
+    r.torque([0.1] * 12)
+    r.run(1)
+    seq = r.send("DISARM")
+    r.run(1)
+    assert [m for m in r.out() if m.name == "ACK" and m.ack_seq == seq]
+    assert not r.core.session and not r.core.link.session
+    assert _refused_arm(r) == "no session (DISARM): send HELLO"
+    seq = r.torque([0.1] * 12)
+    r.run(1)
+    assert nack_for(r.out(), seq).detail == "not armed"
+    r.hello()
+    r.arm()
+    r.torque([0.1] * 12)
+    r.run(1)
+    assert r.core.mode == TORQUE
+
+
+def test_host_silence_ends_the_session_after_the_watchdog_time():
+    # disarmed, in a session: no intact frame for watchdog_timeout_ms (50) ends it
+    r = Rig()
+    r.run(3)
+    r.hello()                              # handled in the tick it arrived in
+    r.run(50)                              # 50 ms of silence: the session holds
+    assert r.core.session
+    r.run(1)                               # 51 ms
+    assert not r.core.session
+    assert _refused_arm(r) == "no session (host silent): HELLO"
+    # any intact frame keeps it (PING every 40 ms for 400 ms); a frame with a bad CRC
+    # does not count
+    r.hello()
+    for _ in range(10):
+        r.run(39)
+        r.send("PING", nonce=1)
+        r.run(1)
+    assert r.core.session
+    for _ in range(51):
+        r.send_raw(b"\x7e\x08\x01\x00garbage\x7e")
+        r.run(1)
+    assert not r.core.session
+    # the threshold is the configured watchdog time
+    r2 = Rig(watchdog_timeout_ms=200)
+    r2.run(3)
+    r2.hello()
+    r2.run(200)
+    assert r2.core.session
+    r2.run(1)
+    assert not r2.core.session
+
+
+def test_host_silence_while_armed_disarms_and_a_new_client_cannot_arm():
+    # a client that armed and vanished; the next one sends frames but never HELLO
+    r = Rig(damping_timeout_ms=20)
+    r.start()
+    r.jpd([0.0] * 12)
+    r.run(1)
+    r.run(50)                              # watchdog and silence: both at 51 ms
+    assert not r.core.status & schema.STATUS_ARMED and not r.core.session
+    r.out()
+    for _ in range(5):                     # the new client pings, then tries
+        r.send("PING", nonce=2)
+        r.run(1)
+    assert _refused_arm(r).startswith("no session")
+    seq = r.jpd([0.0] * 12)
+    r.run(1)
+    assert nack_for(r.out(), seq).detail == "not armed"
+    r.run(30)
+    assert r.core.mode == IDLE and zero_frames(r)
+
+
+def test_host_disconnect_reported_by_the_board_ends_the_session():
+    r = Rig()
+    r.host.attached = True
+    r.start()
+    r.torque([0.1] * 12)
+    r.run(1)
+    checks = r.host.checks
+    r.run(20)
+    assert r.host.checks - checks == 2     # every HOST_CHECK_TICKS (10) ticks, not each tick
+    for _ in range(3):
+        r.torque([0.1] * 12)
+        r.run(1)
+    r.host.attached = False                # the client closed the port (DTR dropped)
+    n = 0
+    while r.core.session:
+        r.torque([0.1] * 12)               # (frames still coming: it is not the silence)
+        r.run(1)
+        n += 1
+        assert n <= 10
+    assert not r.core.status & schema.STATUS_ARMED and r.core.mode == DAMPING
+    assert not r.core.status & schema.STATUS_WATCHDOG       # not a fault
+    # the next client attaches and never sends HELLO: it cannot ARM or command
+    r.host.attached = True
+    r.run(10)
+    assert _refused_arm(r) == "no session (disconnect): HELLO"
+    seq = r.torque([0.1] * 12)
+    r.run(1)
+    assert nack_for(r.out(), seq).detail == "not armed"
+    r.hello()
+    r.arm()
+    r.torque([0.1] * 12)
+    r.run(1)
+    assert r.core.mode == TORQUE
+    # unknown (None) after that: ignored
+    r.host.attached = None
+    for _ in range(10):
+        r.torque([0.1] * 12)
+        r.run(3)
+    assert r.core.session and r.core.mode == TORQUE
+    # a board that always answers False never ends a session by it (no True -> False)
+    q = Rig()
+    q.host.attached = False
+    q.start()
+    for _ in range(10):
+        q.torque([0.1] * 12)
+        q.run(3)
+    assert q.core.session and q.core.mode == TORQUE
+
+
+def test_refused_hello_ends_the_session():
+    r = Rig()
+    r.start()
+    assert r.hello(major=schema.PROTOCOL_MAJOR + 1).result == schema.ERR_VERSION_MISMATCH
+    assert not r.core.session and not r.core.status & schema.STATUS_ARMED
+    assert _refused_arm(r) == "no session (HELLO refused)"
 
 
 def test_hello_while_armed_disarms():
@@ -373,6 +515,7 @@ def test_thermal_limit_derates_then_recovers():
     # still hot at a re-arm: the bit stays
     r.send("DISARM")
     r.run(1)
+    r.hello()
     r.arm()
     assert r.core.status & schema.STATUS_THERMAL_LIMIT
     # cooled below 80 %: full limit again
@@ -446,19 +589,20 @@ def test_internal_error_latched_zero_current_never_raises():
 def test_safety_unit_transitions():
     from firmware_py import config as C
     s = S.Safety(C.Config())
-    assert s.arm(False)[0] == schema.ERR_WRONG_STATE
+    assert s.arm() == (schema.ERR_WRONG_STATE, "no session: send HELLO first")
+    s.hello(True)
     s.missing = 1 << 3
-    code, detail = s.arm(True)
+    code, detail = s.arm()
     assert code == schema.ERR_WRONG_STATE and detail == "no feedback from joint 3"
     s.missing = 0
-    assert s.arm(True) == (0, "") and s.armed and s.mode == DAMPING
+    assert s.arm() == (0, "") and s.armed and s.mode == DAMPING
     s.command_accepted(JPD)
     assert s.mode == JPD
     s.disarm()
     assert s.mode == DAMPING and s.damping_left_us == 1000000
     s.trigger_estop()
     assert s.mode == IDLE and s.estop and s.status & schema.STATUS_ESTOP
-    assert s.arm(True)[0] == schema.ERR_WRONG_STATE
+    assert s.arm()[0] == schema.ERR_WRONG_STATE
     s.clear_estop()
     assert not s.estop and s.status == 0
     s.take_faults()
@@ -473,7 +617,8 @@ def test_safety_unit_transitions():
     c = C.Config()
     c.damping_timeout_ms = 0
     s = S.Safety(c)
-    s.arm(True)
+    s.hello(True)
+    s.arm()
     s.disarm()
     assert s.mode == IDLE
 
