@@ -453,7 +453,8 @@ class Pupper:
         self._counts = {"frames_tx": 0, "bytes_tx": 0, "telemetry_frames": 0,
                         "telemetry_dropped": 0, "seq_resets": 0, "acks": 0, "nacks": 0,
                         "faults": 0, "timeouts": 0, "unsolicited": 0, "reconnects": 0,
-                        "stream_overflow": 0, "callback_errors": 0}
+                        "stream_overflow": 0, "callback_errors": 0,
+                        "session_renewals": 0}
         self._callback_error_reported = False
         self._closed = False
         self._link_error = None
@@ -912,8 +913,24 @@ class Pupper:
         return p.reply
 
     def arm(self, timeout=None):
-        """Allow control modes; waits for ACK. CommandRejected if refused (e.g. e-stop)."""
-        self._request("ARM", {}, timeout=timeout)
+        """Allow control modes; waits for ACK. CommandRejected if refused (e.g. e-stop).
+
+        ARM needs a session: the firmware ends it on DISARM, on its watchdog, when the link
+        is silent longer than the watchdog and when the port is closed. A refusal for
+        that ("no session ...") makes the client redo the HELLO handshake and send ARM
+        once more (``stats["session_renewals"]`` counts it), so a script can disarm, wait
+        and arm again."""
+        try:
+            self._request("ARM", {}, timeout=timeout)
+        except CommandRejected as e:
+            if e.code != schema.ERR_WRONG_STATE or not (e.detail or "").startswith(
+                    "no session"):
+                raise
+            with self._conn_lock:
+                self._ensure_usable()
+                self._handshake()
+            self._count("session_renewals")
+            self._request("ARM", {}, timeout=timeout)
 
     def disarm(self, timeout=None):
         """Leave control: the firmware damps the joints, then goes IDLE. Waits for ACK."""
@@ -1103,7 +1120,8 @@ class Pupper:
         ``oversize``, ``unknown``, ``nonfinite``, ``bytes_rx``), ``telemetry_frames``,
         ``telemetry_dropped`` (missing by sequence number), ``frames_tx``, ``bytes_tx``,
         ``acks``, ``nacks``, ``faults``, ``timeouts``, ``reconnects``, ``seq_resets``,
-        ``stream_overflow``, ``callback_errors``, and ``firmware`` (the firmware's own rx
+        ``stream_overflow``, ``callback_errors``, ``session_renewals`` (HELLOs redone by
+        ``arm``), and ``firmware`` (the firmware's own rx
         counters from the latest telemetry)."""
         d = dict(self._decoder.stats)
         d["bytes_rx"] = d.pop("bytes")

@@ -393,6 +393,7 @@ class LockstepSession:
         """HELLO handshake and the first telemetry frame."""
         if self._connected:
             return
+        self.host.hello_ack = None
         self.host.hello()
         self._wait_for(lambda: self.host.hello_ack is not None, timeout_s, "HELLO_ACK")
         if self.host.hello_ack.result != 0:
@@ -410,8 +411,17 @@ class LockstepSession:
                 name, getattr(msg, "detail", msg)))
 
     def arm(self):
+        """ARM. The firmware ends a session on DISARM, its watchdog and link silence, and
+        then refuses ARM ("no session"): HELLO again and ARM once more."""
         self.connect()
-        self._request("ARM")
+        try:
+            self._request("ARM")
+        except LocomotionError as e:
+            if "no session" not in str(e):
+                raise
+            self._connected = False
+            self.connect()
+            self._request("ARM")
 
     def disarm(self):
         try:

@@ -332,8 +332,8 @@ class Emulator:
                          else board_mod.MemoryStore())
             self.store = store
             if firmware == "cpython":
-                self.firmware = board_mod.build_core(plant, self.link.firmware, store=store,
-                                                     board=board or "sim-cpython")
+                self.firmware = board_mod.build_core(plant, board_mod.HostStream(self.link),
+                                                     store=store, board=board or "sim-cpython")
             else:
                 from sim_hil.mp_firmware import MicroPythonFirmware
                 opts = dict(mp_options or {})

@@ -64,6 +64,7 @@ class FakeFirmware:
         self.extra_status = 0
         self.telemetry_overrides = {}
         self.armed = False
+        self.session = False        # the firmware's rule: an accepted HELLO, ended by DISARM
         self.estop = False
         self.mode = schema.MODE_IDLE
         self.config = default_config()
@@ -241,6 +242,7 @@ class FakeFirmware:
                       schema_hash=self.schema_hash, firmware_version=self.firmware_version,
                       board=self.board, joint_count=self.joint_count,
                       session_id=msg.session_id, result=result)
+            self.session = result == schema.ERR_OK
             return
         if self.nack_all is not None:
             self._nack(msg, self.nack_all[0], self.nack_all[1])
@@ -250,11 +252,14 @@ class FakeFirmware:
         elif name == "ARM":
             if self.estop:
                 self._nack(msg, schema.ERR_WRONG_STATE, "estop latched")
+            elif not self.session:
+                self._nack(msg, schema.ERR_WRONG_STATE, "no session (DISARM): send HELLO")
             else:
                 self.armed = True
                 self._ack(msg)
         elif name == "DISARM":
             self.armed = False
+            self.session = False
             self.mode = schema.MODE_DAMPING
             self._ack(msg)
         elif name == "ESTOP":

@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from firmware_py import robot as rd
-from host_sdk import CartesianImpedanceCommand, JointPDCommand, TorqueCommand
-from protocol import schema
+import serial
+
+from host_sdk import CartesianImpedanceCommand, JointPDCommand, Pupper, TorqueCommand
+from protocol import schema, wire
 
 from _sim_runner_util import Commander, start, wait_until
 
@@ -133,3 +135,51 @@ def test_crashing_script_leaves_the_emulated_robot_damped_not_running(suspended)
     assert wait_until(lambda: not emu.status & schema.STATUS_ARMED, timeout_s=2.0)
     assert emu.mode_name in ("DAMPING", "IDLE")
     assert not emu.status & schema.STATUS_WATCHDOG, emu.status
+
+
+def _raw_answers(port, seqs, timeout_s=5.0):
+    """ACK/NACK of each of ``seqs`` read from a raw pyserial port."""
+    dec = wire.Decoder()
+    got = {}
+    end = time.monotonic() + timeout_s
+    while len(got) < len(seqs) and time.monotonic() < end:
+        for m in dec.feed(port.read(4096)):
+            if m.name in ("ACK", "NACK") and m.ack_seq in seqs:
+                got[m.ack_seq] = m
+    return got
+
+
+def test_a_client_that_never_sent_hello_cannot_arm_after_the_first_one_left(suspended):
+    emu, robot = suspended
+    robot.arm()
+    cmd = Commander(robot, TorqueCommand([0.05] * 12))
+    assert wait_until(lambda: robot.telemetry().mode_name == "TORQUE")
+    cmd.stop()
+    robot.close(disarm=False)              # gone without DISARM (as a killed script)
+    t0 = time.monotonic()
+    # the emulator sees the pty closed and ends the session: disarmed long before the
+    # 300 ms watchdog of this fixture (the time is printed, not asserted: a noisy VM)
+    assert wait_until(lambda: not emu.status & schema.STATUS_ARMED, timeout_s=2.0)
+    print("disarmed %.0f ms after the close" % ((time.monotonic() - t0) * 1e3))
+    assert not emu.status & schema.STATUS_WATCHDOG
+    port = serial.Serial(emu.serial_path, timeout=0.05)
+    try:
+        port.reset_input_buffer()
+        port.write(wire.encode("ARM", 1) + wire.encode("TORQUE_COMMAND", 2, tau=[0.1] * 12))
+        got = _raw_answers(port, (1, 2))
+        assert got[1].name == "NACK" and got[1].detail == "no session (disconnect): HELLO"
+        assert got[2].name == "NACK" and got[2].detail == "not armed"
+        assert not emu.status & schema.STATUS_ARMED
+    finally:
+        port.close()
+    # an SDK client says HELLO on connect; after DISARM and after a silence longer than
+    # the watchdog its arm() renews the session by itself
+    with Pupper.connect(emu.serial_path, timeout=5.0, handle_signals=False) as again:
+        again.arm()
+        assert wait_until(lambda: again.telemetry().armed)
+        again.disarm()
+        again.arm()
+        time.sleep(0.6)                    # silent (and the watchdog trips) meanwhile
+        again.arm()
+        assert again.stats["session_renewals"] == 2
+        assert wait_until(lambda: again.telemetry().armed)

@@ -146,6 +146,34 @@ def test_arm_disarm_estop_clear_paths(fw):
         assert r.stats["acks"] == 5 and r.stats["nacks"] == 1
 
 
+def test_arm_after_a_session_end_redoes_the_hello(fw):
+    # the firmware ends the session on DISARM (and watchdog, silence, disconnect) and then
+    # NACKs ARM "no session": arm() handshakes again and re-sends ARM, once
+    with connect(fw, session_id=0xABCD) as r:
+        r.arm()
+        assert fw.hello_count == 1 and r.stats["session_renewals"] == 0
+        r.disarm()
+        assert not fw.session
+        r.arm()
+        assert fw.armed and fw.session and fw.hello_count == 2
+        assert r.stats["session_renewals"] == 1 and r.stats["nacks"] == 1
+        flow = [n for n in fw.names() if n in ("HELLO", "ARM", "DISARM")]
+        assert flow == ["HELLO", "ARM", "DISARM", "ARM", "HELLO", "ARM"], flow
+        hellos = [f for n, _, f in fw.received if n == "HELLO"]
+        assert hellos[-1]["session_id"] == 0xABCD
+        # any other refusal is raised as before (no HELLO)
+        fw.session = False
+        fw.estop = True
+        with pytest.raises(CommandRejected, match="estop latched"):
+            r.arm()
+        assert fw.hello_count == 2
+        # a firmware that keeps refusing after the new HELLO: the second NACK is raised
+        fw.estop = False
+        fw.hello_result = schema.ERR_BUSY
+        with pytest.raises(PupperError):
+            r.arm()
+
+
 def test_nack_everything_raises_command_rejected_with_reason(fw):
     fw.nack_all = (schema.ERR_BUSY, "flash write in progress")
     with connect(fw) as r:
