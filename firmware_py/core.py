@@ -8,9 +8,9 @@
 optionally ``recv_many(limit)`` -> a sequence of at most ``limit`` frames, oldest first),
 bus b carrying joints 6b..6b+5 (ESC ids 1..6); ``host``: byte stream (``read() -> bytes |
 None``, ``write(data)``, optionally ``connected() -> bool | None``, asked every
-``HOST_CHECK_TICKS`` ticks: a True -> False change ends the session); ``imu``: ``read(out) -> bool`` (gyro rad/s, accel m/s^2, body
-frame); ``store``: ``load() -> bytes | None``, ``save(data) -> bool``. See
-``firmware_py.interfaces``.
+``HOST_CHECK_TICKS`` ticks: a True -> False change ends the session); ``imu``:
+``read(out) -> bool`` (gyro rad/s, accel m/s^2, body frame); ``store``: ``load() ->
+bytes | None``, ``save(data) -> bool``. See ``firmware_py.interfaces``.
 
 One tick: drain CAN feedback (unwrap, q/dq/current per joint) -> IMU and attitude
 estimate -> host frames (``link``: HELLO, ARM, commands, ...) -> safety timers and

@@ -1,9 +1,10 @@
 """Host link of the firmware: frames in and out over the injected byte stream (portable).
 
 Incoming bytes go through ``protocol.wire.Decoder(report_unknown=True,
-report_malformed=True)``; every intact frame is answered by the rules below, state decisions being delegated to a handler (the
-core) whose ``on_*`` methods return ``(code, detail)`` with ``code`` a
-``protocol.schema.ERR_*`` value (``ERR_OK`` = accepted):
+report_malformed=True)``; every intact frame is answered by the rules below, state
+decisions being delegated to a handler (the core) whose ``on_*`` methods return
+``(code, detail)`` with ``code`` a ``protocol.schema.ERR_*`` value (``ERR_OK`` =
+accepted):
 
 - ``HELLO`` -> ``HELLO_ACK``: ``result`` ERR_OK, or ERR_VERSION_MISMATCH when the host's
   major version differs, or when major and minor agree but the schema hash does not (two

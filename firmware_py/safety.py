@@ -63,15 +63,15 @@ STATUS_IMU_ERROR = const(256)
 STATUS_LEG_SATURATED = const(512)
 STATUS_CAN_TX_ERROR = const(1024)
 STATUS_CONFIG_ERROR = const(2048)
+FAULT_BITS = const(0xFFC)          # every bit above ARMED | ESTOP
 
-# Why the last session ended (``Safety.session_end``; named in ARM's NACK).
+# Why there is no session (``Safety.session_end``; ARM's NACK detail, <= 32 bytes).
 SESSION_NEVER = "no session: send HELLO first"
 SESSION_DISARM = "no session (DISARM): send HELLO"
 SESSION_WATCHDOG = "no session (watchdog): HELLO"
 SESSION_SILENT = "no session (host silent): HELLO"
 SESSION_DISCONNECTED = "no session (disconnect): HELLO"
 SESSION_REFUSED = "no session (HELLO refused)"
-FAULT_BITS = const(0xFFC)          # every bit above ARMED | ESTOP
 
 ERR_OK = const(0)
 ERR_WRONG_STATE = const(2)
@@ -118,7 +118,7 @@ class Safety:
         self.mode = MODE_IDLE
         self.session = False              # an accepted HELLO from the current client
         self.session_end = SESSION_NEVER  # why there is none (ARM's NACK detail)
-        self.host_quiet_us = 0            # time since the last intact host frame
+        self.host_quiet_us = 0            # session: time since the last intact host frame
         self.tick = 0
         self.damping_left_us = 0
         self.cmd_age_us = 0
@@ -254,7 +254,6 @@ class Safety:
         new session, a refused HELLO ends the session."""
         if self.armed:
             self.disarm()
-        self.host_quiet_us = 0
         if accepted:
             self.session = True
         else:
