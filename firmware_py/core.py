@@ -7,9 +7,10 @@
 ``buses``: CAN bus objects (``send(can_id, data) -> bool``, ``recv() -> (id, data) | None``,
 optionally ``recv_many(limit)`` -> a sequence of at most ``limit`` frames, oldest first),
 bus b carrying joints 6b..6b+5 (ESC ids 1..6); ``host``: byte stream (``read() -> bytes |
-None``, ``write(data)``); ``imu``: ``read(out) -> bool`` (gyro rad/s, accel m/s^2, body
-frame); ``store``: ``load() -> bytes | None``, ``save(data) -> bool``. See
-``firmware_py.interfaces``.
+None``, ``write(data)``, optionally ``connected() -> bool | None``, asked every
+``HOST_CHECK_TICKS`` ticks: a True -> False change ends the session); ``imu``:
+``read(out) -> bool`` (gyro rad/s, accel m/s^2, body frame); ``store``: ``load() ->
+bytes | None``, ``save(data) -> bool``. See ``firmware_py.interfaces``.
 
 One tick: drain CAN feedback (unwrap, q/dq/current per joint) -> IMU and attitude
 estimate -> host frames (``link``: HELLO, ARM, commands, ...) -> safety timers and
@@ -47,12 +48,16 @@ _TIME_MASK = const(0x3FFFFFFF)
 _MAX_FRAMES_PER_BUS = const(64)
 _ID_TORQUE = const(0x10)
 _ID_JPD = const(0x11)
+# host.connected() (USB DTR, a pty's client) is asked every this many ticks
+HOST_CHECK_TICKS = const(10)
 _IDX_LEG_SATURATED = const(9)       # safety.bit_index(STATUS_LEG_SATURATED)
 
 assert safety.bit_index(safety.STATUS_LEG_SATURATED) == _IDX_LEG_SATURATED
 
 NJ = const(12)
-# Motion command bounds (besides the configured gain caps and joint limits).
+# Motion command bounds (besides the configured gain caps and joint limits). A JOINT_PD
+# q_ref within Q_LIMIT_TOLERANCE_RAD beyond a joint limit is clamped to it (robot.py).
+Q_LIMIT_TOLERANCE_RAD = robot.Q_LIMIT_TOLERANCE_RAD
 TAU_CMD_MAX_NM = 4.0            # above the actuator's 3.2 Nm negative-work peak
 DQ_REF_MAX_RAD_S = robot.MAX_OUTPUT_SPEED_RAD_S
 FOOT_REACH_MAX_M = 0.25         # |r_ref - abduction origin| (the leg reaches ~0.194 m)
@@ -139,12 +144,29 @@ def _first_outside(v, lo, hi):
 
 
 @micropython.native
-def _first_outside_per(v, lo, hi):
+def _first_outside_per(v, lo, hi, tol):
+    """Index of the first element of v outside [lo[i] - tol, hi[i] + tol], or -1."""
     for i in range(12):
         x = v[i]
-        if x < lo[i] or x > hi[i]:
+        if x < lo[i] - tol or x > hi[i] + tol:
             return i
     return -1
+
+
+@micropython.native
+def _clamp_into(v, lo, hi, out):
+    """out[i] = v[i] clamped to [lo[i], hi[i]]; returns out."""
+    for i in range(12):
+        x = v[i]
+        a = lo[i]
+        if x < a:
+            x = a
+        else:
+            a = hi[i]
+            if x > a:
+                x = a
+        out[i] = x
+    return out
 
 
 def _bad(name, i, v, bound):
@@ -173,6 +195,10 @@ class Core:
         # (can_id, data) frames, oldest first, removed from its receive queue (empty: none)
         self._recv_many = [getattr(bus, "recv_many", None) for bus in self.buses]
         self.host = host
+        # optional: host.connected() -> True / False / None (unknown); see interfaces
+        self._host_connected = getattr(host, "connected", None)
+        self._host_was_connected = False
+        self._host_check_left = 0
         self.imu = imu
         self.store = store
         self.board = board
@@ -211,6 +237,7 @@ class Core:
         self._p_q = self._p_dq = self._p_kp = self._p_kd = self._p_ff = zeros
         self._c_kp = self._c_kd = zeros
         self._c_c0 = [0.0] * NJ
+        self._q_clamped = [0.0] * NJ      # a JOINT_PD q_ref clamped to the limits
         self._tele_left = 0
         self._tick_us_max = 0
 
@@ -222,6 +249,11 @@ class Core:
     @property
     def status(self):
         return self.safety.status
+
+    @property
+    def session(self):
+        """True while a host session is open (``safety.session``; read by the link)."""
+        return self.safety.session
 
     def report_tick_us(self, us):
         """The board loop reports how long a tick took (TELEMETRY.tick_us_max)."""
@@ -323,8 +355,26 @@ class Core:
             else:
                 sfty.imu_sample(dt, ok, finite)
 
-        # 3. host frames
-        self.link.poll()
+        # 3. host frames; the session ends when the board reports the host gone (checked
+        # every HOST_CHECK_TICKS ticks) or no intact frame came for watchdog_timeout_ms
+        hc = self._host_connected
+        if hc is not None:
+            k = self._host_check_left - 1
+            if k <= 0:
+                k = HOST_CHECK_TICKS
+                c = hc()
+                if c is not None:
+                    if self._host_was_connected and not c and sfty.session:
+                        sfty.end_session(safety.SESSION_DISCONNECTED)
+                    self._host_was_connected = c
+            self._host_check_left = k
+        if self.link.poll():
+            sfty.host_quiet_us = 0
+        elif sfty.session:
+            a = sfty.host_quiet_us + dt
+            sfty.host_quiet_us = a
+            if a > self.config.watchdog_timeout_ms * 1000:
+                sfty.end_session(safety.SESSION_SILENT)
 
         # 4. timers and monitors
         sfty.update(dt, motors, fresh)
@@ -414,12 +464,12 @@ class Core:
 
     # ---- link handler ---------------------------------------------------------------
     def on_hello(self, accepted):
-        self.safety.hello()
+        self.safety.hello(accepted)
 
     def on_arm(self, msg):
         s = self.safety
         was = s.armed
-        code, detail = s.arm(self.link.session, self._unseen)
+        code, detail = s.arm(self._unseen)
         if code == ERR_OK and not was:
             zeros = (0.0,) * NJ
             self._t_tau = zeros
@@ -430,7 +480,9 @@ class Core:
         return code, detail
 
     def on_disarm(self, msg):
-        self.safety.disarm()
+        s = self.safety
+        s.disarm()
+        s.end_session(safety.SESSION_DISARM)     # the next ARM needs a HELLO
         return ERR_OK, ""
 
     def on_estop(self, msg):
@@ -442,6 +494,9 @@ class Core:
         return ERR_OK, ""
 
     def on_set_config(self, msg):
+        bad = config_mod.check_persist(msg.persist)
+        if bad is not None:
+            return ERR_OUT_OF_RANGE, bad
         new = self.config.copy().set_from(msg)
         err = new.check()
         if err is not None:
@@ -494,6 +549,9 @@ class Core:
                 r = self._jpd_violation(msg)
                 if r is not None:
                     return r
+                # valid, some q_ref maybe within the tolerance beyond a limit: the limit
+                # (written only now, after every check passed)
+                qr = _clamp_into(qr, cfg.q_min, cfg.q_max, self._q_clamped)
             self._p_q = qr
             self._p_dq = dq
             self._p_kp = kp
@@ -529,10 +587,12 @@ class Core:
         return _ACCEPTED
 
     def _jpd_violation(self, msg):
-        """The NACK (code, detail) of the first out-of-range JOINT_PD value, or None."""
+        """The NACK (code, detail) of the first out-of-range JOINT_PD value, or None. A
+        q_ref at most Q_LIMIT_TOLERANCE_RAD beyond its limit is no violation (on_command
+        clamps it to the limit)."""
         cfg = self.config
         qr = msg.q_ref
-        i = _first_outside_per(qr, cfg.q_min, cfg.q_max)
+        i = _first_outside_per(qr, cfg.q_min, cfg.q_max, Q_LIMIT_TOLERANCE_RAD)
         if i >= 0:
             x = qr[i]
             if x < cfg.q_min[i]:

@@ -1,13 +1,17 @@
 """Host link of the firmware: frames in and out over the injected byte stream (portable).
 
-Incoming bytes go through ``protocol.wire.Decoder(report_unknown=True)``; every intact
-frame is answered by the rules below, state decisions being delegated to a handler (the
-core) whose ``on_*`` methods return ``(code, detail)`` with ``code`` a
-``protocol.schema.ERR_*`` value (``ERR_OK`` = accepted):
+Incoming bytes go through ``protocol.wire.Decoder(report_unknown=True,
+report_malformed=True)``; every intact frame is answered by the rules below, state
+decisions being delegated to a handler (the core) whose ``on_*`` methods return
+``(code, detail)`` with ``code`` a ``protocol.schema.ERR_*`` value (``ERR_OK`` =
+accepted):
 
 - ``HELLO`` -> ``HELLO_ACK``: ``result`` ERR_OK, or ERR_VERSION_MISMATCH when the host's
   major version differs, or when major and minor agree but the schema hash does not (two
-  builds of the same version from different schemas). A refused HELLO closes the session.
+  builds of the same version from different schemas). An accepted HELLO opens a session
+  (``handler.on_hello(True)``), a refused one ends it; the handler owns the session and
+  ends it by its own rules too (``firmware_py.safety``: DISARM, watchdog, host silent,
+  host disconnected); ``Link.session`` reads it.
 - ``ARM`` / ``DISARM`` / ``ESTOP`` / ``CLEAR_ESTOP`` / ``SET_CONFIG`` -> ``ACK`` or
   ``NACK`` (``SET_CONFIG``: ``ACK`` then ``CONFIG`` with the configuration in force).
 - ``GET_CONFIG`` -> ``CONFIG``; ``PING`` -> ``PONG``.
@@ -15,6 +19,12 @@ core) whose ``on_*`` methods return ``(code, detail)`` with ``code`` a
 - a float field holding NaN/inf -> ``NACK`` ERR_NON_FINITE (``detail`` names the field);
   an unknown id, or a firmware->host message sent to the firmware -> ``NACK``
   ERR_UNKNOWN_MESSAGE. Every NACK leaves the previous state and command in force.
+- an intact frame (good CRC) of a known id whose payload length no minor version
+  produces (e.g. a short motion command) -> ``NACK`` ERR_MALFORMED, ``detail``
+  ``"payload 40 B, expected 48"`` (the NACK's ``msg_id`` names the message); counted in
+  ``rx_malformed``. Segments that cannot name a frame (shorter than id + seq + CRC, bad
+  byte stuffing, bad CRC, oversize) are only counted (``rx_malformed``,
+  ``rx_crc_errors``, ``rx_oversize``), never answered.
 
 Outgoing frames carry one sequence counter shared by all messages (as MAVLink): a host
 counts lost frames from gaps across everything it receives. Incoming sequence gaps are
@@ -43,6 +53,7 @@ ERR_OK = const(0)
 ERR_UNKNOWN_MESSAGE = const(1)
 ERR_VERSION_MISMATCH = const(5)
 ERR_NON_FINITE = const(4)
+ERR_MALFORMED = const(7)
 
 _ID_TORQUE = const(0x10)
 _ID_JPD = const(0x11)
@@ -196,14 +207,15 @@ class Link:
     """Host frames in and out. ``handler`` provides ``on_hello(accepted)``, ``on_arm(msg)``,
     ``on_disarm(msg)``, ``on_estop(msg)``, ``on_clear_estop(msg)``, ``on_set_config(msg)``,
     ``on_command(msg)`` (each returning ``(code, detail)``, except on_hello), ``config``
-    (for CONFIG) and ``tick_count`` / ``now_us`` (for PONG)."""
+    (for CONFIG), ``tick_count`` / ``now_us`` (for PONG) and ``session`` (True while a
+    session is open)."""
 
     def __init__(self, host, handler, board="unknown", firmware_version="0"):
         self.host = host
         self.handler = handler
         self.board = _cut(board, 16)
         self.firmware_version = _cut(firmware_version, 16)
-        self.decoder = wire.Decoder(report_unknown=True)
+        self.decoder = wire.Decoder(report_unknown=True, report_malformed=True)
         self.stats = self.decoder.stats
         self.tx_seq = 0
         self.rejected = 0
@@ -211,7 +223,6 @@ class Link:
         self.write_errors = 0
         self.last_rx_seq = -1
         self.last_accepted_seq = 0
-        self.session = False
         self.session_id = 0
         self.host_version = (0, 0)
         self._ack = [0, 0]
@@ -221,6 +232,11 @@ class Link:
         self._telemetry = FrameWriter(_C_TELEMETRY)
         self._tw = TelemetryWriter() if TelemetryWriter.FAST else None
         self._cnt = [0] * 8
+
+    @property
+    def session(self):
+        """True while the handler has a session open (an accepted HELLO, not yet ended)."""
+        return self.handler.session
 
     # ---- output -------------------------------------------------------------------
     def _write(self, frame):
@@ -366,6 +382,10 @@ class Link:
         if m.nonfinite is not None:
             self.send_nack(seq, mid, ERR_NON_FINITE, nonfinite_detail(m))
             return
+        if m.name == "MALFORMED":
+            self.send_nack(seq, mid, ERR_MALFORMED, "payload %d B, expected %d" % (
+                m.payload_len, m.expected_len))
+            return
         h = self.handler
         if _ID_TORQUE <= mid <= _ID_CART:     # the motion commands (ids 0x10..0x12)
             code, detail = h.on_command(m)
@@ -425,12 +445,12 @@ class Link:
             result = ERR_VERSION_MISMATCH
         elif minor == schema.PROTOCOL_MINOR and m.schema_hash != schema.schema_hash():
             result = ERR_VERSION_MISMATCH
-        self.session = result == ERR_OK
+        accepted = result == ERR_OK
         self.session_id = m.session_id
-        if self.session:
+        if accepted:
             self.last_accepted_seq = m.seq
         self.send_values(_C_HELLO_ACK, [
             schema.PROTOCOL_MAJOR, schema.PROTOCOL_MINOR, schema.schema_hash(),
             self.firmware_version, self.board, schema.NUM_JOINTS, m.session_id & 0xFFFFFFFF,
             result])
-        self.handler.on_hello(self.session)
+        self.handler.on_hello(accepted)
