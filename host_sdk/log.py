@@ -15,6 +15,16 @@ receive time), ``/commands`` (every frame the client sent: motion commands, ARM,
 ...) and ``/events`` (NACK, FAULT, HELLO_ACK, LINK_LOST, RECONNECTED). A ``pupper`` metadata
 record holds the port, firmware version and schema hashes.
 
+The live view's channels too (``host_sdk.scene``, the same message builder as
+``host_sdk.view.LiveView``), at ``scene_rate_hz`` (default 50 Hz; 0: none): ``/tf`` (a
+transform per URDF link), ``/joint_states``, ``/pupper/joints``, ``/pupper/imu``,
+``/pupper/body_velocity``, ``/pupper/status``, ``/pupper/foot_targets`` (from the last
+JOINT_PD / CARTESIAN_IMPEDANCE command sent) and, on the in-process ``sim`` port, the
+ground truth (``/ground_truth/pose``, ``world`` -> ``base``). The URDF is in the file three
+ways: a ``/robot_description`` message (std_msgs/String: Foxglove's URDF layer, source
+"Topic"), an attachment ``pupper.urdf`` and a ``robot_description`` metadata record. So a
+recorded run replays in Foxglove's 3D panel, not only in plots.
+
 The recorder never drops a frame: the client's reader thread only enqueues the (immutable)
 frame; a writer thread encodes and writes. Frames lost on the link itself show up as
 ``dropped`` (sequence gaps) in every message and in ``LogData.dropped``.
@@ -35,6 +45,10 @@ EVENTS_TOPIC = "/events"
 # Bytes per MCAP chunk: what a crash can lose at most (the file stays readable up to the
 # last complete chunk); about 0.5 s of 1 kHz telemetry.
 DEFAULT_CHUNK_SIZE = 256 * 1024
+# Frames per second of the 3D-view channels (each frame is ~10 KB of JSON: /tf alone has 17
+# transforms); /telemetry keeps every frame.
+DEFAULT_SCENE_RATE_HZ = 50.0
+URDF_ATTACHMENT = "pupper.urdf"
 
 _NUM = {"type": "number"}
 _INT = {"type": "integer"}
@@ -124,9 +138,11 @@ def _jsonable(v):
 
 
 class McapLogWriter:
-    """Low-level MCAP writer with the three Pupper channels (thread-safe)."""
+    """Low-level MCAP writer with the three Pupper channels (thread-safe); with
+    ``urdf_xml``, also the live view's channels (``host_sdk.scene.TOPICS``) and the URDF as
+    a ``/robot_description`` message, an attachment and a metadata record."""
 
-    def __init__(self, path, metadata=None, chunk_size=DEFAULT_CHUNK_SIZE):
+    def __init__(self, path, metadata=None, chunk_size=DEFAULT_CHUNK_SIZE, urdf_xml=None):
         from mcap.writer import Writer
 
         self.path = str(path)
@@ -149,6 +165,25 @@ class McapLogWriter:
         if metadata:
             self._writer.add_metadata("pupper", {k: str(v) for k, v in metadata.items()})
         self._finished = False
+        if urdf_xml is not None:
+            from host_sdk import scene
+
+            ids = {}
+            for topic, name in scene.TOPICS.items():
+                if name not in ids:
+                    ids[name] = self._writer.register_schema(
+                        name=name, encoding="jsonschema",
+                        data=json.dumps(scene.SCHEMAS[name]).encode())
+                self._channels[topic] = self._writer.register_channel(
+                    topic=topic, message_encoding="json", schema_id=ids[name])
+                self._seq[topic] = 0
+            now = time.time_ns()
+            self._writer.add_attachment(create_time=now, log_time=now, name=URDF_ATTACHMENT,
+                                        media_type="application/xml",
+                                        data=urdf_xml.encode())
+            self._writer.add_metadata("robot_description", {"format": "urdf",
+                                                            "data": urdf_xml})
+            self.write(scene.ROBOT_DESCRIPTION_TOPIC, now, {"data": urdf_xml})
 
     def write(self, topic, log_time_ns, message):
         data = json.dumps(message, separators=(",", ":"), default=_jsonable).encode()
@@ -176,14 +211,36 @@ class Recorder:
     ``Recorder(client, "run.mcap", csv_path=None)`` starts at once; ``close()`` (or leaving
     the ``with`` block) flushes and finishes the file, then writes the CSV if asked.
     ``frames`` counts telemetry frames written, ``commands`` sent frames, ``events`` events,
-    ``dropped`` frames the link lost (sequence gaps).
+    ``dropped`` frames the link lost (sequence gaps), ``scene_frames`` the frames written to
+    the 3D-view channels (at most ``scene_rate_hz`` a second, by receive time; 0 or None:
+    no 3D-view channels). ``set_commanded(vx=, vy=, yaw_rate=)`` records the body velocity a
+    driver commands (``/pupper/body_velocity``); the wire carries only joint or foot targets.
     """
 
     def __init__(self, client, path, csv_path=None, commands=True, events=True,
-                 chunk_size=DEFAULT_CHUNK_SIZE):
+                 chunk_size=DEFAULT_CHUNK_SIZE, scene_rate_hz=DEFAULT_SCENE_RATE_HZ):
         self.client = client
         self.path = str(path)
         self.csv_path = csv_path
+        self._scene = None
+        self._scene_period_s = 0.0
+        self._last_scene = -float("inf")
+        self._foot_targets = None
+        self._commanded = None
+        self.scene_frames = 0
+        urdf_xml = None
+        if scene_rate_hz:
+            if not scene_rate_hz > 0:
+                raise LogError("scene_rate_hz must be > 0 (or 0/None for none), got %r"
+                               % (scene_rate_hz,))
+            from host_sdk.scene import RobotScene
+            from host_sdk.urdf import urdf_xml as make_urdf
+
+            self._scene = RobotScene()
+            self._scene_period_s = 1.0 / float(scene_rate_hz)
+            urdf_xml = make_urdf()
+        # On the in-process "sim" port, the emulator's ground truth goes into the log too.
+        self._emulator = getattr(getattr(client, "_transport", None), "emulator", None)
         info = client.info
         meta = {"port": client.port, "started_ns": time.time_ns()}
         if info is not None:
@@ -191,7 +248,7 @@ class Recorder:
                         protocol=info.protocol_version, schema_hash="0x%08X" % info.schema_hash,
                         host_schema_hash="0x%08X" % info.host_schema_hash,
                         session_id=info.session_id)
-        self._log = McapLogWriter(self.path, meta, chunk_size=chunk_size)
+        self._log = McapLogWriter(self.path, meta, chunk_size=chunk_size, urdf_xml=urdf_xml)
         self._q = queue.SimpleQueue()
         self.frames = 0
         self.commands = 0
@@ -207,11 +264,32 @@ class Recorder:
         if events:
             self._removers.append(client.on_event(self._on_event))
 
+    def set_commanded(self, vx=None, vy=None, yaw_rate=None):
+        """The body velocity command (m/s, rad/s) in force from now on (None: unknown)."""
+        d = {k: float(v) for k, v in (("vx", vx), ("vy", vy), ("yaw_rate", yaw_rate))
+             if v is not None}
+        self._commanded = d or None
+
     def _on_telemetry(self, frame):
         self._q.put((0, frame))
+        if self._scene is not None and frame.rx_time - self._last_scene >= self._scene_period_s:
+            self._last_scene = frame.rx_time
+            gt = None
+            if self._emulator is not None:
+                from host_sdk.view import emulator_ground_truth
+                gt = emulator_ground_truth(self._emulator)
+            commanded = dict(self._commanded or {})
+            if self._foot_targets is not None:
+                commanded["foot_targets"] = self._foot_targets
+            self._q.put((3, (frame, commanded or None, gt)))
 
     def _on_command(self, name, seq, fields, wall_ns):
         self._q.put((1, (name, seq, fields, wall_ns)))
+        if self._scene is not None:
+            from host_sdk.scene import foot_targets_from_command
+            targets = foot_targets_from_command(name, fields)
+            if targets is not None:
+                self._foot_targets = targets
 
     def _on_event(self, event):
         self._q.put((2, dict(event)))
@@ -233,6 +311,12 @@ class Recorder:
                     msg.update(fields)
                     log.write(COMMANDS_TOPIC, wall_ns, msg)
                     self.commands += 1
+                elif kind == 3:
+                    frame, commanded, gt = item
+                    t_ns = frame.rx_wall_ns
+                    for topic, msg in self._scene.messages(frame, t_ns, commanded, gt):
+                        log.write(topic, t_ns, msg)
+                    self.scene_frames += 1
                 else:
                     log.write(EVENTS_TOPIC, item.get("rx_wall_ns", time.time_ns()), item)
                     self.events += 1
@@ -276,8 +360,8 @@ def iter_log(path, topics=None):
     streaming mode up to its last complete chunk."""
     from mcap.reader import NonSeekingReader, make_reader
 
-    if topics is not None and isinstance(topics, str):
-        topics = [topics]
+    if topics is not None:
+        topics = [topics] if isinstance(topics, str) else list(topics)
     try:
         f = open(str(path), "rb")
     except OSError as e:
@@ -392,7 +476,8 @@ class LogData:
 def read_log(path):
     """Load an MCAP log written by ``Recorder`` into a ``LogData``."""
     telemetry, commands, events = [], [], []
-    for topic, log_time, msg in iter_log(path):
+    for topic, log_time, msg in iter_log(path, topics=(TELEMETRY_TOPIC, COMMANDS_TOPIC,
+                                                       EVENTS_TOPIC)):
         if topic == TELEMETRY_TOPIC:
             telemetry.append(msg)
         elif topic == COMMANDS_TOPIC:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from _sdk_fake_fw import FakeFirmware
-from host_sdk import JointPDCommand, Pupper, TorqueCommand
+from host_sdk import JointPDCommand, Pupper, TorqueCommand, scene
 from host_sdk.log import (COMMANDS_TOPIC, EVENTS_TOPIC, TELEMETRY_TOPIC, Recorder, csv_header,
                           export_csv, iter_log, read_log)
 
@@ -84,7 +84,7 @@ def test_channels_carry_json_schemas(fw, tmp_path):
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     topics = {c.topic: c for c in summary.channels.values()}
-    assert set(topics) == {TELEMETRY_TOPIC, COMMANDS_TOPIC, EVENTS_TOPIC}
+    assert set(topics) == {TELEMETRY_TOPIC, COMMANDS_TOPIC, EVENTS_TOPIC} | set(scene.TOPICS)
     for ch in topics.values():
         assert ch.message_encoding == "json"
         sch = summary.schemas[ch.schema_id]

@@ -17,6 +17,9 @@ def add_arguments(parser):
                         help="record for S seconds (default: until Ctrl-C)")
     parser.add_argument("--csv", default=None, metavar="FILE",
                         help="also export the telemetry as CSV when done")
+    parser.add_argument("--scene-rate", type=float, default=50.0, metavar="HZ",
+                        help="frames per second on the 3D-view channels (/tf, the URDF, "
+                             "joints, IMU, ...; 0: none) (default: %(default)s)")
 
 
 def run(args):
@@ -27,7 +30,8 @@ def run(args):
     tty = err.isatty()
     try:
         with connect(args) as robot:
-            rec = Recorder(robot, args.output, csv_path=args.csv)
+            rec = Recorder(robot, args.output, csv_path=args.csv,
+                           scene_rate_hz=args.scene_rate)
             t0 = time.monotonic()
             end = None if args.seconds is None else t0 + args.seconds
             next_report = t0
@@ -53,10 +57,10 @@ def run(args):
         return fail(NAME, e)
     if tty:
         err.write("\n")
-    print("wrote %s: %d telemetry frames, %d commands, %d events, %d frames missing on the link"
-          " (decoder: %d crc errors, %d malformed)" % (
-              args.output, rec.frames, rec.commands, rec.events, rec.dropped,
-              stats["crc_errors"], stats["malformed"]))
+    print("wrote %s: %d telemetry frames (%d on the 3D-view channels), %d commands, %d "
+          "events, %d frames missing on the link (decoder: %d crc errors, %d malformed)" % (
+              args.output, rec.frames, rec.scene_frames, rec.commands, rec.events,
+              rec.dropped, stats["crc_errors"], stats["malformed"]))
     if args.csv:
         print("wrote %s" % args.csv)
     return 0
