@@ -340,3 +340,71 @@ def test_pupper_view_command_on_the_emulator():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_sim_serve_with_view():
+    FoxgloveClient = _need_view()
+    proc = subprocess.Popen([sys.executable, "-m", "host_sdk.cli", "sim", "serve", "--view",
+                             "--view-port", "0"], env=_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        url = _url_from(proc.stderr)
+        assert proc.stdout.readline().startswith("serial: /dev/pts/")
+        with FoxgloveClient(url) as client:
+            _check_advertised(client)
+            _check_lying_robot(client)
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+        assert proc.returncode == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_trot_with_view_publishes_commands_and_keeps_the_run(tmp_path):
+    """The view shows the trot (commanded velocity, foot targets, ground truth) and the
+    lockstep run is the same as without it."""
+    FoxgloveClient = _need_view()
+    args = [sys.executable, "-m", "host_sdk.cli", "trot", "--port", "sim", "--seconds", "3",
+            "--quiet"]
+    proc = subprocess.Popen(args + ["--view", "--view-port", "0", "--json",
+                                    str(tmp_path / "view.json")], env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    got = []
+    try:
+        url = _url_from(proc.stderr)
+        with FoxgloveClient(url) as client:
+            client.subscribe([scene.BODY_VELOCITY_TOPIC, scene.FOOT_TARGETS_TOPIC,
+                              scene.GROUND_TRUTH_TOPIC])
+
+            def enough(msgs):
+                got[:] = msgs
+                return any(t == scene.BODY_VELOCITY_TOPIC and m["commanded"]["vx"] > 0.3
+                           for t, _, m in msgs)
+
+            client.messages(timeout_s=120.0, until=enough)
+        proc.communicate(timeout=300)
+        assert proc.returncode == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    cmd_vx = [m["commanded"]["vx"] for t, _, m in got if t == scene.BODY_VELOCITY_TOPIC]
+    assert max(cmd_vx) <= 0.4 + 1e-9 and min(cmd_vx) >= 0.0
+    trotting = {json.dumps(m["timestamp"]) for t, _, m in got
+                if t == scene.BODY_VELOCITY_TOPIC and m["commanded"]["vx"] > 0.0}
+    targets = [m for t, _, m in got if t == scene.FOOT_TARGETS_TOPIC
+               and json.dumps(m["entities"][0]["timestamp"]) in trotting]
+    assert targets
+    for m in targets:       # trot foot targets: the stance height, or up to 8 cm above it
+        for s in m["entities"][0]["spheres"]:
+            z = s["pose"]["position"]["z"] + robot.DEFAULT_BODY_HEIGHT_M
+            assert -0.01 < z < 0.09
+    assert any(t == scene.GROUND_TRUTH_TOPIC for t, _, _ in got)
+    plain = subprocess.run(args + ["--json", str(tmp_path / "plain.json")], env=_env(),
+                           capture_output=True, text=True, timeout=300)
+    assert plain.returncode == 0, plain.stderr
+    with_view = json.loads((tmp_path / "view.json").read_text())
+    without = json.loads((tmp_path / "plain.json").read_text())
+    assert with_view["forward_distance_m"] == without["forward_distance_m"] > 0.5

@@ -10,6 +10,8 @@ import math
 import sys
 import time
 
+from host_sdk.view import add_view_arguments
+
 NAME = "sim"
 HELP = "run the emulator: serve a virtual robot on a pty, or a scripted lockstep run"
 
@@ -55,6 +57,7 @@ def add_arguments(parser):
                        help="drop CAN frames with probability P")
     serve.add_argument("--status-every", type=float, default=0.0, metavar="S",
                        help="print mode and lateness to stderr every S seconds (0: never)")
+    add_view_arguments(serve)
     serve.set_defaults(_sim_run=_run_serve)
 
     run = sub.add_parser(
@@ -89,6 +92,7 @@ def _run_serve(args):
 
     from sim_hil.runner import Emulator, status_names
 
+    from host_sdk.view import EmulatorTelemetry, ViewError, open_view_from_args
     from sim_hil.errors import SimError
     emu = None
     try:
@@ -105,7 +109,8 @@ def _run_serve(args):
             emu.faults.corrupt_serial(args.serial_corruption, seed=args.seed)
         if args.can_drop_rate:
             emu.faults.set_can_drop_rate(args.can_drop_rate)
-    except SimError as e:
+        view = open_view_from_args(args)
+    except (SimError, ViewError) as e:
         sys.stderr.write("pupper sim serve: %s\n" % e)
         if emu is not None:
             emu.close()
@@ -127,7 +132,10 @@ def _run_serve(args):
         sys.stderr.flush()
         last = time.monotonic()
         while not stop.is_set():
-            stop.wait(0.2)
+            stop.wait(0.2 if view is None else view.min_period_s)
+            if view is not None:    # the emulator's own state: its telemetry goes to the pty
+                state = EmulatorTelemetry(emu)
+                view.publish_telemetry(state, ground_truth=state.ground_truth)
             if emu.error is not None:
                 sys.stderr.write("pupper sim: emulator stopped: %r\n" % (emu.error,))
                 return 1
@@ -142,6 +150,8 @@ def _run_serve(args):
                                      rt["missed_ticks"]))
                 sys.stderr.flush()
     finally:
+        if view is not None:
+            view.close()
         rt = emu.stop()
         emu.close()
         for sig, handler in old.items():

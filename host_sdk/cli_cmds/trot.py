@@ -2,6 +2,8 @@
 import math
 import sys
 
+from host_sdk.view import add_view_arguments
+
 NAME = "trot"
 HELP = "stand up from lying and trot with the trot planner (JOINT_PD or CARTESIAN_IMPEDANCE)"
 
@@ -40,6 +42,7 @@ def add_arguments(parser):
     parser.add_argument("--json", metavar="FILE", help="write the summary and the trajectory "
                         "(every 5th row) as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
+    add_view_arguments(parser)
 
 
 def summary(traj):
@@ -73,11 +76,50 @@ def print_link(link, out=None):
                   fw.get("rx_crc_errors", "?"), fw.get("rx_seq_gaps", "?")))
 
 
+class ViewedSession:
+    """A ``run_trot`` session that also publishes every controller period to a live view:
+    the telemetry, the commanded velocity, the foot targets of the command just sent and
+    the emulator's ground truth (``progress(callback)`` wraps the progress display).
+    Everything else is the wrapped session's."""
+
+    def __init__(self, session, view):
+        self._session = session
+        self._view = view
+        self._targets = None
+
+    def __getattr__(self, name):
+        return getattr(self._session, name)
+
+    def send(self, command):
+        from host_sdk.scene import foot_targets_from_command
+
+        self._targets = foot_targets_from_command(*command.to_wire())
+        return self._session.send(command)
+
+    def progress(self, progress):
+        def callback(t_s, total_s, phase, row=None):
+            progress(t_s, total_s, phase, row)
+            if row is None:
+                return
+            commanded = {"vx": row["cmd"][0], "vy": row["cmd"][1], "yaw_rate": row["cmd"][2],
+                         "foot_targets": self._targets}
+            gt = None
+            if math.isfinite(row["base_pos"][0]):
+                gt = {"base_pos": row["base_pos"], "base_quat": row["base_quat"],
+                      "base_lin_vel": row["base_vel"]}
+            self._view.publish_telemetry(self._session.telemetry(), commanded=commanded,
+                                         ground_truth=gt)
+        return callback
+
+
 def run(args):
     from host_sdk.bench.common import write_json
     from host_sdk.cli_cmds._sdk_common import DEFAULT_PORT, fail
     from host_sdk.errors import PupperError
     from host_sdk.locomotion import GaitParams, ProgressLine, open_session, run_trot
+    from host_sdk.view import open_view_from_args
+
+    view = None
 
     port = args.port or DEFAULT_PORT
     for name in ("vx", "vy", "yaw", "seconds"):
@@ -93,14 +135,20 @@ def run(args):
         if args.kd is not None:
             gains["kd_nm_s_per_rad"] = args.kd
         progress = ProgressLine(enabled=not args.quiet)
+        view = open_view_from_args(args)
         with open_session(port, realtime=args.realtime, firmware=args.firmware,
                           seed=args.seed, timeout_s=args.timeout) as session:
-            traj = run_trot(session, vx=args.vx, vy=args.vy, yaw=args.yaw,
+            driven = session if view is None else ViewedSession(session, view)
+            traj = run_trot(driven, vx=args.vx, vy=args.vy, yaw=args.yaw,
                             seconds=args.seconds, mode=args.mode, gains=gains, gait=gait,
-                            progress=progress, disarm_at_end=True)
+                            progress=progress if view is None else driven.progress(progress),
+                            disarm_at_end=True)
         progress.done()
     except PupperError as e:
         return fail(NAME, e)
+    finally:
+        if view is not None:
+            view.close()
     s = summary(traj)
     src = "ground truth" if s["ground_truth"] else "leg odometry"
     print("trot %.2f s (%s, %s): forward %.3f m, lateral %+.3f m, average %.3f m/s (%s)" % (
