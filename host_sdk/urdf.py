@@ -129,7 +129,8 @@ def _inertia_tensor(principal, quat_wxyz):
     return (t[0, 0], t[0, 1], t[0, 2], t[1, 1], t[1, 2], t[2, 2])
 
 
-def _kind(name):
+def link_kind(name):
+    """The ``COLORS`` key of a link name: base, abduction_link, upper_leg, lower_leg, foot."""
     for k in ("abduction_link", "upper_leg", "lower_leg", "foot"):
         if name.endswith(k):
             return k
@@ -150,7 +151,7 @@ def robot_description():
     for b in range(1, m.nbody):
         name = m.body(b).name
         link = Link(name, m.body_mass[b], m.body_ipos[b],
-                    _inertia_tensor(m.body_inertia[b], m.body_iquat[b]), COLORS[_kind(name)])
+                    _inertia_tensor(m.body_inertia[b], m.body_iquat[b]), COLORS[link_kind(name)])
         links.append(link)
         link_of_body[b] = link
         parent = int(m.body_parentid[b])
