@@ -276,7 +276,7 @@ class Recorder:
             self._last_scene = frame.rx_time
             gt = None
             if self._emulator is not None:
-                from host_sdk.view import emulator_ground_truth
+                from host_sdk.scene import emulator_ground_truth
                 gt = emulator_ground_truth(self._emulator)
             commanded = dict(self._commanded or {})
             if self._foot_targets is not None:

@@ -367,3 +367,16 @@ class RobotScene:
                                              "pose": {"position": _xyz(base_pos),
                                                       "orientation": _quat(base_quat)}}))
         return out
+
+
+def ground_truth_of(plant_state):
+    """The ``ground_truth`` dict of ``messages`` from a ``sim_hil.plant.PlantState``."""
+    return {"base_pos": plant_state.base_pos, "base_quat": plant_state.base_quat,
+            "base_lin_vel": plant_state.base_lin_vel, "base_ang_vel": plant_state.base_ang_vel}
+
+
+def emulator_ground_truth(emulator):
+    """{base_pos, base_quat, base_lin_vel (world), base_ang_vel (body)} of a running
+    ``sim_hil.runner.Emulator`` (e.g. the one behind the in-process ``sim`` port)."""
+    with emulator.lock:
+        return ground_truth_of(emulator.plant.state())

@@ -17,6 +17,7 @@ Each view has its own foxglove ``Context``, so several views (or a view and a te
 live in one process. ``publish_telemetry`` publishes at most ``max_rate_hz`` frames a second
 (default 50; None: every frame) and says whether it published this one.
 """
+import json
 import sys
 import threading
 import time
@@ -62,7 +63,7 @@ class LiveView:
         if max_rate_hz is not None and not max_rate_hz > 0:
             raise ViewError("max_rate_hz must be > 0 or None, got %r" % (max_rate_hz,))
         self._scene = scene_mod.RobotScene()
-        self._topics = scene_mod
+        self._description_topic = scene_mod.ROBOT_DESCRIPTION_TOPIC
         self.urdf_xml = urdf_mod.urdf_xml() if urdf_xml is None else str(urdf_xml)
         self.min_period_s = 0.0 if max_rate_hz is None else 1.0 / float(max_rate_hz)
         self._lock = threading.Lock()
@@ -94,7 +95,6 @@ class LiveView:
         self.host = host
         self.port = int(self._server.port)
         self.url = "ws://%s:%d" % (host, self.port)
-        import json
         self._channels = {}
         for topic, schema_name in scene_mod.TOPICS.items():
             sch = foxglove.Schema(name=schema_name, encoding="jsonschema",
@@ -106,7 +106,7 @@ class LiveView:
     def _publish_description(self, now):
         self._description_wanted.clear()
         self._last_description = now
-        self._channels[self._topics.ROBOT_DESCRIPTION_TOPIC].log(
+        self._channels[self._description_topic].log(
             self._scene.robot_description_message(self.urdf_xml), log_time=time.time_ns())
 
     def publish_telemetry(self, telemetry, commanded=None, ground_truth=None):
@@ -182,6 +182,8 @@ class EmulatorTelemetry:
                  "tick", "seq", "ground_truth")
 
     def __init__(self, emulator):
+        from host_sdk.scene import ground_truth_of
+
         with emulator.lock:
             st = emulator.plant.state()
             imu = emulator.plant.imu.sample
@@ -196,16 +198,4 @@ class EmulatorTelemetry:
         self.quat = st.base_quat
         self.gyro = st.base_ang_vel
         self.accel = imu[3:6]
-        self.ground_truth = _ground_truth(st)
-
-
-def _ground_truth(state):
-    return {"base_pos": state.base_pos, "base_quat": state.base_quat,
-            "base_lin_vel": state.base_lin_vel, "base_ang_vel": state.base_ang_vel}
-
-
-def emulator_ground_truth(emulator):
-    """{base_pos, base_quat, base_lin_vel (world), base_ang_vel (body)} of a running
-    ``sim_hil.runner.Emulator``."""
-    with emulator.lock:
-        return _ground_truth(emulator.plant.state())
+        self.ground_truth = ground_truth_of(st)

@@ -164,3 +164,39 @@ def test_scene_rate_zero_writes_only_the_pupper_channels(tmp_path):
                                                             "/events"}
     assert rec.scene_frames == 0 and not attachments
     assert len([1 for t, _, _ in msgs if t == TELEMETRY_TOPIC]) == 5
+
+
+def test_pupper_log_over_the_emulators_pty(tmp_path):
+    """``pupper log`` on a serial port (the emulator's pty): transforms match the
+    kinematics; the base pose is estimated (IMU attitude, lowest foot on the ground)."""
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    serve = subprocess.Popen([sys.executable, "-m", "host_sdk.cli", "sim", "serve",
+                              "--initial", "standing"], env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.DEVNULL, text=True)
+    path = tmp_path / "pty.mcap"
+    try:
+        line = serve.stdout.readline()
+        assert line.startswith("serial: "), line
+        r = subprocess.run([sys.executable, "-m", "host_sdk.cli", "log", "--port",
+                            line.split()[1], "--seconds", "1.0", "-o", str(path)],
+                           env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+    finally:
+        serve.terminate()
+        serve.wait(timeout=30)
+    _summary, msgs, attachments, _meta = read_all(path)
+    assert attachments[URDF_ATTACHMENT].data.decode() == urdf.urdf_xml()
+    by_seq = {m["seq"]: m for t, _, m in msgs if t == TELEMETRY_TOPIC}
+    status = {lt: m for t, lt, m in msgs if t == scene.STATUS_TOPIC}
+    tfs = [(lt, m) for t, lt, m in msgs if t == scene.TF_TOPIC]
+    assert len(tfs) >= 10
+    assert not [1 for t, _, _ in msgs if t == scene.GROUND_TRUTH_TOPIC]
+    for lt, tf in tfs:
+        q = by_seq[status[lt]["seq"]]["q"]
+        world = poses_in(tf["transforms"], "world")
+        body = poses_in(tf["transforms"], "base")
+        lowest = min(world[f][2, 3] for f in urdf.FOOT_LINKS)
+        assert lowest == pytest.approx(robot.FOOT_RADIUS_M, abs=1e-9)   # on the ground
+        for leg, foot in enumerate(urdf.FOOT_LINKS):
+            expected = kinematics.leg_fk(leg, *q[3 * leg:3 * leg + 3])
+            assert np.abs(body[foot][:3, 3] - expected).max() < 1e-6

@@ -212,7 +212,8 @@ def _check_advertised(client):
 def test_live_view_serves_emulator_telemetry_to_a_foxglove_client():
     FoxgloveClient = _need_view()
     from host_sdk.client import Pupper
-    from host_sdk.view import LiveView, emulator_ground_truth
+    from host_sdk.scene import emulator_ground_truth
+    from host_sdk.view import LiveView
 
     with Pupper.connect("sim", timeout=10) as bot, LiveView(port=0, max_rate_hz=None) as view:
         assert view.url == "ws://127.0.0.1:%d" % view.port and view.port > 0
@@ -408,3 +409,46 @@ def test_trot_with_view_publishes_commands_and_keeps_the_run(tmp_path):
     with_view = json.loads((tmp_path / "view.json").read_text())
     without = json.loads((tmp_path / "plain.json").read_text())
     assert with_view["forward_distance_m"] == without["forward_distance_m"] > 0.5
+
+
+def test_pupper_view_over_the_emulators_pty():
+    """``pupper view`` on a serial port (the emulator's pty, as a robot's /dev/ttyACM0):
+    the same channels; the body pose estimated (no ground truth off the sim port)."""
+    FoxgloveClient = _need_view()
+    serve = subprocess.Popen([sys.executable, "-m", "host_sdk.cli", "sim", "serve"],
+                             env=_env(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                             text=True)
+    view = None
+    try:
+        line = serve.stdout.readline()
+        assert line.startswith("serial: "), line
+        view = subprocess.Popen([sys.executable, "-m", "host_sdk.cli", "view", "--port",
+                                 line.split()[1], "--ws-port", "0", "--seconds", "60"],
+                                env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        with FoxgloveClient(_url_from(view.stdout)) as client:
+            _check_advertised(client)
+            client.subscribe([scene.JOINTS_TOPIC, scene.TF_TOPIC, scene.GROUND_TRUTH_TOPIC])
+            msgs = client.messages(timeout_s=30.0, until=lambda m: len(m) >= 60)
+        group = _latest_consistent(msgs)
+        q = group[scene.JOINTS_TOPIC]["position_rad"]
+        from sim_hil import physics
+        assert np.abs(np.array(q) - physics.lying_joints_rad()).max() < 0.15
+        for a, b in zip(feet_from_tf(group[scene.TF_TOPIC]["transforms"]),
+                        feet_from_kinematics(q)):
+            assert np.abs(a - b).max() < 1e-6
+        assert not [t for t, _, _ in msgs if t == scene.GROUND_TRUTH_TOPIC]
+        base = group[scene.TF_TOPIC]["transforms"][0]
+        assert (base["translation"]["x"], base["translation"]["y"]) == (0.0, 0.0)
+        view.send_signal(signal.SIGINT)
+        view.communicate(timeout=30)
+        assert view.returncode == 0
+    finally:
+        for proc in (view, serve):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()

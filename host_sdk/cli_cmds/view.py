@@ -23,7 +23,8 @@ def add_arguments(parser):
 
 def run(args):
     from host_sdk.errors import PupperError
-    from host_sdk.view import LiveView, emulator_ground_truth
+    from host_sdk.scene import emulator_ground_truth
+    from host_sdk.view import LiveView
 
     if not args.rate > 0:
         return fail(NAME, "--rate must be > 0, got %r" % args.rate)
