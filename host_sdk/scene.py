@@ -147,6 +147,15 @@ TOPICS = {
 }
 
 
+def _all_finite(values):
+    return all(math.isfinite(v) for v in values)
+
+
+def _json_floats(values):
+    """``values`` as a list with every non-finite float replaced by None (JSON null)."""
+    return [v if math.isfinite(v) else None for v in values]
+
+
 def timestamp(ns):
     """Foxglove time {sec, nsec} of ``ns`` nanoseconds since the epoch."""
     ns = int(ns)
@@ -311,29 +320,41 @@ class RobotScene:
         quat = [float(v) for v in telemetry.quat]
         gyro = [float(v) for v in telemetry.gyro]
         accel = [float(v) for v in telemetry.accel]
+        # A NaN or inf field (the client flags it in Telemetry.nonfinite) goes out as null,
+        # and nothing is derived from it: JSON has no NaN, and Foxglove rejects the token.
+        pose_ok = _all_finite(q) and _all_finite(quat)
+        motion_ok = pose_ok and _all_finite(dq) and _all_finite(gyro)
         if ground_truth is not None:
             base_pos = [float(v) for v in ground_truth["base_pos"]]
             base_quat = [float(v) for v in ground_truth["base_quat"]]
-        else:
+        elif pose_ok:
             base_pos, base_quat = estimated_base_pose(q, quat)
         names = self.joint_names
-        out = [
-            (TF_TOPIC, self.frame_transforms(q, stamp, base_pos, base_quat)),
+        out = []
+        if pose_ok:
+            out.append((TF_TOPIC, self.frame_transforms(q, stamp, base_pos, base_quat)))
+        jq, jdq, jtau = _json_floats(q), _json_floats(dq), _json_floats(tau)
+        out += [
             (JOINT_STATES_TOPIC, {"timestamp": stamp, "joints": [
-                {"name": names[i], "position": q[i], "velocity": dq[i], "effort": tau[i]}
+                {"name": names[i], "position": jq[i], "velocity": jdq[i], "effort": jtau[i]}
                 for i in range(robot.NUM_JOINTS)]}),
-            (JOINTS_TOPIC, {"timestamp": stamp, "names": names, "position_rad": q,
-                            "velocity_rad_s": dq, "current_a": current, "torque_nm": tau}),
+            (JOINTS_TOPIC, {"timestamp": stamp, "names": names, "position_rad": jq,
+                            "velocity_rad_s": jdq, "current_a": _json_floats(current),
+                            "torque_nm": jtau}),
         ]
-        roll, pitch, yaw = roll_pitch_yaw(quat)
-        out.append((IMU_TOPIC, {"timestamp": stamp, "quat_wxyz": quat, "roll_rad": roll,
-                                "pitch_rad": pitch, "yaw_rad": yaw, "gyro_rad_s": gyro,
-                                "accel_m_s2": accel}))
-        measured, stance = measured_body_velocity(q, dq, gyro, quat)
-        velocity = {"timestamp": stamp, "measured": measured, "stance_legs": stance}
+        roll, pitch, yaw = _json_floats(roll_pitch_yaw(quat)) if _all_finite(quat) else \
+            (None, None, None)
+        out.append((IMU_TOPIC, {"timestamp": stamp, "quat_wxyz": _json_floats(quat),
+                                "roll_rad": roll, "pitch_rad": pitch, "yaw_rad": yaw,
+                                "gyro_rad_s": _json_floats(gyro),
+                                "accel_m_s2": _json_floats(accel)}))
+        velocity = {"timestamp": stamp}
+        if motion_ok:
+            measured, stance = measured_body_velocity(q, dq, gyro, quat)
+            velocity.update(measured=measured, stance_legs=stance)
         if commanded is not None:
             cmd = {k: float(commanded[k]) for k in ("vx", "vy", "yaw_rate")
-                   if commanded.get(k) is not None}
+                   if commanded.get(k) is not None and math.isfinite(float(commanded[k]))}
             if cmd:
                 velocity["commanded"] = cmd
         if ground_truth is not None and ground_truth.get("base_lin_vel") is not None:
@@ -356,7 +377,7 @@ class RobotScene:
             "seq": int(getattr(telemetry, "seq", 0) or 0),
             "tick": int(getattr(telemetry, "tick", 0) or 0)}))
         targets = None if commanded is None else commanded.get("foot_targets")
-        if targets is not None:
+        if targets is not None and _all_finite(float(v) for v in targets):
             if len(targets) != 3 * robot.NUM_LEGS:
                 raise ValueError("commanded foot_targets: expected 12 values, got %d"
                                  % len(targets))

@@ -179,6 +179,22 @@ def test_scene_messages_carry_commanded_and_ground_truth():
         sc.messages(FakeTelemetry(q), 1, commanded={"foot_targets": [0.0] * 11})
 
 
+def test_non_finite_telemetry_gives_valid_json_and_no_derived_messages():
+    q = standing_q()
+    q[4] = float("nan")
+    t = FakeTelemetry(q, gyro=(0.0, float("inf"), 0.0))
+    msgs = scene.RobotScene().messages(t, 5, commanded={"vx": float("nan"), "vy": 0.1})
+    for _topic, m in msgs:
+        json.dumps(m, allow_nan=False)          # raises on NaN / inf
+    d = dict(msgs)
+    assert scene.TF_TOPIC not in d                 # no pose from a NaN joint angle
+    assert d[scene.JOINTS_TOPIC]["position_rad"][4] is None
+    assert d[scene.JOINTS_TOPIC]["position_rad"][3] == q[3]
+    assert d[scene.IMU_TOPIC]["gyro_rad_s"] == [0.0, None, 0.0]
+    assert "measured" not in d[scene.BODY_VELOCITY_TOPIC]
+    assert d[scene.BODY_VELOCITY_TOPIC]["commanded"] == {"vy": 0.1}
+
+
 def test_sdk_core_imports_no_view_packages():
     code = ("import sys; import host_sdk, host_sdk.client, host_sdk.commands, "
             "host_sdk.planner, host_sdk.log, host_sdk.scene, host_sdk.urdf, host_sdk.view; "
