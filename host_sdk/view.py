@@ -176,7 +176,8 @@ class EmulatorTelemetry:
     emulator whose telemetry goes to another program (``pupper sim serve --view``): the
     plant's joint angles, velocities, joint-side currents and joint torques, the true body
     attitude and rates, the firmware's mode and status word; ``ground_truth`` is the
-    body pose and velocity of the same snapshot (``emulator_ground_truth``'s dict)."""
+    body pose and velocity of the same snapshot (``emulator_ground_truth``'s dict; None on
+    the dyno scene, which has no body)."""
 
     __slots__ = ("q", "dq", "current", "tau", "quat", "gyro", "accel", "mode", "status",
                  "tick", "seq", "ground_truth")
@@ -195,7 +196,8 @@ class EmulatorTelemetry:
         self.dq = st.dq
         self.current = st.joint_current_a
         self.tau = st.joint_torque_nm
-        self.quat = st.base_quat
-        self.gyro = st.base_ang_vel
+        robot = st.base_pos is not None        # False on the dyno scene: no body
+        self.quat = st.base_quat if robot else (1.0, 0.0, 0.0, 0.0)
+        self.gyro = st.base_ang_vel if robot else (0.0, 0.0, 0.0)
         self.accel = imu[3:6]
-        self.ground_truth = ground_truth_of(st)
+        self.ground_truth = ground_truth_of(st) if robot else None
