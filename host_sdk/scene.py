@@ -8,7 +8,7 @@ schemas otherwise (the Plot and Raw Messages panels show them). ``host_sdk.view.
 publishes them over Foxglove's WebSocket protocol; ``host_sdk.log.Recorder`` writes them to
 the MCAP log. Nothing here imports foxglove-sdk (JSON needs no generated code).
 
-Topics (``TOPICS``: topic -> (schema name, JSON Schema)):
+Topics (``TOPICS``: topic -> schema name; ``SCHEMAS``: schema name -> JSON Schema):
 
 - ``/tf`` (foxglove.FrameTransforms): ``world`` -> ``base`` and every URDF joint's transform
   (``base`` -> ``FR_abduction_link`` -> ``FR_upper_leg`` -> ``FR_lower_leg`` -> ``FR_foot``,
@@ -35,8 +35,8 @@ import time
 from firmware_py import kinematics, robot
 from host_sdk import urdf as urdf_mod
 from host_sdk.client import fault_names
-from protocol import schema
 from host_sdk.locomotion import roll_pitch_yaw
+from protocol import schema
 
 WORLD_FRAME = "world"
 BASE_FRAME = "base"
@@ -171,17 +171,6 @@ def _quat(wxyz):
             "w": float(wxyz[0])}
 
 
-def _rotation_matrix(wxyz):
-    w, x, y, z = (float(c) for c in wxyz)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if not n > 0.0 or not math.isfinite(n):
-        return ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
-
-
 def _matvec(m, v):
     return (m[0][0] * v[0] + m[0][1] * v[1] + m[0][2] * v[2],
             m[1][0] * v[0] + m[1][1] * v[1] + m[1][2] * v[2],
@@ -230,7 +219,7 @@ def measured_body_velocity(q, dq, gyro, quat):
     over the feet within ``STANCE_BAND_M`` of the lowest one (heights in the IMU's level
     frame). Foot slip and a wrong stance guess show up as error: an estimate, not a
     measurement of position."""
-    rot = _rotation_matrix(quat)
+    rot = urdf_mod.rotation_matrix(quat)
     out = [0.0] * 12
     feet = []
     for leg in range(robot.NUM_LEGS):
@@ -259,7 +248,7 @@ def measured_body_velocity(q, dq, gyro, quat):
 def estimated_base_pose(q, quat):
     """World pose of the base without a position sensor: the IMU attitude, x = y = 0, and
     the height at which the lowest foot sphere touches the ground plane z = 0."""
-    rot = _rotation_matrix(quat)
+    rot = urdf_mod.rotation_matrix(quat)
     low = math.inf
     for leg in range(robot.NUM_LEGS):
         p = kinematics.leg_fk(leg, q[3 * leg], q[3 * leg + 1], q[3 * leg + 2])
@@ -358,7 +347,7 @@ class RobotScene:
             if cmd:
                 velocity["commanded"] = cmd
         if ground_truth is not None and ground_truth.get("base_lin_vel") is not None:
-            rot = _rotation_matrix(base_quat)
+            rot = urdf_mod.rotation_matrix(base_quat)
             v = [float(c) for c in ground_truth["base_lin_vel"]]
             body = (rot[0][0] * v[0] + rot[1][0] * v[1] + rot[2][0] * v[2],
                     rot[0][1] * v[0] + rot[1][1] * v[1] + rot[2][1] * v[2])

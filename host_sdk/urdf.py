@@ -117,14 +117,23 @@ class RobotDescription:
         return sum(lk.mass_kg for lk in self.links)
 
 
+def rotation_matrix(quat_wxyz):
+    """The 3x3 rotation (tuple of rows) of a (w, x, y, z) quaternion, normalised first; the
+    identity for a zero or non-finite one."""
+    w, x, y, z = (float(c) for c in quat_wxyz)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not n > 0.0 or not math.isfinite(n):
+        return ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
 def _inertia_tensor(principal, quat_wxyz):
     """(ixx, ixy, ixz, iyy, iyz, izz) of principal moments ``principal`` along axes rotated
     by ``quat_wxyz``: R diag(I) R^T."""
-    w, x, y, z = quat_wxyz
-    rot = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    rot = np.array(rotation_matrix(quat_wxyz))
     t = rot @ np.diag(principal) @ rot.T
     return (t[0, 0], t[0, 1], t[0, 2], t[1, 1], t[1, 2], t[2, 2])
 
@@ -192,8 +201,7 @@ def robot_description():
             radius, half = size[0], size[1]
             link.collisions.append(Geometry("cylinder", (radius, 2.0 * half), pos, rpy))
             link.visuals.append(Geometry("cylinder", (radius, 2.0 * half), pos, rpy))
-            w, x, y, z = quat    # the capsule's axis: the geom's z axis in the link frame
-            axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+            axis = np.array(rotation_matrix(quat))[:, 2]    # the capsule's axis (geom z)
             for end in (-1.0, 1.0):
                 link.visuals.append(Geometry("sphere", (radius,), pos + end * half * axis))
         else:
@@ -299,13 +307,6 @@ def compose(transforms, root, frame):
     pos = np.zeros(3)
     rot = (1.0, 0.0, 0.0, 0.0)
     for _parent, _child, xyz, quat in reversed(chain):
-        pos = pos + _rotate(rot, xyz)
+        pos = pos + np.array(rotation_matrix(rot)) @ np.asarray(xyz, dtype=float)
         rot = _quat_mul(rot, quat)
     return pos, rot
-
-
-def _rotate(quat_wxyz, v):
-    w, x, y, z = quat_wxyz
-    u = np.array([x, y, z])
-    v = np.asarray(v, dtype=float)
-    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
