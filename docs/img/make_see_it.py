@@ -64,11 +64,8 @@ def poses(transforms):
         while f != "world":
             t = by_child[f]
             r = t["rotation"]
-            x, y, z, w = r["x"], r["y"], r["z"], r["w"]
             step = np.eye(4)
-            step[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+            step[:3, :3] = urdf.rotation_matrix((r["w"], r["x"], r["y"], r["z"]))
             step[:3, 3] = [t["translation"][k] for k in "xyz"]
             m = step @ m
             f = t["parent_frame_id"]
