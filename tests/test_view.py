@@ -195,6 +195,16 @@ def test_non_finite_telemetry_gives_valid_json_and_no_derived_messages():
     assert d[scene.BODY_VELOCITY_TOPIC]["commanded"] == {"vy": 0.1}
 
 
+def test_view_without_foxglove_sdk_says_what_to_install():
+    code = ("import sys; sys.modules['foxglove'] = None; from host_sdk.cli import main; "
+            "sys.exit(main(['view', '--port', 'sim']))")
+    r = subprocess.run([sys.executable, "-c", code], env=_env(), capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 1
+    assert "needs the foxglove-sdk package: pip install 'pupper[view]'" in r.stderr
+    assert r.stdout == ""
+
+
 def test_sdk_core_imports_no_view_packages():
     code = ("import sys; import host_sdk, host_sdk.client, host_sdk.commands, "
             "host_sdk.planner, host_sdk.log, host_sdk.scene, host_sdk.urdf, host_sdk.view; "

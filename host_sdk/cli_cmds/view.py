@@ -29,13 +29,13 @@ def run(args):
     if not args.rate > 0:
         return fail(NAME, "--rate must be > 0, got %r" % args.rate)
     try:
-        with connect(args) as robot:
-            # On the "sim" port the emulator runs in this process: its ground truth too.
-            emu = getattr(getattr(robot, "_transport", None), "emulator", None)
-            with LiveView(host=args.host, port=args.ws_port, max_rate_hz=None) as view:
-                print("foxglove: %s" % view.url, flush=True)
-                sys.stderr.write("pupper view: firmware %s on %s; in Foxglove open a WebSocket "
-                                 "connection to %s; Ctrl-C stops\n" % (
+        with LiveView(host=args.host, port=args.ws_port, max_rate_hz=None) as view:
+            print("foxglove: %s" % view.url, flush=True)
+            with connect(args) as robot:
+                # On the "sim" port the emulator runs in this process: its ground truth too.
+                emu = getattr(getattr(robot, "_transport", None), "emulator", None)
+                sys.stderr.write("pupper view: firmware %s on %s; in Foxglove open a "
+                                 "WebSocket connection to %s; Ctrl-C stops\n" % (
                                      robot.info.firmware_version, robot.port, view.url))
                 sys.stderr.flush()
                 period = 1.0 / args.rate
@@ -49,7 +49,7 @@ def run(args):
                         time.sleep(max(0.0, period - (time.monotonic() - t0)))
                 except KeyboardInterrupt:
                     pass
-                published = view.published
+            published = view.published
     except PupperError as e:
         return fail(NAME, e)
     sys.stderr.write("pupper view: published %d frames\n" % published)
