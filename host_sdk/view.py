@@ -150,6 +150,45 @@ class LiveView:
         return "<LiveView %s%s>" % (self.url, " closed" if self._closed else "")
 
 
+def foxglove_layout_json():
+    """A Foxglove layout (JSON, foxglove-sdk's layout format) for these channels: a 3D panel
+    with the URDF layer on ``/robot_description`` following ``base`` in ``world``, plots of
+    commanded, measured and true body velocity and of roll and pitch, and the status.
+    Import it in Foxglove (Layouts -> Import from file)."""
+    try:
+        import foxglove.layouts as fl
+    except ImportError as e:
+        raise ViewError("the layout needs the foxglove-sdk package: pip install "
+                        "'pupper[view]' (%s)" % e) from e
+    from host_sdk import scene as sc
+
+    def plot(title, series):
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(
+            paths=[fl.PlotSeries(value=value, label=label) for value, label in series]))
+
+    vel = sc.BODY_VELOCITY_TOPIC
+    three_d = fl.ThreeDeePanel(title="Pupper", config=fl.ThreeDeeConfig(
+        follow_tf=sc.BASE_FRAME, fixed_frame=sc.WORLD_FRAME,
+        layers={"pupper-urdf": fl.BaseRendererUrdfLayerSettings(
+            instance_id="pupper-urdf", layer_id="foxglove.Urdf", label="Pupper", visible=True,
+            source_type="topic", topic=sc.ROBOT_DESCRIPTION_TOPIC, display_mode="visual")}))
+    side = fl.SplitContainer(direction="column", items=[
+        fl.SplitItem(proportion=1, content=plot("forward speed (m/s)", [
+            (vel + ".commanded.vx", "commanded"), (vel + ".measured.vx", "measured (legs)"),
+            (vel + ".ground_truth.vx", "ground truth")])),
+        fl.SplitItem(proportion=1, content=plot("yaw rate (rad/s)", [
+            (vel + ".commanded.yaw_rate", "commanded"), (vel + ".measured.yaw_rate", "gyro"),
+            (vel + ".ground_truth.yaw_rate", "ground truth")])),
+        fl.SplitItem(proportion=1, content=plot("attitude (rad)", [
+            (sc.IMU_TOPIC + ".roll_rad", "roll"), (sc.IMU_TOPIC + ".pitch_rad", "pitch")])),
+        fl.SplitItem(proportion=1, content=fl.RawMessagesPanel(
+            title="mode and faults", config=fl.RawMessagesConfig(topic_path=sc.STATUS_TOPIC))),
+    ])
+    layout = fl.Layout(content=fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=2, content=three_d), fl.SplitItem(proportion=1, content=side)]))
+    return layout.to_json()
+
+
 def add_view_arguments(parser):
     """``--view`` (serve a live view to Foxglove) and ``--view-port`` (default 8765)."""
     parser.add_argument("--view", action="store_true",

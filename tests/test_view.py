@@ -478,3 +478,40 @@ def test_pupper_view_over_the_emulators_pty():
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait()
+
+
+def _panels(node):
+    if node.get("type") == "panel":
+        yield node
+    for item in node.get("items", []):
+        yield from _panels(item["content"])
+
+
+def test_foxglove_layout_matches_the_channels(tmp_path):
+    pytest.importorskip("foxglove")
+    from host_sdk.cli import main
+    from host_sdk.view import foxglove_layout_json
+
+    path = tmp_path / "layout.json"
+    assert main(["view", "--write-layout", str(path)]) == 0
+    assert path.read_text() == foxglove_layout_json() + "\n"
+    committed = os.path.join(ROOT, "docs", "foxglove", "pupper_layout.json")
+    with open(committed) as f:
+        assert f.read() == path.read_text(), "regenerate docs/foxglove/pupper_layout.json"
+    panels = list(_panels(json.loads(path.read_text())["content"]))
+    (three_d,) = [p for p in panels if p["panelType"] == "ThreeDee"]
+    (layer,) = three_d["config"]["layers"].values()
+    assert (layer["layerId"], layer["sourceType"], layer["topic"]) == (
+        "foxglove.Urdf", "topic", scene.ROBOT_DESCRIPTION_TOPIC)
+    assert three_d["config"]["followTf"] == "base"
+    paths = [s["value"] for p in panels if p["panelType"] == "Plot"
+             for s in p["config"]["paths"]]
+    assert len(paths) == 8
+    for value in paths:                 # every plotted field exists in its channel's schema
+        topic, _, field = value.partition(".")
+        node = scene.SCHEMAS[scene.TOPICS[topic]]
+        for key in field.split("."):
+            node = node["properties"][key]
+        assert node["type"] == "number", value
+    (raw,) = [p for p in panels if p["panelType"] == "RawMessages"]
+    assert raw["config"]["topicPath"] in scene.TOPICS

@@ -19,6 +19,9 @@ def add_arguments(parser):
                         help="frames published per second (default: %(default)s)")
     parser.add_argument("--seconds", type=float, default=None, metavar="S",
                         help="stop after S seconds (default: until Ctrl-C)")
+    parser.add_argument("--write-layout", metavar="FILE.json", default=None,
+                        help="write a Foxglove layout for these channels (3D robot, velocity "
+                             "and attitude plots, status) to FILE and exit")
 
 
 def run(args):
@@ -26,6 +29,16 @@ def run(args):
     from host_sdk.scene import emulator_ground_truth
     from host_sdk.view import LiveView
 
+    if args.write_layout:
+        from host_sdk.view import foxglove_layout_json
+        try:
+            text = foxglove_layout_json()
+            with open(args.write_layout, "w") as f:
+                f.write(text + "\n")
+        except (PupperError, OSError) as e:
+            return fail(NAME, e)
+        print("wrote %s (Foxglove: Layouts -> Import from file)" % args.write_layout)
+        return 0
     if not args.rate > 0:
         return fail(NAME, "--rate must be > 0, got %r" % args.rate)
     try:
