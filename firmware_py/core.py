@@ -464,6 +464,17 @@ class Core:
 
     # ---- link handler ---------------------------------------------------------------
     def on_hello(self, accepted):
+        # Take the board's pending connect/disconnect news first: a disconnect that
+        # happened before this HELLO (a previous client that closed the port) must not
+        # end the session this HELLO opens at the next periodic check.
+        hc = self._host_connected
+        if hc is not None:
+            try:
+                c = hc()
+            except Exception:
+                c = None
+            if c is not None:
+                self._host_was_connected = c
         self.safety.hello(accepted)
 
     def on_arm(self, msg):

@@ -436,6 +436,31 @@ def test_host_disconnect_reported_by_the_board_ends_the_session():
     assert q.core.session and q.core.mode == TORQUE
 
 
+def test_a_disconnect_before_the_hello_does_not_end_the_new_session():
+    # the board reports a close that happened before the new client's HELLO (a previous
+    # client closed the port, the next opened it and said HELLO within one check period):
+    # the session that HELLO opens survives the next periodic check
+    r = Rig()
+    r.host.attached = True
+    r.start()
+    r.torque([0.1] * 12)
+    r.run(12)
+    pending = [False]                      # one "closed since" answer, then attached
+
+    def connected():
+        r.host.checks += 1
+        return pending.pop() if pending else r.host.attached
+    r.host.connected = connected
+    r.core._host_connected = connected
+    r.hello()
+    r.arm()
+    for _ in range(30):
+        r.torque([0.1] * 12)
+        r.run(1)
+    assert r.core.session and r.core.mode == TORQUE
+    assert not pending                     # the board was asked at the HELLO
+
+
 def test_refused_hello_ends_the_session():
     r = Rig()
     r.start()
