@@ -76,6 +76,14 @@ class CommandRejected(PupperError):
         self.request = request
 
 
+class FlashError(PupperError):
+    """Flashing failed or was refused; the board still boots the firmware it booted before.
+
+    Defined here (re-exported by ``host_sdk.flash``) so that ``host_sdk.firmware_image`` can
+    raise flash refusals without importing the flashing code.
+    """
+
+
 class TransportError(ConnectionFailed):
     """A transport backend is unknown or could not be created."""
 

@@ -28,7 +28,7 @@ import subprocess
 import sys
 import tempfile
 
-from host_sdk.errors import PupperError
+from host_sdk.errors import FlashError, PupperError
 
 MANIFEST_NAME = "manifest.json"
 LOADER_NAME = "main.py"
@@ -49,6 +49,18 @@ class ImageError(PupperError):
 
 class BuildError(ImageError):
     """The image could not be built (bad target, compiler missing or failing, bad sources)."""
+
+
+class UnsafeManifestError(ImageError, FlashError):
+    """A manifest field would make flashing write outside the image's slot (a loader path
+    other than the target's one boot file, a file path that is absolute, climbs with ``..``
+    or names something odd) or has the wrong type. Raised before anything is written;
+    ``field`` and ``value`` name the offending entry."""
+
+    def __init__(self, message, field=None, value=None):
+        super().__init__(message)
+        self.field = field
+        self.value = value
 
 
 class Target:
@@ -80,6 +92,10 @@ TARGETS = {
 }
 
 _MARKER = re.compile(r"^#\s*pupper-targets:\s*(.*?)\s*$")
+_PATH_PART = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+_SHA256_HEX = re.compile(r"[0-9a-f]{64}")
+_IDENTIFIER = re.compile(r"[A-Za-z_]\w*")
+_DOTTED = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*")
 
 
 def repo_root():
@@ -108,10 +124,10 @@ def get_target(name):
 
 def parse_entry(entry):
     """``"pkg.mod:func"`` -> ``("pkg.mod", "func")``; BuildError on a malformed value."""
-    m = re.fullmatch(r"([A-Za-z_][\w]*(?:\.[A-Za-z_]\w*)*):([A-Za-z_]\w*)", entry or "")
-    if not m:
+    module, _, function = (entry or "").partition(":")
+    if not (_DOTTED.fullmatch(module) and _IDENTIFIER.fullmatch(function)):
         raise BuildError("entry %r is not of the form 'package.module:function'" % (entry,))
-    return m.group(1), m.group(2)
+    return module, function
 
 
 def _declared_targets(path):
@@ -492,10 +508,83 @@ def load_manifest(image_dir):
     for key in ("target", "firmware_version", "schema_hash", "entry", "files", "loader"):
         if key not in manifest:
             raise ImageError("%s: field %r is missing" % (path, key))
-    for rel in manifest["files"]:
-        if rel.startswith("/") or ".." in rel.split("/") or rel == MANIFEST_NAME:
-            raise ImageError("%s: file path %r is not allowed" % (path, rel))
+    check_manifest_paths(manifest, path)
     return manifest
+
+
+def slot_path_problem(rel):
+    """Why ``rel`` may not name a file inside a slot directory, or None if it may.
+
+    A slot file path is relative, '/'-separated, and each part is a plain name
+    (letters, digits, ``_ . -``, not starting with a dot): no absolute path, no ``..``,
+    no empty or ``.`` part, no backslash or drive letter, and not the manifest itself.
+    """
+    if not isinstance(rel, str):
+        return "it is not a string"
+    if not rel:
+        return "it is empty"
+    if rel.startswith("/") or "\\" in rel or ":" in rel:
+        return "it is an absolute path (or has a backslash or drive letter)"
+    for part in rel.split("/"):
+        if part in ("", ".", ".."):
+            return "it has a %r part (only plain names inside the slot)" % part
+        if not _PATH_PART.fullmatch(part):
+            return "its part %r is not a plain file name ([A-Za-z0-9_.-], no leading dot)" % part
+    if rel == MANIFEST_NAME:
+        return "the manifest is written by the flasher itself"
+    return None
+
+
+def check_manifest_paths(manifest, where="manifest"):
+    """Refuse a manifest that could make flashing write anywhere but its slot.
+
+    Flashing writes exactly two kinds of files: the manifest's ``files`` inside the chosen
+    slot directory (``pupper/slot_a`` or ``pupper/slot_b``), and the loader at the one boot
+    file name of the image's target (``main.py``, ``code.py`` on CircuitPython). So the
+    target must be known, ``loader.path`` must be that name, every ``files`` key must pass
+    ``slot_path_problem`` and carry a sha256 and a size, and the entry must be a module and
+    function name. UnsafeManifestError names the field and value; nothing has been written.
+    """
+    def refuse(field, value, why):
+        raise UnsafeManifestError("%s: manifest field %s = %r is refused: %s"
+                                  % (where, field, value, why), field=field, value=value)
+
+    target = manifest.get("target")
+    if not isinstance(target, str) or target not in TARGETS:
+        refuse("target", target, "not a known target (%s)" % ", ".join(sorted(TARGETS)))
+    loader_name = TARGETS[target].loader_name
+    loader = manifest.get("loader")
+    if not isinstance(loader, dict):
+        refuse("loader", loader, "not an object with path, sha256 and size")
+    if loader.get("path") != loader_name:
+        refuse("loader.path", loader.get("path"),
+               "the loader of a %s image is always %r (the board's boot file); an image "
+               "writes nothing else outside its slot" % (target, loader_name))
+    if not isinstance(loader.get("sha256"), str) or not _SHA256_HEX.fullmatch(loader["sha256"]):
+        refuse("loader.sha256", loader.get("sha256"), "not 64 lower-case hex digits")
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        refuse("files", files, "not an object of slot path -> {sha256, size}")
+    for rel in sorted(files, key=str):
+        problem = slot_path_problem(rel)
+        if problem:
+            refuse("files[%r]" % (rel,), rel, problem + "; files go only inside the slot "
+                   "directory (pupper/slot_a or pupper/slot_b)")
+        entry = files[rel]
+        if (not isinstance(entry, dict) or not isinstance(entry.get("sha256"), str)
+                or not _SHA256_HEX.fullmatch(entry["sha256"])):
+            refuse("files[%r].sha256" % (rel,), entry.get("sha256") if isinstance(entry, dict)
+                   else entry, "not 64 lower-case hex digits")
+        size = entry.get("size")
+        if isinstance(size, bool) or not isinstance(size, int) or size < 0:
+            refuse("files[%r].size" % (rel,), size, "not a byte count >= 0")
+    entry = manifest.get("entry")
+    if not isinstance(entry, dict):
+        refuse("entry", entry, "not an object with module and function")
+    if not isinstance(entry.get("module"), str) or not _DOTTED.fullmatch(entry["module"]):
+        refuse("entry.module", entry.get("module"), "not a dotted module name")
+    if not isinstance(entry.get("function"), str) or not _IDENTIFIER.fullmatch(entry["function"]):
+        refuse("entry.function", entry.get("function"), "not a function name")
 
 
 def verify_image(image_dir):

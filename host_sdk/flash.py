@@ -35,7 +35,7 @@ import tempfile
 import time
 
 from host_sdk import firmware_image
-from host_sdk.errors import PupperError
+from host_sdk.errors import FlashError
 
 ROOT = "pupper"
 SLOTS = ("slot_a", "slot_b")
@@ -45,10 +45,6 @@ CONFIG_PATH = ROOT + "/config.bin"
 NOBOOT = ROOT + "/noboot"
 DEFAULT_TIMEOUT_S = 5.0
 UPLOAD_CHUNK = 1024
-
-
-class FlashError(PupperError):
-    """Flashing failed; the board still boots the firmware it booted before."""
 
 
 class PortNotFoundError(FlashError):
@@ -73,6 +69,9 @@ class SchemaMismatchError(FlashError):
 
 class IncompatibleImageError(FlashError):
     """The image cannot run on this board (target, .mpy version or architecture)."""
+
+
+UnsafeManifestError = firmware_image.UnsafeManifestError
 
 
 class VerifyError(FlashError):
