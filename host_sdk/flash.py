@@ -683,17 +683,61 @@ def _dirs_of(paths):
     return sorted(dirs, key=lambda d: (d.count("/"), d))
 
 
+BACKUP_DIR_MODE = 0o700
+BACKUP_FILE_MODE = 0o600
+
+
+def private_backup_dir(backup_dir):
+    """Create ``backup_dir`` (mode 0700) or tighten an existing one to 0700.
+
+    A calibration backup is the robot's zero offsets and limits: only its owner may read it,
+    whatever the umask. An existing directory that is not ours, or a shared sticky one
+    (like /tmp, whose mode must not change), is refused with FlashError instead.
+    """
+    os.makedirs(backup_dir, mode=BACKUP_DIR_MODE, exist_ok=True)
+    st = os.stat(backup_dir)
+    if st.st_mode & 0o077 and st.st_mode & 0o1000:
+        raise FlashError("backup directory %s is a shared directory (mode %04o): choose a "
+                         "private one with --backup-dir" % (backup_dir, st.st_mode & 0o7777))
+    if st.st_mode & 0o777 != BACKUP_DIR_MODE:
+        if hasattr(os, "getuid") and st.st_uid != os.getuid():
+            raise FlashError("backup directory %s (mode %04o) belongs to another user: "
+                             "choose your own with --backup-dir"
+                             % (backup_dir, st.st_mode & 0o7777))
+        os.chmod(backup_dir, BACKUP_DIR_MODE)
+    for name in os.listdir(backup_dir):  # backups written before the modes were enforced
+        p = os.path.join(backup_dir, name)
+        if name.startswith("config-") and os.path.isfile(p) and not os.path.islink(p):
+            if os.stat(p).st_mode & 0o777 != BACKUP_FILE_MODE:
+                os.chmod(p, BACKUP_FILE_MODE)
+
+
 def backup_config(board, backup_dir):
-    """Copy the board's config file to ``backup_dir`` (content-addressed); path or None."""
+    """Copy the board's config file to ``backup_dir`` (content-addressed); path or None.
+
+    The directory is made 0700 and the file 0600 (see ``private_backup_dir``); the file is
+    written under a temporary name and renamed, so a backup is complete or absent.
+    """
     data = board.read(CONFIG_PATH)
     if data is None:
         return None
-    os.makedirs(backup_dir, exist_ok=True)
+    private_backup_dir(backup_dir)
     path = os.path.join(backup_dir, "config-%s.bin" % hashlib.sha256(data).hexdigest()[:16])
     if not os.path.exists(path):
-        with open(path + ".tmp", "wb") as f:
-            f.write(data)
-        os.replace(path + ".tmp", path)
+        tmp = path + ".tmp"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0),
+                     BACKUP_FILE_MODE)
+        try:
+            os.fchmod(fd, BACKUP_FILE_MODE)  # the umask may have taken bits off (or left some)
+            with os.fdopen(fd, "wb") as f:
+                fd = None
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+        finally:
+            if fd is not None:
+                os.close(fd)
+        os.replace(tmp, path)
     return path
 
 
