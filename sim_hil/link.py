@@ -20,6 +20,7 @@ import threading
 import time
 import tty
 
+from firmware_py.boards._whole_frames import WholeFrameWriter, frame_end
 from sim_hil.errors import SimError
 
 _FLAG = 0x7E
@@ -168,17 +169,22 @@ class SerialFaults:
 
 
 class _Counters:
-    """Byte counters of one link."""
+    """Byte and frame counters of one link. Firmware output the host side has no room for
+    is dropped a whole frame at a time (``frames_to_host_dropped``, and its bytes in
+    ``bytes_to_host_dropped``), as a USB CDC device does: the host sees sequence gaps,
+    never a cut frame."""
 
     def __init__(self):
         self.bytes_to_firmware = 0
         self.bytes_to_host = 0
         self.bytes_to_host_dropped = 0
+        self.frames_to_host_dropped = 0
 
     def as_dict(self):
         return {"bytes_to_firmware": self.bytes_to_firmware,
                 "bytes_to_host": self.bytes_to_host,
-                "bytes_to_host_dropped": self.bytes_to_host_dropped}
+                "bytes_to_host_dropped": self.bytes_to_host_dropped,
+                "frames_to_host_dropped": self.frames_to_host_dropped}
 
 
 class Link:
@@ -217,10 +223,13 @@ class PtyLink(Link):
     The slave is set raw and chmod 0600 (the current user only; nothing listens on the
     network). The emulator keeps its own slave descriptor open, so clients can come and go
     without the master seeing EIO. Firmware output that the pty cannot take right now
-    (the kernel holds about 14 kB) waits in a small buffer (``pending_limit`` bytes) and
-    beyond it is dropped and counted, as a USB CDC device drops data nobody reads. The
-    buffer is small on purpose: a client that connects later flushes the kernel's copy and
-    then sees at most ``pending_limit`` bytes of old telemetry, not seconds of it.
+    (the kernel holds a few kB) waits in a small buffer (``pending_limit`` bytes) and
+    beyond it is dropped a whole frame at a time and counted (``frames_to_host_dropped``),
+    as a USB CDC device drops data nobody reads: a frame the pty took only part of is
+    completed first (``firmware_py.boards._whole_frames.WholeFrameWriter``), so a slow
+    reader sees sequence gaps but never a cut frame (no CRC error). The buffer is small on
+    purpose: a client that connects later flushes the kernel's copy and then sees at most
+    ``pending_limit`` bytes of old telemetry, not seconds of it.
     """
 
     kind = "pty"
@@ -236,33 +245,29 @@ class PtyLink(Link):
         except Exception:
             self.close()
             raise
-        self._pending = bytearray()
-        self._pending_limit = pending_limit
         self._closed = False
+        self._writer = WholeFrameWriter(self._write_master, pending_limit)
         self.firmware = _FirmwareSide(self)
 
     def fileno(self):
         """The master descriptor (for select/poll in a server loop)."""
         return self._master
 
-    def _flush_pending(self):
-        if not self._pending:
-            return
+    def _write_master(self, data):
+        """The writer's sink: what the pty master takes now (0 when full or no reader)."""
         try:
-            n = os.write(self._master, self._pending)
-        except BlockingIOError:
-            return
+            return os.write(self._master, data)
+        except (BlockingIOError, InterruptedError):
+            return 0
         except OSError as e:
             if e.errno in (errno.EAGAIN, errno.EIO):
-                return
+                return 0
             raise
-        del self._pending[:n]
 
     def _fw_read(self):
         if self._closed:
             return None
-        if self._pending:
-            self._flush_pending()
+        self._writer.flush()
         try:
             data = os.read(self._master, 4096)
         except BlockingIOError:
@@ -283,28 +288,12 @@ class PtyLink(Link):
         data = self.to_host.apply(bytes(data))
         if not data:
             return
-        self.counters.bytes_to_host += len(data)
-        if self._pending:
-            self._flush_pending()
-        if not self._pending:
-            try:
-                n = os.write(self._master, data)
-            except (BlockingIOError, InterruptedError):
-                n = 0
-            except OSError as e:
-                if e.errno not in (errno.EAGAIN, errno.EIO):
-                    raise
-                n = 0
-            if n == len(data):
-                return
-            data = data[n:]
-        room = self._pending_limit - len(self._pending)
-        if room >= len(data):
-            self._pending += data
-        else:
-            if room > 0:
-                self._pending += data[:room]
-            self.counters.bytes_to_host_dropped += len(data) - max(room, 0)
+        counters = self.counters
+        counters.bytes_to_host += len(data)
+        writer = self._writer
+        if writer.write(data):
+            counters.frames_to_host_dropped = writer.frames_dropped
+            counters.bytes_to_host_dropped = writer.bytes_dropped
 
     def close(self):
         """Close both descriptors (the slave path disappears)."""
@@ -466,11 +455,26 @@ class QueueLink(Link):
         with self._lock:
             room = self._limit - len(self._to_host)
             if room < len(data):
-                self.counters.bytes_to_host_dropped += len(data) - max(room, 0)
-                data = data[:max(room, 0)]
+                data = self._whole_frames_within(data, room)
             self._to_host += data
             if self._waiting:
                 self._cond.notify_all()
+
+    def _whole_frames_within(self, data, room):
+        """The frames of ``data``, in order, that fit ``room`` bytes; the others are dropped
+        whole and counted (the queue's share of the USB CDC rule, see ``_Counters``)."""
+        kept = bytearray()
+        counters = self.counters
+        start = 0
+        while start < len(data):
+            end = frame_end(data, start)
+            if len(kept) + end - start <= room:
+                kept += data[start:end]
+            else:
+                counters.frames_to_host_dropped += 1
+                counters.bytes_to_host_dropped += end - start
+            start = end
+        return bytes(kept)
 
     def close(self):
         self.host.close()
