@@ -6,7 +6,9 @@
 pair (the child inherits one end as a descriptor; nothing is on the network). Per tick the
 emulator sends the CAN frames the plant queued for the firmware, the IMU sample if new,
 the host-link bytes and the clock; the child runs ``Core.tick`` and answers with the CAN
-frames it sent, the host bytes it wrote, and its mode/status/tick count. The host link
+frames it sent, the host bytes it wrote, its mode/status/tick count and how long the tick
+took in the child (``last_tick_us``, by its own ``time.ticks_us``; with
+``report_tick_time`` set, the child also reports it to the core as TELEMETRY.tick_us_max). The host link
 itself stays in the emulator (pty or queue), so serial fault injection works unchanged.
 
 Difference from the in-process core: a CAN ``send`` inside the child cannot see the
@@ -85,6 +87,9 @@ class MicroPythonFirmware:
         self.tick_count = 0
         self.can_tx_refused = 0
         self.store_saves = 0
+        self.report_tick_time = False   # the child reports its tick time to the core
+        self.last_tick_us = 0           # how long the child's last Core.tick took
+        self.host_frames_dropped = 0    # frames its direct host descriptor dropped whole
         self._imu_buf = [0.0] * 6
         self._carry = b""
         self._closed = False
@@ -207,9 +212,9 @@ class MicroPythonFirmware:
                 data = bytes(data)
                 parts.append(_CAN.pack(index, can_id, len(data), data))
                 n_can += 1
-        has_imu = 0
+        flags = wire_fmt.TICK_REPORT_US if self.report_tick_time else 0
         if self.imu is not None and self.imu.read(self._imu_buf):
-            has_imu = 1
+            flags |= wire_fmt.TICK_IMU
             parts.append(_IMU.pack(*self._imu_buf))
         host_in = self.host.read() if self.host is not None else None
         if self._carry:
@@ -221,7 +226,7 @@ class MicroPythonFirmware:
                 self._carry = bytes(host_in[_MAX_HOST_IN:])
                 host_in = host_in[:_MAX_HOST_IN]
             parts.append(bytes(host_in))
-        payload = _TICK.pack(now_us, n_can, has_imu) + b"".join(parts)
+        payload = _TICK.pack(now_us, n_can, flags) + b"".join(parts)
         self._send(wire_fmt.MSG_TICK, payload)
         while True:
             mtype, n = self._recv()
@@ -230,7 +235,8 @@ class MicroPythonFirmware:
             if not self._handle_side(mtype, n):
                 self._fail("sent message type %d instead of DONE" % mtype)
         buf = self._rbuf
-        self.mode, self.status, self.tick_count, k = _DONE.unpack_from(buf, 3)
+        (self.mode, self.status, self.tick_count, self.last_tick_us, self.host_frames_dropped,
+         k) = _DONE.unpack_from(buf, 3)
         pos = 3 + _DONE.size
         buses = self.buses
         for _ in range(k):

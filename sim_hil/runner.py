@@ -13,8 +13,21 @@ Clock modes:
   commands), then ``plant.step()``. Same seed, same trace; as fast as the machine allows.
 - **real time** (``start`` / ``stop``): a thread ticks at 1 kHz against
   ``time.perf_counter``; each tick's lateness is recorded (``realtime_stats``: median,
-  p99, max, missed ticks). The firmware still sees 1 ms steps of simulated time; a tick
-  that could not run in its slot is counted as missed, not run twice.
+  p99, max, missed ticks, how far simulated time is behind wall time). The firmware still
+  sees 1 ms steps of simulated time; a tick that could not run in its slot is counted as
+  missed, not run twice, so simulated time falls behind wall time by 1 ms per missed
+  tick (``lag_report`` words it for a user). The thread asks for the scheduling
+  priority it can get (``raise_priority``: SCHED_FIFO, else a lower nice value) and
+  says what it got (``realtime_stats()["priority"]``).
+
+The firmware's time per tick is measured in both modes (wall time around
+``Core.tick``; the MicroPython child times its own tick with ``time.ticks_us``) and kept
+in ``stats()["firmware_tick_us"]``. Whether it also goes to the core (TELEMETRY.
+``tick_us_max``, as on the board) is ``report_tick_time``: None (default) while the
+real-time runner is going, not in lockstep, where a measured value would make TELEMETRY's
+bytes (and so byte counts, CRCs and the positions serial faults hit) differ run to run;
+True always (a lockstep run then stays deterministic in everything but that field as
+long as no serial fault is injected toward the host); False never.
 
 Firmware in the loop two ways: ``firmware="cpython"`` (``firmware_py.core.Core`` in this
 process) or ``firmware="micropython"`` (the same core under the real MicroPython unix port,
@@ -28,6 +41,7 @@ import array
 import collections
 import contextlib
 import math
+import os
 import threading
 import time
 
@@ -40,10 +54,13 @@ from sim_hil.link import make_link
 
 TICK_US = 1000
 TICK_S = 1e-3
+_perf_counter_ns = time.perf_counter_ns
 FIRMWARE_KINDS = ("cpython", "micropython")
 LINK_KINDS = ("pty", "queue")
 _SPIN_S = 150e-6
 MODE_LOG_LENGTH = 10000
+FIFO_PRIORITY = 10          # SCHED_FIFO priority asked for by the real-time thread
+NICE_STEPS = (-10, -5, -1)  # nice values tried, best first, when SCHED_FIFO is refused
 
 
 class EmulatorError(SimError):
@@ -241,32 +258,100 @@ class LockstepHost:
 _LAZY_TELEMETRY = ("TELEMETRY",)
 
 
-class _LatenessLog:
-    """Tick lateness of the real-time loop: a ring of recent values plus totals."""
+class _DurationLog:
+    """Durations (s) of the real-time loop's ticks or the firmware's: a ring of recent
+    values plus count and maximum."""
 
     def __init__(self, capacity=120000):
         self.values = array.array("d", bytes(8 * capacity))
         self.capacity = capacity
         self.count = 0
         self.max_s = 0.0
-        self.missed = 0
 
-    def add(self, late_s):
-        self.values[self.count % self.capacity] = late_s
+    def add(self, seconds):
+        self.values[self.count % self.capacity] = seconds
         self.count += 1
-        if late_s > self.max_s:
-            self.max_s = late_s
+        if seconds > self.max_s:
+            self.max_s = seconds
 
     def summary(self):
+        """{"ticks", "median_us", "p99_us", "max_us", "window_ticks"} (None before any)."""
         n = min(self.count, self.capacity)
-        vals = sorted(self.values[:n]) if self.count <= self.capacity else sorted(self.values)
+        vals = sorted(self.values[:n])
         if not vals:
-            return {"ticks": 0, "missed_ticks": self.missed, "median_us": None,
-                    "p99_us": None, "max_us": None}
-        return {"ticks": self.count, "missed_ticks": self.missed,
+            return {"ticks": 0, "median_us": None, "p99_us": None, "max_us": None,
+                    "window_ticks": 0}
+        return {"ticks": self.count,
                 "median_us": vals[len(vals) // 2] * 1e6,
                 "p99_us": vals[min(len(vals) - 1, int(math.ceil(0.99 * len(vals))) - 1)] * 1e6,
                 "max_us": self.max_s * 1e6, "window_ticks": len(vals)}
+
+
+def raise_priority(pids=(0,), fifo_priority=FIFO_PRIORITY, nice_steps=NICE_STEPS):
+    """Give the threads/processes ``pids`` (0: the calling thread; Linux schedules threads
+    one by one) the best scheduling priority permitted: SCHED_FIFO at ``fifo_priority``,
+    else the lowest of ``nice_steps`` allowed. Never raises.
+
+    Returns {"policy": "SCHED_FIFO" | "nice" | "normal", "priority" (FIFO) or "nice",
+    "ok": bool, "note": text for a user}. Needs CAP_SYS_NICE or an rtprio/nice limit
+    (``ulimit -r`` / ``-e``, /etc/security/limits.conf); without them it says so.
+    """
+    pids = list(pids)
+    refused = []
+    fifo = getattr(os, "SCHED_FIFO", None)
+    if fifo is not None and hasattr(os, "sched_setscheduler"):
+        try:
+            prio = min(int(fifo_priority), os.sched_get_priority_max(fifo))
+            done = []
+            try:
+                for pid in pids:
+                    os.sched_setscheduler(pid, fifo, os.sched_param(prio))
+                    done.append(pid)
+            except OSError:
+                for pid in done:    # all or none: back to the normal policy
+                    try:
+                        os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+                    except OSError:
+                        pass
+                raise
+            return {"policy": "SCHED_FIFO", "priority": prio, "ok": True,
+                    "note": "real-time priority: SCHED_FIFO %d" % prio}
+        except OSError as e:
+            refused.append("SCHED_FIFO %d: %s" % (fifo_priority, e.strerror or e))
+    else:
+        refused.append("SCHED_FIFO: not available here")
+    if hasattr(os, "setpriority"):
+        err = None
+        for nice in sorted(nice_steps):
+            try:
+                for pid in pids:
+                    if os.getpriority(os.PRIO_PROCESS, pid) > nice:
+                        os.setpriority(os.PRIO_PROCESS, pid, nice)
+                got = os.getpriority(os.PRIO_PROCESS, pids[0]) if pids else nice
+                return {"policy": "nice", "nice": got, "ok": True,
+                        "note": "scheduling priority: nice %d (SCHED_FIFO refused: %s)"
+                                % (got, "; ".join(refused))}
+            except OSError as e:
+                err = e
+        refused.append("nice %d: %s" % (min(nice_steps), err.strerror or err) if err
+                       else "nice: no value to try")
+    return {"policy": "normal", "ok": False,
+            "note": "could not raise the scheduling priority (%s): ticks will be late or "
+                    "missed when other processes load the CPU; allow it with CAP_SYS_NICE "
+                    "or an rtprio limit (ulimit -r)" % "; ".join(refused)}
+
+
+def lag_report(stats, previous_missed=0):
+    """A line for a user when the real-time runner missed ticks since ``previous_missed``
+    (``realtime_stats()`` as ``stats``), else None."""
+    missed = stats.get("missed_ticks") or 0
+    if missed <= previous_missed:
+        return None
+    ticks = stats.get("ticks") or 0
+    return ("simulated time is %.1f ms behind wall time: %d tick(s) missed (%d of %d since "
+            "the start, %.1f %%), the emulator did not get the CPU in time (machine "
+            "overloaded?)" % (stats.get("behind_ms") or 0.0, missed - previous_missed, missed,
+                              ticks + missed, 100.0 * missed / max(1, ticks + missed)))
 
 
 class Emulator:
@@ -279,12 +364,17 @@ class Emulator:
     ``direct_pty=True`` the MicroPython process reads and writes the pty master itself
     (``host_link_direct``; serial fault injection is then unavailable).
     ``mode_changes`` lists (tick, mode name, status word) at every change of mode or
-    status (the latest ``MODE_LOG_LENGTH``).
+    status (the latest ``MODE_LOG_LENGTH``). ``report_tick_time``: whether the measured
+    firmware tick time goes to TELEMETRY.tick_us_max (None: in real-time runs only; see
+    the module docstring).
     """
 
     def __init__(self, scene="flat", seed=0, can="direct", firmware="cpython", link="pty",
                  initial="lying", calibrated=True, store=None, record=False, plant=None,
-                 mp_options=None, board=None):
+                 mp_options=None, board=None, report_tick_time=None):
+        if report_tick_time not in (None, True, False):
+            raise EmulatorError("report_tick_time must be None, True or False, got %r"
+                                % (report_tick_time,))
         if firmware not in FIRMWARE_KINDS:
             raise EmulatorError("firmware must be one of %s, got %r" % (
                 "/".join(FIRMWARE_KINDS), firmware))
@@ -302,7 +392,18 @@ class Emulator:
         self._closed = False
         self._thread = None
         self._stop = threading.Event()
-        self._rt = _LatenessLog()
+        self._rt = _DurationLog()            # lateness of real-time ticks
+        self._rt_missed = 0
+        self._rt_start = None                # (wall s, simulated us) at the first slot
+        self._rt_last_tick = None            # (wall s, simulated us) as the last tick began
+        self._want_priority = False
+        self._priority_set = None
+        self._tick_times = _DurationLog()    # the firmware's wall time per tick
+        self._report_tick_time = report_tick_time
+        self._reporting = False              # tick times go to the core now
+        self.priority = None                 # what raise_priority obtained (real time)
+        self.perf_counter = time.perf_counter   # the real-time loop's clock and sleep
+        self.sleep = time.sleep                 # (replaceable, for tests of the loop)
         self._rt_error = None
         self.wall_s = 0.0
         # run_for lets MuJoCo's step overlap the next tick on the second core when it can
@@ -351,6 +452,8 @@ class Emulator:
             raise
         self.faults = EmulatorFaults(self)
         self.host = LockstepHost(self.link.host) if link == "queue" else None
+        self._in_process = firmware == "cpython"
+        self._set_reporting(report_tick_time is True)
 
     # ---- properties ----------------------------------------------------------------
     @property
@@ -383,16 +486,32 @@ class Emulator:
     def status(self):
         return int(getattr(self.firmware, "status", 0) or 0)
 
+    def _set_reporting(self, on):
+        """Whether the measured tick time goes to the core (TELEMETRY.tick_us_max)."""
+        self._reporting = bool(on)
+        if not self._in_process and self.firmware is not None:
+            self.firmware.report_tick_time = self._reporting   # the child reports it
+
     # ---- lockstep ------------------------------------------------------------------
     def step(self):
-        """One millisecond: firmware tick at ``now_us``, then plant step."""
+        """One millisecond: firmware tick at ``now_us`` (its wall time measured), then
+        plant step."""
         with self.lock:
             clock = self.clock
-            self.firmware.tick(clock.now_us)
+            fw = self.firmware
+            if self._in_process:
+                t0 = _perf_counter_ns()
+                fw.tick(clock.now_us)
+                tick_us = (_perf_counter_ns() - t0) // 1000
+                if self._reporting:
+                    fw.report_tick_us(tick_us)
+            else:
+                fw.tick(clock.now_us)       # the child timed (and maybe reported) its tick
+                tick_us = fw.last_tick_us
+            self._tick_times.add(tick_us * 1e-6)
             self.plant.step()
             clock.now_us += TICK_US
             self.ticks += 1
-            fw = self.firmware
             ms = (fw.mode, fw.status)
             if ms != self._last_mode_status:
                 self._last_mode_status = ms
@@ -482,26 +601,46 @@ class Emulator:
         return state["ok"]
 
     # ---- real time -----------------------------------------------------------------
-    def start(self):
-        """Run at 1 kHz against the wall clock in a background thread."""
+    def start(self, priority=True):
+        """Run at 1 kHz against the wall clock in a background thread. With ``priority``
+        the thread (and the MicroPython child) first ask for the best scheduling priority
+        permitted (``raise_priority``); ``self.priority`` says what they got."""
         if self._thread is not None:
             return
         if self._closed:
             raise EmulatorError("start: the emulator is closed")
         self._stop.clear()
         self.started_at = time.monotonic()
+        self._want_priority = bool(priority)
+        self._priority_set = threading.Event()
         self._thread = threading.Thread(target=self._rt_loop, name="pupper-emulator",
                                         daemon=True)
         self._thread.start()
+        self._priority_set.wait(5.0)    # so that self.priority is known when start returns
+
+    def _priority_targets(self):
+        """0 (this thread) and the MicroPython child's pid, if there is one."""
+        proc = getattr(self.firmware, "_proc", None)
+        return [0] + ([proc.pid] if proc is not None and proc.poll() is None else [])
 
     def _rt_loop(self):
         period = TICK_S
         log = self._rt
-        perf = time.perf_counter
-        sleep = time.sleep
+        perf = self.perf_counter
+        sleep = self.sleep
         stop = self._stop
+        if self._want_priority:
+            self.priority = raise_priority(self._priority_targets())
+        else:
+            self.priority = {"policy": "normal", "ok": False,
+                             "note": "scheduling priority not raised (not asked for)"}
+        if self._priority_set is not None:
+            self._priority_set.set()
+        if self._report_tick_time is None:
+            self._set_reporting(True)
         t0 = perf()
         start_wall = t0
+        self._rt_start = (t0, self.clock.now_us)
         k = 0
         try:
             while not stop.is_set():
@@ -519,13 +658,16 @@ class Emulator:
                 log.add(late)
                 if late >= period:
                     skip = int(late / period)
-                    log.missed += skip
+                    self._rt_missed += skip
                     k += skip
+                self._rt_last_tick = (now, self.clock.now_us)
                 self.step()
                 k += 1
         except BaseException as e:  # keep it for stop()/realtime_stats to report
             self._rt_error = e
         finally:
+            if self._report_tick_time is None:
+                self._set_reporting(False)
             self.wall_s += perf() - start_wall
 
     @property
@@ -547,11 +689,40 @@ class Emulator:
         return self.realtime_stats()
 
     def realtime_stats(self):
-        """Lateness of real-time ticks: median/p99/max (us), ticks, missed ticks."""
+        """Lateness of real-time ticks: median/p99/max (us), ticks run, ``missed_ticks``
+        (slots skipped because the loop was late by a period or more), ``behind_ms`` (how
+        far simulated time trailed wall time, since ``start``, as the last tick began: 1 ms
+        per missed tick plus that tick's lateness),
+        ``priority`` (what ``raise_priority`` obtained) and, with the pty link, the frames
+        dropped toward a host that reads too slowly."""
         d = self._rt.summary()
+        d["missed_ticks"] = self._rt_missed
+        behind_ms = None
+        if self._rt_start is not None and self._rt_last_tick is not None:
+            wall0, sim0_us = self._rt_start
+            wall, sim_us = self._rt_last_tick
+            behind_ms = max(0.0, (wall - wall0) * 1e3 - (sim_us - sim0_us) * 1e-3)
+        d["behind_ms"] = behind_ms
+        d["priority"] = self.priority
+        if self.link is not None:
+            d["frames_to_host_dropped"] = self.frames_to_host_dropped
         if self._rt_error is not None:
             d["error"] = repr(self._rt_error)
         return d
+
+    def lag_report(self, previous_missed=0):
+        """``lag_report(self.realtime_stats(), previous_missed)``: a line when ticks were
+        missed since ``previous_missed``, else None."""
+        return lag_report(self.realtime_stats(), previous_missed)
+
+    @property
+    def frames_to_host_dropped(self):
+        """Firmware frames dropped whole because the host side had no room: by the
+        emulator's link, or by the MicroPython child writing the pty itself."""
+        n = self.link.counters.frames_to_host_dropped
+        if self.host_link_direct:
+            n += getattr(self.firmware, "host_frames_dropped", 0)
+        return n
 
     # ---- reporting / lifetime -------------------------------------------------------
     def stats(self):
@@ -561,7 +732,10 @@ class Emulator:
              "real_time_factor": (self.sim_time_s / self.wall_s) if self.wall_s > 0 else None,
              "firmware": self.firmware_kind, "can": self.can_kind, "scene": self.scene,
              "seed": self.seed, "mode": self.mode_name, "status": status_names(self.status),
-             "link": self.link.stats()}
+             "link": self.link.stats(), "firmware_tick_us": self._tick_times.summary(),
+             "tick_time_reported": self._reporting}
+        if self.host_link_direct:
+            d["link"]["frames_to_host_dropped"] = self.frames_to_host_dropped
         try:
             d["can_stats"] = self.plant.can_stats()
         except Exception as e:  # a report must not fail on one missing part

@@ -10,14 +10,18 @@ Wire format: every message is ``type u8 | length u16 LE | payload``.
 
 Emulator -> firmware:
   ``I`` INIT   has_store u8, board name (16 bytes, NUL padded), store bytes
-  ``T`` TICK   now_us u64, n_can u8, has_imu u8, n_can x (bus u8, id u16, dlc u8, data 8),
+  ``T`` TICK   now_us u64, n_can u8, flags u8 (bit 0: an IMU sample follows, bit 1:
+               report this tick's duration to the core, TELEMETRY.tick_us_max),
+               n_can x (bus u8, id u16, dlc u8, data 8),
                [6 float64: gyro xyz, accel xyz], host bytes (the rest; none when the
                host link is a descriptor of its own, see ``main(host_fd=...)``)
   ``Q`` QUIT
 Firmware -> emulator:
   ``R`` READY
-  ``D`` DONE   mode u8, status u32, tick_count u32, n_can u8,
-               n_can x (bus u8, id u16, dlc u8, data 8), host bytes (the rest)
+  ``D`` DONE   mode u8, status u32, tick_count u32, tick_us u32 (how long ``Core.tick``
+               took, by ``time.ticks_us``), host_frames_dropped u32 (total, see
+               ``FdHost``), n_can u8, n_can x (bus u8, id u16, dlc u8, data 8),
+               host bytes (the rest)
   ``S`` STORE  bytes the core saved to its config store
   ``E`` ERROR  text (traceback), then the process exits
 
@@ -27,6 +31,19 @@ The interfaces given to ``Core`` are the firmware's usual ones (CAN ``send/recv`
 """
 import struct
 import sys
+
+from firmware_py.boards._whole_frames import WholeFrameWriter
+
+try:
+    from time import ticks_diff, ticks_us
+except ImportError:  # CPython (tests of the framing): the same microsecond clock
+    from time import perf_counter_ns as _perf_counter_ns
+
+    def ticks_us():
+        return _perf_counter_ns() // 1000
+
+    def ticks_diff(a, b):
+        return a - b
 
 try:
     import micropython
@@ -46,8 +63,10 @@ HEADER_FMT = "<BH"
 HEADER_SIZE = const(3)
 TICK_FMT = "<QBB"
 TICK_SIZE = const(10)
-DONE_FMT = "<BIIB"
-DONE_SIZE = const(10)
+TICK_IMU = const(1)           # TICK flags
+TICK_REPORT_US = const(2)
+DONE_FMT = "<BIIIIB"
+DONE_SIZE = const(18)
 CAN_FMT = "<BHB8s"
 CAN_SIZE = const(12)
 IMU_FMT = "<6d"
@@ -97,16 +116,28 @@ class SimHost:
 
 class FdHost:
     """Host byte stream straight on a descriptor (the emulator's pty master, inherited and
-    already non-blocking): ``read`` returns what is there or None, ``write`` writes what the
-    pty takes now and counts the rest in ``dropped`` (as a USB CDC device drops data nobody
-    reads)."""
+    already non-blocking): ``read`` returns what is there or None; ``write`` goes through a
+    ``WholeFrameWriter``, so frames the pty has no room for are dropped whole and counted
+    (``frames_dropped``), as a USB CDC device drops data nobody reads, never cut."""
 
     def __init__(self, fd):
         self.f = open(fd, "r+b")
         self.buf = bytearray(4096)
-        self.dropped = 0
+        self.writer = WholeFrameWriter(self._sink, 4096)
+
+    def _sink(self, data):
+        try:
+            n = self.f.write(data)
+        except OSError:
+            return 0
+        return n or 0
+
+    @property
+    def frames_dropped(self):
+        return self.writer.frames_dropped
 
     def read(self):
+        self.writer.flush()
         try:
             n = self.f.readinto(self.buf)
         except OSError:
@@ -116,14 +147,7 @@ class FdHost:
         return bytes(self.buf[:n])
 
     def write(self, data):
-        try:
-            n = self.f.write(data)
-        except OSError:
-            n = 0
-        if n is None:
-            n = 0
-        if n < len(data):
-            self.dropped += len(data) - n
+        self.writer.write(data)
 
 
 class SimImu:
@@ -170,6 +194,7 @@ class Board:
         self.host = SimHost(self) if host_fd is None else FdHost(host_fd)
         self.imu = SimImu()
         self.store = None
+        self.report_tick_us = False   # the last TICK's flag: report the tick's duration
         self.board_name = "unix-sim"
         self._hdr = bytearray(HEADER_SIZE)
         self._tx = bytearray(DONE_SIZE + MAX_TX_FRAMES * CAN_SIZE)
@@ -238,7 +263,8 @@ class Board:
     def apply_tick(self, n):
         """Load a TICK's inputs into the interfaces; returns now_us."""
         rx = self._rx
-        now_us, n_can, has_imu = struct.unpack_from(TICK_FMT, rx, 0)
+        now_us, n_can, flags = struct.unpack_from(TICK_FMT, rx, 0)
+        self.report_tick_us = bool(flags & TICK_REPORT_US)
         pos = TICK_SIZE
         for bus in self.buses:
             bus.rx = []
@@ -249,7 +275,7 @@ class Board:
             pos += CAN_SIZE
             if b < len(buses):
                 buses[b].rx.append((can_id, data[:dlc]))
-        if has_imu:
+        if flags & TICK_IMU:
             vals = struct.unpack_from(IMU_FMT, rx, pos)
             pos += IMU_SIZE
             s = self.imu.sample
@@ -262,10 +288,17 @@ class Board:
         self._host_out = bytearray()
         return now_us
 
-    def send_done(self, mode, status, tick_count):
+    def host_frames_dropped(self):
+        """Frames the host link dropped whole (direct descriptor only; 0 when relayed)."""
+        return 0 if self.relay_host else self.host.frames_dropped
+
+    def send_done(self, mode, status, tick_count, tick_us=0):
         k = self._n_tx
+        if tick_us < 0:
+            tick_us = 0
         struct.pack_into(DONE_FMT, self._tx, 0, mode & 0xFF, status & 0xFFFFFFFF,
-                         tick_count & 0xFFFFFFFF, k)
+                         tick_count & 0xFFFFFFFF, tick_us & 0xFFFFFFFF,
+                         self.host_frames_dropped() & 0xFFFFFFFF, k)
         head = memoryview(self._tx)[:DONE_SIZE + k * CAN_SIZE]
         out = self._host_out
         n = len(head) + len(out)
@@ -316,6 +349,7 @@ def serve(stream, core_factory=None, host_fd=None):
     """
     board = Board(stream, host_fd=host_fd)
     core = None
+    report_tick_us = None
     while True:
         msg = board.recv()
         if msg is None:
@@ -324,12 +358,16 @@ def serve(stream, core_factory=None, host_fd=None):
         if mtype == MSG_TICK and core is not None:
             now_us = board.apply_tick(n)
             try:
+                t0 = ticks_us()
                 core.tick(now_us)
+                tick_us = ticks_diff(ticks_us(), t0)
+                if board.report_tick_us and report_tick_us is not None:
+                    report_tick_us(tick_us)
             except Exception as e:  # the core must not raise; report it if it does
                 _report(board, e)
                 return 3
             board.send_done(_int_attr(core, "mode"), _int_attr(core, "status"),
-                            _int_attr(core, "tick_count"))
+                            _int_attr(core, "tick_count"), tick_us)
         elif mtype == MSG_INIT:
             board.apply_init(n)
             try:
@@ -338,6 +376,8 @@ def serve(stream, core_factory=None, host_fd=None):
                     core_factory = Core
                 core = core_factory(board.buses, board.host, imu=board.imu,
                                     store=board.store, board=board.board_name)
+                # the board loop times each tick (TELEMETRY.tick_us_max), as main.Loop does
+                report_tick_us = getattr(core, "report_tick_us", None)
             except Exception as e:
                 _report(board, e)
                 return 2

@@ -1,0 +1,251 @@
+"""The firmware's real time per tick in the emulator (TELEMETRY.tick_us_max), and the
+real-time loop's accounting: missed ticks, how far simulated time is behind, priority.
+
+The real-time loop is driven by a fake clock here (``Emulator.perf_counter`` / ``sleep``),
+so lateness and missed ticks are exact and nothing depends on this machine's timing; the
+tick time itself is the real measurement and only its presence is checked.
+"""
+import errno
+import os
+import shutil
+
+import pytest
+
+from sim_hil import runner
+from sim_hil.runner import Emulator, EmulatorError, lag_report, raise_priority
+
+HAVE_MP = shutil.which("micropython") is not None
+
+
+def _telemetry(emu, seconds):
+    """Every TELEMETRY the lockstep host decodes over ``seconds`` of lockstep."""
+    got = []
+    emu.host.on_message = lambda m: got.append(m) if m.name == "TELEMETRY" else None
+    emu.host.hello()
+    emu.run_for(seconds)
+    emu.host.on_message = None
+    return got
+
+
+@pytest.mark.parametrize("firmware", ["cpython", pytest.param(
+    "micropython", marks=pytest.mark.skipif(not HAVE_MP, reason="micropython not installed"))])
+def test_tick_time_reaches_telemetry_when_asked(firmware):
+    with Emulator(firmware=firmware, link="queue", seed=1, report_tick_time=True) as emu:
+        tele = _telemetry(emu, 0.2)
+        stats = emu.stats()
+    assert len(tele) > 10
+    # a firmware tick takes some microseconds: measured, never 0 once reported
+    assert all(m.tick_us_max > 0 for m in tele[1:]), [m.tick_us_max for m in tele[:20]]
+    ft = stats["firmware_tick_us"]
+    assert ft["ticks"] == 200 and stats["tick_time_reported"] is True
+    # the telemetry reports the longest tick between frames: never above the longest seen
+    assert max(m.tick_us_max for m in tele) <= ft["max_us"] + 1e-6
+    assert 0 < ft["median_us"] <= ft["max_us"]
+
+
+@pytest.mark.parametrize("firmware", ["cpython", pytest.param(
+    "micropython", marks=pytest.mark.skipif(not HAVE_MP, reason="micropython not installed"))])
+def test_lockstep_default_measures_but_keeps_telemetry_bit_exact(firmware):
+    with Emulator(firmware=firmware, link="queue", seed=1) as emu:
+        tele = _telemetry(emu, 0.1)
+        stats = emu.stats()
+    assert tele and all(m.tick_us_max == 0 for m in tele)
+    assert stats["firmware_tick_us"]["ticks"] == 100 and stats["firmware_tick_us"]["max_us"] > 0
+    assert stats["tick_time_reported"] is False
+
+
+def _run_reporting(seed):
+    with Emulator(link="queue", seed=seed, record=True, report_tick_time=True) as emu:
+        tele = _telemetry(emu, 0.3)
+        return emu.trace, tele
+
+
+def test_reported_tick_time_is_the_only_difference_between_lockstep_runs():
+    trace_a, tele_a = _run_reporting(4)
+    trace_b, tele_b = _run_reporting(4)
+    assert trace_a == trace_b
+    assert len(tele_a) == len(tele_b) > 100
+
+    def without_tick_time(m):
+        d = dict(m.as_dict())
+        d.pop("tick_us_max")
+        return d
+    assert [without_tick_time(m) for m in tele_a] == [without_tick_time(m) for m in tele_b]
+
+
+def test_bad_report_tick_time_is_refused():
+    with pytest.raises(EmulatorError, match="report_tick_time must be None, True or False, "
+                                            "got 'yes'"):
+        Emulator(link="queue", report_tick_time="yes")
+
+
+class _FakeTime:
+    """A clock that moves only when slept on or when a tick 'takes' time."""
+
+    def __init__(self):
+        self.t = 100.0
+
+    def perf_counter(self):
+        return self.t
+
+    def sleep(self, s):
+        self.t += s if s > 0 else 20e-6      # sleep(0) yields: a little time passes
+
+
+def _fake_rt_run(emu, step_s, ticks):
+    """Run the real-time loop in this thread on a fake clock: tick i takes step_s(i)
+    seconds; stops after ``ticks`` ticks. Returns the fake clock."""
+    fake = _FakeTime()
+    emu.perf_counter = fake.perf_counter
+    emu.sleep = fake.sleep
+    real_step = Emulator.step
+    count = {"n": 0}
+    seen = []
+
+    def step():
+        seen.append(emu._reporting)
+        real_step(emu)
+        fake.t += step_s(count["n"])
+        count["n"] += 1
+        if count["n"] >= ticks:
+            emu._stop.set()
+    emu.step = step
+    emu._rt_loop()
+    del emu.step
+    return fake, seen
+
+
+def test_realtime_loop_counts_missed_ticks_and_how_far_behind():
+    with Emulator(link="queue", seed=2) as emu:
+        # tick 50 takes 5.3 ms: slot 51 is 4.3 ms late, so it and the next 3 are missed
+        # and the loop goes on at slot 55 (0.3 ms late)
+        fake, reporting = _fake_rt_run(emu, lambda i: 5.3e-3 if i == 50 else 0.2e-3, 120)
+        st = emu.realtime_stats()
+        tele_seen = emu.host.poll()
+    assert emu.error is None
+    assert st["ticks"] == 120 and st["missed_ticks"] == 4
+    assert 4.0 <= st["behind_ms"] < 4.1, st["behind_ms"]
+    assert 4300 <= st["max_us"] < 4400      # slot 51's lateness (plus a yield or two)
+    # reporting to the core is on while the real-time loop runs (default None), off after
+    assert all(reporting) and emu._reporting is False
+    assert tele_seen is not None
+    line = lag_report(st, 0)
+    assert "simulated time is 4.0 ms behind wall time: 4 tick(s) missed (4 of 124 since " \
+           "the start, 3.2 %)" in line and "overloaded" in line
+    assert lag_report(st, 4) is None        # nothing new since 4 missed
+
+
+def test_realtime_loop_reports_tick_time_in_telemetry():
+    with Emulator(link="queue", seed=2) as emu:
+        emu.host.hello()
+        got = []
+        emu.host.on_message = lambda m: got.append(m.tick_us_max) if m.name == "TELEMETRY" \
+            else None
+        _fake_rt_run(emu, lambda i: 0.2e-3, 100)
+        emu.host.poll()
+    assert len(got) > 10 and all(v > 0 for v in got[1:]), got[:10]
+
+
+def test_realtime_stats_before_start_have_no_lag():
+    with Emulator(link="queue") as emu:
+        st = emu.realtime_stats()
+    assert st["ticks"] == 0 and st["missed_ticks"] == 0 and st["behind_ms"] is None
+    assert st["frames_to_host_dropped"] == 0
+
+
+# ---- scheduling priority (mocked: never needs root, never changes this process) -------
+
+class _FakeSched:
+    def __init__(self, fifo_error=None, nice_error=None, nice_now=0):
+        self.fifo_error = fifo_error
+        self.nice_error = nice_error
+        self.nice = {}
+        self.nice_now = nice_now
+        self.policy = {}
+
+    def sched_setscheduler(self, pid, policy, param):
+        if self.fifo_error and policy == os.SCHED_FIFO:
+            raise self.fifo_error
+        self.policy[pid] = (policy, param.sched_priority)
+
+    def getpriority(self, which, pid):
+        return self.nice.get(pid, self.nice_now)
+
+    def setpriority(self, which, pid, value):
+        if self.nice_error is not None and value < self.nice_now and (
+                self.nice_error[0] is None or value < self.nice_error[0]):
+            raise self.nice_error[1]
+        self.nice[pid] = value
+
+
+def _patch(monkeypatch, fake):
+    monkeypatch.setattr(runner.os, "sched_setscheduler", fake.sched_setscheduler)
+    monkeypatch.setattr(runner.os, "getpriority", fake.getpriority)
+    monkeypatch.setattr(runner.os, "setpriority", fake.setpriority)
+
+
+def test_priority_fifo_when_permitted(monkeypatch):
+    fake = _FakeSched()
+    _patch(monkeypatch, fake)
+    got = raise_priority([0, 1234])
+    assert got["policy"] == "SCHED_FIFO" and got["ok"] and got["priority"] == 10
+    assert fake.policy == {0: (os.SCHED_FIFO, 10), 1234: (os.SCHED_FIFO, 10)}
+    assert "SCHED_FIFO 10" in got["note"]
+
+
+def test_priority_falls_back_to_the_best_nice_permitted(monkeypatch):
+    eperm = PermissionError(errno.EPERM, "Operation not permitted")
+    # FIFO refused; nice below -5 refused (an RLIMIT_NICE of 25 would allow -5)
+    fake = _FakeSched(fifo_error=eperm, nice_error=(-5, eperm))
+    _patch(monkeypatch, fake)
+    got = raise_priority([0])
+    assert got["policy"] == "nice" and got["ok"] and got["nice"] == -5
+    assert fake.nice == {0: -5} and fake.policy == {}
+    assert "SCHED_FIFO 10: Operation not permitted" in got["note"]
+
+
+def test_priority_says_when_it_gets_nothing(monkeypatch):
+    eperm = PermissionError(errno.EPERM, "Operation not permitted")
+    fake = _FakeSched(fifo_error=eperm, nice_error=(None, eperm))
+    _patch(monkeypatch, fake)
+    got = raise_priority([0])
+    assert got["policy"] == "normal" and not got["ok"]
+    assert fake.nice == {} and fake.policy == {}
+    note = got["note"]
+    assert note.startswith("could not raise the scheduling priority (SCHED_FIFO 10: "
+                           "Operation not permitted; nice -10: Operation not permitted)")
+    assert "late or missed" in note and "CAP_SYS_NICE" in note
+
+
+def test_priority_all_or_none_for_fifo(monkeypatch):
+    class Partial(_FakeSched):
+        def sched_setscheduler(self, pid, policy, param):
+            if pid == 99 and policy == os.SCHED_FIFO:
+                raise ProcessLookupError(errno.ESRCH, "No such process")
+            self.policy[pid] = (policy, param.sched_priority)
+    fake = Partial()
+    _patch(monkeypatch, fake)
+    got = raise_priority([0, 99])
+    assert got["policy"] == "nice"                  # FIFO undone, nice used instead
+    assert fake.policy[0] == (os.SCHED_OTHER, 0)
+    assert fake.nice == {0: -10, 99: -10}
+
+
+def test_start_records_the_priority_it_got(monkeypatch):
+    eperm = PermissionError(errno.EPERM, "Operation not permitted")
+    fake = _FakeSched(fifo_error=eperm, nice_error=(None, eperm))
+    _patch(monkeypatch, fake)
+    with Emulator(link="queue") as emu:
+        emu.start()
+        try:
+            assert emu.priority["policy"] == "normal"
+            assert emu.realtime_stats()["priority"]["note"].startswith(
+                "could not raise the scheduling priority")
+        finally:
+            emu.stop()
+        emu2_note = None
+    with Emulator(link="queue") as emu2:
+        emu2.start(priority=False)
+        emu2.stop()
+        emu2_note = emu2.priority["note"]
+    assert "not asked for" in emu2_note and fake.policy == {}
