@@ -81,6 +81,42 @@ def fault_names(status):
     return [name for name, bit in schema.STATUS_BITS if status & bit and not bit & _STATE_BITS]
 
 
+def describe_silence(what, stats, frame_age_s, bytes_age_s, waiting_for="telemetry",
+                     waited_s=None):
+    """``what`` (e.g. "no telemetry for 1 s on '/dev/pts/0'") followed by what the link
+    showed (age of the last frame and of the last byte, frames, CRC errors, sequence gaps)
+    and what that means, for a Timeout. ``stats`` is ``Pupper.stats``; ages in seconds or
+    None (never). ``waiting_for`` "telemetry" or "answer" (a request that got no reply
+    within ``waited_s`` seconds, while frames may still have come)."""
+    frames = stats.get("frames", 0)
+    crc = stats.get("crc_errors", 0)
+    gaps = stats.get("telemetry_dropped", 0)
+    nbytes = stats.get("bytes_rx", 0)
+    seen = "%d frames (%d telemetry), %d CRC errors, %d sequence gaps, %d bytes received" % (
+        frames, stats.get("telemetry_frames", 0), crc, gaps, nbytes)
+    if frame_age_s is None:
+        last = "no frame received yet"
+    else:
+        last = "last frame %.2f s ago" % frame_age_s
+    if bytes_age_s is not None and (frame_age_s is None or bytes_age_s + 0.05 < frame_age_s):
+        last += ", last byte %.2f s ago" % bytes_age_s
+        meaning = ("bytes arrive but do not decode into frames: a corrupting link, another "
+                   "program or baud rate on the port, or a firmware of another protocol "
+                   "version (check `pupper info`)")
+    elif nbytes == 0:
+        meaning = ("nothing has arrived on this port: is the firmware (or `pupper sim serve`) "
+                   "running, and is this its port?")
+    elif (waiting_for == "answer" and frame_age_s is not None and waited_s is not None
+          and frame_age_s < waited_s):
+        meaning = ("the firmware is sending but did not answer this request: it was lost "
+                   "(see its rx counters in TELEMETRY.link) or the firmware is busy")
+    else:
+        meaning = ("the firmware or emulator stopped sending: is it still running, or is "
+                   "its machine overloaded? (an overloaded emulator reports the ticks it "
+                   "missed)")
+    return "%s (%s; link since connect: %s): %s" % (what, last, seen, meaning)
+
+
 def _seq_distance(a, b):
     """(a - b) modulo 2^16, as a signed value in -32768..32767."""
     d = (a - b) & 0xFFFF
@@ -323,8 +359,8 @@ class TelemetryStream:
                     if self._end is not None and time.monotonic() >= self._end:
                         break
                     if not client._closed and client._link_error is None:
-                        raise Timeout("no telemetry for %.3g s on %r" % (
-                            self._timeout, client.port), request="TELEMETRY",
+                        raise Timeout(client._silence("no telemetry for %.3g s on %r" % (
+                            self._timeout, client.port)), request="TELEMETRY",
                             timeout_s=self._timeout)
             if not self._buf:
                 self.close()
@@ -442,6 +478,8 @@ class Pupper:
         self._latest = None
         self._frames_seen = 0
         self._rx_last_seq = None
+        self._rx_bytes_at = None                # time.monotonic() of the last bytes read
+        self._rx_frame_at = None                # ... and of the last valid frame
         self._rejections = deque(maxlen=64)
         self.last_rejection = None
         self._streams = []
@@ -685,10 +723,12 @@ class Pupper:
                 return
             if not data or gen != self._gen:
                 continue
+            now = time.monotonic()
+            self._rx_bytes_at = now
             msgs = decoder.feed(data)
             if not msgs:
                 continue
-            now = time.monotonic()
+            self._rx_frame_at = now
             wall = time.time_ns()
             for m in msgs:
                 try:
@@ -905,8 +945,8 @@ class Pupper:
             with self._lock:
                 self._pending.pop(seq, None)
             self._count("timeouts")
-            raise Timeout("no answer to %s (seq %d) from %r within %.3g s" % (
-                name, seq, self.port, timeout), request=name, timeout_s=timeout)
+            raise Timeout(self._silence("no answer to %s (seq %d) from %r within %.3g s" % (
+                name, seq, self.port, timeout), timeout), request=name, timeout_s=timeout)
         if p.error is not None:
             raise p.error
         return p.reply
@@ -1006,8 +1046,9 @@ class Pupper:
             with self._lock:
                 self._cmd_waiters.pop(seq, None)
             self._count("timeouts")
-            raise Timeout("no TELEMETRY confirming %s (seq %d) from %r within %.3g s" % (
-                name, seq, self.port, timeout), request=name, timeout_s=timeout)
+            raise Timeout(self._silence(
+                "no TELEMETRY confirming %s (seq %d) from %r within %.3g s" % (
+                    name, seq, self.port, timeout), timeout), request=name, timeout_s=timeout)
         if p.error is not None:
             raise p.error
         return seq
@@ -1028,8 +1069,8 @@ class Pupper:
                 self._ensure_usable()
                 left = end - time.monotonic()
                 if left <= 0:
-                    raise Timeout("no telemetry from %r within %.3g s" % (self.port, timeout),
-                                  request="TELEMETRY", timeout_s=timeout)
+                    raise Timeout(self._silence("no telemetry from %r within %.3g s" % (
+                        self.port, timeout)), request="TELEMETRY", timeout_s=timeout)
                 self._cond.wait(left)
             return self._latest
 
@@ -1047,8 +1088,21 @@ class Pupper:
                     return frame
                 if time.monotonic() >= end:
                     break
-        raise Timeout("no telemetry frame satisfying the condition within %.3g s" % timeout,
-                      request="TELEMETRY", timeout_s=timeout)
+        raise Timeout(self._silence("no telemetry frame satisfying the condition within "
+                                    "%.3g s" % timeout), request="TELEMETRY",
+                      timeout_s=timeout)
+
+    def _silence(self, what, answer_timeout_s=None):
+        """The text of a Timeout: ``what`` plus what the link showed and what it means
+        (``describe_silence``); ``answer_timeout_s``: a request waited that long for its
+        reply (None: telemetry was waited for)."""
+        now = time.monotonic()
+        frame_at, bytes_at = self._rx_frame_at, self._rx_bytes_at
+        return describe_silence(what, self.stats,
+                                None if frame_at is None else now - frame_at,
+                                None if bytes_at is None else now - bytes_at,
+                                "telemetry" if answer_timeout_s is None else "answer",
+                                answer_timeout_s)
 
     def stream(self, max_frames=None, seconds=None, timeout=None,
                maxsize=DEFAULT_STREAM_MAXSIZE):

@@ -1,4 +1,5 @@
 """The Pupper client against the scripted fake firmware over a real pty."""
+import re
 import threading
 import time
 import warnings
@@ -332,6 +333,62 @@ def quiet_fw(tmp_path):
     f = FakeFirmware(str(tmp_path), auto_telemetry=False)
     yield f
     f.close()
+
+
+def test_telemetry_timeout_says_what_was_seen_and_what_it_means(quiet_fw):
+    fw = quiet_fw
+    with connect(fw) as r:
+        base = fw.tx_seq
+        fw.corrupt_seqs = {base + 3, base + 9}
+        fw.drop_seqs = {base + 20, base + 21, base + 22}
+        fw.emit_telemetry(30)                        # then the firmware falls silent
+        assert poll(lambda: r.stats["telemetry_frames"] == 25)
+        st = r.stats
+        with pytest.raises(Timeout) as ei:
+            next(iter(r.stream(timeout=0.2)))
+        msg = str(ei.value)
+        assert msg.startswith("no telemetry for 0.2 s on %r (last frame " % fw.path), msg
+        age = float(re.search(r"last frame (\d+\.\d\d) s ago", msg).group(1))
+        assert age >= 0.2
+        assert ("link since connect: %d frames (25 telemetry), 2 CRC errors, 5 sequence gaps, "
+                "%d bytes received)" % (st["frames"], st["bytes_rx"])) in msg
+        assert msg.endswith("the firmware or emulator stopped sending: is it still running, "
+                            "or is its machine overloaded? (an overloaded emulator reports "
+                            "the ticks it missed)")
+        assert ei.value.request == "TELEMETRY" and ei.value.timeout_s == 0.2
+        with pytest.raises(Timeout, match=r"^no telemetry from .* within 0.1 s \(last frame "
+                                          r".*2 CRC errors, 5 sequence gaps.*stopped sending"):
+            r.telemetry(wait=True, timeout=0.1)
+        fw.silent = True
+        with pytest.raises(Timeout, match=r"^no answer to PING \(seq \d+\) from .* within "
+                                          r"0.2 s \(last frame .*stopped sending"):
+            r.ping(timeout=0.2)
+
+
+def test_describe_silence_tells_the_cases_apart():
+    from host_sdk.client import describe_silence
+    st = {"frames": 10, "telemetry_frames": 8, "crc_errors": 1, "telemetry_dropped": 2,
+          "bytes_rx": 1500}
+    assert describe_silence("W", st, 1.25, 1.25) == (
+        "W (last frame 1.25 s ago; link since connect: 10 frames (8 telemetry), 1 CRC errors, "
+        "2 sequence gaps, 1500 bytes received): the firmware or emulator stopped sending: is "
+        "it still running, or is its machine overloaded? (an overloaded emulator reports the "
+        "ticks it missed)")
+    # bytes still arrive, frames do not
+    msg = describe_silence("W", st, 3.0, 0.01)
+    assert "(last frame 3.00 s ago, last byte 0.01 s ago;" in msg
+    assert "bytes arrive but do not decode into frames" in msg
+    # nothing at all since connecting
+    none = dict(st, frames=0, telemetry_frames=0, crc_errors=0, telemetry_dropped=0, bytes_rx=0)
+    msg = describe_silence("W", none, None, None)
+    assert msg.startswith("W (no frame received yet; link since connect: 0 frames")
+    assert msg.endswith("is the firmware (or `pupper sim serve`) running, and is this its port?")
+    # a request unanswered while frames keep coming
+    msg = describe_silence("W", st, 0.01, 0.01, "answer", 0.5)
+    assert msg.endswith("the firmware is sending but did not answer this request: it was "
+                        "lost (see its rx counters in TELEMETRY.link) or the firmware is busy")
+    # ... but not when the last frame is older than the wait
+    assert "stopped sending" in describe_silence("W", st, 0.6, 0.6, "answer", 0.5)
 
 
 def test_stream_callback_and_dropped_under_skipped_seqs(quiet_fw):
