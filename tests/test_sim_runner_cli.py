@@ -10,6 +10,7 @@ import pytest
 
 from host_sdk import Pupper
 from host_sdk.cli import main as cli_main
+from host_sdk.cli_cmds.sim import ServeReporter
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -47,7 +48,11 @@ def test_serve_prints_the_serial_line_first_and_stops_cleanly(sig):
             proc.wait()
     assert proc.returncode == 0, err.decode()
     assert out.decode().strip() == "", out       # nothing after the serial line on stdout
-    assert "lateness" in err.decode()
+    err = err.decode()
+    assert "lateness" in err and "behind wall time" in err and "to the host dropped" in err
+    # the scheduling priority it got (or why not) is said either way
+    assert ("real-time priority: SCHED_FIFO" in err or "scheduling priority: nice" in err
+            or "could not raise the scheduling priority" in err), err
 
 
 def test_run_writes_the_report(tmp_path, capsys):
@@ -74,3 +79,53 @@ def test_run_writes_the_report(tmp_path, capsys):
 def test_run_refuses_bad_seconds(capsys):
     assert cli_main(["sim", "run", "--seconds", "-1"]) == 2
     assert "--seconds" in capsys.readouterr().err
+
+
+class _FakeEmu:
+    """What ServeReporter reads of an Emulator, with numbers set by the test."""
+
+    def __init__(self, priority):
+        self.priority = priority
+        self.stats = {"ticks": 0, "missed_ticks": 0, "behind_ms": 0.0, "median_us": 20.0,
+                      "p99_us": 80.0, "max_us": 900.0, "frames_to_host_dropped": 0}
+
+    def realtime_stats(self):
+        return dict(self.stats)
+
+
+def test_serve_reporter_says_priority_lag_and_summary():
+    import io
+    out = io.StringIO()
+    rep = ServeReporter(out, interval_s=1.0)
+    emu = _FakeEmu({"policy": "normal", "ok": False, "note": "could not raise the "
+                    "scheduling priority (SCHED_FIFO 10: Operation not permitted)"})
+    rep.started(emu)
+    assert out.getvalue() == ("pupper sim: WARNING: could not raise the scheduling priority "
+                              "(SCHED_FIFO 10: Operation not permitted)\n")
+    out.truncate(0), out.seek(0)
+    emu.stats.update(ticks=1000)
+    rep.poll(emu, 10.0)
+    assert out.getvalue() == ""                   # nothing missed: nothing said
+    emu.stats.update(ticks=1950, missed_ticks=50, behind_ms=50.4)
+    rep.poll(emu, 10.2)
+    assert out.getvalue() == (
+        "pupper sim: WARNING: simulated time is 50.4 ms behind wall time: 50 tick(s) missed "
+        "(50 of 2000 since the start, 2.5 %), the emulator did not get the CPU in time "
+        "(machine overloaded?)\n")
+    out.truncate(0), out.seek(0)
+    emu.stats.update(ticks=2900, missed_ticks=100, behind_ms=100.0)
+    rep.poll(emu, 10.7)                           # within a second of the last warning
+    assert out.getvalue() == ""
+    rep.poll(emu, 11.3)
+    assert "50 tick(s) missed (100 of 3000" in out.getvalue()
+    out.truncate(0), out.seek(0)
+    emu.stats.update(frames_to_host_dropped=7)
+    rep.finished(emu.realtime_stats())
+    assert out.getvalue() == (
+        "pupper sim: 2900 ticks, lateness median 20 us, p99 80 us, max 900 us, missed 100, "
+        "behind wall time 100.0 ms, 7 frame(s) to the host dropped (read too slowly)\n")
+    ok = _FakeEmu({"policy": "SCHED_FIFO", "ok": True, "priority": 10,
+                   "note": "real-time priority: SCHED_FIFO 10"})
+    out.truncate(0), out.seek(0)
+    rep.started(ok)
+    assert out.getvalue() == "pupper sim: real-time priority: SCHED_FIFO 10\n"

@@ -2,6 +2,8 @@
 
 - ``pupper sim serve``: the real-time emulator with the firmware in the loop; prints
   ``serial: /dev/pts/N`` first (flushed), then serves until Ctrl-C or SIGTERM (exit 0).
+  On stderr: the scheduling priority it got, a warning whenever ticks were missed
+  (simulated time behind wall time), and a summary at the end (``ServeReporter``).
 - ``pupper sim run``: a scripted lockstep run (stand up from lying with JOINT_PD
   interpolation, hold, trot forward with the trot planner), reported as JSON.
 """
@@ -55,6 +57,9 @@ def add_arguments(parser):
                        help="drop CAN frames with probability P")
     serve.add_argument("--status-every", type=float, default=0.0, metavar="S",
                        help="print mode and lateness to stderr every S seconds (0: never)")
+    serve.add_argument("--priority", choices=("auto", "normal"), default="auto",
+                       help="auto: ask for SCHED_FIFO, else a lower nice value, and say on "
+                            "stderr what was granted; normal: leave it (default: %(default)s)")
     serve.set_defaults(_sim_run=_run_serve)
 
     run = sub.add_parser(
@@ -79,6 +84,47 @@ def add_arguments(parser):
 
 def run(args):
     return args._sim_run(args)
+
+
+class ServeReporter:
+    """What ``pupper sim serve`` says on ``stream`` (stderr) about the real-time runner:
+    the scheduling priority it got, a warning (at most every ``interval_s``) whenever
+    ticks were missed, i.e. simulated time fell behind wall time, and a final summary."""
+
+    def __init__(self, stream, interval_s=1.0):
+        self.stream = stream
+        self.interval_s = interval_s
+        self.reported_missed = 0
+        self.last_report_s = None
+
+    def _say(self, text):
+        self.stream.write("pupper sim: %s\n" % text)
+        self.stream.flush()
+
+    def started(self, emu):
+        pr = emu.priority or {}
+        self._say(("" if pr.get("ok") else "WARNING: ") + pr.get("note", "priority unknown"))
+
+    def poll(self, emu, now_s):
+        """Warn if ticks were missed since the last warning (rate-limited)."""
+        if self.last_report_s is not None and now_s - self.last_report_s < self.interval_s:
+            return
+        from sim_hil.runner import lag_report
+        rt = emu.realtime_stats()
+        line = lag_report(rt, self.reported_missed)
+        if line is not None:
+            self._say("WARNING: " + line)
+            self.reported_missed = rt["missed_ticks"]
+            self.last_report_s = now_s
+
+    def finished(self, rt):
+        if not rt["ticks"]:
+            return
+        self._say("%d ticks, lateness median %.0f us, p99 %.0f us, max %.0f us, missed %d, "
+                  "behind wall time %.1f ms, %d frame(s) to the host dropped (read too "
+                  "slowly)" % (rt["ticks"], rt["median_us"], rt["p99_us"], rt["max_us"],
+                               rt["missed_ticks"], rt.get("behind_ms") or 0.0,
+                               rt.get("frames_to_host_dropped") or 0))
 
 
 # ---- serve ------------------------------------------------------------------------------
@@ -118,19 +164,22 @@ def _run_serve(args):
     old = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         old[sig] = signal.signal(sig, on_signal)
+    reporter = ServeReporter(sys.stderr)
     try:
-        emu.start()
+        emu.start(priority=args.priority == "auto")
         sys.stdout.write("serial: %s\n" % emu.serial_path)
         sys.stdout.flush()
         sys.stderr.write("pupper sim: %s firmware, %s scene, seed %d, CAN %s; Ctrl-C stops\n"
                          % (args.firmware, args.scene, args.seed, args.can))
         sys.stderr.flush()
+        reporter.started(emu)
         last = time.monotonic()
         while not stop.is_set():
             stop.wait(0.2)
             if emu.error is not None:
                 sys.stderr.write("pupper sim: emulator stopped: %r\n" % (emu.error,))
                 return 1
+            reporter.poll(emu, time.monotonic())
             if args.status_every > 0 and time.monotonic() - last >= args.status_every:
                 last = time.monotonic()
                 rt = emu.realtime_stats()
@@ -146,10 +195,7 @@ def _run_serve(args):
         emu.close()
         for sig, handler in old.items():
             signal.signal(sig, handler)
-    if rt["ticks"]:
-        sys.stderr.write("pupper sim: %d ticks, lateness median %.0f us, p99 %.0f us, max "
-                         "%.0f us, missed %d\n" % (rt["ticks"], rt["median_us"], rt["p99_us"],
-                                                    rt["max_us"], rt["missed_ticks"]))
+    reporter.finished(rt)
     return 0
 
 
@@ -299,6 +345,7 @@ def scripted_run(seconds, firmware="cpython", can="direct", seed=0, vx=0.3, stan
             "final_status": status_names(emu.status),
             "link": {"host_decoder": stats.get("host"), "firmware_rx": fw_link,
                      "bytes": stats["link"]},
+            "firmware_tick_us": stats.get("firmware_tick_us"),
             "can_load": [b.get("load") for b in stats.get("can_stats") or []
                          if isinstance(b, dict)],
             "can_stats": stats.get("can_stats"),
