@@ -8,8 +8,9 @@ emulator sends the CAN frames the plant queued for the firmware, the IMU sample 
 the host-link bytes and the clock; the child runs ``Core.tick`` and answers with the CAN
 frames it sent, the host bytes it wrote, its mode/status/tick count and how long the tick
 took in the child (``last_tick_us``, by its own ``time.ticks_us``; with
-``report_tick_time`` set, the child also reports it to the core as TELEMETRY.tick_us_max). The host link
-itself stays in the emulator (pty or queue), so serial fault injection works unchanged.
+``report_tick_time`` set, the child also reports it to the core as TELEMETRY.tick_us_max).
+The host link itself stays in the emulator (pty or queue), so serial fault injection works
+unchanged.
 
 Difference from the in-process core: a CAN ``send`` inside the child cannot see the
 plant's tx queue; it succeeds unless the tick queued more than 32 frames, and the
@@ -120,6 +121,12 @@ class MicroPythonFirmware:
         except BaseException:
             self.close()
             raise
+
+    @property
+    def pid(self):
+        """Process id of the running ``micropython`` child, or None once it has ended."""
+        proc = self._proc
+        return proc.pid if proc is not None and proc.poll() is None else None
 
     # ---- I/O --------------------------------------------------------------------------
     def _fail(self, what):

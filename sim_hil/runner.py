@@ -620,8 +620,8 @@ class Emulator:
 
     def _priority_targets(self):
         """0 (this thread) and the MicroPython child's pid, if there is one."""
-        proc = getattr(self.firmware, "_proc", None)
-        return [0] + ([proc.pid] if proc is not None and proc.poll() is None else [])
+        pid = getattr(self.firmware, "pid", None)
+        return [0] if pid is None else [0, pid]
 
     def _rt_loop(self):
         period = TICK_S

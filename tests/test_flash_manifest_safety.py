@@ -175,14 +175,14 @@ def test_crafted_images_leave_the_board_byte_identical(unix_image, tmp_path, cap
         flash.flash(port=board.port, image=unix_image, reset="none", backup_dir=None)
         before = _tree(root)
         assert before["pupper/config.bin"] == CONFIG and before["pupper/active"] == b"slot_a\n"
-        crafted = [("loader.path", p, _craft(unix_image, str(tmp_path / ("l%d" % n) / "img" / "x"),
+        crafted = [("loader.path", p, _craft(unix_image, str(tmp_path / ("l%d" % n) / "i"),
                                              loader_path=p))
                    for n, p in enumerate(BAD_LOADER_PATHS)]
         absolute = os.path.join(outside, "main.py")
         crafted.append(("loader.path", absolute,
                         _craft(unix_image, str(tmp_path / "abs"), loader_path=absolute)))
         file_paths = ["../config.bin", "../slot_a/manifest.json", os.path.join(outside, "cfg")]
-        crafted += [("files[%r]" % p, p, _craft(unix_image, str(tmp_path / ("f%d" % n) / "img" / "x"),
+        crafted += [("files[%r]" % p, p, _craft(unix_image, str(tmp_path / ("f%d" % n) / "i"),
                                                 file_path=p))
                     for n, p in enumerate(file_paths)]
         outside_before = _tree(outside)
