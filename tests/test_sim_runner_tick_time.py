@@ -8,11 +8,13 @@ tick time itself is the real measurement and only its presence is checked.
 import errno
 import os
 import shutil
+import sys
 
 import pytest
 
-from sim_hil import runner
-from sim_hil.runner import Emulator, EmulatorError, lag_report, raise_priority
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from sim_hil import runner  # noqa: E402
+from sim_hil.runner import Emulator, EmulatorError, lag_report, raise_priority  # noqa: E402
 
 HAVE_MP = shutil.which("micropython") is not None
 
@@ -71,6 +73,20 @@ def test_reported_tick_time_is_the_only_difference_between_lockstep_runs():
         d.pop("tick_us_max")
         return d
     assert [without_tick_time(m) for m in tele_a] == [without_tick_time(m) for m in tele_b]
+
+
+@pytest.mark.parametrize("firmware", ["cpython", pytest.param(
+    "micropython", marks=pytest.mark.skipif(not HAVE_MP, reason="micropython not installed"))])
+def test_sdk_sees_the_tick_time_of_the_real_time_emulator(firmware):
+    from _sim_runner_util import start
+    emu, robot = start(firmware=firmware, initial="lying", seed=5)
+    try:
+        frames = [robot.telemetry(wait=True) for _ in range(20)]
+    finally:
+        robot.close()
+        emu.close()
+    # each frame carries the longest firmware tick since the previous one: never 0
+    assert all(f.tick_us_max > 0 for f in frames), [f.tick_us_max for f in frames]
 
 
 def test_bad_report_tick_time_is_refused():
