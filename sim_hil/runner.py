@@ -333,7 +333,8 @@ def raise_priority(pids=(0,), fifo_priority=FIFO_PRIORITY, nice_steps=NICE_STEPS
                                 % (got, "; ".join(refused))}
             except OSError as e:
                 err = e
-        refused.append("nice %d: %s" % (min(nice_steps), err.strerror or err) if err
+        refused.append("nice %d..%d: %s" % (min(nice_steps), max(nice_steps),
+                                             err.strerror or err) if err
                        else "nice: no value to try")
     return {"policy": "normal", "ok": False,
             "note": "could not raise the scheduling priority (%s): ticks will be late or "

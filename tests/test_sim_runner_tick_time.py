@@ -229,7 +229,7 @@ def test_priority_says_when_it_gets_nothing(monkeypatch):
     assert fake.nice == {} and fake.policy == {}
     note = got["note"]
     assert note.startswith("could not raise the scheduling priority (SCHED_FIFO 10: "
-                           "Operation not permitted; nice -10: Operation not permitted)")
+                           "Operation not permitted; nice -10..-1: Operation not permitted)")
     assert "late or missed" in note and "CAP_SYS_NICE" in note
 
 
