@@ -3,7 +3,11 @@
 ``circuitpython_teensy41``), free of board runtime imports: each backend stays the only
 importer of its runtime (machine / canio, usb_cdc, board, busio).
 
-- ``BoardError``, ``TICKS_MASK`` (``now_us`` wraps at 2^30);
+- ``BoardError``, ``TICKS_MASK`` (``now_us`` wraps at 2^30), ``elapsed(now, then)``;
+- ``FrameRing``: received CAN frames between a driver and the core, filled by an
+  interrupt handler (MicroPython ``machine.CAN.irq``) or by the consumer itself;
+- ``EscapeSequence``: recognises ``pupper flash``'s interrupt on a byte stream that
+  carries binary frames (where a lone Ctrl-C cannot be allowed to stop the firmware);
 - ``Mpu6050Base``: the MPU-6050 set-up table, sample decoding (+/-500 deg/s, +/-4 g), gyro
   bias, axis mapping and the decimated ``read(out)``. A backend subclass writes ``SETUP``
   over its I2C API and provides ``_read_regs(addr, reg, buf)`` (fill ``buf`` from
@@ -18,6 +22,123 @@ TICKS_MASK = 0x3FFFFFFF
 
 class BoardError(Exception):
     """The hardware is missing or refuses its configuration."""
+
+
+def elapsed(now, then):
+    """``now - then`` for counters that wrap at 2^30 (``time.ticks_ms``/``ticks_us``)."""
+    return (now - then) & TICKS_MASK
+
+
+class FrameRing:
+    """Received CAN frames in a single-producer / single-consumer ring of ``slots``
+    preallocated ``[id, data, flags, errors]`` lists (``data`` a memoryview of 8 bytes),
+    the form ``machine.CAN.recv(list)`` fills in place, so neither side allocates.
+
+    ``fill(recv)`` (the producer: a hard interrupt handler, or the consumer itself when
+    there is none) moves frames from the driver until ``recv(slot)`` returns None;
+    ``take()`` (the consumer) returns the oldest frame or None. Each side writes only its
+    own index, so the producer may run between any two bytecodes of the consumer. The
+    slot ``take`` returned stays the consumer's until its next call (the core decodes a
+    frame before asking for the next), so an interrupt never overwrites it. With the
+    ring full (``slots - 1`` frames waiting) the driver's frame goes to a spare slot and
+    is counted in ``dropped``; frames the driver flags with ``overrun_flag`` in their
+    errors word (``machine.CAN.RECV_ERR_OVERRUN``: its hardware FIFO lost frames before
+    this one) are counted in ``overruns``. Other error bits (``RECV_ERR_FULL``: the FIFO
+    was nearly full, nothing lost) are not errors."""
+
+    def __init__(self, slots=64, overrun_flag=2):
+        if slots < 2:
+            raise ValueError("FrameRing slots=%d: need at least 2" % slots)
+        self._slots = [[0, memoryview(bytearray(8)), 0, 0] for _ in range(slots)]
+        self._spare = [0, memoryview(bytearray(8)), 0, 0]
+        self._n = slots
+        self._head = 0            # next slot fill() writes (written by the producer only)
+        self._tail = 0            # next slot take() returns (written by the consumer only)
+        self._held = False        # take() handed out slot _tail and still owns it
+        self._overrun_flag = overrun_flag
+        self.dropped = 0
+        self.overruns = 0
+
+    def fill(self, recv):
+        """Move every frame ``recv(slot)`` delivers into the ring; returns how many came."""
+        slots = self._slots
+        n = self._n
+        h = self._head
+        got = 0
+        while True:
+            nxt = h + 1
+            if nxt == n:
+                nxt = 0
+            if nxt == self._tail:             # full: keep the driver's FIFO moving
+                fr = recv(self._spare)
+                if fr is None:
+                    break
+                self.dropped += 1
+            else:
+                fr = recv(slots[h])
+                if fr is None:
+                    break
+                h = nxt
+                self._head = h
+            got += 1
+            if fr[3] & self._overrun_flag:
+                self.overruns += 1
+        return got
+
+    def take(self):
+        """The oldest waiting frame (a slot list) or None; releases the one returned last."""
+        t = self._tail
+        if self._held:
+            t += 1
+            if t == self._n:
+                t = 0
+            self._tail = t
+            self._held = False
+        if t == self._head:
+            return None
+        self._held = True
+        return self._slots[t]
+
+    def waiting(self):
+        """Frames filled and not taken yet (the one held by the consumer not counted)."""
+        d = self._head - self._tail
+        if d < 0:
+            d += self._n
+        if self._held and d:
+            d -= 1
+        return d
+
+
+class EscapeSequence:
+    """``pupper flash``'s way back to the REPL on a stream that carries binary frames.
+
+    The firmware disables the Ctrl-C interrupt (``micropython.kbd_intr(-1)``): protocol
+    frames contain any byte but 0x00, so a lone 0x03 must not stop it. The flasher
+    (``host_sdk/flash.py``) writes ``b"\\r\\x03"``, waits 50 ms, writes ``b"\\x03"``,
+    then ``b"\\r\\x01"`` (raw REPL). ``feed(buf, n, now_ms)`` gets each non-empty read
+    (``buf[0:n]``) and returns True when a read of exactly ``\\r\\x03`` is followed,
+    ``min_gap_ms``..``max_gap_ms`` later and with nothing else read in between, by a read
+    of exactly ``\\x03``. A protocol stream cannot produce that: a frame ends with 0x00
+    and the SDK writes whole frames, so no read of a frame's bytes is left without its
+    end for 20 ms."""
+
+    def __init__(self, min_gap_ms=20, max_gap_ms=500):
+        self.min_gap_ms = min_gap_ms
+        self.max_gap_ms = max_gap_ms
+        self._armed = False
+        self._at_ms = 0
+
+    def feed(self, buf, n, now_ms):
+        if self._armed:
+            self._armed = False
+            if n == 1 and buf[0] == 3:
+                gap = elapsed(now_ms, self._at_ms)
+                if self.min_gap_ms <= gap <= self.max_gap_ms:
+                    return True
+        if n == 2 and buf[0] == 13 and buf[1] == 3:
+            self._armed = True
+            self._at_ms = now_ms
+        return False
 
 
 class Mpu6050Base:

@@ -4,16 +4,32 @@
 The only firmware module (with the MicroPython one) that imports CircuitPython's board
 modules:
 
-- ``CanBus(tx, rx)``: ``canio.CAN(tx=..., rx=..., baudrate=1000000, auto_restart=True)``
-  with one ``Listener`` (``can.listen(matches=[canio.Match(0x200, mask=0x7F0)],
-  timeout=0)``: the C610 feedback ids, non-blocking). ``send`` returns False when canio
-  raises (transmit FIFO full or bus error). Default pins: CAN1 = ``board.D22`` (CTX1) /
-  ``board.D23`` (CRX1), CAN2 = ``board.D1`` (CTX2) / ``board.D0`` (CRX2).
-  Note: the stock CircuitPython build for the Teensy 4.1 does not list ``canio`` among its
-  modules (CircuitPython 9); this backend needs a build of the mimxrt10xx port with canio
-  enabled and says so clearly when it is missing.
-- ``UsbCdcHost``: ``usb_cdc.data``, the second USB CDC interface, as the host byte stream
-  (``in_waiting`` + ``read`` without blocking). It must be enabled in ``boot.py``::
+- ``CanBus(tx, rx)``: ``canio.CAN(tx=..., rx=..., baudrate=1000000)`` (canio is in the
+  CircuitPython releases for the Teensy 4.1 since 9.2.4) with one ``Listener``
+  (``can.listen(matches=[canio.Match(0x200, mask=0x7F0)], timeout=0)``: the C610
+  feedback ids). Default pins: CAN1 = ``board.D22`` (CTX1) / ``board.D23`` (CRX1), CAN2 =
+  ``board.D1`` (CTX2) / ``board.D0`` (CRX2).
+
+  canio's failures are exceptions, each counted and turned into ``send`` -> False: a
+  full transmit queue raises ValueError (``tx_full``), bus-off OSError(ENODEV)
+  (``tx_errors``, then ``restart()`` at most every ``restart_interval_ms``: it blocks
+  until the bus recovers or 100 ms pass, so it is not left to ``auto_restart=True``,
+  which would block every send while bus-off), a failed transfer OSError(EIO)
+  (``tx_errors``). One ``canio.Message`` per bus is reused for every send.
+
+  ``recv`` asks ``Listener.in_waiting()`` first: ``receive()`` with timeout 0 busy-waits
+  until the next millisecond tick when nothing is queued. canio has no interrupt for
+  Python code and exposes only the 6-frame hardware FIFO, so a tick later than six
+  frames loses frames and nothing reports it; ``rx_full_drains`` counts the drains that
+  took 6 or more frames (the FIFO was full: frames may have been lost). Each
+  ``receive()`` allocates a Message (canio's API).
+- ``UsbCdcHost``: ``usb_cdc.data``, the second USB CDC interface (the console stays on
+  the first), as the host byte stream: ``in_waiting`` + ``readinto`` a preallocated
+  buffer; a frame is written only when it fits the transmit FIFO whole (``tx_fifo_bytes``
+  (512 at USB high speed, TinyUSB's default) minus ``out_waiting``) with
+  ``write_timeout = 0``, otherwise skipped and counted in ``tx_dropped``.
+  ``connected()`` is ``usb_cdc.data.connected``: True while the host holds DTR (the
+  port is open). The data interface must be enabled in ``boot.py``::
 
       import usb_cdc
       usb_cdc.enable(console=True, data=True)
@@ -37,57 +53,122 @@ import board
 import usb_cdc
 
 from firmware_py.boards._teensy41_common import (  # noqa: F401  (re-exported)
-    TICKS_MASK, Board, BoardError, FileStore, Mpu6050Base)
+    TICKS_MASK, Board, BoardError, FileStore, Mpu6050Base, elapsed)
 
 try:
     import canio
 except ImportError:          # reported by CanBus with the reason
     canio = None
 
+_ENODEV = 19                 # canio's bus-off OSError (MP_ENODEV)
+_FIFO_FRAMES = 6             # the FlexCAN receive FIFO
+
+
+def _ticks_ms():
+    return (time.monotonic_ns() // 1000000) & TICKS_MASK
+
 
 class CanBus:
-    def __init__(self, tx, rx, baudrate=1000000):
+    """One canio controller as the core's bus interface (``send`` / ``recv``)."""
+
+    def __init__(self, tx, rx, baudrate=1000000, restart_interval_ms=1000):
         if canio is None:
-            raise BoardError("this CircuitPython build has no canio module (the stock "
-                             "Teensy 4.1 build lacks it; use a build with canio, or "
+            raise BoardError("this CircuitPython build has no canio module (the Teensy 4.1 "
+                             "builds have it since CircuitPython 9.2.4: update, or use "
                              "MicroPython with machine.CAN)")
-        self.can = canio.CAN(tx=tx, rx=rx, baudrate=baudrate, auto_restart=True)
+        self.can = canio.CAN(tx=tx, rx=rx, baudrate=baudrate, auto_restart=False)
         self.listener = self.can.listen(matches=[canio.Match(0x200, mask=0x7F0)], timeout=0)
+        self._msg = canio.Message(id=0x200, data=bytes(8))
+        self._frame = [0, b""]            # recv's result, reused: [id, data]
+        self._drained = 0                 # frames taken since recv last returned None
+        self.restart_interval_ms = restart_interval_ms
+        self._restart_ms = 0
+        self.tx_full = 0
         self.tx_errors = 0
+        self.bus_off = 0
+        self.restarts = 0
+        self.rx_errors = 0
+        self.rx_full_drains = 0
 
     def send(self, can_id, data):
+        msg = self._msg
+        msg.id = can_id
+        msg.data = data
         try:
-            self.can.send(canio.Message(id=can_id, data=data))
+            self.can.send(msg)
             return True
-        except RuntimeError:
+        except ValueError:                # every transmit buffer busy
+            self.tx_full += 1
+        except OSError as e:
             self.tx_errors += 1
-            return False
+            if e.args and e.args[0] == _ENODEV:
+                self.bus_off += 1
+                self._restart()
+        return False
+
+    def _restart(self):
+        now = _ticks_ms()
+        if self.restarts and elapsed(now, self._restart_ms) < self.restart_interval_ms:
+            return
+        self._restart_ms = now
+        self.restarts += 1
+        self.can.restart()                # waits up to 100 ms for the bus to recover
 
     def recv(self):
-        m = self.listener.receive()
+        lst = self.listener
+        m = None
+        if lst.in_waiting():
+            try:
+                m = lst.receive()
+            except OSError:               # EIO: the FIFO read failed
+                self.rx_errors += 1
         if m is None:
+            if self._drained >= _FIFO_FRAMES:
+                self.rx_full_drains += 1
+            self._drained = 0
             return None
-        return (m.id, m.data)
+        self._drained += 1
+        f = self._frame
+        f[0] = m.id
+        f[1] = m.data
+        return f
 
 
 class UsbCdcHost:
-    def __init__(self):
+    """``usb_cdc.data`` as the host byte stream (whole frames or none; see above)."""
+
+    def __init__(self, max_read=512, tx_fifo_bytes=512):
         port = usb_cdc.data
         if port is None:
             raise BoardError("usb_cdc.data is disabled: add usb_cdc.enable(console=True, "
                              "data=True) to boot.py")
         port.timeout = 0
-        port.write_timeout = 0.01
+        port.write_timeout = 0
         self.port = port
+        self.tx_fifo_bytes = tx_fifo_bytes
+        self._buf = bytearray(max_read)
+        self._mv = memoryview(self._buf)
+        self.tx_dropped = 0
 
     def read(self):
-        n = self.port.in_waiting
+        port = self.port
+        if not port.in_waiting:
+            return None
+        n = port.readinto(self._buf)
         if not n:
             return None
-        return self.port.read(n)
+        return bytes(self._mv[0:n])
 
     def write(self, data):
-        self.port.write(data)
+        port = self.port
+        if len(data) > self.tx_fifo_bytes - port.out_waiting:
+            self.tx_dropped += 1
+            return
+        port.write(data)
+
+    def connected(self):
+        """True while the host holds DTR on the data port (the port is open)."""
+        return self.port.connected
 
 
 class Mpu6050(Mpu6050Base):

@@ -2,20 +2,50 @@
 """Board backend: Teensy 4.0/4.1 under MicroPython (mimxrt port).
 
 The only firmware module (with the CircuitPython one) that imports board modules. It
-provides the core's injected interfaces on the real hardware:
+provides the core's injected interfaces on the real hardware. ``machine.CAN`` is in no
+MicroPython release for the mimxrt port yet: it needs a build of MicroPython master
+(``ports/mimxrt/machine_can.c``, the source bundle in ``../shared/micropython/``).
 
 - ``CanBus(controller)``: ``machine.CAN`` (the port-agnostic CAN API of current
-  MicroPython: ``CAN(id, bitrate)``, ``set_filters``, ``send(id, data, flags)`` returning
-  None when the transmit queue is full, ``recv(list)`` filling a preallocated list). The
-  controller ids are port specific; on the Teensy 4.x ``1`` = CAN1 (CTX1 pin 22, CRX1
-  pin 23) and ``2`` = CAN2 (CTX2 pin 1, CRX2 pin 0). 1 Mbit/s, receive filter 0x200..0x20F
-  (the C610 feedback ids).
-- ``UsbSerialHost``: the USB CDC serial port (the REPL's VCP) as the host byte stream:
-  Ctrl-C is disabled (``micropython.kbd_intr(-1)``) so binary frames cannot interrupt the
-  firmware, reads poll ``sys.stdin.buffer`` without blocking (``select.poll``) one byte at
-  a time up to ``max_read`` per tick, writes go to ``sys.stdout.buffer``.
-  ``UartHost(uart_id, baudrate)`` is the alternative over a hardware UART
-  (``machine.UART`` with ``timeout=0``: whole chunks per read, cheaper per byte).
+  MicroPython). Controller ids on the Teensy 4.x: ``1`` = CAN1 (CTX1 pin 22, CRX1 pin 23),
+  ``2`` = CAN2 (CTX2 pin 1, CRX2 pin 0), ``3`` = CAN3 (Teensy 4.1: CTX3 pin 31, CRX3
+  pin 30). 1 Mbit/s, receive filter 0x200..0x20F (the C610 feedback ids).
+
+  Receive: the FlexCAN receive FIFO holds 6 frames, what six C610s send in 1 ms, so a
+  tick that runs late (a collection, a slow command) would lose frames. A hard interrupt
+  handler (``CAN.irq(handler, IRQ_RX | IRQ_STATE, hard=True)``) moves every frame as it
+  arrives into a ``FrameRing`` of ``ring_frames`` preallocated slots (63 frames: 10 ms of
+  six C610s at 1 kHz); ``recv()`` hands them to the core oldest first. Counted:
+  ``rx_dropped`` (the ring was full), ``rx_overruns()`` (the hardware FIFO lost frames:
+  the interrupt was held off for 6 frame times, e.g. during a flash write). With
+  ``rx_irq=False`` (or a driver without ``irq``) ``recv`` drains the FIFO itself, and a
+  tick later than 6 frames loses the rest (counted the same way).
+
+  Transmit: ``send(id, data)`` returns False when ``CAN.send`` returns None (the driver
+  never raises on bus-off). Then, and after a state interrupt, ``state()`` is read: while
+  the controller is bus-off ``send`` refuses at once (``tx_errors``; no stale command is
+  queued for when the bus comes back) and calls ``restart()`` at most every
+  ``restart_interval_ms`` (it cancels the frames still queued; FlexCAN itself leaves
+  bus-off after 128 x 11 recessive bits); otherwise the queue was full (``tx_full``).
+- ``UsbSerialHost``: the USB CDC serial port (the REPL's VCP, the only CDC interface of
+  the stock mimxrt build) as the host byte stream. Ctrl-C is disabled
+  (``micropython.kbd_intr(-1)``: frames contain 0x03); ``pupper flash`` gets back to the
+  REPL with the sequence ``EscapeSequence`` recognises (``\\r\\x03``, a pause, ``\\x03``):
+  ``read`` then re-enables Ctrl-C and raises KeyboardInterrupt out of the loop. Reads
+  poll ``sys.stdin`` (its only non-blocking form: ``stdin.buffer.read`` blocks until it
+  has all it was asked for) and take the bytes into a preallocated buffer, up to
+  ``max_read`` per call. Writes go to ``sys.stdout.buffer`` only while ``select.poll``
+  reports it writable (POLLOUT: at least one byte free in the 512 B transmit FIFO);
+  otherwise the whole frame is skipped and counted in ``tx_dropped``. POLLOUT does not
+  promise room for the whole frame: a host that keeps the port open without reading can
+  still hold one write up to the driver's 500 ms timeout, after which the FIFO is full
+  and every later frame is skipped without waiting.
+- ``UartHost(uart_id=2, baudrate)``: the alternative over a hardware UART, off the CAN
+  pins: UART(2) is LPUART4 on pins 8 (TX) / 7 (RX) (UART(1) is on pins 1/0, which are
+  CAN2's). Reads ``any()`` + ``readinto`` whole chunks; frames are staged whole in a
+  preallocated buffer and handed to the UART only when its previous transfer is done
+  (POLLOUT), so a write never waits; a frame that does not fit the stage is skipped and
+  counted in ``tx_dropped``.
 - ``Mpu6050``: the IMU, an InvenSense MPU-6050 over ``machine.I2C`` (address 0x68; on the
   Teensy 4.x ``I2C(0)`` = SDA pin 18, SCL pin 19, 400 kHz): +/-500 deg/s, +/-4 g, 44 Hz
   digital low-pass, gyro bias averaged at start-up (keep the robot still while it boots).
@@ -29,8 +59,9 @@ provides the core's injected interfaces on the real hardware:
   The default path ``pupper/config.bin`` is the one ``pupper flash`` preserves.
 
 ``open_board(**options)`` builds all of them and returns a ``Board`` for
-``firmware_py.main.run``. The MPU-6050 decoding, ``FileStore`` and ``Board`` are shared with
-the CircuitPython backend (``firmware_py.boards._teensy41_common``).
+``firmware_py.main.run``. The MPU-6050 decoding, ``FileStore``, ``FrameRing``,
+``EscapeSequence`` and ``Board`` are shared with the CircuitPython backend
+(``firmware_py.boards._teensy41_common``).
 """
 import select
 import sys
@@ -40,46 +71,103 @@ import machine
 import micropython
 
 from firmware_py.boards._teensy41_common import (  # noqa: F401  (re-exported)
-    TICKS_MASK, Board, BoardError, FileStore, Mpu6050Base)
+    TICKS_MASK, Board, BoardError, EscapeSequence, FileStore, FrameRing, Mpu6050Base,
+    elapsed)
+
+# machine.CAN constants (extmod/machine_can_port.h), used when a driver lacks the names
+_STATE_BUS_OFF = 4
+_IRQ_RX = 1 << 1
+_IRQ_STATE = 1 << 3
+_RECV_ERR_OVERRUN = 1 << 1
 
 
 class CanBus:
     """One CAN controller as the core's bus interface (``send`` / ``recv``)."""
 
-    def __init__(self, controller, bitrate=1000000):
+    def __init__(self, controller, bitrate=1000000, ring_frames=64, rx_irq=True,
+                 restart_interval_ms=100):
         if not hasattr(machine, "CAN"):
-            raise BoardError("this MicroPython build has no machine.CAN (need a build with "
-                             "the machine.CAN driver for the mimxrt port)")
-        self.can = machine.CAN(controller, bitrate)
-        self.can.set_filters(((0x200, 0x7F0, 0),))
-        self._rx = [0, memoryview(bytearray(8)), 0, 0]
+            raise BoardError("this MicroPython build has no machine.CAN (no release has it "
+                             "on the mimxrt port yet: build MicroPython master with the "
+                             "mimxrt machine.CAN driver, see docs/flashing.md)")
+        can = machine.CAN(controller, bitrate)
+        can.set_filters(((0x200, 0x7F0, 0),))
+        self.can = can
+        self.controller = controller
+        self._bus_off_state = getattr(can, "STATE_BUS_OFF", _STATE_BUS_OFF)
+        self.ring = FrameRing(ring_frames, getattr(can, "RECV_ERR_OVERRUN", _RECV_ERR_OVERRUN))
+        self._recv = can.recv             # bound once: the interrupt handler must not allocate
+        self._counters = [0] * 8          # get_counters(list) fills it in place
+        self._overruns_before_restart = 0
+        self.restart_interval_ms = restart_interval_ms
+        self._restart_ms = 0
+        self._state_alarm = False         # a state interrupt came: read state() on send
         self.tx_full = 0
         self.tx_errors = 0
-        self.rx_errors = 0
+        self.restarts = 0
+        self.irq = False
+        if rx_irq and hasattr(can, "irq"):
+            self._irq_state = getattr(can, "IRQ_STATE", _IRQ_STATE)
+            can.irq(handler=self._on_irq,
+                    trigger=getattr(can, "IRQ_RX", _IRQ_RX) | self._irq_state, hard=True)
+            self.irq = True
+
+    def _on_irq(self, can):
+        """Hard interrupt handler: empty the hardware FIFO into the ring (no allocation)."""
+        if can.irq().flags() & self._irq_state:
+            self._state_alarm = True
+        self.ring.fill(self._recv)
+
+    @property
+    def rx_dropped(self):
+        """Frames lost because the ring was full (the core did not drain for ~10 ms)."""
+        return self.ring.dropped
+
+    def rx_overruns(self):
+        """Hardware FIFO overruns: the driver's own count (``get_counters()[7]``, kept by
+        its interrupt) plus frames ``recv`` flagged ``RECV_ERR_OVERRUN``."""
+        c = self.can.get_counters(self._counters)
+        return self._overruns_before_restart + c[7] + self.ring.overruns
 
     def send(self, can_id, data):
-        try:
-            if self.can.send(can_id, data, 0) is None:
-                self.tx_full += 1
-                return False
-            return True
-        except OSError:           # bus off or controller disabled
-            self.tx_errors += 1
+        if self._state_alarm and self._bus_off():
             return False
+        if self.can.send(can_id, data, 0) is not None:
+            return True
+        if not self._bus_off():
+            self.tx_full += 1
+        return False
+
+    def _bus_off(self):
+        """Read the controller state; while bus-off count the refused frame and restart
+        (rate-limited). Returns True while bus-off."""
+        if self.can.state() != self._bus_off_state:
+            self._state_alarm = False
+            return False
+        self._state_alarm = True          # keep checking until it recovers
+        self.tx_errors += 1
+        now = time.ticks_ms()
+        if not self.restarts or elapsed(now, self._restart_ms) >= self.restart_interval_ms:
+            self._restart_ms = now
+            self.restarts += 1
+            # restart() cancels the queued frames and clears the driver's counters
+            self._overruns_before_restart += self.can.get_counters(self._counters)[7]
+            self.can.restart()
+        return True
 
     def recv(self):
-        r = self.can.recv(self._rx)
-        if r is None:
-            return None
-        if r[3]:
-            self.rx_errors += 1
-        return r                  # [id, data (memoryview, reused), flags, errors]
+        ring = self.ring
+        fr = ring.take()
+        if fr is None and not self.irq and ring.fill(self._recv):
+            fr = ring.take()
+        return fr                         # [id, data (memoryview, reused), flags, errors]
 
-    def restart_if_bus_off(self):
-        if self.can.state() == self.can.STATE_BUS_OFF:
-            self.can.restart()
-            return True
-        return False
+
+def _ready(poller):
+    """True if the one stream registered with ``poller`` is ready now (no waiting)."""
+    for _ in poller.ipoll(0):
+        return True
+    return False
 
 
 class UsbSerialHost:
@@ -89,43 +177,65 @@ class UsbSerialHost:
         micropython.kbd_intr(-1)
         self._in = sys.stdin.buffer
         self._out = sys.stdout.buffer
-        self._poll = select.poll()
-        self._poll.register(sys.stdin, select.POLLIN)
+        self._poll_in = select.poll()
+        self._poll_in.register(sys.stdin, select.POLLIN)
+        self._poll_out = select.poll()
+        self._poll_out.register(sys.stdout, select.POLLOUT)
         self._buf = bytearray(max_read)
         self._mv = memoryview(self._buf)
-
-    def _ready(self):
-        for _ in self._poll.ipoll(0):
-            return True
-        return False
+        self._one = bytearray(1)
+        self.escape = EscapeSequence()
+        self.tx_dropped = 0
 
     def read(self):
         n = 0
         cap = len(self._buf)
         buf = self._buf
-        while n < cap and self._ready():
-            c = self._in.read(1)
-            if not c:
+        one = self._one
+        rd = self._in.readinto
+        ready = self._poll_in
+        while n < cap and _ready(ready):
+            if not rd(one):
                 break
-            buf[n] = c[0]
+            buf[n] = one[0]
             n += 1
         if n == 0:
             return None
+        if self.escape.feed(buf, n, time.ticks_ms()):
+            micropython.kbd_intr(3)
+            raise KeyboardInterrupt("pupper flash: back to the REPL")
         return bytes(self._mv[0:n])
 
     def write(self, data):
+        if not _ready(self._poll_out):
+            self.tx_dropped += 1
+            return
         self._out.write(data)
 
 
 class UartHost:
-    """A hardware UART as the host byte stream (non-blocking, whole chunks)."""
+    """A hardware UART as the host byte stream: whole chunks in, whole frames out, never
+    waiting (see the module docstring)."""
 
-    def __init__(self, uart_id=1, baudrate=2000000, max_read=1024):
-        self.uart = machine.UART(uart_id, baudrate, timeout=0, rxbuf=4096, txbuf=4096)
+    def __init__(self, uart_id=2, baudrate=2000000, max_read=1024, stage_bytes=1024):
+        self.uart = machine.UART(uart_id, baudrate, timeout=0, rxbuf=4096, txbuf=stage_bytes)
         self._buf = bytearray(max_read)
         self._mv = memoryview(self._buf)
+        self._stage = bytearray(stage_bytes)
+        self._stage_mv = memoryview(self._stage)
+        self._staged = 0
+        self._poll_out = select.poll()
+        self._poll_out.register(self.uart, select.POLLOUT)
+        self.tx_dropped = 0
+
+    def _flush(self):
+        n = self._staged
+        if n and _ready(self._poll_out):
+            self.uart.write(self._stage_mv[0:n])    # fits the driver's txbuf: no wait
+            self._staged = 0
 
     def read(self):
+        self._flush()
         if not self.uart.any():
             return None
         n = self.uart.readinto(self._buf)
@@ -134,7 +244,14 @@ class UartHost:
         return bytes(self._mv[0:n])
 
     def write(self, data):
-        self.uart.write(data)
+        n = len(data)
+        k = self._staged
+        if k + n > len(self._stage):
+            self.tx_dropped += 1
+        else:
+            self._stage_mv[k:k + n] = data
+            self._staged = k + n
+        self._flush()
 
 
 class Mpu6050(Mpu6050Base):
@@ -165,7 +282,7 @@ def now_us():
     return time.ticks_us() & TICKS_MASK
 
 
-def open_board(can_ids=(1, 2), host="usb", uart_id=1, baudrate=2000000, imu=True,
+def open_board(can_ids=(1, 2), host="usb", uart_id=2, baudrate=2000000, imu=True,
                i2c_id=0, imu_every=4, imu_axes=(0, 1, 2), imu_signs=(1, 1, 1),
                config_path="pupper/config.bin"):
     """Build the Teensy 4.x board. An absent IMU is reported and left out (the core then

@@ -1,8 +1,17 @@
 """The Teensy backends' shared part (firmware_py.boards._teensy41_common) under CPython and
-MicroPython: MPU-6050 decoding, bias and axis mapping; the atomic file store."""
+MicroPython: MPU-6050 decoding, bias and axis mapping; the atomic file store; the CAN
+frame ring (what a hard interrupt handler fills: no allocation, under MicroPython checked
+with the heap locked); the flasher's escape sequence."""
 import os
 import struct
 import sys
+
+try:
+    import micropython
+    _heap_lock = getattr(micropython, "heap_lock", None)
+    _heap_unlock = getattr(micropython, "heap_unlock", None)
+except ImportError:
+    _heap_lock = _heap_unlock = None
 
 from firmware_py.boards import _teensy41_common as common
 
@@ -114,3 +123,148 @@ def test_board_carries_the_interfaces_and_clock():
     assert b.store == "store" and b.name == "teensy-test" and b.now_us() == 42
     assert common.TICKS_MASK == (1 << 30) - 1
     assert issubclass(common.BoardError, Exception)
+
+
+class DriverFifo:
+    """machine.CAN.recv(list) over a list of (id, 8 data bytes, errors) frames: fills the
+    caller's list and its memoryview in place (as the mimxrt driver does), allocating
+    nothing per call, so fill() can run with the heap locked."""
+
+    def __init__(self):
+        self.frames = []
+        self.k = 0
+
+    def recv(self, slot):
+        k = self.k
+        if k >= len(self.frames):
+            return None
+        fr = self.frames[k]
+        self.k = k + 1
+        slot[0] = fr[0]
+        mv = slot[1]
+        d = fr[1]
+        for i in range(8):
+            mv[i] = d[i]
+        slot[2] = 0
+        slot[3] = fr[2]
+        return slot
+
+
+def _frames(n, first=0, errors=0):
+    out = []
+    for i in range(first, first + n):
+        out.append((0x201 + i % 6, bytes([i & 0xFF, (i >> 8) & 0xFF, 1, 2, 3, 4, 5, 6]),
+                    errors))
+    return out
+
+
+def _fill_locked(ring, recv):
+    """ring.fill(recv) with the heap locked where MicroPython allows it (an allocation
+    raises MemoryError there, as in a hard interrupt handler); a plain call on CPython."""
+    if _heap_lock is None:
+        return ring.fill(recv)
+    _heap_lock()
+    try:
+        n = ring.fill(recv)
+    finally:
+        _heap_unlock()
+    return n
+
+
+def _take_locked(ring):
+    if _heap_lock is None:
+        return ring.take()
+    _heap_lock()
+    try:
+        fr = ring.take()
+    finally:
+        _heap_unlock()
+    return fr
+
+
+def test_ring_hands_frames_over_in_order_without_allocating():
+    fifo = DriverFifo()
+    ring = common.FrameRing(8)
+    fifo.frames = _frames(5)
+    recv = fifo.recv                            # bound once (as the backend does)
+    assert _fill_locked(ring, recv) == 5
+    assert ring.waiting() == 5
+    seen = []
+    while True:
+        fr = _take_locked(ring)
+        if fr is None:
+            break
+        seen.append((fr[0], fr[1][0], fr[1][1]))
+    assert seen == [(0x201 + i % 6, i, 0) for i in range(5)]
+    assert ring.dropped == 0 and ring.overruns == 0 and ring.waiting() == 0
+    # wraps around many times; data survives each pass
+    total = 0
+    for rnd in range(20):
+        fifo.frames = _frames(7, first=100 * rnd)
+        fifo.k = 0
+        ring.fill(fifo.recv)
+        k = 0
+        while True:
+            fr = ring.take()
+            if fr is None:
+                break
+            assert fr[1][0] == (100 * rnd + k) & 0xFF
+            k += 1
+        assert k == 7
+        total += k
+    assert total == 140 and ring.dropped == 0
+
+
+def test_ring_full_drops_new_frames_and_never_touches_the_held_slot():
+    fifo = DriverFifo()
+    ring = common.FrameRing(4)                  # 3 frames fit, the held one included
+    fifo.frames = _frames(2)
+    ring.fill(fifo.recv)
+    held = ring.take()                          # the consumer decodes frame 0 ...
+    assert held[1][0] == 0
+    fifo.frames = _frames(10, first=2)          # ... while the interrupt brings 10 more
+    fifo.k = 0
+    recv = fifo.recv
+    assert _fill_locked(ring, recv) == 10
+    assert held[1][0] == 0 and held[0] == 0x201     # untouched
+    # 3 slots besides the spare: the held frame 0, frames 1 and 2; 3..11 dropped
+    assert ring.dropped == 9 and ring.waiting() == 2
+    got = []
+    while True:
+        fr = ring.take()
+        if fr is None:
+            break
+        got.append(fr[1][0])
+    assert got == [1, 2]
+
+
+def test_ring_counts_overruns_not_nearly_full():
+    fifo = DriverFifo()
+    ring = common.FrameRing(16, overrun_flag=2)
+    fifo.frames = _frames(3, errors=1) + _frames(2, errors=2) + _frames(1, errors=3)
+    ring.fill(fifo.recv)
+    assert ring.overruns == 3 and ring.dropped == 0
+    try:
+        common.FrameRing(1)
+        raise AssertionError("a 1-slot ring was accepted")
+    except ValueError as e:
+        assert "slots=1" in str(e)
+
+
+def test_escape_sequence_is_the_flashers_and_nothing_else():
+    esc = common.EscapeSequence(min_gap_ms=20, max_gap_ms=500)
+    cr_c = bytearray(b"\r\x03")
+    c = bytearray(b"\x03")
+    assert not esc.feed(cr_c, 2, 1000)
+    assert esc.feed(c, 1, 1050)                 # flash.py: 50 ms apart
+    # too quick (bytes of one burst), too late, or anything read in between: no
+    assert not esc.feed(cr_c, 2, 2000) and not esc.feed(c, 1, 2005)
+    assert not esc.feed(cr_c, 2, 3000) and not esc.feed(c, 1, 3600)
+    frame = bytearray(b"\x00\x05\x03\x03\x00")
+    assert not esc.feed(cr_c, 2, 4000) and not esc.feed(frame, 5, 4030)
+    assert not esc.feed(c, 1, 4060)
+    # a lone Ctrl-C, or Ctrl-C inside a frame, never
+    assert not esc.feed(c, 1, 5000) and not esc.feed(c, 1, 5100)
+    # the millisecond counter wraps at 2^30
+    assert not esc.feed(cr_c, 2, common.TICKS_MASK - 10) and esc.feed(c, 1, 30)
+    assert common.elapsed(5, common.TICKS_MASK) == 6
