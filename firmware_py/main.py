@@ -11,10 +11,14 @@ less than ``gc_reserve`` bytes are free (so a collection never lands inside a ti
 tick allocates boxed floats; the reserve adapts to at least three times the largest
 allocation of a tick seen) -> busy-wait for the next deadline. A tick that overruns its
 period moves the deadline instead of bursting to catch up (``Loop.overruns``).
+
+A KeyboardInterrupt (the Teensy USB host raises it on ``pupper flash``'s escape sequence)
+ends ``run`` after zero current has been sent on every bus.
 """
 import gc
 import sys
 
+from firmware_py import c610
 from firmware_py.core import Core
 
 PERIOD_US = 1000
@@ -102,10 +106,25 @@ class Loop:
                     pass
         return core
 
+    def stop_motors(self):
+        """Send zero current to every ESC (what the core sends when disarmed)."""
+        zero = c610.pack_command(0, 0, 0, 0)
+        for bus in self.board.buses:
+            for can_id in (c610.CMD_ID_LOW, c610.CMD_ID_HIGH):
+                try:
+                    bus.send(can_id, zero)
+                except Exception:
+                    pass
+
 
 def run(board=None, period_us=PERIOD_US, max_ticks=None, **options):
     """Run the firmware on ``board`` (default: this interpreter's Teensy backend, opened
     with ``options``); returns the core after ``max_ticks`` ticks (never, by default)."""
     if board is None:
         board = default_board(**options)
-    return Loop(board, period_us).run(max_ticks)
+    loop = Loop(board, period_us)
+    try:
+        return loop.run(max_ticks)
+    except KeyboardInterrupt:
+        loop.stop_motors()
+        raise

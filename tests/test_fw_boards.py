@@ -858,3 +858,37 @@ def test_cp_missing_canio_and_data_port(cp_board, monkeypatch):
     monkeypatch.setattr(sys.modules["usb_cdc"], "data", None)
     with pytest.raises(cp_board.BoardError, match="boot.py"):
         cp_board.UsbCdcHost()
+
+
+def test_escape_ends_the_loop_with_zero_current():
+    """The host stream raises KeyboardInterrupt (the flash escape) inside a tick, before
+    that tick's command frames: run() sends zero current on every bus, then re-raises."""
+    from firmware_py import c610, main
+    from firmware_py.boards._teensy41_common import Board
+    from firmware_py.interfaces import FakeBus, FakeHost
+
+    class EscapingHost(FakeHost):
+        def __init__(self):
+            FakeHost.__init__(self, keep=False)
+            self.reads = 0
+
+        def read(self):
+            self.reads += 1
+            if self.reads == 3:
+                raise KeyboardInterrupt("pupper flash")
+            return None
+
+    buses = [FakeBus(), FakeBus()]
+    t = [0]
+
+    def now_us():
+        t[0] += 1000
+        return t[0]
+    board = Board(buses, EscapingHost(), None, None, "test", now_us)
+    with pytest.raises(KeyboardInterrupt):
+        main.run(board=board, period_us=1000, max_ticks=10)
+    zero = c610.pack_command(0, 0, 0, 0)
+    for bus in buses:
+        # two whole ticks (0x200 + 0x1FF each), then the stop frames
+        assert [i for i, _ in bus.sent] == [0x200, 0x1FF] * 3
+        assert bus.sent[-2:] == [(0x200, zero), (0x1FF, zero)]
