@@ -17,6 +17,11 @@ importer of its runtime (machine / canio, usb_cdc, board, busio).
 """
 import os
 
+try:
+    import micropython
+except ImportError:
+    from protocol import _mpshim as micropython
+
 TICKS_MASK = 0x3FFFFFFF
 
 
@@ -34,57 +39,70 @@ class FrameRing:
     preallocated ``[id, data, flags, errors]`` lists (``data`` a memoryview of 8 bytes),
     the form ``machine.CAN.recv(list)`` fills in place, so neither side allocates.
 
-    ``fill(recv)`` (the producer: a hard interrupt handler, or the consumer itself when
-    there is none) moves frames from the driver until ``recv(slot)`` returns None;
+    The producer takes frames from ``recv(slot)`` (the driver; None when it has none):
+    ``on_interrupt(can)`` is a hard interrupt handler that moves one frame per interrupt
+    (an interrupt without a frame is counted in ``empty_interrupts``: for machine.CAN it
+    was a state change); ``fill()`` moves all there are (a consumer without interrupts).
     ``take()`` (the consumer) returns the oldest frame or None. Each side writes only its
     own index, so the producer may run between any two bytecodes of the consumer. The
     slot ``take`` returned stays the consumer's until its next call (the core decodes a
-    frame before asking for the next), so an interrupt never overwrites it. With the
-    ring full (``slots - 1`` frames waiting) the driver's frame goes to a spare slot and
-    is counted in ``dropped``; frames the driver flags with ``overrun_flag`` in their
-    errors word (``machine.CAN.RECV_ERR_OVERRUN``: its hardware FIFO lost frames before
-    this one) are counted in ``overruns``. Other error bits (``RECV_ERR_FULL``: the FIFO
-    was nearly full, nothing lost) are not errors."""
+    frame before asking for the next), so an interrupt never overwrites it. With the ring
+    full (``slots - 1`` frames waiting, the held one included) the driver's frame goes to
+    a spare slot and is counted in ``dropped``; frames the driver flags with
+    ``overrun_flag`` in their errors word (``machine.CAN.RECV_ERR_OVERRUN``: its hardware
+    FIFO lost frames before this one) are counted in ``overruns``. Other error bits
+    (``RECV_ERR_FULL``: the FIFO was nearly full, nothing lost) are not errors."""
 
-    def __init__(self, slots=64, overrun_flag=2):
+    def __init__(self, recv, slots=64, overrun_flag=2):
         if slots < 2:
             raise ValueError("FrameRing slots=%d: need at least 2" % slots)
+        self._recv = recv
         self._slots = [[0, memoryview(bytearray(8)), 0, 0] for _ in range(slots)]
         self._spare = [0, memoryview(bytearray(8)), 0, 0]
         self._n = slots
-        self._head = 0            # next slot fill() writes (written by the producer only)
+        self._head = 0            # next slot the producer writes (written by it only)
         self._tail = 0            # next slot take() returns (written by the consumer only)
         self._held = False        # take() handed out slot _tail and still owns it
         self._overrun_flag = overrun_flag
         self.dropped = 0
         self.overruns = 0
+        self.empty_interrupts = 0
 
-    def fill(self, recv):
-        """Move every frame ``recv(slot)`` delivers into the ring; returns how many came."""
-        slots = self._slots
-        n = self._n
+    @micropython.native
+    def push(self):
+        """Move one frame from the driver into the ring; its slot, or None if none came."""
         h = self._head
+        nxt = h + 1
+        if nxt == self._n:
+            nxt = 0
+        if nxt == self._tail:                 # full: keep the driver's FIFO moving
+            fr = self._recv(self._spare)
+            if fr is None:
+                return None
+            self.dropped += 1
+        else:
+            fr = self._recv(self._slots[h])
+            if fr is None:
+                return None
+            self._head = nxt
+        if fr[3] & self._overrun_flag:
+            self.overruns += 1
+        return fr
+
+    @micropython.native
+    def on_interrupt(self, can):
+        """Hard interrupt handler (allocates nothing): one frame per interrupt."""
+        if self.push() is None:
+            self.empty_interrupts += 1
+
+    def fill(self):
+        """Move every frame the driver has; returns how many came."""
         got = 0
-        while True:
-            nxt = h + 1
-            if nxt == n:
-                nxt = 0
-            if nxt == self._tail:             # full: keep the driver's FIFO moving
-                fr = recv(self._spare)
-                if fr is None:
-                    break
-                self.dropped += 1
-            else:
-                fr = recv(slots[h])
-                if fr is None:
-                    break
-                h = nxt
-                self._head = h
+        while self.push() is not None:
             got += 1
-            if fr[3] & self._overrun_flag:
-                self.overruns += 1
         return got
 
+    @micropython.native
     def take(self):
         """The oldest waiting frame (a slot list) or None; releases the one returned last."""
         t = self._tail
@@ -100,7 +118,7 @@ class FrameRing:
         return self._slots[t]
 
     def waiting(self):
-        """Frames filled and not taken yet (the one held by the consumer not counted)."""
+        """Frames moved in and not taken yet (the one held by the consumer not counted)."""
         d = self._head - self._tail
         if d < 0:
             d += self._n

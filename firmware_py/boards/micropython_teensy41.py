@@ -13,17 +13,20 @@ MicroPython release for the mimxrt port yet: it needs a build of MicroPython mas
 
   Receive: the FlexCAN receive FIFO holds 6 frames, what six C610s send in 1 ms, so a
   tick that runs late (a collection, a slow command) would lose frames. A hard interrupt
-  handler (``CAN.irq(handler, IRQ_RX | IRQ_STATE, hard=True)``) moves every frame as it
-  arrives into a ``FrameRing`` of ``ring_frames`` preallocated slots (63 frames: 10 ms of
-  six C610s at 1 kHz); ``recv()`` hands them to the core oldest first. Counted:
+  handler (``CAN.irq(ring.on_interrupt, IRQ_RX | IRQ_STATE, hard=True)``) moves each
+  frame as it arrives into a ``FrameRing`` of ``ring_frames`` preallocated slots (63
+  frames: 10 ms of six C610s at 1 kHz); ``recv()`` (the ring's ``take``) hands them to
+  the core oldest first. It costs about 2,000 instructions per frame more than polling
+  (docs/firmware.md). Counted:
   ``rx_dropped`` (the ring was full), ``rx_overruns()`` (the hardware FIFO lost frames:
   the interrupt was held off for 6 frame times, e.g. during a flash write). With
   ``rx_irq=False`` (or a driver without ``irq``) ``recv`` drains the FIFO itself, and a
   tick later than 6 frames loses the rest (counted the same way).
 
   Transmit: ``send(id, data)`` returns False when ``CAN.send`` returns None (the driver
-  never raises on bus-off). Then, and after a state interrupt, ``state()`` is read: while
-  the controller is bus-off ``send`` refuses at once (``tx_errors``; no stale command is
+  never raises on bus-off). Then, and after a state interrupt (the handler called
+  without a frame), ``state()`` is read: while the controller is bus-off ``send``
+  refuses at once (``tx_errors``; no stale command is
   queued for when the bus comes back) and calls ``restart()`` at most every
   ``restart_interval_ms`` (it cancels the frames still queued; FlexCAN itself leaves
   bus-off after 128 x 11 recessive bits); otherwise the queue was full (``tx_full``).
@@ -95,28 +98,28 @@ class CanBus:
         self.can = can
         self.controller = controller
         self._bus_off_state = getattr(can, "STATE_BUS_OFF", _STATE_BUS_OFF)
-        self.ring = FrameRing(ring_frames, getattr(can, "RECV_ERR_OVERRUN", _RECV_ERR_OVERRUN))
-        self._recv = can.recv             # bound once: the interrupt handler must not allocate
+        # can.recv bound once here: the interrupt handler must not allocate
+        self.ring = FrameRing(can.recv, ring_frames,
+                              getattr(can, "RECV_ERR_OVERRUN", _RECV_ERR_OVERRUN))
         self._counters = [0] * 8          # get_counters(list) fills it in place
         self._overruns_before_restart = 0
         self.restart_interval_ms = restart_interval_ms
         self._restart_ms = 0
-        self._state_alarm = False         # a state interrupt came: read state() on send
+        self._state_alarm = False         # read state() on the next send
+        self._empty_seen = 0              # ring.empty_interrupts (state changes) seen
         self.tx_full = 0
         self.tx_errors = 0
         self.restarts = 0
         self.irq = False
         if rx_irq and hasattr(can, "irq"):
-            self._irq_state = getattr(can, "IRQ_STATE", _IRQ_STATE)
-            can.irq(handler=self._on_irq,
-                    trigger=getattr(can, "IRQ_RX", _IRQ_RX) | self._irq_state, hard=True)
+            # one frame per interrupt: the driver's recv re-enables the receive interrupt,
+            # which fires again while frames wait; an interrupt without a frame is a state
+            # change (send() then reads state())
+            can.irq(handler=self.ring.on_interrupt, hard=True,
+                    trigger=getattr(can, "IRQ_RX", _IRQ_RX) | getattr(can, "IRQ_STATE",
+                                                                      _IRQ_STATE))
             self.irq = True
-
-    def _on_irq(self, can):
-        """Hard interrupt handler: empty the hardware FIFO into the ring (no allocation)."""
-        if can.irq().flags() & self._irq_state:
-            self._state_alarm = True
-        self.ring.fill(self._recv)
+            self.recv = self.ring.take    # the core's recv() is the ring's take()
 
     @property
     def rx_dropped(self):
@@ -130,6 +133,10 @@ class CanBus:
         return self._overruns_before_restart + c[7] + self.ring.overruns
 
     def send(self, can_id, data):
+        ring = self.ring
+        if ring.empty_interrupts != self._empty_seen:
+            self._empty_seen = ring.empty_interrupts
+            self._state_alarm = True
         if self._state_alarm and self._bus_off():
             return False
         if self.can.send(can_id, data, 0) is not None:
@@ -156,11 +163,13 @@ class CanBus:
         return True
 
     def recv(self):
+        """The next frame, [id, data (memoryview, reused), flags, errors], or None. With
+        the interrupt, an instance attribute replaces this with the ring's take()."""
         ring = self.ring
         fr = ring.take()
-        if fr is None and not self.irq and ring.fill(self._recv):
+        if fr is None and ring.fill():
             fr = ring.take()
-        return fr                         # [id, data (memoryview, reused), flags, errors]
+        return fr
 
 
 def _ready(poller):
@@ -284,10 +293,12 @@ def now_us():
 
 def open_board(can_ids=(1, 2), host="usb", uart_id=2, baudrate=2000000, imu=True,
                i2c_id=0, imu_every=4, imu_axes=(0, 1, 2), imu_signs=(1, 1, 1),
-               config_path="pupper/config.bin"):
+               config_path="pupper/config.bin", can_rx_irq=True):
     """Build the Teensy 4.x board. An absent IMU is reported and left out (the core then
-    runs without attitude: quaternion stays at identity, no IMU_ERROR)."""
-    buses = [CanBus(i) for i in can_ids]
+    runs without attitude: quaternion stays at identity, no IMU_ERROR). ``can_rx_irq``:
+    receive CAN frames by interrupt (lossless, ~2,000 more instructions per frame than
+    polling; see ``CanBus``)."""
+    buses = [CanBus(i, rx_irq=can_rx_irq) for i in can_ids]
     link = UsbSerialHost() if host == "usb" else UartHost(uart_id, baudrate)
     sensor = None
     if imu:

@@ -158,17 +158,21 @@ def _frames(n, first=0, errors=0):
     return out
 
 
-def _fill_locked(ring, recv):
-    """ring.fill(recv) with the heap locked where MicroPython allows it (an allocation
-    raises MemoryError there, as in a hard interrupt handler); a plain call on CPython."""
+def _interrupts_locked(ring, n):
+    """``n`` calls of the interrupt handler with the heap locked where MicroPython allows
+    it (an allocation raises MemoryError there, as in a hard interrupt handler); plain
+    calls on CPython."""
+    handler = ring.on_interrupt                 # bound once, as CAN.irq holds it
     if _heap_lock is None:
-        return ring.fill(recv)
+        for _ in range(n):
+            handler(None)
+        return
     _heap_lock()
     try:
-        n = ring.fill(recv)
+        for _ in range(n):
+            handler(None)
     finally:
         _heap_unlock()
-    return n
 
 
 def _take_locked(ring):
@@ -184,11 +188,10 @@ def _take_locked(ring):
 
 def test_ring_hands_frames_over_in_order_without_allocating():
     fifo = DriverFifo()
-    ring = common.FrameRing(8)
+    ring = common.FrameRing(fifo.recv, 8)
     fifo.frames = _frames(5)
-    recv = fifo.recv                            # bound once (as the backend does)
-    assert _fill_locked(ring, recv) == 5
-    assert ring.waiting() == 5
+    _interrupts_locked(ring, 6)                 # 5 frames, then one without a frame
+    assert ring.waiting() == 5 and ring.empty_interrupts == 1
     seen = []
     while True:
         fr = _take_locked(ring)
@@ -202,7 +205,7 @@ def test_ring_hands_frames_over_in_order_without_allocating():
     for rnd in range(20):
         fifo.frames = _frames(7, first=100 * rnd)
         fifo.k = 0
-        ring.fill(fifo.recv)
+        assert ring.fill() == 7
         k = 0
         while True:
             fr = ring.take()
@@ -217,18 +220,17 @@ def test_ring_hands_frames_over_in_order_without_allocating():
 
 def test_ring_full_drops_new_frames_and_never_touches_the_held_slot():
     fifo = DriverFifo()
-    ring = common.FrameRing(4)                  # 3 frames fit, the held one included
+    ring = common.FrameRing(fifo.recv, 4)       # 3 frames fit, the held one included
     fifo.frames = _frames(2)
-    ring.fill(fifo.recv)
+    ring.fill()
     held = ring.take()                          # the consumer decodes frame 0 ...
     assert held[1][0] == 0
     fifo.frames = _frames(10, first=2)          # ... while the interrupt brings 10 more
     fifo.k = 0
-    recv = fifo.recv
-    assert _fill_locked(ring, recv) == 10
+    _interrupts_locked(ring, 10)
     assert held[1][0] == 0 and held[0] == 0x201     # untouched
     # 3 slots besides the spare: the held frame 0, frames 1 and 2; 3..11 dropped
-    assert ring.dropped == 9 and ring.waiting() == 2
+    assert ring.dropped == 9 and ring.waiting() == 2 and ring.empty_interrupts == 0
     got = []
     while True:
         fr = ring.take()
@@ -240,12 +242,12 @@ def test_ring_full_drops_new_frames_and_never_touches_the_held_slot():
 
 def test_ring_counts_overruns_not_nearly_full():
     fifo = DriverFifo()
-    ring = common.FrameRing(16, overrun_flag=2)
+    ring = common.FrameRing(fifo.recv, 16, overrun_flag=2)
     fifo.frames = _frames(3, errors=1) + _frames(2, errors=2) + _frames(1, errors=3)
-    ring.fill(fifo.recv)
+    assert ring.fill() == 6
     assert ring.overruns == 3 and ring.dropped == 0
     try:
-        common.FrameRing(1)
+        common.FrameRing(fifo.recv, 1)
         raise AssertionError("a 1-slot ring was accepted")
     except ValueError as e:
         assert "slots=1" in str(e)
