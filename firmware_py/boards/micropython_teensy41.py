@@ -96,7 +96,6 @@ class CanBus:
         can = machine.CAN(controller, bitrate)
         can.set_filters(((0x200, 0x7F0, 0),))
         self.can = can
-        self.controller = controller
         self._bus_off_state = getattr(can, "STATE_BUS_OFF", _STATE_BUS_OFF)
         # can.recv bound once here: the interrupt handler must not allocate
         self.ring = FrameRing(can.recv, ring_frames,
@@ -105,7 +104,7 @@ class CanBus:
         self._overruns_before_restart = 0
         self.restart_interval_ms = restart_interval_ms
         self._restart_ms = 0
-        self._state_alarm = False         # read state() on the next send
+        self._state_alarm = False         # bus-off seen: read state() on every send
         self._empty_seen = 0              # ring.empty_interrupts (state changes) seen
         self.tx_full = 0
         self.tx_errors = 0
@@ -133,12 +132,10 @@ class CanBus:
         return self._overruns_before_restart + c[7] + self.ring.overruns
 
     def send(self, can_id, data):
-        ring = self.ring
-        if ring.empty_interrupts != self._empty_seen:
-            self._empty_seen = ring.empty_interrupts
-            self._state_alarm = True
-        if self._state_alarm and self._bus_off():
-            return False
+        if self._state_alarm or self.ring.empty_interrupts != self._empty_seen:
+            self._empty_seen = self.ring.empty_interrupts
+            if self._bus_off():
+                return False
         if self.can.send(can_id, data, 0) is not None:
             return True
         if not self._bus_off():
