@@ -89,8 +89,18 @@ def _rm(path):
         pass
 
 
+def _scratch_base():
+    """/tmp where there is one; else the current directory (a board whose only
+    filesystem is the one the test runner mounts)."""
+    try:
+        os.stat("/tmp")
+        return "/tmp"
+    except OSError:
+        return "."
+
+
 def test_file_store_replaces_atomically():
-    folder = "/tmp/pupper_board_common_%s" % sys.implementation.name
+    folder = "%s/pupper_board_common_%s" % (_scratch_base(), sys.implementation.name)
     path = folder + "/config.bin"
     _rm(path)
     _rm(path + ".new")
