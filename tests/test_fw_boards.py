@@ -62,20 +62,6 @@ def test_board_modules_declare_their_targets():
 
 # ---- MicroPython backend with a fake ``machine`` ----------------------------------------
 
-class FakeIrq:
-    def __init__(self, can):
-        self.can = can
-
-    def flags(self):
-        """IRQ_RX while a frame waits; IRQ_STATE once after the state got worse (as
-        machine_can_port_irq_flags reports and clears it)."""
-        f = FakeCAN.IRQ_RX if self.can.fifo else 0
-        if self.can.state_changed:
-            self.can.state_changed = False
-            f |= FakeCAN.IRQ_STATE
-        return f
-
-
 class FakeCAN:
     """machine.CAN as ports/mimxrt/machine_can.c (MicroPython 6bde1b58a7) behaves:
 
@@ -84,9 +70,9 @@ class FakeCAN:
       "warning" flag (5 frames waiting) comes back as RECV_ERR_FULL in the errors word of
       the next ``recv``, which clears both flags. ``recv(list)`` fills the list and its
       memoryview in place.
-    - irq(handler, trigger, hard): with IRQ_RX the handler runs as each frame arrives
-      (the hardware interrupt preempts whatever runs); with IRQ_STATE when the state gets
-      worse.
+    - irq(handler, trigger, hard): with IRQ_RX the handler runs once per frame as it
+      arrives (the hardware interrupt preempts whatever runs; the driver's recv re-enables
+      it, so it fires again while frames wait); with IRQ_STATE when the state gets worse.
     - send: never raises; None when the 25 transmit mailboxes are full. While bus-off
       nothing leaves the mailboxes (``wire()`` moves them out otherwise).
     - state(): ACTIVE .. BUS_OFF; restart(): cancels the queued frames, empties the FIFO,
@@ -110,13 +96,12 @@ class FakeCAN:
         self.queue = []                   # frames in the transmit mailboxes
         self.wire_log = []                # frames that went out on the bus
         self.state_ = self.STATE_ACTIVE
-        self.state_changed = False
         self.handler = None
         self.trigger = 0
         self.hard = None
         self.restarts = 0
         self.isr_runs = 0
-        self._irq = FakeIrq(self)
+        self.masked = False               # interrupts held off (a critical section)
         FakeCAN.instances.append(self)
 
     def set_filters(self, f):
@@ -135,17 +120,28 @@ class FakeCAN:
         self.fifo.append((can_id, bytes(data)))
         if len(self.fifo) >= 5:
             self.warning = True
-        if self.handler is not None and self.trigger & self.IRQ_RX:
+        if not self.masked:
+            self.isr()
+
+    def isr(self):
+        """The receive interrupt: pending while a frame waits, so it runs again after the
+        handler returns for as long as the FIFO is not empty."""
+        runs = 0
+        while self.fifo and self.handler is not None and self.trigger & self.IRQ_RX:
             self.isr_runs += 1
+            runs += 1
+            assert runs <= 64, "the handler does not take frames"
             self.handler(self)
+
+    def unmask(self):
+        self.masked = False
+        self.isr()
 
     def go_state(self, state):
         worse = state > self.state_
         self.state_ = state
-        if worse:
-            self.state_changed = True
-            if self.handler is not None and self.trigger & self.IRQ_STATE:
-                self.handler(self)
+        if worse and self.handler is not None and self.trigger & self.IRQ_STATE:
+            self.handler(self)
 
     def wire(self):
         """The bus transmits the queued frames (not while bus-off)."""
@@ -157,7 +153,7 @@ class FakeCAN:
     def irq(self, handler=None, trigger=0, hard=False):
         if handler is not None or trigger:
             self.handler, self.trigger, self.hard = handler, trigger, hard
-        return self._irq
+        return self                       # (the driver returns its irq object)
 
     def send(self, can_id, data, flags=0):
         if len(self.queue) >= self.TX_QUEUE_LEN:
@@ -331,6 +327,36 @@ def test_mp_late_tick_loses_no_frame(mp_board):
     for k in range(70):
         can.arrive(*_feedback(1 + k % 6, k))
     assert m.drain(0, bus, 64) == 63 and bus.rx_dropped == 7
+
+
+def test_mp_interrupt_held_off_then_every_waiting_frame_taken(mp_board):
+    """Interrupts masked while 5 frames arrive (fewer than the FIFO holds): one interrupt
+    per frame once unmasked, all in the ring, in order."""
+    bus = mp_board.CanBus(1)
+    can = FakeCAN.instances[-1]
+    can.masked = True
+    for k in range(5):
+        can.arrive(*_feedback(1 + k, 10 + k))
+    assert bus.recv() is None and len(can.fifo) == 5
+    can.unmask()
+    assert can.fifo == [] and can.isr_runs == 5
+    got = []
+    while True:
+        fr = bus.recv()
+        if fr is None:
+            break
+        got.append(((fr[1][0] << 8) | fr[1][1], fr[0]))
+    assert got == [(10 + k, 0x201 + k) for k in range(5)]
+    assert bus.rx_overruns() == 0 and bus.rx_dropped == 0
+    # held off for 8 frames (e.g. a flash write): the hardware keeps 6, 2 are counted lost
+    can.masked = True
+    for k in range(8):
+        can.arrive(*_feedback(1 + k % 6, k))
+    can.unmask()
+    n = 0
+    while bus.recv() is not None:
+        n += 1
+    assert n == 6 and bus.rx_overruns() == 2 and bus.rx_dropped == 0
 
 
 def test_mp_interrupt_during_a_drain(mp_board):
