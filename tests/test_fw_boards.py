@@ -515,7 +515,7 @@ def test_mp_usb_read_and_the_flash_escape(usb):
     host, port, calls = usb
     assert calls == [-1]                                  # Ctrl-C off: frames hold 0x03
     assert host.read() is None
-    data = b"\x00\x03\x03\x0d\x03\x00" + bytes(range(1, 200)) + b"\x00"
+    data = b"\x7e\x03\x03\x0d\x03\x00" + bytes(range(1, 200)) + b"\x7e"
     port.rx.extend(data)
     assert host.read() == data and port.rx == bytearray()
     port.rx.extend(bytes(700))                            # capped at max_read per call
@@ -571,20 +571,20 @@ def test_mp_uart_host_whole_frames_never_waiting(mp_board, monkeypatch):
     host = mp_board.UartHost()
     uart = host.uart
     assert uart.uart_id == 2 and uart.timeout == 0
-    host.write(b"\x00ack\x00")                          # idle: out at once
-    host.write(b"\x00telemetry\x00")                    # busy: staged, not waiting
-    assert bytes(uart.out) == b"\x00ack\x00" and uart.blocked == 0
+    host.write(b"\x7eack\x7e")                          # idle: out at once
+    host.write(b"\x7etelemetry\x7e")                    # busy: staged, not waiting
+    assert bytes(uart.out) == b"\x7eack\x7e" and uart.blocked == 0
     uart.busy = False                                     # transfer done
     assert host.read() is None                            # read() flushes the stage
-    assert bytes(uart.out) == b"\x00ack\x00\x00telemetry\x00" and uart.writes == 2
+    assert bytes(uart.out) == b"\x7eack\x7e\x7etelemetry\x7e" and uart.writes == 2
     host.write(bytes(1000))                               # stage 1024: fits
     host.write(bytes(100))                                # does not: skipped whole
     assert host.tx_dropped == 1 and uart.blocked == 0
     uart.busy = False
-    host.write(b"\x00x\x00")
+    host.write(b"\x7ex\x7e")
     assert len(uart.out) == 3 + 2 + 9 + 2 + 1000 + 3 and uart.blocked == 0
-    uart.rx.extend(b"\x00abc\x00")
-    assert host.read() == b"\x00abc\x00"
+    uart.rx.extend(b"\x7eabc\x7e")
+    assert host.read() == b"\x7eabc\x7e"
 
 
 def test_mp_mpu6050_scaling_bias_axes(mp_board):
@@ -865,8 +865,8 @@ def test_cp_host_blocks_and_whole_frames(cp_board):
     assert bytes(port.out) == frame and host.tx_dropped == 1
     del port.out[:]
     host.write(frame)
-    host.write(b"\x00ack\x00")
-    assert bytes(port.out) == frame + b"\x00ack\x00" and host.tx_dropped == 1
+    host.write(b"\x7eack\x7e")
+    assert bytes(port.out) == frame + b"\x7eack\x7e" and host.tx_dropped == 1
 
 
 def test_cp_host_connected_is_dtr(cp_board):

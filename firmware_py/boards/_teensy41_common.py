@@ -131,14 +131,14 @@ class EscapeSequence:
     """``pupper flash``'s way back to the REPL on a stream that carries binary frames.
 
     The firmware disables the Ctrl-C interrupt (``micropython.kbd_intr(-1)``): protocol
-    frames contain any byte but 0x00, so a lone 0x03 must not stop it. The flasher
+    frames carry any byte value (0x7E only as their flag), so a 0x03 must not stop it. The flasher
     (``host_sdk/flash.py``) writes ``b"\\r\\x03"``, waits 50 ms, writes ``b"\\x03"``,
     then ``b"\\r\\x01"`` (raw REPL). ``feed(buf, n, now_ms)`` gets each non-empty read
     (``buf[0:n]``) and returns True when a read of exactly ``\\r\\x03`` is followed,
     ``min_gap_ms``..``max_gap_ms`` later and with nothing else read in between, by a read
-    of exactly ``\\x03``. A protocol stream cannot produce that: a frame ends with 0x00
-    and the SDK writes whole frames, so no read of a frame's bytes is left without its
-    end for 20 ms."""
+    of exactly ``\\x03``. A protocol stream cannot produce that: every frame ends with
+    its 0x7E flag and the SDK writes whole frames, so no read without a flag is left
+    without the rest of its frame for 20 ms."""
 
     def __init__(self, min_gap_ms=20, max_gap_ms=500):
         self.min_gap_ms = min_gap_ms

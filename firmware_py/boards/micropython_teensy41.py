@@ -35,9 +35,11 @@ MicroPython release for the mimxrt port yet: it needs a build of MicroPython mas
   (``micropython.kbd_intr(-1)``: frames contain 0x03); ``pupper flash`` gets back to the
   REPL with the sequence ``EscapeSequence`` recognises (``\\r\\x03``, a pause, ``\\x03``):
   ``read`` then re-enables Ctrl-C and raises KeyboardInterrupt out of the loop. Reads
-  poll ``sys.stdin`` (its only non-blocking form: ``stdin.buffer.read`` blocks until it
-  has all it was asked for) and take the bytes into a preallocated buffer, up to
-  ``max_read`` per call. Writes go to ``sys.stdout.buffer`` only while ``select.poll``
+  poll ``sys.stdin`` per byte (its only non-blocking form: ``stdin.buffer.read`` blocks
+  until it has all it was asked for) and take the bytes into a preallocated buffer, up
+  to ``max_read`` per call: about 1,100 instructions per byte on a Cortex-M7, so a
+  249-byte CARTESIAN command costs ~270,000 (docs/firmware.md); the UART host reads
+  whole chunks. Writes go to ``sys.stdout.buffer`` only while ``select.poll``
   reports it writable (POLLOUT: at least one byte free in the 512 B transmit FIFO);
   otherwise the whole frame is skipped and counted in ``tx_dropped``. POLLOUT does not
   promise room for the whole frame: a host that keeps the port open without reading can
@@ -185,6 +187,8 @@ class UsbSerialHost:
         self._out = sys.stdout.buffer
         self._poll_in = select.poll()
         self._poll_in.register(sys.stdin, select.POLLIN)
+        self._ipoll_in = self._poll_in.ipoll
+        self._readinto = self._in.readinto
         self._poll_out = select.poll()
         self._poll_out.register(sys.stdout, select.POLLOUT)
         self._buf = bytearray(max_read)
@@ -193,21 +197,32 @@ class UsbSerialHost:
         self.escape = EscapeSequence()
         self.tx_dropped = 0
 
-    def read(self):
-        n = 0
-        cap = len(self._buf)
+    @micropython.native
+    def _take_waiting(self):
+        """Move the bytes stdin has into the buffer, one poll and one 1-byte readinto per
+        byte (stdin has no count and no non-blocking block read); returns how many."""
         buf = self._buf
         one = self._one
-        rd = self._in.readinto
-        ready = self._poll_in
-        while n < cap and _ready(ready):
+        rd = self._readinto
+        ipoll = self._ipoll_in
+        cap = len(buf)
+        n = 0
+        while n < cap:
+            for _ in ipoll(0):
+                break
+            else:
+                break                     # nothing waiting
             if not rd(one):
                 break
             buf[n] = one[0]
             n += 1
+        return n
+
+    def read(self):
+        n = self._take_waiting()
         if n == 0:
             return None
-        if self.escape.feed(buf, n, time.ticks_ms()):
+        if self.escape.feed(self._buf, n, time.ticks_ms()):
             micropython.kbd_intr(3)
             raise KeyboardInterrupt("pupper flash: back to the REPL")
         return bytes(self._mv[0:n])

@@ -272,7 +272,7 @@ def test_escape_sequence_is_the_flashers_and_nothing_else():
     # too quick (bytes of one burst), too late, or anything read in between: no
     assert not esc.feed(cr_c, 2, 2000) and not esc.feed(c, 1, 2005)
     assert not esc.feed(cr_c, 2, 3000) and not esc.feed(c, 1, 3600)
-    frame = bytearray(b"\x00\x05\x03\x03\x00")
+    frame = bytearray(b"\x7e\x05\x03\x03\x7e")
     assert not esc.feed(cr_c, 2, 4000) and not esc.feed(frame, 5, 4030)
     assert not esc.feed(c, 1, 4060)
     # a lone Ctrl-C, or Ctrl-C inside a frame, never
