@@ -542,6 +542,7 @@ class FakeUartDriver:
         self.out = bytearray()
         self.rx = bytearray()
         self.writes = 0
+        self.waited = 0
 
     def ready(self, flags):
         return not self.busy
@@ -558,8 +559,12 @@ class FakeUartDriver:
     def any(self):
         return len(self.rx)
 
-    def readinto(self, buf):
-        n = min(len(buf), len(self.rx))
+    def readinto(self, buf, nbytes=None):
+        """Waits timeout_char (>= 1 ms, recorded) when fewer than asked for come."""
+        want = len(buf) if nbytes is None else nbytes
+        n = min(want, len(self.rx))
+        if n < want:
+            self.waited += 1
         buf[:n] = self.rx[:n]
         del self.rx[:n]
         return n
@@ -584,7 +589,10 @@ def test_mp_uart_host_whole_frames_never_waiting(mp_board, monkeypatch):
     host.write(b"\x7ex\x7e")
     assert len(uart.out) == 3 + 2 + 9 + 2 + 1000 + 3 and uart.blocked == 0
     uart.rx.extend(b"\x7eabc\x7e")
-    assert host.read() == b"\x7eabc\x7e"
+    assert host.read() == b"\x7eabc\x7e" and uart.waited == 0
+    uart.rx.extend(bytes(1500))                           # more than the buffer: two reads
+    assert len(host.read()) == 1024 and len(host.read()) == 476 and host.read() is None
+    assert uart.waited == 0
 
 
 def test_mp_mpu6050_scaling_bias_axes(mp_board):
@@ -766,9 +774,9 @@ class FakeDataPort:
     def read(self, n=-1):
         raise AssertionError("read() allocates: use readinto")
 
-    def readinto(self, buf):
+    def readinto(self, buf, nbytes=None):
         assert self.timeout == 0
-        n = min(len(buf), len(self.inbox))
+        n = min(len(buf) if nbytes is None else nbytes, len(self.inbox))
         buf[:n] = self.inbox[:n]
         del self.inbox[:n]
         self.reads.append(n)

@@ -152,9 +152,12 @@ class UsbCdcHost:
 
     def read(self):
         port = self.port
-        if not port.in_waiting:
+        n = port.in_waiting
+        if not n:
             return None
-        n = port.readinto(self._buf)
+        if n > len(self._buf):
+            n = len(self._buf)
+        n = port.readinto(self._buf, n)
         if not n:
             return None
         return bytes(self._mv[0:n])

@@ -47,7 +47,8 @@ MicroPython release for the mimxrt port yet: it needs a build of MicroPython mas
   and every later frame is skipped without waiting.
 - ``UartHost(uart_id=2, baudrate)``: the alternative over a hardware UART, off the CAN
   pins: UART(2) is LPUART4 on pins 8 (TX) / 7 (RX) (UART(1) is on pins 1/0, which are
-  CAN2's). Reads ``any()`` + ``readinto`` whole chunks; frames are staged whole in a
+  CAN2's). Reads ``any()`` + ``readinto(buf, any())`` whole chunks (asked for more
+  than waits, the driver waits ``timeout_char``, at least 1 ms); frames are staged whole in a
   preallocated buffer and handed to the UART only when its previous transfer is done
   (POLLOUT), so a write never waits; a frame that does not fit the stage is skipped and
   counted in ``tx_dropped``.
@@ -257,9 +258,13 @@ class UartHost:
 
     def read(self):
         self._flush()
-        if not self.uart.any():
+        n = self.uart.any()
+        if not n:
             return None
-        n = self.uart.readinto(self._buf)
+        if n > len(self._buf):
+            n = len(self._buf)
+        # exactly what waits: asked for more, the driver waits timeout_char (>= 1 ms)
+        n = self.uart.readinto(self._buf, n)
         if not n:
             return None
         return bytes(self._mv[0:n])
