@@ -547,11 +547,12 @@ class FakeUartDriver:
     def ready(self, flags):
         return not self.busy
 
-    def write(self, data):
+    def write(self, data, nbytes=None):
+        data = bytes(data) if nbytes is None else bytes(data)[:nbytes]
         assert len(data) <= self.txbuf
         if self.busy:
             self.blocked += 1
-        self.out.extend(bytes(data))
+        self.out.extend(data)
         self.busy = True
         self.writes += 1
         return len(data)

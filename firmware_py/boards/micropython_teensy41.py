@@ -253,7 +253,7 @@ class UartHost:
     def _flush(self):
         n = self._staged
         if n and _ready(self._poll_out):
-            self.uart.write(self._stage_mv[0:n])    # fits the driver's txbuf: no wait
+            self.uart.write(self._stage, n)   # the first n bytes; fits txbuf: no wait
             self._staged = 0
 
     def read(self):
