@@ -149,7 +149,9 @@ class TeleopDriver:
     intent (gamepad L1); ``status``: a ``StatusLine`` (None: none); ``view``: an object
     with ``publish_telemetry(telemetry, commanded=None, ground_truth=None)`` (the live
     view), fed every ``view_every`` periods; ``pace``: sleep to keep simulated time at the
-    wall clock (lockstep emulator driven by a person); ``max_seconds``: end after this
+    wall clock (lockstep emulator driven by a person); ``record``: keep ``trace``, one
+    dict per period (time, phase, command, target, dead-man, estimates, ground-truth pose,
+    body pose, firmware mode and status); ``max_seconds``: end after this
     much teleop time (None: until quit); ``link_timeout_s``: telemetry older than this is
     a lost link; ``lost_exit_s``: with every input lost, end this long after the robot
     stands.
@@ -157,8 +159,10 @@ class TeleopDriver:
 
     def __init__(self, session, source, mode=None, gait=None, settings=None,
                  start_active=True, status=None, view=None, view_every=2, pace=False,
-                 max_seconds=None, link_timeout_s=0.5, lost_exit_s=1.0, help_line=None):
+                 max_seconds=None, link_timeout_s=0.5, lost_exit_s=1.0, help_line=None,
+                 record=False):
         self.session = session
+        self.trace = [] if record else None
         self.source = source
         self.help = help_line or ("keys: w/s forward/back  a/d left/right  q/e turn  "
                                   "(arrows: up/down, left/right turn)  t stand/trot  "
@@ -301,6 +305,17 @@ class TeleopDriver:
         except Exception as e:   # the view must never stop the robot's loop
             self._event("view error (view closed): %s" % e)
             self.view = None
+
+    def _record(self):
+        c = self.controller
+        s = self.sample
+        self.trace.append({
+            "t_s": self.t_s, "phase": self.phase, "command": c.command, "target": c.target,
+            "deadman": c.deadman, "measured": self.measured.value,
+            "truth": self.truth.value if self._ground else None,
+            "pose": self._pose, "body_height_m": c.body_height_m, "pitch_rad": c.pitch_rad,
+            "roll_rad": c.roll_rad, "mode": None if s is None else s.mode,
+            "status": None if s is None else s.status})
 
     # -- the status block ----------------------------------------------------------------
     def status_lines(self):
@@ -460,6 +475,8 @@ class TeleopDriver:
                     self._enter_fault(reason)
             self._show()
             self._publish()
+            if self.trace is not None:
+                self._record()
         self._show(force=True)
         return self.summary()
 

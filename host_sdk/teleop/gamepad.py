@@ -162,7 +162,9 @@ class GamepadState:
 
     ``absinfo``: {code: (min, max, flat)} of the device's axes (the map's ``axis_range``
     for the others). Stick values are normalised to -1..1 around the range's centre, zero
-    within ``flat`` of it, and scaled to the ``settings`` limits.
+    within the flat zone (the larger of the device's ``flat`` and the map's: the DS4
+    drivers report 0 while a resting stick wanders a few counts), and scaled to the
+    ``settings`` limits.
     """
 
     def __init__(self, settings, mapping=None, absinfo=None):
@@ -180,6 +182,7 @@ class GamepadState:
 
     def normalise(self, code, value):
         lo, hi, flat = self.absinfo.get(code, self.map.axis_range)
+        flat = max(flat, self.map.axis_range[2])   # DS4 drivers report flat 0
         centre = 0.5 * (lo + hi)
         half = 0.5 * (hi - lo)
         d = value - centre
