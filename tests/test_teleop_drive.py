@@ -87,11 +87,14 @@ def test_measured_velocity_follows_the_ground_truth(forward_run):
 def test_status_lines_show_command_measurement_mode_faults_and_link(forward_run):
     d, _, _ = forward_run
     lines = d.status_lines()
-    assert lines[0].startswith("stand")
-    assert "cmd vx=+0.00" in lines[0] and "truth vx=" in lines[0] and "h=0.140" in lines[0]
-    assert "firmware JOINT_PD armed" in lines[1]
-    assert "link:" in lines[1] and "0 CRC err" in lines[1] and "age 0 ms" in lines[1]
-    assert "dead-man" in lines[1]
+    assert all(len(line) <= 80 for line in lines)          # fits an SSH terminal
+    assert lines[0].startswith("stand (trot on)") and "cmd vx=+0.00" in lines[0]
+    assert "h=0.140" in lines[0]
+    assert lines[1].startswith("measured vx=") and "truth vx=" in lines[1]
+    assert lines[2].startswith("firmware JOINT_PD armed  faults:")
+    assert lines[3].startswith("link: ") and "0 CRC errors" in lines[3]
+    assert "gaps 0 host / 0 firmware, last 0 ms ago" in lines[3]
+    assert lines[4].startswith("input keys (scripted): last ") and "dead-man" in lines[4]
 
 
 def test_end_of_file_while_walking_stops_stands_and_ends():
@@ -150,8 +153,9 @@ def test_feedback_fault_damps_the_robot_and_shows_on_screen():
     assert all(r["command"] == (0.0, 0.0, 0.0) for r in tr if r["t_s"] > fault["t_s"])
     assert "FEEDBACK_LOST" in s["fault"] and s["phase"] == "fault"
     lines = d.status_lines()
-    assert lines[0].startswith("FAULT") and "FEEDBACK_LOST" in lines[1]
-    assert any(line.startswith("FAULT: ") and "damped" in line for line in lines)
+    assert lines[0].startswith("FAULT") and "FEEDBACK_LOST" in lines[2]
+    assert lines[-2].startswith("FAULT: firmware left the control mode")
+    assert "FEEDBACK_LOST" in lines[-2] and "damped" in lines[-1]
     assert final_mode in ("DAMPING", "IDLE")
     assert any("FAULT" in e and "DISARM" in e for _, e in s["events"])
 

@@ -7,8 +7,8 @@ HELP = ("stand up, then drive the trot planner live from the keyboard (terminal,
         "SSH) or a PS4 gamepad (evdev), with a dead-man rule")
 
 
-GAMEPAD_HELP = ("gamepad: L1 activate/deactivate  R1 trot on/off  left stick move  right stick "
-                "turn/pitch  D-pad height/roll  PS quit (terminal: Esc/Ctrl-C quit)")
+GAMEPAD_HELP = ("L1 on/off R1 trot L-stick move R-stick turn/pitch D-pad height/roll "
+                "PS/Esc quit")
 
 
 def _view_module():

@@ -90,8 +90,12 @@ class StatusLine:
         self._next_s = now_s + self.period_s
         try:
             if self.tty:
-                import shutil
-                width = max(20, shutil.get_terminal_size((120, 24)).columns - 1)
+                try:     # the terminal itself (it may be resized), not $COLUMNS
+                    import os
+                    columns = os.get_terminal_size(self.stream.fileno()).columns
+                except (OSError, ValueError, AttributeError):
+                    columns = 80
+                width = max(20, columns - 1)
                 text = ("\x1b[%dF" % self._shown if self._shown else "") + "\x1b[J"
                 # \r\n: the terminal may have output post-processing off
                 text += "\r\n".join(line[:width] for line in lines) + "\r\n"
@@ -164,9 +168,8 @@ class TeleopDriver:
         self.session = session
         self.trace = [] if record else None
         self.source = source
-        self.help = help_line or ("keys: w/s forward/back  a/d left/right  q/e turn  "
-                                  "(arrows: up/down, left/right turn)  t stand/trot  "
-                                  "r/f height  space stop  Esc/Ctrl-C quit")
+        self.help = help_line or ("w/s a/d move  q/e turn  (arrows too)  t trot  r/f height  "
+                                  "space stop  Esc quit")
         self.gait = GaitParams() if gait is None else gait
         self.mode = self.gait.mode if mode is None else mode
         config = self.gait.planner_config()
@@ -319,6 +322,14 @@ class TeleopDriver:
 
     # -- the status block ----------------------------------------------------------------
     def status_lines(self):
+        """The status block: lines of at most about 80 characters (an SSH terminal).
+
+        1. phase, commanded velocity (vx, vy m/s, yaw rad/s), body height, pitch, roll;
+        2. measured velocity (leg odometry and gyro) and, in the emulator, ground truth;
+        3. firmware mode, armed, fault bits; 4. link health (telemetry frames, CRC errors,
+        sequence gaps host/firmware, age of the last frame); 5. the input (last intent,
+        dead-man, lost); 6. the keys.
+        A fault adds its reason."""
         c = self.controller
         cmd = c.command
         m = self.measured.value
@@ -327,35 +338,37 @@ class TeleopDriver:
         if phase == "trot" and not c.wants_walk:
             phase = "trot (stopping)"
         elif phase == "stand" and c.trot:
-            phase = "stand (trot on, waiting for input)"
-        line1 = "%-12s cmd vx=%+.2f vy=%+.2f yaw=%+.2f | meas vx=%+.2f vy=%+.2f yaw=%+.2f" % (
-            phase.upper() if phase in ("fault",) else phase, cmd[0], cmd[1], cmd[2],
-            m[0], m[1], m[2])
+            phase = "stand (trot on)"
+        lines = ["%-15s cmd vx=%+.2f vy=%+.2f yaw=%+.2f  h=%.3f pitch=%+.2f roll=%+.2f" % (
+            phase.upper() if phase == "fault" else phase, cmd[0], cmd[1], cmd[2],
+            c.body_height_m, c.pitch_rad, c.roll_rad)]
+        line = "measured vx=%+.2f vy=%+.2f yaw=%+.2f" % m
         if self._ground:
-            t = self.truth.value
-            line1 += " | truth vx=%+.2f vy=%+.2f yaw=%+.2f" % t
-        line1 += " | h=%.3f pitch=%+.2f roll=%+.2f" % (c.body_height_m, c.pitch_rad, c.roll_rad)
+            line += " | truth vx=%+.2f vy=%+.2f yaw=%+.2f" % self.truth.value
+        lines.append(line)
         if s is not None:
             names = status_names(s.status)
             faults = [n for n in names if n != "ARMED"]
-            line2 = "firmware %s %s faults: %s" % (
-                s.mode, "armed" if "ARMED" in names else "disarmed", ",".join(faults) or "none")
+            lines.append("firmware %s %s  faults: %s" % (
+                s.mode, "armed" if "ARMED" in names else "disarmed", ",".join(faults) or "none"))
         else:
-            line2 = "firmware: no telemetry"
+            lines.append("firmware: no telemetry")
         ls = self.session.link_stats()
         fw = ls.get("firmware") or {}
-        line2 += " | link: %d frames, %d CRC err, %d gaps (fw %s), age %.0f ms" % (
-            ls.get("telemetry_frames", 0), ls.get("crc_errors", 0),
-            ls.get("telemetry_dropped", 0), fw.get("rx_seq_gaps", "?"),
-            1e3 * (self.t_s - self._last_tick_s))
         last = "never" if c.last_input_s is None else "%.1f s ago" % (self.t_s - c.last_input_s)
-        line2 += " | input %s: %s%s" % (
+        lines.append("link: %d frames, %d CRC errors, gaps %d host / %s firmware, "
+                     "last %.0f ms ago" % (
+                         ls.get("telemetry_frames", 0), ls.get("crc_errors", 0),
+                         ls.get("telemetry_dropped", 0), fw.get("rx_seq_gaps", "?"),
+                         1e3 * (self.t_s - self._last_tick_s)))
+        lines.append("input %s: %s%s" % (
             self.source.name, "LOST (%s)" % c.input_lost if c.input_lost else "last " + last,
-            ", dead-man" if c.deadman and not c.input_lost else "")
-        lines = [line1, line2, self.help]
+            ", dead-man (velocity to zero)" if c.deadman and not c.input_lost else ""))
+        lines.append(self.help)
         if self.fault is not None:
-            lines.append("FAULT: %s - robot damped. Quit: Esc / Ctrl-C%s" % (
-                self.fault, "; L1 re-activates" if "gamepad" in self.source.name else ""))
+            lines.append("FAULT: %s" % self.fault)
+            lines.append("robot damped. Quit: Esc / Ctrl-C%s" % (
+                "; L1 re-activates" if "gamepad" in self.source.name else ""))
         return lines
 
     def _show(self, force=False):
