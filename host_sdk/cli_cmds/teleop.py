@@ -135,14 +135,17 @@ def run(args):
                                   status=status, view=view, pace=lockstep,
                                   max_seconds=args.seconds,
                                   help_line=None if args.input == "keyboard" else GAMEPAD_HELP)
+            interrupted = None
             try:
                 summary = driver.run()
-            except KeyboardInterrupt:
-                driver._event("interrupted")
+            except (KeyboardInterrupt, SystemExit) as e:
+                interrupted = 130 if isinstance(e, KeyboardInterrupt) else e.code
+                driver._event("interrupted (%s)" % ("SIGINT" if interrupted == 130
+                                                    else "SIGTERM"))
                 summary = driver.summary()
             finally:
                 session.disarm()     # damped, then idle: as the SDK does at exit
-        code = 1 if summary.get("fault") else 0
+        code = interrupted if interrupted is not None else 1 if summary.get("fault") else 0
     except PupperError as e:
         code = fail(NAME, e)
     except ImportError as e:

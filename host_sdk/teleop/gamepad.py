@@ -64,13 +64,17 @@ DS4_NAMES = ("Wireless Controller", "Sony Interactive Entertainment Wireless Con
              "Sony Computer Entertainment Wireless Controller", "DualShock 4")
 
 
-def _ecodes():
+def _evdev():
     try:
-        from evdev import ecodes
+        import evdev
     except ImportError as e:
         raise ImportError("the gamepad needs the 'evdev' package: pip install 'pupper[gamepad]' "
                           "(or pip install evdev)") from e
-    return ecodes
+    return evdev
+
+
+def _ecodes():
+    return _evdev().ecodes
 
 
 def _code(name_or_number, where):
@@ -232,7 +236,7 @@ def find_gamepad(path=None):
     """The evdev device at ``path``, or the first one that looks like a DualShock 4 (by
     name), else the first with sticks and buttons; ``InvalidCommand`` naming what was
     found when none fits."""
-    import evdev
+    evdev = _evdev()
     if path is not None:
         try:
             return evdev.InputDevice(path)

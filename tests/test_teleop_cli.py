@@ -1,0 +1,122 @@
+"""``pupper teleop`` as a command: help, bad arguments, the ``--view`` hook (a stand-in
+``host_sdk.view`` with the interface the live view provides, and the error when it is
+missing), and SIGTERM restoring the terminal."""
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import termios
+import time
+import types
+
+import pytest
+
+from host_sdk.cli import main as cli_main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FIXTURE = os.path.join(ROOT, "tests", "fixtures", "ps4_drive.json")
+
+
+def test_help_lists_the_options(capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["teleop", "--help"])
+    out = capsys.readouterr().out
+    for opt in ("--input", "--mode", "--gamepad-map", "--deadman-s", "--summary", "--view",
+                "--replay", "--realtime"):
+        assert opt in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--deadman-s", "0"], "--deadman-s must be a positive number"),
+    (["--seconds", "-1"], "--seconds must be a positive number"),
+    (["--replay", FIXTURE], "--replay needs --input gamepad"),
+])
+def test_bad_arguments_are_refused_naming_them(argv, message, capsys):
+    assert cli_main(["teleop", "--port", "sim"] + argv) == 1
+    assert message in capsys.readouterr().err
+
+
+def test_view_without_the_view_module_is_a_clear_error(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "host_sdk.view", None)    # import fails
+    assert cli_main(["teleop", "--port", "sim", "--view"]) == 1
+    assert "--view needs the live view (host_sdk.view" in capsys.readouterr().err
+
+
+class FakeView:
+    def __init__(self):
+        self.published = []
+        self.closed = False
+
+    def publish_telemetry(self, telemetry, commanded=None, ground_truth=None):
+        self.published.append((telemetry, commanded, ground_truth))
+
+    def close(self):
+        self.closed = True
+
+
+def test_view_is_fed_telemetry_commands_and_ground_truth(monkeypatch, tmp_path, capsys):
+    views = []
+    mod = types.ModuleType("host_sdk.view")
+
+    def add_view_arguments(parser):
+        parser.add_argument("--view", action="store_true")
+
+    def open_view_from_args(args):
+        if not args.view:
+            return None
+        views.append(FakeView())
+        return views[-1]
+
+    mod.add_view_arguments = add_view_arguments
+    mod.open_view_from_args = open_view_from_args
+    monkeypatch.setitem(sys.modules, "host_sdk.view", mod)
+    summary = tmp_path / "s.json"
+    rc = cli_main(["teleop", "--port", "sim", "--input", "gamepad", "--replay", FIXTURE,
+                   "--view", "--quiet", "--seconds", "3.5", "--summary", str(summary)])
+    assert rc == 0, capsys.readouterr().err
+    (view,) = views
+    assert view.closed
+    assert len(view.published) > 50
+    tele, commanded, truth = view.published[-1]
+    assert len(tele.q) == 12 and len(tele.quat) == 4
+    assert set(commanded) == {"vx", "vy", "yaw_rate", "foot_targets"}
+    assert len(commanded["foot_targets"]) == 4 and len(commanded["foot_targets"][0]) == 3
+    assert commanded["vx"] > 0.3                 # the recorded stick is forward at 3.5 s
+    assert truth is not None and len(truth.base_pos) == 3
+    d = json.loads(summary.read_text())
+    assert d["input"] == "gamepad (replay)" and d["distance"]["forward_m"] > 0.05
+
+
+def test_sigterm_disarms_restores_the_terminal_and_writes_the_summary(tmp_path):
+    master, slave = os.openpty()
+    summary = tmp_path / "s.json"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    before = termios.tcgetattr(slave)
+    proc = subprocess.Popen([sys.executable, "-m", "host_sdk.cli", "teleop", "--port", "sim",
+                             "--summary", str(summary)], stdin=slave, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, cwd=ROOT, env=env)
+    try:
+        out = b""
+        end = time.monotonic() + 120
+        while b"] standing" not in out and time.monotonic() < end:
+            r, _, _ = select.select([proc.stdout], [], [], 0.5)
+            if r:
+                out += os.read(proc.stdout.fileno(), 65536)
+        assert b"] standing" in out, out.decode()
+        assert not termios.tcgetattr(slave)[3] & termios.ICANON     # raw while running
+        proc.send_signal(signal.SIGTERM)
+        rest, err = proc.communicate(timeout=60)
+        assert proc.returncode == 128 + signal.SIGTERM, err.decode()
+        assert termios.tcgetattr(slave) == before
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+        os.close(slave)
+    d = json.loads(summary.read_text())
+    assert any(e == "interrupted (SIGTERM)" for _, e in d["events"])
+    assert d["firmware_mode"] == "JOINT_PD"      # the last frame before the DISARM
