@@ -134,15 +134,22 @@ def run_with_fault(inject_name):
         faults = session.emulator.faults
         inject = {"feedback": lambda: faults.stop_feedback(4),
                   "stream": faults.stop_host_stream}[inject_name]
+        disarms = []
+        disarm = session.disarm
+        session.disarm = lambda: (disarms.append(session.time_s), disarm())
         keys = ScriptedKeys(settings, [(2.0, b"t")] + repeat(b"w", 2.1, 6.0), quit_at_end=False)
         d = TeleopDriver(session, FaultAt(keys, 3.0, inject), settings=settings,
                          status=StatusLine(enabled=False), record=True, max_seconds=4.5)
         s = d.run()
         sent_after = session.host.seq
         session.wait(0.2)
-        final_mode = session.telemetry().mode
+        final = session.telemetry()
         assert session.host.seq == sent_after        # nothing sent once faulted
-    return d, s, final_mode
+        assert not final.status & 1                  # disarmed (ARMED bit clear)
+        assert len(disarms) == 1                     # DISARM sent, once, at the fault
+        fault_row = first(d.trace, lambda r: r["phase"] == "fault")
+        assert abs(disarms[0] - fault_row["t_s"]) < 0.02
+    return d, s, final.mode
 
 
 def test_feedback_fault_damps_the_robot_and_shows_on_screen():
