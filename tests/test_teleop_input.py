@@ -235,10 +235,12 @@ def test_keyboard_on_a_pipe_end_of_file_is_input_lost():
         kb = KeyboardInput(TeleopSettings(), fd=r, watch_sighup=False)
         os.write(w, b"t")
         assert [i.kind for i in kb.poll(0.0)] == [C.TROT_TOGGLE]
+        os.write(w, b"\x1b")                   # Esc, then the pipe closes at once
         os.close(w)
         w = None
         got = kb.poll(0.1)
-        assert [i.kind for i in got] == [C.INPUT_LOST] and "end of file" in got[0].value
+        assert [i.kind for i in got] == [C.QUIT, C.INPUT_LOST]
+        assert "end of file" in got[1].value
     finally:
         if w is not None:
             os.close(w)

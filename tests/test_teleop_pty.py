@@ -37,11 +37,13 @@ class Lines:
             return bool(data)
         return False
 
-    def wait_for(self, text, timeout_s):
+    def wait_for(self, text, timeout_s, start=0):
+        """Wait for a line ending in ``text`` from line ``start`` on; its index."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            if any(text in line for line in self.lines):
-                return
+            for i in range(start, len(self.lines)):
+                if self.lines[i].endswith(text):
+                    return i
             self.pump(0.2)
         raise AssertionError("no %r within %.0f s; output:\n%s" % (
             text, timeout_s, "\n".join(self.lines[-30:])))
@@ -64,7 +66,7 @@ def test_teleop_over_the_emulators_pty_moves_forward_and_stops(tmp_path):
              "--summary", str(summary)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, cwd=ROOT, env=_env())
         out = Lines(teleop)
-        out.wait_for("] standing", 90)
+        standing = out.wait_for("] standing", 90)
         teleop.stdin.write(b"t")
         teleop.stdin.flush()
         for _ in range(40):                  # w held: repeats inside the dead-man time
@@ -73,7 +75,7 @@ def test_teleop_over_the_emulators_pty_moves_forward_and_stops(tmp_path):
             out.pump(0.1)
         teleop.stdin.write(b" ")
         teleop.stdin.flush()
-        out.wait_for("] stand", 30)
+        out.wait_for("] stand", 30, start=standing + 1)   # after the trot
         time.sleep(1.0)
         teleop.stdin.write(b"\x1b")          # Esc: quit
         teleop.stdin.flush()

@@ -210,8 +210,8 @@ class KeyboardInput(InputSource):
             data = self._read(ESCAPE_WAIT_S)
             if data:
                 keys += self.decoder.feed(data)
-            if self.decoder.pending:
-                keys += self.decoder.flush()
+        if self.decoder.pending:        # no more bytes (or none ever): a lone Esc
+            keys += self.decoder.flush()
         if self.quit_only:
             keys = [k for k in keys if KEYMAP.get(k, (None,))[0] == QUIT]
         out = key_intents(keys, now_s, self.settings)
