@@ -79,7 +79,9 @@ def test_view_is_fed_telemetry_commands_and_ground_truth(monkeypatch, tmp_path, 
     (view,) = views
     assert view.closed
     assert len(view.published) > 50
+    from host_sdk import Telemetry
     tele, commanded, truth = view.published[-1]
+    assert isinstance(tele, Telemetry) and tele.mode_name == "JOINT_PD"
     assert len(tele.q) == 12 and len(tele.quat) == 4
     assert set(commanded) == {"vx", "vy", "yaw_rate", "foot_targets"}
     assert len(commanded["foot_targets"]) == 4 and len(commanded["foot_targets"][0]) == 3
@@ -120,3 +122,43 @@ def test_sigterm_disarms_restores_the_terminal_and_writes_the_summary(tmp_path):
     d = json.loads(summary.read_text())
     assert any(e == "interrupted (SIGTERM)" for _, e in d["events"])
     assert d["firmware_mode"] == "JOINT_PD"      # the last frame before the DISARM
+
+
+def test_sighup_while_walking_stops_stands_and_ends(tmp_path):
+    """The terminal closed (SIGHUP): the dead-man rule at once, a stand, then the end."""
+    master, slave = os.openpty()
+    summary = tmp_path / "s.json"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.Popen([sys.executable, "-m", "host_sdk.cli", "teleop", "--port", "sim",
+                             "--summary", str(summary)], stdin=slave, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, cwd=ROOT, env=env)
+    try:
+        out = b""
+        end = time.monotonic() + 120
+        while b"] standing" not in out and time.monotonic() < end:
+            r, _, _ = select.select([proc.stdout], [], [], 0.5)
+            if r:
+                out += os.read(proc.stdout.fileno(), 65536)
+        assert b"] standing" in out, out.decode()
+        os.write(master, b"t")
+        for _ in range(15):
+            os.write(master, b"w")
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGHUP)
+        rest, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err.decode()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+        os.close(slave)
+    d = json.loads(summary.read_text())
+    assert "SIGHUP" in d["input_lost"]
+    assert d["phase"] == "stand" and d["command"] == [0.0, 0.0, 0.0]
+    assert d["max_command"]["vx"] > 0.05 and d["distance"]["forward_m"] > 0.0
+    texts = [e for _, e in d["events"]]
+    lost = next(i for i, e in enumerate(texts) if e.startswith("input lost: terminal"))
+    assert texts.index("trot on") < lost < texts.index("stand")
+    assert texts[-1].startswith("input lost (")            # ended because of it

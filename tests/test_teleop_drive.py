@@ -114,17 +114,18 @@ def test_end_of_file_while_walking_stops_stands_and_ends():
 
 
 class FaultAt(InputSource):
-    """Keys from a script plus a fault injected into the emulator at ``t_s``."""
+    """An input source plus faults injected into the emulator: ``inject`` at ``t_s``, or
+    a list of (t_s, inject)."""
 
     name = "keys+fault"
 
-    def __init__(self, keys, t_s, inject):
-        self.keys, self.t_s, self.inject, self.done = keys, t_s, inject, False
+    def __init__(self, keys, t_s, inject=None):
+        self.keys = keys
+        self.pending = sorted(t_s, key=lambda e: e[0]) if inject is None else [(t_s, inject)]
 
     def poll(self, now_s):
-        if not self.done and now_s >= self.t_s:
-            self.inject()
-            self.done = True
+        while self.pending and now_s >= self.pending[0][0]:
+            self.pending.pop(0)[1]()
         return self.keys.poll(now_s)
 
 
@@ -183,3 +184,36 @@ def test_cartesian_mode_drives_forward_and_sideways():
     assert s["max_command"]["vx"] == pytest.approx(0.6)
     assert s["max_command"]["vy"] == pytest.approx(0.4)        # 4 presses of 0.1
     assert s["distance"]["forward_m"] > 0.05 and s["distance"]["lateral_m"] > 0.03
+
+
+def test_activate_after_a_fault_stands_up_again_and_deactivate_disarms():
+    """The gamepad's L1 as intents: activate, trot, a watchdog fault (command stream
+    stopped, then restored), activate again (arms, stands up), deactivate (disarmed)."""
+    from host_sdk.teleop.control import (ACTIVATE_TOGGLE, TROT_TOGGLE, VELOCITY_SET,
+                                         ScriptedInput)
+    script = [(0.0, ACTIVATE_TOGGLE, None), (2.0, TROT_TOGGLE, None)]
+    script += [(2.0 + 0.1 * i, VELOCITY_SET, (0.3, 0.0, 0.0)) for i in range(10)]
+    script += [(4.0, ACTIVATE_TOGGLE, None), (6.5, ACTIVATE_TOGGLE, None),
+               (7.0, TROT_TOGGLE, None)]
+    settings = TeleopSettings()
+    with LockstepSession(seed=0) as session:
+        faults = session.emulator.faults
+        src = FaultAt(ScriptedInput(script), [(2.5, faults.stop_host_stream),
+                                              (3.5, faults.resume_host_stream)])
+        d = TeleopDriver(session, src, settings=settings, start_active=False,
+                         status=StatusLine(enabled=False), record=True)
+        s = d.run()
+    tr = d.trace
+    assert at(tr, 2.3)["phase"] == "trot"
+    assert at(tr, 3.0)["phase"] == "fault" and "WATCHDOG" in str(s["events"])
+    assert at(tr, 3.9)["phase"] == "fault"                      # stays damped until asked
+    restand = first(tr, lambda r: r["phase"] == "stand", after=4.0)
+    assert restand["t_s"] == pytest.approx(4.0 + 1.5, abs=0.05)
+    assert restand["mode"] == "JOINT_PD" and restand["status"] & 1
+    assert at(tr, 6.4)["phase"] == "stand"
+    off = at(tr, 6.8)
+    assert off["phase"] == "inactive" and not off["status"] & 1 and off["mode"] == "DAMPING"
+    assert s["phase"] == "inactive" and s["fault"] is None
+    texts = [e for _, e in s["events"]]
+    assert texts.count("arming and standing up") == 2 and "deactivated: disarmed (damped)" \
+        in texts

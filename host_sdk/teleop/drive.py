@@ -30,9 +30,10 @@ import math
 import sys
 import time
 
+from host_sdk.client import Telemetry
 from host_sdk.errors import PupperError
-from host_sdk.locomotion import (GaitParams, LegOdometry, LocomotionError, _command_for,
-                                 roll_pitch_yaw, run_trot, status_names)
+from host_sdk.locomotion import (GaitParams, LegOdometry, _command_for, roll_pitch_yaw,
+                                 run_trot, status_names)
 from host_sdk.planner import GaitConfig, TrotPlanner
 from host_sdk.teleop.control import TeleopController, TeleopSettings
 
@@ -152,7 +153,9 @@ class TeleopDriver:
     planner limits); ``start_active``: stand up at once (keyboard) or wait for an activate
     intent (gamepad L1); ``status``: a ``StatusLine`` (None: none); ``view``: an object
     with ``publish_telemetry(telemetry, commanded=None, ground_truth=None)`` (the live
-    view), fed every ``view_every`` periods; ``pace``: sleep to keep simulated time at the
+    view), fed every ``view_every`` periods with a ``host_sdk.Telemetry``, the commanded
+    ``{"vx", "vy", "yaw_rate", "foot_targets"}`` (4 x (x, y, z) m, body frame; None while
+    standing up) and the emulator's ``PlantState`` (None on a robot); ``pace``: sleep to keep simulated time at the
     wall clock (lockstep emulator driven by a person); ``record``: keep ``trace``, one
     dict per period (time, phase, command, target, dead-man, estimates, ground-truth pose,
     body pose, firmware mode and status); ``max_seconds``: end after this
@@ -295,8 +298,14 @@ class TeleopDriver:
     def _publish(self, commanded_targets=True):
         if self.view is None or self.ticks % self.view_every:
             return
-        tele = getattr(getattr(self.session, "client", None), "telemetry", None)
-        telemetry = tele() if callable(tele) else self.sample
+        client = getattr(self.session, "client", None)
+        if client is not None:
+            telemetry = client.telemetry()
+        else:      # the lockstep emulator's wire message, typed as the SDK types it
+            msg = self.session.host.telemetry
+            if msg is None:
+                return
+            telemetry = Telemetry(msg, time.monotonic(), time.time_ns())
         c = self.controller.command
         commanded = None
         if commanded_targets and self.output is not None:
@@ -543,5 +552,4 @@ def run_teleop(session, source, **kwargs):
     return TeleopDriver(session, source, **kwargs).run()
 
 
-__all__ = ["TeleopDriver", "run_teleop", "StatusLine", "Pacer", "VelocityEstimate",
-           "LocomotionError"]
+__all__ = ["TeleopDriver", "run_teleop", "StatusLine", "Pacer", "VelocityEstimate"]

@@ -20,7 +20,8 @@ from host_sdk.teleop.control import (HEIGHT_STEP, INPUT_LOST, QUIT, STOP, TROT_T
 
 ESCAPE_WAIT_S = 0.05   # a lone Esc: no byte of a sequence follows within this time
 
-# key name -> (intent kind, value builder(settings)) ; velocity values are unit steps
+# key name -> (intent kind, unit value): velocity steps are scaled by key_step_m_s /
+# key_yaw_step_rad_s, height steps by height_step_m (``key_intents``)
 KEYMAP = {
     "w": (VELOCITY_STEP, (1, 0, 0)), "s": (VELOCITY_STEP, (-1, 0, 0)),
     "a": (VELOCITY_STEP, (0, 1, 0)), "d": (VELOCITY_STEP, (0, -1, 0)),
@@ -43,8 +44,8 @@ class KeyDecoder:
 
     Escape sequences (CSI ``ESC [ ... final`` and SS3 ``ESC O x``) may arrive split over
     reads: an incomplete one is kept until more bytes come or ``flush()`` declares the
-    ``ESC`` a key of its own. Unknown sequences and bytes decode to None-free names
-    (``"csi:..."``, ``"0x.."``) that the key map ignores.
+    ``ESC`` a key of its own. Unknown sequences and bytes decode to names the key map
+    ignores (``"csi:1;5A"`` for Ctrl+Up, ``"0x07"``).
     """
 
     def __init__(self):
