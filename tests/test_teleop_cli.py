@@ -162,3 +162,21 @@ def test_sighup_while_walking_stops_stands_and_ends(tmp_path):
     lost = next(i for i, e in enumerate(texts) if e.startswith("input lost: terminal"))
     assert texts.index("trot on") < lost < texts.index("stand")
     assert texts[-1].startswith("input lost (")            # ended because of it
+
+
+def test_nothing_of_teleop_in_the_sdk_core_and_evdev_only_for_the_gamepad():
+    code = ("import sys, host_sdk, host_sdk.client\n"
+            "assert 'host_sdk.teleop' not in sys.modules\n"
+            "import host_sdk.teleop, host_sdk.teleop.gamepad, host_sdk.cli\n"
+            "host_sdk.cli.build_parser()\n"
+            "assert 'evdev' not in sys.modules, 'evdev imported eagerly'\n"
+            "from host_sdk.teleop.gamepad import GamepadMap\n"
+            "GamepadMap()\n"
+            "assert 'evdev' in sys.modules\n")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=120)
+    if p.returncode and "No module named 'evdev'" in p.stderr:
+        pytest.skip("evdev not installed")
+    assert p.returncode == 0, p.stderr

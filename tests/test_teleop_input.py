@@ -324,3 +324,22 @@ def test_gamepad_map_override_from_json(tmp_path):
         with pytest.raises(InvalidCommand) as e:
             GamepadMap.load(str(p))
         assert e.value.field == field and str(p) in str(e.value)
+
+
+def test_a_lost_quit_only_terminal_does_not_stop_the_gamepad():
+    r, w = os.pipe()
+    try:
+        term = KeyboardInput(TeleopSettings(), fd=r, watch_sighup=False, quit_only=True)
+        drive = C.ScriptedInput([(0.0, C.VELOCITY_SET, (0.3, 0.0, 0.0)),
+                                 (1.0, C.VELOCITY_SET, (0.2, 0.0, 0.0))], quit_at_end=False)
+        both = C.CombinedInput([drive, term])
+        os.write(w, b"w")                       # not a quit key: ignored
+        assert [i.kind for i in both.poll(0.0)] == [C.VELOCITY_SET]
+        os.close(w)
+        w = None
+        assert [i.kind for i in both.poll(1.0)] == [C.VELOCITY_SET]   # no INPUT_LOST
+        assert term.lost and both.lost is None                        # the pad is alive
+    finally:
+        if w is not None:
+            os.close(w)
+        os.close(r)

@@ -139,7 +139,8 @@ class KeyboardInput(InputSource):
     (``IXON``), CR kept as CR; restored by ``close()``. A pipe or file works too (bytes read
     as keys, end of file = input lost). ``watch_sighup``: SIGHUP (the terminal closed)
     becomes ``INPUT_LOST`` instead of killing the process. ``quit_only``: only the quit
-    keys count (the terminal next to a gamepad).
+    keys count, and losing the terminal is no ``INPUT_LOST`` (the terminal next to a
+    gamepad: the gamepad keeps driving; ``lost`` still says it is gone).
     """
 
     name = "keyboard"
@@ -200,7 +201,7 @@ class KeyboardInput(InputSource):
             return []
         if self._hup:
             self.lost = "terminal closed (SIGHUP)"
-            return [Intent(now_s, INPUT_LOST, self.lost)]
+            return [] if self.quit_only else [Intent(now_s, INPUT_LOST, self.lost)]
         keys = []
         while True:
             data = self._read(0.0)
@@ -216,7 +217,7 @@ class KeyboardInput(InputSource):
         if self.quit_only:
             keys = [k for k in keys if KEYMAP.get(k, (None,))[0] == QUIT]
         out = key_intents(keys, now_s, self.settings)
-        if self.lost is not None:
+        if self.lost is not None and not self.quit_only:
             out.append(Intent(now_s, INPUT_LOST, self.lost))
         return out
 
