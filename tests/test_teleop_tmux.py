@@ -65,8 +65,8 @@ def truth_vx(status):
 
 def test_keyboard_teleop_in_a_terminal_moves_forward_and_stops(tmp_path):
     summary = tmp_path / "summary.json"
-    cmd = ("env -u COLUMNS -u LINES PYTHONPATH=%s %s -m host_sdk.cli teleop --port sim --summary %s; "
-           "echo EXITED $?; stty -a | tr ' ' '\\n' | grep -x -e icanon -e -icanon -e echo "
+    cmd = ("env -u COLUMNS -u LINES PYTHONPATH=%s %s -m host_sdk.cli teleop --port sim "
+           "--summary %s; echo EXITED $?; stty -a | tr ' ' '\\n' | grep -x -e icanon -e -icanon -e echo "
            "-e -echo | tr '\\n' ' '; echo; sleep 120" % (ROOT, sys.executable, summary))
     pane = Pane(cmd, tmp_path)
     try:

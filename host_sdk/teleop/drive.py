@@ -155,13 +155,17 @@ class TeleopDriver:
     with ``publish_telemetry(telemetry, commanded=None, ground_truth=None)`` (the live
     view), fed every ``view_every`` periods with a ``host_sdk.Telemetry``, the commanded
     ``{"vx", "vy", "yaw_rate", "foot_targets"}`` (4 x (x, y, z) m, body frame; None while
-    standing up) and the emulator's ``PlantState`` (None on a robot); ``pace``: sleep to keep simulated time at the
-    wall clock (lockstep emulator driven by a person); ``record``: keep ``trace``, one
-    dict per period (time, phase, command, target, dead-man, estimates, ground-truth pose,
-    body pose, firmware mode and status); ``max_seconds``: end after this
-    much teleop time (None: until quit); ``link_timeout_s``: telemetry older than this is
-    a lost link; ``lost_exit_s``: with every input lost, end this long after the robot
-    stands.
+    standing up) and the emulator's ``PlantState`` (None on a robot); ``pace``: sleep to
+    keep simulated time at the wall clock (the lockstep emulator driven by a person);
+    ``max_seconds``: end after this much teleop time (None: until quit);
+    ``link_timeout_s``: telemetry older than this is a lost link; ``lost_exit_s``: with
+    every input lost, end this long after the robot stands; ``help_line``: the status
+    block's last line (default: the keys); ``record``: keep ``trace``, one dict per period
+    (time at its end, phase, command, target, dead-man, estimates, ground-truth pose, body
+    pose, firmware mode and status).
+
+    Time is the loop's own clock, ``ticks * dt`` (the sessions' clocks restart when they
+    arm); intents are stamped with it.
     """
 
     def __init__(self, session, source, mode=None, gait=None, settings=None,
