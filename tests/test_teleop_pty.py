@@ -106,3 +106,50 @@ def test_teleop_over_the_emulators_pty_moves_forward_and_stops(tmp_path):
     assert any(line.startswith("measured vx=+0.") and not line.startswith("measured vx=+0.00")
                for line in text.splitlines()), text
     assert "firmware JOINT_PD armed" in text
+
+
+def test_link_lost_mid_walk_shows_the_fault_and_exits_on_quit(tmp_path):
+    """The emulator (the robot's side of the link) dies while walking: the status block
+    shows the lost link, teleop stops commanding and exits with 1 when asked to quit."""
+    serve = subprocess.Popen([sys.executable, "-m", "host_sdk.cli", "sim", "serve", "--seed",
+                              "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT,
+                             env=_env())
+    teleop = None
+    try:
+        r, _, _ = select.select([serve.stdout], [], [], 60)
+        assert r, "pupper sim serve printed nothing"
+        pty = serve.stdout.readline().decode().split(":", 1)[1].strip()
+        summary = tmp_path / "summary.json"
+        teleop = subprocess.Popen(
+            [sys.executable, "-m", "host_sdk.cli", "teleop", "--port", pty, "--timeout", "10",
+             "--summary", str(summary)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, cwd=ROOT, env=_env())
+        out = Lines(teleop)
+        out.wait_for("] standing", 90)
+        teleop.stdin.write(b"t")
+        teleop.stdin.flush()
+        for _ in range(10):
+            teleop.stdin.write(b"w")
+            teleop.stdin.flush()
+            out.pump(0.1)
+        serve.kill()                                  # the link's far end is gone
+        serve.wait()
+        fault = out.wait_for("robot damped (DISARM)", 30)
+        assert "FAULT: link" in out.lines[fault], out.lines[fault]
+        out.wait_for("robot damped. Quit: Esc / Ctrl-C", 30)   # the status block says so
+        teleop.stdin.write(b"\x1b")
+        teleop.stdin.flush()
+        teleop.communicate(timeout=60)
+    finally:
+        for p in (teleop, serve):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    assert teleop.returncode == 1
+    d = json.loads(summary.read_text())
+    assert d["phase"] == "fault" and d["fault"].startswith("link")
+    assert d["command"] == [0.0, 0.0, 0.0]
