@@ -40,6 +40,8 @@ def test_bad_arguments_are_refused_naming_them(argv, message, capsys):
 
 def test_view_without_the_view_module_is_a_clear_error(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "host_sdk.view", None)    # import fails
+    import host_sdk
+    monkeypatch.delattr(host_sdk, "view", raising=False)
     assert cli_main(["teleop", "--port", "sim", "--view"]) == 1
     assert "--view needs the live view (host_sdk.view" in capsys.readouterr().err
 
@@ -72,6 +74,8 @@ def test_view_is_fed_telemetry_commands_and_ground_truth(monkeypatch, tmp_path, 
     mod.add_view_arguments = add_view_arguments
     mod.open_view_from_args = open_view_from_args
     monkeypatch.setitem(sys.modules, "host_sdk.view", mod)
+    import host_sdk
+    monkeypatch.setattr(host_sdk, "view", mod, raising=False)   # if the real one was imported
     summary = tmp_path / "s.json"
     rc = cli_main(["teleop", "--port", "sim", "--input", "gamepad", "--replay", FIXTURE,
                    "--view", "--quiet", "--seconds", "3.5", "--summary", str(summary)])
@@ -84,9 +88,12 @@ def test_view_is_fed_telemetry_commands_and_ground_truth(monkeypatch, tmp_path, 
     assert isinstance(tele, Telemetry) and tele.mode_name == "JOINT_PD"
     assert len(tele.q) == 12 and len(tele.quat) == 4
     assert set(commanded) == {"vx", "vy", "yaw_rate", "foot_targets"}
-    assert len(commanded["foot_targets"]) == 4 and len(commanded["foot_targets"][0]) == 3
+    feet = commanded["foot_targets"]                 # 12 floats, FR FL BR BL x y z
+    assert len(feet) == 12 and all(-0.2 < feet[3 * leg + 2] < -0.05 for leg in range(4))
+    assert feet[0] > 0 and feet[1] < 0 and feet[4] > 0 and feet[6] < 0   # FR front right...
     assert commanded["vx"] > 0.3                 # the recorded stick is forward at 3.5 s
-    assert truth is not None and len(truth.base_pos) == 3
+    assert set(truth) >= {"base_pos", "base_quat", "base_lin_vel"}
+    assert len(truth["base_pos"]) == 3 and len(truth["base_quat"]) == 4
     d = json.loads(summary.read_text())
     assert d["input"] == "gamepad (replay)" and d["distance"]["forward_m"] > 0.05
 
@@ -180,3 +187,27 @@ def test_nothing_of_teleop_in_the_sdk_core_and_evdev_only_for_the_gamepad():
     if p.returncode and "No module named 'evdev'" in p.stderr:
         pytest.skip("evdev not installed")
     assert p.returncode == 0, p.stderr
+
+
+def test_the_real_live_view_takes_what_teleop_publishes():
+    """With ``host_sdk.view`` and foxglove-sdk installed: a real ``LiveView`` (any free
+    port) fed by the teleop loop publishes frames and never fails (a failure would switch
+    the view off with a 'view error' event)."""
+    view_mod = pytest.importorskip("host_sdk.view")
+    pytest.importorskip("foxglove")
+    from host_sdk.locomotion import LockstepSession
+    from host_sdk.teleop import StatusLine, TeleopDriver, TeleopSettings
+    from host_sdk.teleop.gamepad import ReplayGamepad, load_recording
+    pytest.importorskip("evdev")
+    settings = TeleopSettings()
+    view = view_mod.LiveView(port=0, max_rate_hz=None)
+    try:
+        with LockstepSession(seed=0) as session:
+            d = TeleopDriver(session, ReplayGamepad(settings, load_recording(FIXTURE)),
+                             settings=settings, start_active=False, view=view,
+                             status=StatusLine(enabled=False), max_seconds=3.5)
+            s = d.run()
+    finally:
+        view.close()
+    assert d.view is view, [e for e in s["events"] if "view" in e[1]]
+    assert view.published >= 3.5 / 0.02 - 5          # every 2nd period of 10 ms

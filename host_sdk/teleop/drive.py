@@ -82,6 +82,10 @@ class StatusLine:
         self._shown = 0
         self._next_s = None
 
+    def due(self, now_s):
+        """True when ``show`` would draw now (callers skip building the lines otherwise)."""
+        return self.enabled and (self._next_s is None or now_s >= self._next_s)
+
     def show(self, now_s, lines, force=False):
         self.lines = list(lines)
         if not self.enabled:
@@ -154,8 +158,9 @@ class TeleopDriver:
     intent (gamepad L1); ``status``: a ``StatusLine`` (None: none); ``view``: an object
     with ``publish_telemetry(telemetry, commanded=None, ground_truth=None)`` (the live
     view), fed every ``view_every`` periods with a ``host_sdk.Telemetry``, the commanded
-    ``{"vx", "vy", "yaw_rate", "foot_targets"}`` (4 x (x, y, z) m, body frame; None while
-    standing up) and the emulator's ``PlantState`` (None on a robot); ``pace``: sleep to
+    ``{"vx", "vy", "yaw_rate", "foot_targets"}`` (12 floats: 4 feet x (x, y, z) m, body
+    frame; None while standing up) and the emulator's ground truth (``host_sdk.scene.
+    ground_truth_of`` of its ``PlantState``; None on a robot); ``pace``: sleep to
     keep simulated time at the wall clock (the lockstep emulator driven by a person);
     ``max_seconds``: end after this much teleop time (None: until quit);
     ``link_timeout_s``: telemetry older than this is a lost link; ``lost_exit_s``: with
@@ -314,10 +319,14 @@ class TeleopDriver:
         commanded = None
         if commanded_targets and self.output is not None:
             commanded = {"vx": c[0], "vy": c[1], "yaw_rate": c[2],
-                         "foot_targets": [list(p) for p in self.output.foot_positions]}
+                         "foot_targets": [v for p in self.output.foot_positions for v in p]}
         try:
+            ground_truth = None
+            if self._ground_state is not None:
+                from host_sdk.scene import ground_truth_of   # the view's own (it imports it)
+                ground_truth = ground_truth_of(self._ground_state)
             self.view.publish_telemetry(telemetry, commanded=commanded,
-                                        ground_truth=self._ground_state)
+                                        ground_truth=ground_truth)
         except Exception as e:   # the view must never stop the robot's loop
             self._event("view error (view closed): %s" % e)
             self.view = None
@@ -385,7 +394,7 @@ class TeleopDriver:
         return lines
 
     def _show(self, force=False):
-        if self.status is not None:
+        if self.status is not None and (force or self.status.due(self.t_s)):
             self.status.show(self.t_s, self.status_lines(), force=force)
 
     # -- phases --------------------------------------------------------------------------
