@@ -66,8 +66,9 @@ def truth_vx(status):
 def test_keyboard_teleop_in_a_terminal_moves_forward_and_stops(tmp_path):
     summary = tmp_path / "summary.json"
     cmd = ("env -u COLUMNS -u LINES PYTHONPATH=%s %s -m host_sdk.cli teleop --port sim "
-           "--summary %s; echo EXITED $?; stty -a | tr ' ' '\\n' | grep -x -e icanon -e -icanon -e echo "
-           "-e -echo | tr '\\n' ' '; echo; sleep 120" % (ROOT, sys.executable, summary))
+           "--summary %s; echo EXITED $?; echo MODES $(stty -a | tr ' ;' '\\n\\n' | "
+           "grep -x -e icanon -e -icanon -e echo -e -echo | tr '\\n' ' ') END; sleep 120"
+           % (ROOT, sys.executable, summary))
     pane = Pane(cmd, tmp_path)
     try:
         pane.wait_for(lambda s, st: st.startswith("stand "), 120, "standing status line")
@@ -95,11 +96,11 @@ def test_keyboard_teleop_in_a_terminal_moves_forward_and_stops(tmp_path):
         assert re.search(r"link: \d+ frames, 0 CRC errors, gaps \d+ host / \d+ firmware, "
                          r"last \d+ ms ago", screen)
         pane.keys("Escape")
-        screen = pane.wait_for(lambda s, st: "EXITED" in s, 60, "exit")
+        screen = pane.wait_for(lambda s, st: re.search(r"MODES .* END", s), 60, "exit")
     finally:
         pane.close()
     assert "EXITED 0" in screen
-    modes = screen.split("EXITED 0", 1)[1].split()
+    modes = re.search(r"MODES (.*) END", screen).group(1).split()
     assert "icanon" in modes and "echo" in modes            # the terminal mode restored
     d = json.loads(summary.read_text())
     assert d["input"] == "keyboard" and d["session"] == "lockstep"
