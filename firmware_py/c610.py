@@ -11,9 +11,8 @@ Twelve motors on two buses: bus 0 carries FR, FL (joints 0..5 = ESC ids 1..6), b
 BL (joints 6..11 = ESC ids 1..6); ``robot.joint_bus`` / ``robot.joint_esc_id``.
 
 Joint angle mapping (the emulator is its exact inverse): unwrapping starts at the first
-sample's rotor count and follows whole rotor turns by the shortest step between samples
-(a step of more than half a turn is taken the other way round). With ``total`` the
-unwrapped rotor count::
+sample's rotor count and follows whole rotor turns by prediction (below). With ``total``
+the unwrapped rotor count::
 
     theta = total * 2 pi / (8192 * 36)        output angle, motor direction (rad)
     q     = DIRECTION_SIGNS[j] * theta - zero_offset[j]
@@ -22,6 +21,41 @@ unwrapped rotor count::
 
 and a joint-side current command i is sent as the set-point sign * i * 1000 mA, rounded
 half away from zero and clamped to +/-10000.
+
+Turn count across feedback gaps. A frame gives the rotor angle only modulo one turn, so
+the unwrapper predicts the rotor's displacement since the joint's previous frame from the
+two frames' speeds and the time between the ticks that decoded them (``now_us``, integer
+microseconds modulo 2^30), ``p = mean(rpm) * dt``, and takes the whole turn that puts the
+measured displacement nearest to ``p``. The prediction's error is bounded by
+
+    u = ACCEL_MAX * dt^2 / 4  +  max|rpm| * JITTER_US  +  2 counts
+
+(rotor counts): with the rotor acceleration bounded by ``ACCEL_MAX`` and both end speeds
+known, the displacement lies within ``a dt^2 / 4`` of the trapezoid ``p``; each frame may
+wait up to one tick in the receive queue, so ``dt`` is known to ``JITTER_US``; 2 counts
+cover the quantisation. On a gap (``dt > GAP_US``): ``u >= 4096`` (half a rotor turn: two
+turns fit the data) marks the joint's turn count lost (``lost_new``, ``turn_lost``);
+otherwise a measured displacement more than ``u`` off ``p`` (the data contradicts the
+bounds; the nearest turn is still taken) counts in ``turn_ambiguous``. With the defaults a
+gap is lost after 8.3 ms at rest and after about 5 ms at 60 rad/s. ``ACCEL_MAX`` is an
+output-side bound: the actuator's 3.2 Nm negative-work peak plus as much again of external
+load (ground reaction, impacts) over the reflected rotor inertia, 1.3e-3 kg m^2 (36^2 times
+the M2006 rotor's 1.0e-6 kg m^2; links only add inertia): 4.9e3, rounded up to 5000 rad/s^2.
+
+Stuck encoder. While a motor's count stays exactly the same, every frame narrows the band
+of constant external loads consistent with it: with the measured current i (mA) the load
+lies within ``i +/- (STUCK_BAND0_MA + 0.556 |i|)``, twice the sliding friction of the
+paper's model (0.021 Nm + 10 |tau_m|, as a holding stiction bound) in current units, plus
+131 mA of measurement margin. Once the band is empty (the torque changed by more than
+friction can hold against a constant load) and the count still has not changed
+``STUCK_CONFIRM_US`` later (a healthy rotor whose load followed the torque - a stance
+leg, a closed chain through the ground - breaks away within a few ms of that), or a speed
+reading of ``STUCK_RPM`` or more with the count standing for ``STUCK_MIN_US``, the joint is
+marked stuck (``stuck``) and its turn count lost (the rotor moved unseen).
+
+Feedback accounting per bus: ``fb_received`` (frames decoded) and ``fb_missing`` (on a
+gap, ``round(dt / 1 ms) - 1`` frames; a second frame of a motor in the same tick takes
+back one, since it was late, not lost).
 """
 import math
 import struct
@@ -47,14 +81,27 @@ GEAR = robot.GEAR_RATIO
 RAD_PER_COUNT = 2.0 * math.pi / (COUNTS * GEAR)      # output rad per rotor count
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0 / GEAR          # output rad/s per rotor rpm
 
-# CPython has precompiled structs (one C call decodes a feedback frame, packs a command
-# frame); MicroPython has not, and keeps its native byte-indexing loops.
-try:
-    _S_FB = struct.Struct(">Hhh")
-    _S_CMD = struct.Struct(">hhhh")
-except AttributeError:
-    _S_FB = _S_CMD = None
-_StructError = getattr(struct, "error", ValueError)
+_TIME_MASK = const(0x3FFFFFFF)
+
+# Turn count across gaps (module doc). ACCEL_MAX is output-side; _ACCEL_DIV turns dt_us^2
+# into rotor counts of ACCEL_MAX * dt^2 / 4; a rotor at 1 rpm moves one count per 7324 us.
+ACCEL_MAX_RAD_S2 = 5000.0
+GAP_US = const(1500)             # a longer time between two frames of a motor is a gap
+GAP_MAX_US = const(16000)        # (beyond any gap whose turn can be determined)
+JITTER_US = const(1000)          # a frame waits up to one tick in the receive queue
+US_PER_RPM_COUNT = const(7324)   # 60e6 / 8192
+_ACCEL_DIV = const(17044)
+_QUANT_COUNTS = const(2)
+# Stuck encoder (module doc).
+STUCK_MIN_US = const(10000)
+STUCK_CONFIRM_US = const(20000)
+STUCK_RPM = const(300)           # 0.87 rad/s at the output: >= 40 counts per ms
+STUCK_BAND0_MA = const(300)      # 2 * 0.021 Nm / (36 * 0.0069 Nm/A) = 169 mA, + 131 mA
+_STUCK_BAND_K = const(569)       # / 1024: 0.556 = 2 * 10 * 0.0069 / (36 * 0.0069)
+_BAND_OPEN = const(1000000)
+
+assert abs(_ACCEL_DIV - 4e12 / (ACCEL_MAX_RAD_S2 * COUNTS * GEAR / (2.0 * math.pi))) < 1.0
+assert abs(US_PER_RPM_COUNT - 60e6 / COUNTS) < 0.5
 
 
 def command_id(esc_id):
@@ -89,44 +136,6 @@ def pack_feedback(angle, rpm, current_ma):
     return struct.pack(">Hhhh", angle % COUNTS, rpm, current_ma, 0)
 
 
-class Unwrapper:
-    """Unwrapped rotor count of one motor from its 0..8191 samples (see module doc)."""
-
-    def __init__(self):
-        self.total = 0
-        self.last = 0
-        self.seen = False
-
-    def update(self, count):
-        if self.seen:
-            d = count - self.last
-            if d > _HALF:
-                d -= COUNTS
-            elif d < -_HALF:
-                d += COUNTS
-            self.total += d
-        else:
-            self.total = count
-            self.seen = True
-        self.last = count
-        return self.total
-
-    def reset(self):
-        self.seen = False
-        self.total = 0
-        self.last = 0
-
-
-class _OneFrame:
-    def __init__(self, can_id, data):
-        self.frame = (can_id, data)
-
-    def recv(self):
-        f = self.frame
-        self.frame = None
-        return f
-
-
 class MotorArray:
     """State of the 12 motors from their feedback frames, and their command frames.
 
@@ -134,6 +143,12 @@ class MotorArray:
     (A), ``seen`` (1 once a frame arrived), ``total`` (unwrapped rotor counts), ``frames``
     (frames read, all joints). ``fresh`` is a bit mask of joints that reported since the last
     ``take_fresh()``. ``zero_offset`` is a list the configuration owns (read each frame).
+    ``now_us`` is the clock of the tick that decodes (the core sets it each tick).
+
+    Monitors (module doc): ``turn_lost`` mask of joints whose turn count is lost (until
+    ``rehome``), ``lost_new`` / ``stuck`` masks of new events for the safety monitor (which
+    clears them), ``lost_us`` / ``stuck_us`` per joint the gap or frozen time that tripped,
+    ``turn_ambiguous`` ambiguous turn choices, ``fb_received`` / ``fb_missing`` per bus.
     """
 
     def __init__(self, zero_offset=None, signs=robot.DIRECTION_SIGNS):
@@ -151,79 +166,70 @@ class MotorArray:
         self.frames = 0
         self.fresh = 0
         self.unknown_frames = 0
+        self.now_us = 0
+        self.last_us = [0] * NJ
+        self.last_rpm = [0] * NJ
+        self.still_us = [0] * NJ         # time of the joint's last count change
+        self.band_lo = [-_BAND_OPEN] * NJ
+        self.band_hi = [_BAND_OPEN] * NJ
+        self.inconsistent_us = [-1] * NJ    # since when no constant load fits (-1: fits)
+        self.turn_lost = 0
+        self.lost_new = 0
+        self.stuck = 0
+        self.lost_us = [0] * NJ
+        self.stuck_us = [0] * NJ
+        self.turn_ambiguous = 0
+        self.fb_received = [0, 0]
+        self.fb_missing = [0, 0]
+        self._rx = [None] * 64
+        self._one = [None]
         self._sp = [0] * 6
         self.k_ma = [s * 1000.0 for s in self.signs]
 
     def feed(self, bus, can_id, data):
         """Apply one received frame; returns the joint index, or -1 if not a feedback
-        frame of a motor on this bus (counted in ``unknown_frames``). Same code path as
+        frame of a motor on this bus (counted in ``unknown_frames``). Same decoding as
         ``drain``."""
         before = self.unknown_frames
-        self.drain(bus, _OneFrame(can_id, data), 1)
+        one = self._one
+        one[0] = (can_id, data)
+        self._decode(bus, one, 1)
+        one[0] = None
         if self.unknown_frames != before:
             return -1
         return bus * MOTORS_PER_BUS + can_id - 0x201
 
-    @micropython.native
     def drain(self, bus, dev, limit):
         """Receive and apply up to ``limit`` frames from CAN bus object ``dev`` (bus index
-        ``bus``); returns the number of frames read. Same decoding as ``feed``."""
-        base = bus * 6
-        seen = self.seen
-        last = self.last
-        tot = self.total
-        qs = self.q
-        dqs = self.dq
-        cur = self.current
-        kq = self.k_q
-        kdq = self.k_dq
-        ki = self.k_i
-        zero = self.zero_offset
-        fresh = self.fresh
+        ``bus``, ``recv() -> (can_id, data) | None``); returns the number of frames read."""
+        rx = self._rx
+        if limit > len(rx):
+            rx.extend([None] * (limit - len(rx)))
         n = 0
         while n < limit:
             fr = dev.recv()
             if fr is None:
                 break
+            rx[n] = fr
             n += 1
-            data = fr[1]
-            k = fr[0] - 0x201
-            if k < 0 or k >= 6 or len(data) < 6 or base + k >= 12:
-                self.unknown_frames += 1
-                continue
-            j = base + k
-            count = (data[0] << 8) | data[1]
-            rpm = (data[2] << 8) | data[3]
-            if rpm >= 0x8000:
-                rpm -= 0x10000
-            ma = (data[4] << 8) | data[5]
-            if ma >= 0x8000:
-                ma -= 0x10000
-            if seen[j]:
-                d = count - last[j]
-                if d > 4096:
-                    d -= 8192
-                elif d < -4096:
-                    d += 8192
-                total = tot[j] + d
-            else:
-                total = count
-                seen[j] = 1
-            tot[j] = total
-            last[j] = count
-            qs[j] = total * kq[j] - zero[j]
-            dqs[j] = rpm * kdq[j]
-            cur[j] = ma * ki[j]
-            fresh |= 1 << j
-        self.fresh = fresh
-        self.frames += n
+        if n:
+            self._decode(bus, rx, n)
+            for i in range(n):
+                rx[i] = None
+        return n
+
+    def apply_frames(self, bus, frames):
+        """Apply a sequence of received frames of CAN bus ``bus`` (oldest first, as a bus's
+        optional ``recv_many(limit)`` returns them); returns their number."""
+        n = len(frames)
+        if n:
+            self._decode(bus, frames, n)
         return n
 
     @micropython.native
-    def apply_frames(self, bus, frames):
-        """Apply a sequence of received frames of CAN bus ``bus`` (oldest first, as a bus's
-        optional ``recv_many(limit)`` returns them); returns their number. The same
-        decoding as ``drain`` (which takes the frames one ``recv()`` at a time)."""
+    def _decode(self, bus, frames, n):
+        """The one feedback decoder: frames[0:n] of bus ``bus`` at ``now_us`` (module doc:
+        mapping, turn prediction, stuck encoder, accounting)."""
         base = bus * 6
         seen = self.seen
         last = self.last
@@ -235,14 +241,22 @@ class MotorArray:
         kdq = self.k_dq
         ki = self.k_i
         zero = self.zero_offset
+        t_last = self.last_us
+        r_last = self.last_rpm
+        still = self.still_us
+        blo = self.band_lo
+        bhi = self.band_hi
+        inc = self.inconsistent_us
+        now = self.now_us
         fresh = self.fresh
-        n = 0
-        for fr in frames:
-            n += 1
+        bad = 0
+        missed = 0
+        for i in range(n):
+            fr = frames[i]
             data = fr[1]
             k = fr[0] - 0x201
             if k < 0 or k >= 6 or len(data) < 6 or base + k >= 12:
-                self.unknown_frames += 1
+                bad += 1
                 continue
             j = base + k
             count = (data[0] << 8) | data[1]
@@ -253,160 +267,94 @@ class MotorArray:
             if ma >= 0x8000:
                 ma -= 0x10000
             if seen[j]:
-                d = count - last[j]
-                if d > 4096:
-                    d -= 8192
-                elif d < -4096:
-                    d += 8192
-                total = tot[j] + d
+                dt = (now - t_last[j]) & 0x3FFFFFFF
+                r0 = r_last[j]
+                dp = dt if dt < 16000 else 16000                        # GAP_MAX_US
+                p = ((rpm + r0) >> 1) * dp // 7324                      # US_PER_RPM_COUNT
+                e = ((count - last[j] - p + 4096) & 8191) - 4096        # nearest turn
+                total = tot[j] + p + e
+                if dt > 1500:                                           # GAP_US: a gap
+                    a = rpm if rpm >= 0 else -rpm
+                    b = r0 if r0 >= 0 else -r0
+                    if b > a:
+                        a = b
+                    if dt >= 16000 or dt * dt // 17044 + a * 1000 // 7324 + 2 >= 4096:
+                        self.lost_new |= 1 << j
+                        self.turn_lost |= 1 << j
+                        self.lost_us[j] = dt if dt < 100000000 else 100000000
+                    else:
+                        u = dt * dt // 17044 + a * 1000 // 7324 + 2
+                        if e > u or e < -u:
+                            self.turn_ambiguous += 1
+                    missed += (dt + 500) // 1000 - 1
+                elif dt < 500:
+                    missed -= 1                  # (late, not lost: see fb_missing)
+                if count == last[j]:
+                    h = ma if ma >= 0 else -ma
+                    w = 300 + ((h * 569) >> 10)  # STUCK_BAND0_MA + 0.556 |i|
+                    lo = ma - w
+                    if lo > blo[j]:
+                        blo[j] = lo
+                    hi = ma + w
+                    if hi < bhi[j]:
+                        bhi[j] = hi
+                    s = (now - still[j]) & 0x3FFFFFFF
+                    if blo[j] > bhi[j]:
+                        if inc[j] < 0:
+                            inc[j] = now                 # no constant load fits from here
+                        elif ((now - inc[j]) & 0x3FFFFFFF) >= 20000 and s >= 10000:
+                            s = -s                       # (STUCK_CONFIRM_US, STUCK_MIN_US)
+                    if s < 0 or (s >= 10000 and (rpm >= 300 or rpm <= -300)):
+                        if s < 0:
+                            s = -s
+                        self.stuck |= 1 << j             # (STUCK_MIN_US, STUCK_RPM)
+                        self.stuck_us[j] = s
+                        self.lost_new |= 1 << j
+                        self.turn_lost |= 1 << j
+                        self.lost_us[j] = s
+                        still[j] = now
+                        blo[j] = -1000000
+                        bhi[j] = 1000000
+                        inc[j] = -1
+                else:
+                    still[j] = now
+                    blo[j] = -1000000
+                    bhi[j] = 1000000
+                    inc[j] = -1
             else:
                 total = count
                 seen[j] = 1
+                still[j] = now
             tot[j] = total
             last[j] = count
+            t_last[j] = now
+            r_last[j] = rpm
             qs[j] = total * kq[j] - zero[j]
             dqs[j] = rpm * kdq[j]
             cur[j] = ma * ki[j]
             fresh |= 1 << j
         self.fresh = fresh
         self.frames += n
-        return n
+        if bad:
+            self.unknown_frames += bad
+        if bus < 2:
+            self.fb_received[bus] += n - bad
+            if missed:
+                m = self.fb_missing[bus] + missed
+                self.fb_missing[bus] = m if m > 0 else 0
 
-    def _drain_struct(self, bus, dev, limit):
-        """``drain`` for runtimes with ``struct.Struct`` (CPython): the same decoding,
-        one C call per frame."""
-        base = bus * 6
-        seen = self.seen
-        last = self.last
-        tot = self.total
-        qs = self.q
-        dqs = self.dq
-        cur = self.current
-        kq = self.k_q
-        kdq = self.k_dq
-        ki = self.k_i
-        zero = self.zero_offset
-        fresh = self.fresh
-        unpack = _S_FB.unpack_from
-        bad = _StructError
-        recv = dev.recv
-        kmax = 12 - base if base > 6 else 6       # ESC ids 1..6 on buses 0 and 1
-        n = 0
-        while n < limit:
-            fr = recv()
-            if fr is None:
-                break
-            n += 1
-            data = fr[1]
-            k = fr[0] - 0x201
-            if k < 0 or k >= kmax:
-                self.unknown_frames += 1
-                continue
-            j = base + k
-            try:
-                count, rpm, ma = unpack(data)
-            except bad:                # shorter than 6 bytes
-                self.unknown_frames += 1
-                continue
-            except TypeError:          # not a buffer (a list of byte values)
-                if len(data) < 6:
-                    self.unknown_frames += 1
-                    continue
-                count = (data[0] << 8) | data[1]
-                rpm = (data[2] << 8) | data[3]
-                if rpm >= 0x8000:
-                    rpm -= 0x10000
-                ma = (data[4] << 8) | data[5]
-                if ma >= 0x8000:
-                    ma -= 0x10000
-            if seen[j]:
-                d = count - last[j]
-                if d > 4096:
-                    d -= 8192
-                elif d < -4096:
-                    d += 8192
-                total = tot[j] + d
-            else:
-                total = count
-                seen[j] = 1
-            tot[j] = total
-            last[j] = count
-            qs[j] = total * kq[j] - zero[j]
-            dqs[j] = rpm * kdq[j]
-            cur[j] = ma * ki[j]
-            fresh |= 1 << j
-        self.fresh = fresh
-        self.frames += n
-        return n
-
-    def _apply_frames_struct(self, bus, frames):
-        """``apply_frames`` for runtimes with ``struct.Struct`` (CPython), decoding as
-        ``_drain_struct``."""
-        base = bus * 6
-        seen = self.seen
-        last = self.last
-        tot = self.total
-        qs = self.q
-        dqs = self.dq
-        cur = self.current
-        kq = self.k_q
-        kdq = self.k_dq
-        ki = self.k_i
-        zero = self.zero_offset
-        fresh = self.fresh
-        unpack = _S_FB.unpack_from
-        bad = _StructError
-        kmax = 12 - base if base > 6 else 6
-        n = 0
-        for fr in frames:
-            n += 1
-            data = fr[1]
-            k = fr[0] - 0x201
-            if k < 0 or k >= kmax:
-                self.unknown_frames += 1
-                continue
-            j = base + k
-            try:
-                count, rpm, ma = unpack(data)
-            except bad:
-                self.unknown_frames += 1
-                continue
-            except TypeError:
-                if len(data) < 6:
-                    self.unknown_frames += 1
-                    continue
-                count = (data[0] << 8) | data[1]
-                rpm = (data[2] << 8) | data[3]
-                if rpm >= 0x8000:
-                    rpm -= 0x10000
-                ma = (data[4] << 8) | data[5]
-                if ma >= 0x8000:
-                    ma -= 0x10000
-            if seen[j]:
-                d = count - last[j]
-                if d > 4096:
-                    d -= 8192
-                elif d < -4096:
-                    d += 8192
-                total = tot[j] + d
-            else:
-                total = count
-                seen[j] = 1
-            tot[j] = total
-            last[j] = count
-            qs[j] = total * kq[j] - zero[j]
-            dqs[j] = rpm * kdq[j]
-            cur[j] = ma * ki[j]
-            fresh |= 1 << j
-        self.fresh = fresh
-        self.frames += n
-        return n
-
-    _drain_index = drain
-    _apply_frames_index = apply_frames
-    if _S_FB is not None:
-        drain = _drain_struct
-        apply_frames = _apply_frames_struct
+    def rehome(self, zero_offset):
+        """A new zero offset per joint (the configuration's list): joints whose offset
+        changed are re-homed, and their lost turn count is cleared; q follows."""
+        old = self.zero_offset
+        lost = self.turn_lost
+        if lost:
+            for j in range(NJ):
+                if (lost >> j) & 1 and zero_offset[j] != old[j]:
+                    lost &= ~(1 << j)
+            self.turn_lost = lost
+        self.zero_offset = zero_offset
+        self.requalify()
 
     def requalify(self):
         """Recompute q after a zero-offset change (no new frame needed)."""

@@ -195,6 +195,7 @@ class Core:
         self.config_error = config_error
         self.motors = c610.MotorArray(cfg.zero_offset)
         self.safety = safety.Safety(cfg)
+        self.safety.motors = self.motors       # (ARM reads the lost turn counts)
         if config_error is not None:
             self.safety.latch(safety.STATUS_CONFIG_ERROR)
         self.estimator = Mahony()
@@ -213,6 +214,7 @@ class Core:
         self._c_c0 = [0.0] * NJ
         self._tele_left = 0
         self._tick_us_max = 0
+        self._fb_counts = [0] * 5
 
     # ---- public state -------------------------------------------------------------
     @property
@@ -282,7 +284,9 @@ class Core:
         sfty.tick = n
         motors = self.motors
 
-        # 1. CAN feedback (a bus with recv_many hands over its frames in one call)
+        # 1. CAN feedback (a bus with recv_many hands over its frames in one call); the
+        # decoder times each joint's frames by this tick's clock (turn prediction)
+        motors.now_us = now_us
         b = 0
         many = self._recv_many
         for bus in self.buses:
@@ -407,9 +411,15 @@ class Core:
     def _send_telemetry(self):
         s = self.safety
         m = self.motors
+        f = self._fb_counts
+        f[0] = m.turn_ambiguous
+        f[1] = m.fb_received[0]
+        f[2] = m.fb_received[1]
+        f[3] = m.fb_missing[0]
+        f[4] = m.fb_missing[1]
         self.link.send_telemetry_state(self.tick_count, self.now_us, s.mode, s.status, m.q, m.dq,
                                        m.current, self.tau, self.estimator.q, self._imu,
-                                       self._tick_us_max)
+                                       self._tick_us_max, f)
         self._tick_us_max = 0
 
     # ---- link handler ---------------------------------------------------------------
@@ -467,8 +477,7 @@ class Core:
         self.config = new
         self.safety.config = new
         self.safety.refresh_limits()
-        self.motors.zero_offset = new.zero_offset
-        self.motors.requalify()
+        self.motors.rehome(new.zero_offset)     # (a changed offset re-homes its joint)
         if self._tele_left > new.telemetry_decimation:
             self._tele_left = new.telemetry_decimation
 

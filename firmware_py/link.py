@@ -97,7 +97,7 @@ class FrameWriter:
         return framing.FLAG_BYTES + framing.stuff(bytes(raw)) + framing.FLAG_BYTES
 
 
-_TELEMETRY_FMT = "<IIBIH12f12f12f12f4f3f3fIIIIIIIH"
+_TELEMETRY_FMT = "<IIBIH12f12f12f12f4f3f3fIIIIIIIHI2I2I"
 _pack_into = struct.pack_into
 _crc32 = binascii.crc32
 # CPython: the whole TELEMETRY frame body in one precompiled pack (MicroPython has no
@@ -138,7 +138,8 @@ class TelemetryWriter:
 
     @micropython.native
     def encode(self, seq, tick, ts, mode, status, last_seq, q, dq, cur, tau, quat, imu, cnt):
-        """``imu`` = gyro xyz, accel xyz; ``cnt`` = the 7 rx counters + tick_us_max."""
+        """``imu`` = gyro xyz, accel xyz; ``cnt`` = the 7 rx counters, tick_us_max and the
+        5 feedback counters (turn_ambiguous, can_fb_received[2], can_fb_missing[2])."""
         raw = self.raw
         _pack_into("<BHIIBIH", raw, 0, self.id, seq, tick, ts, mode, status, last_seq)
         o = self.o_q
@@ -148,8 +149,8 @@ class TelemetryWriter:
             o += 48
         _pack_into("<10f", raw, o, quat[0], quat[1], quat[2], quat[3], imu[0], imu[1], imu[2],
                    imu[3], imu[4], imu[5])
-        _pack_into("<IIIIIIIH", raw, self.o_cnt, cnt[0], cnt[1], cnt[2], cnt[3], cnt[4], cnt[5],
-                   cnt[6], cnt[7])
+        _pack_into("<IIIIIIIHIIIII", raw, self.o_cnt, cnt[0], cnt[1], cnt[2], cnt[3], cnt[4],
+                   cnt[5], cnt[6], cnt[7], cnt[8], cnt[9], cnt[10], cnt[11], cnt[12])
         n = self.n
         _pack_into("<I", raw, n, _crc32(self.body) & 0xFFFFFFFF)
         if _stuff_into is not None:
@@ -220,7 +221,7 @@ class Link:
         self._pong = [0, 0, 0, 0]
         self._telemetry = FrameWriter(_C_TELEMETRY)
         self._tw = TelemetryWriter() if TelemetryWriter.FAST else None
-        self._cnt = [0] * 8
+        self._cnt = [0] * 13
 
     # ---- output -------------------------------------------------------------------
     def _write(self, frame):
@@ -268,8 +269,9 @@ class Link:
         self._write(self._telemetry.encode(self._next_seq(), values))
 
     def send_telemetry_state(self, tick, ts, mode, status, q, dq, cur, tau, quat, imu,
-                             tick_us_max):
-        """TELEMETRY of the given state and this link's counters (the 1 kHz path)."""
+                             tick_us_max, feedback):
+        """TELEMETRY of the given state and this link's counters (the 1 kHz path);
+        ``feedback``: turn_ambiguous, can_fb_received[0..1], can_fb_missing[0..1]."""
         st = self.stats
         c = self._cnt
         c[0] = st["frames"] & 0xFFFFFFFF
@@ -280,6 +282,11 @@ class Link:
         c[5] = self.rejected & 0xFFFFFFFF
         c[6] = self.seq_gaps & 0xFFFFFFFF
         c[7] = tick_us_max
+        c[8] = feedback[0] & 0xFFFFFFFF
+        c[9] = feedback[1] & 0xFFFFFFFF
+        c[10] = feedback[2] & 0xFFFFFFFF
+        c[11] = feedback[3] & 0xFFFFFFFF
+        c[12] = feedback[4] & 0xFFFFFFFF
         seq = self.tx_seq                     # (_next_seq and _write, inlined)
         self.tx_seq = (seq + 1) & 0xFFFF
         w = self._tw
@@ -297,14 +304,14 @@ class Link:
         self._write(self._telemetry.encode(seq, v))
 
     def _send_telemetry_state_struct(self, tick, ts, mode, status, q, dq, cur, tau, quat,
-                                     imu, tick_us_max):
+                                     imu, tick_us_max, feedback):
         """``send_telemetry_state`` for runtimes with ``struct.Struct`` (CPython): the same
         frame, packed, checked and stuffed here in one step (``TelemetryWriter._encode_struct``
         inlined)."""
         w = self._tw
         if w is None:                         # a schema this writer does not know
             self._send_telemetry_state_args(tick, ts, mode, status, q, dq, cur, tau, quat,
-                                            imu, tick_us_max)
+                                            imu, tick_us_max, feedback)
             return
         st = self.stats
         seq = self.tx_seq
@@ -316,7 +323,10 @@ class Link:
                                st["frames"] & 0xFFFFFFFF, st["crc_errors"] & 0xFFFFFFFF,
                                st["malformed"] & 0xFFFFFFFF, st["oversize"] & 0xFFFFFFFF,
                                st["unknown"] & 0xFFFFFFFF, self.rejected & 0xFFFFFFFF,
-                               self.seq_gaps & 0xFFFFFFFF, tick_us_max)
+                               self.seq_gaps & 0xFFFFFFFF, tick_us_max,
+                               feedback[0] & 0xFFFFFFFF, feedback[1] & 0xFFFFFFFF,
+                               feedback[2] & 0xFFFFFFFF, feedback[3] & 0xFFFFFFFF,
+                               feedback[4] & 0xFFFFFFFF)
         _S_CRC.pack_into(raw, w.n, _crc32(w.body) & 0xFFFFFFFF)
         # (framing.stuff and the flags, inlined: the buffer's own replace, which copies
         # once even where there is nothing to escape, and one bytes formatting)

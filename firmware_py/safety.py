@@ -56,7 +56,10 @@ STATUS_IMU_ERROR = const(256)
 STATUS_LEG_SATURATED = const(512)
 STATUS_CAN_TX_ERROR = const(1024)
 STATUS_CONFIG_ERROR = const(2048)
-FAULT_BITS = const(0xFFC)          # every bit above ARMED | ESTOP
+STATUS_TURN_COUNT_LOST = const(4096)
+STATUS_ENCODER_STUCK = const(8192)
+STATUS_CAN_LOSS = const(16384)
+FAULT_BITS = const(0x7FFC)         # every bit above ARMED | ESTOP
 
 ERR_OK = const(0)
 ERR_WRONG_STATE = const(2)
@@ -78,6 +81,10 @@ THERMAL_RELEASE = 0.8
 THERMAL_EVERY = const(8)
 IMU_TIMEOUT_US = const(100000)
 FAULT_QUEUE = const(32)
+# CAN loss: over each window, a bus whose missing feedback frames exceed this share of the
+# frames expected (received + missing) latches CAN_LOSS (not disarming).
+CAN_LOSS_WINDOW_US = const(200000)
+CAN_LOSS_PERCENT = const(5)
 
 for _name, _bit in schema.STATUS_BITS:
     assert globals()["STATUS_" + _name] == _bit, _name
@@ -123,6 +130,10 @@ class Safety:
         self.fq_tick = [0] * FAULT_QUEUE
         self.fq_n = 0
         self.faults_dropped = 0
+        self.motors = None                # c610.MotorArray (the core sets it): turn counts
+        self._loss_us = 0
+        self._loss_rx = [0, 0]            # fb_received / fb_missing at the window's start
+        self._loss_miss = [0, 0]
 
     # ---- faults -------------------------------------------------------------------
     def latch(self, bit, joint=-1, value=0.0):
@@ -172,6 +183,12 @@ class Safety:
             while not (bad >> j) & 1:
                 j += 1
             return ERR_WRONG_STATE, "no feedback from joint %d" % j
+        lost = self.motors.turn_lost if self.motors is not None else 0
+        if lost:
+            j = 0
+            while not (lost >> j) & 1:
+                j += 1
+            return ERR_WRONG_STATE, "joint %d turn count lost: rehome" % j
         if self.armed:
             return ERR_OK, ""
         self._clear_faults()
@@ -265,6 +282,11 @@ class Safety:
                     self.latch(STATUS_FEEDBACK_LOST, j, ages[j] * 1e-6)
             if self.armed:
                 self.disarm()
+        if motors.lost_new:
+            self._feedback_faults(motors)
+        self._loss_us += dt_us
+        if self._loss_us >= CAN_LOSS_WINDOW_US:
+            self._can_loss(motors)
         # over-current on fresh measurements
         lim = cfg.current_limit_a
         over_lim = lim + OVERCURRENT_MARGIN_A
@@ -318,6 +340,41 @@ class Safety:
                     self.damping_left_us = 0
             elif self.mode != MODE_IDLE:
                 self.mode = MODE_IDLE       # never an active mode while disarmed
+
+    def _feedback_faults(self, motors):
+        """New events of the feedback decoder: a stuck encoder (ENCODER_STUCK) and a lost
+        turn count (TURN_COUNT_LOST; a stuck encoder loses it too) latch naming the joint
+        and disarm (DAMPING, then IDLE)."""
+        ev = motors.lost_new
+        stuck = motors.stuck
+        motors.lost_new = 0
+        motors.stuck = 0
+        for j in range(NJ):
+            if (stuck >> j) & 1:
+                self.latch(STATUS_ENCODER_STUCK, j, motors.stuck_us[j] * 1e-6)
+            if (ev >> j) & 1:
+                self.latch(STATUS_TURN_COUNT_LOST, j, motors.lost_us[j] * 1e-6)
+        if self.armed:
+            self.disarm()
+
+    def _can_loss(self, motors):
+        """End of a CAN loss window: CAN_LOSS (joint -1, value = the missing share of the
+        worst bus) when a bus missed more than CAN_LOSS_PERCENT of its feedback frames."""
+        self._loss_us = 0
+        worst = 0.0
+        for b in range(2):
+            rx = motors.fb_received[b]
+            miss = motors.fb_missing[b]
+            d_rx = rx - self._loss_rx[b]
+            d_miss = miss - self._loss_miss[b]
+            self._loss_rx[b] = rx
+            self._loss_miss[b] = miss
+            if d_miss > 0 and d_miss * 100 > CAN_LOSS_PERCENT * (d_rx + d_miss):
+                share = d_miss / (d_rx + d_miss)
+                if share > worst:
+                    worst = share
+        if worst > 0.0:
+            self.latch(STATUS_CAN_LOSS, -1, worst)
 
     def refresh_limits(self):
         """Per-motor current limits from the configuration and the derating state (called

@@ -14,7 +14,7 @@ ignores appended bytes and a newer decoder reads missing appended fields as zero
 import binascii
 
 PROTOCOL_MAJOR = 1
-PROTOCOL_MINOR = 0
+PROTOCOL_MINOR = 1
 
 TO_FIRMWARE = "host->firmware"
 TO_HOST = "firmware->host"
@@ -43,6 +43,9 @@ STATUS_IMU_ERROR = 1 << 8
 STATUS_LEG_SATURATED = 1 << 9
 STATUS_CAN_TX_ERROR = 1 << 10
 STATUS_CONFIG_ERROR = 1 << 11
+STATUS_TURN_COUNT_LOST = 1 << 12
+STATUS_ENCODER_STUCK = 1 << 13
+STATUS_CAN_LOSS = 1 << 14
 STATUS_BITS = (
     ("ARMED", STATUS_ARMED),
     ("ESTOP", STATUS_ESTOP),
@@ -56,6 +59,9 @@ STATUS_BITS = (
     ("LEG_SATURATED", STATUS_LEG_SATURATED),
     ("CAN_TX_ERROR", STATUS_CAN_TX_ERROR),
     ("CONFIG_ERROR", STATUS_CONFIG_ERROR),
+    ("TURN_COUNT_LOST", STATUS_TURN_COUNT_LOST),
+    ("ENCODER_STUCK", STATUS_ENCODER_STUCK),
+    ("CAN_LOSS", STATUS_CAN_LOSS),
 )
 
 # NACK / HELLO_ACK.result error codes.
@@ -196,6 +202,12 @@ MESSAGES = (
         Field("rx_rejected", "I", 1, "", "host frames NACKed"),
         Field("rx_seq_gaps", "I", 1, "", "host frames missing by sequence number"),
         Field("tick_us_max", "H", 1, "us", "longest tick since the last TELEMETRY"),
+        Field("turn_ambiguous", "I", 1, "", "rotor turn choices across feedback gaps that "
+              "the data contradicted (all joints)", since=1),
+        Field("can_fb_received", "I", 2, "", "C610 feedback frames decoded, per CAN bus",
+              since=1),
+        Field("can_fb_missing", "I", 2, "", "C610 feedback frames missed (gaps), per CAN bus",
+              since=1),
     ), "State of the robot, every telemetry_decimation ticks."),
     MessageDef(0x83, "ACK", TO_HOST, (
         Field("ack_seq", "H", 1, "", "seq of the acknowledged host frame"),

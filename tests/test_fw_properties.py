@@ -46,14 +46,53 @@ def test_leg_scaling_keeps_direction(tau3, dq3, lim):
         assert abs(out[j]) <= lim + 1e-9
 
 
-@given(st.integers(0, 8191), st.lists(st.integers(-4095, 4095), max_size=300))
-def test_unwrapping_follows_any_short_steps(start, steps):
-    u = c610.Unwrapper()
-    u.update(start)
-    pos = start
-    for d in steps:
-        pos += d
-        assert u.update(pos % 8192) == pos
+_COUNTS_PER_RAD = 8192 * 36 / (2 * math.pi)          # rotor counts per output radian
+
+
+def _move(x, w, a, dt, w_max):
+    """Position and speed after ``dt`` at acceleration ``a`` from (x, w), the speed clipped
+    at +/-w_max (counts, counts/us, counts/us^2, us)."""
+    w1 = w + a * dt
+    if -w_max <= w1 <= w_max or a == 0:
+        return x + (w + w1) / 2 * dt, w1
+    w1 = w_max if w1 > 0 else -w_max
+    t1 = (w1 - w) / a
+    return x + (w + w1) / 2 * t1 + w1 * (dt - t1), w1
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(0, 8191), st.floats(-60, 60),
+       st.lists(st.tuples(st.integers(1000, 8500), st.floats(0, 1), st.floats(-5000, 5000),
+                          st.floats(-5000, 5000)), max_size=60))
+def test_turn_count_follows_any_motion_within_the_bounds(x0, w0, gaps):
+    """A rotor under any acceleration up to the bound (5000 rad/s^2 at the output: here two
+    constant accelerations per gap, the bound's worst case being one full each way) with
+    speeds within +/-60 rad/s, seen through frames (floor count, rounded rpm) at gaps of
+    1..8.5 ms: wherever the firmware keeps the turn count it equals the true count, and it
+    declares the turn lost exactly where the bound's uncertainty reaches half a turn."""
+    k = _COUNTS_PER_RAD * 1e-6               # counts/us per rad/s
+    w_max = 60.0 * k
+    m = c610.MotorArray()
+    x = x0                                   # rotor position, counts
+    w = w0 * k
+    t = 0
+    rpm = lambda w: int(round(w * 60e6 / 8192))   # noqa: E731
+    m.now_us = t
+    m.feed(0, 0x201, c610.pack_feedback(int(math.floor(x)) % 8192, rpm(w), 0))
+    for dt, frac, a1, a2 in gaps:
+        t1 = int(dt * frac)
+        x, w = _move(x, w, a1 * k * 1e-6, t1, w_max)
+        x, w = _move(x, w, a2 * k * 1e-6, dt - t1, w_max)
+        t += dt
+        m.now_us = t
+        r0 = m.last_rpm[0]
+        m.feed(0, 0x201, c610.pack_feedback(int(math.floor(x)) % 8192, rpm(w), 0))
+        u = dt * dt // 17044 + max(abs(r0), abs(rpm(w))) * 1000 // 7324 + 2
+        if dt > 1500 and u >= 4096:
+            assert m.turn_lost == 1
+            break
+        assert m.turn_lost == 0
+        assert m.total[0] == int(math.floor(x)), (t, m.total[0], x)
 
 
 @st.composite

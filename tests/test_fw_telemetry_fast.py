@@ -49,8 +49,9 @@ def test_struct_send_equals_the_portable_send(tick, ts, mode, status, arrays, qu
         lk.seq_gaps = counters[6]
         sinks.append(s)
         links.append(lk)
+    feedback = [c & 0xFFFFFFFF for c in counters[:5]]
     args = (tick, ts, mode, status, arrays[0], arrays[1], arrays[2], arrays[3], quat, imu,
-            tick_us)
+            tick_us, feedback)
     link.Link._send_telemetry_state_struct(links[0], *args)
     link.Link._send_telemetry_state_args(links[1], *args)
     assert sinks[0].out == sinks[1].out and len(sinks[0].out) == 1
@@ -58,6 +59,8 @@ def test_struct_send_equals_the_portable_send(tick, ts, mode, status, arrays, qu
     m = wire.Decoder().feed(sinks[0].out[0])
     assert len(m) == 1 and m[0].name == "TELEMETRY" and m[0].seq == seq
     assert m[0].tick == tick & 0xFFFFFFFF and m[0].tick_us_max == tick_us
+    assert [m[0].turn_ambiguous] + list(m[0].can_fb_received) + list(m[0].can_fb_missing) \
+        == feedback
 
 
 def test_cpython_sends_telemetry_the_struct_way():
@@ -78,7 +81,7 @@ def test_struct_send_escapes_flag_and_escape_bytes():
         lk.tx_seq = 0x7E7D
         lk.last_accepted_seq = 0x7D7E
         fn(lk, 0x7E7E7D7D, 0x7D7D7E7E, 0, 0x7E, arr, arr, arr, arr, vals + [0.0], arr[:6],
-           0x7E7D)
+           0x7E7D, [0x7E7D7E7D, 0x7D, 0x7E, 0x7E7E, 0x7D7D])
         outs.append(s.out)
     assert outs[0] == outs[1] and len(outs[0]) == 1
     frame = outs[0][0]

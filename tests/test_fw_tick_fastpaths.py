@@ -101,7 +101,7 @@ _payload = st.one_of(st.binary(min_size=0, max_size=8),
        offsets=st.lists(st.floats(-1.0, 1.0), min_size=12, max_size=12))
 def test_apply_frames_equals_drain(bus, batches, offsets):
     """The batch path (a bus's ``recv_many``) decodes exactly as ``drain`` (one recv at a
-    time), in the CPython struct form and the portable index form."""
+    time): one decoder behind both, frames timed by ``now_us``."""
     from firmware_py import c610
 
     class Frames:
@@ -111,21 +111,20 @@ def test_apply_frames_equals_drain(bus, batches, offsets):
         def recv(self):
             return self.fr.pop(0) if self.fr else None
 
-    ms = [c610.MotorArray(zero_offset=list(offsets)) for _ in range(4)]
-    cls = c610.MotorArray
-    for frames in batches:
-        n = [ms[0].drain(bus, Frames(frames), 64), ms[1].apply_frames(bus, frames),
-             cls._apply_frames_index(ms[2], bus, frames),
-             cls._drain_index(ms[3], bus, Frames(frames), 64)]
-        assert n == [len(frames)] * 4
+    ms = [c610.MotorArray(zero_offset=list(offsets)) for _ in range(2)]
+    for k, frames in enumerate(batches):
+        for m in ms:
+            m.now_us = 3000 * k
+        n = [ms[0].drain(bus, Frames(frames), 64), ms[1].apply_frames(bus, frames)]
+        assert n == [len(frames)] * 2
         st0 = [(m.q, m.dq, m.current, m.total, m.last, m.seen, m.frames, m.fresh,
-                m.unknown_frames) for m in ms]
-        assert st0[0] == st0[1] == st0[2] == st0[3]
+                m.unknown_frames, m.turn_lost, m.stuck, m.turn_ambiguous, m.fb_received,
+                m.fb_missing) for m in ms]
+        assert st0[0] == st0[1]
 
 
 def test_cpython_uses_the_struct_batch_path():
     from firmware_py import c610
-    assert c610.MotorArray.apply_frames is c610.MotorArray._apply_frames_struct
     assert c610.MotorArray.command_frames is c610.MotorArray._command_frames_struct
 
 

@@ -193,7 +193,8 @@ TELEMETRY = dict(
     tick=1, timestamp_us=2, mode=3, status=4, last_cmd_seq=5, q=[0.0] * 12, dq=[0.0] * 12,
     current=[0.0] * 12, tau=[0.0] * 12, quat=[1.0, 0, 0, 0], gyro=[0.0] * 3, accel=[0.0] * 3,
     rx_frames=0, rx_crc_errors=0, rx_malformed=0, rx_oversize=0, rx_unknown=0, rx_rejected=0,
-    rx_seq_gaps=0, tick_us_max=0)
+    rx_seq_gaps=0, tick_us_max=0, turn_ambiguous=0, can_fb_received=[0, 0],
+    can_fb_missing=[0, 0])
 HELLO_ACK = dict(proto_major=1, proto_minor=0, schema_hash=0, firmware_version="v",
                  board="b", joint_count=12, session_id=0, result=0)
 

@@ -175,6 +175,9 @@ def _set_config(rng, h, cfg):
     fields["feedback_timeout_ms"] = 5 + rng.below(20)
     if rng.chance(0.2):
         fields["damping_kd"] = rng.uniform(0.0, 1.0)
+    # a re-homing too (accepted while disarmed): new offsets clear lost turn counts (no
+    # random draw, so the script's other inputs stay as they were)
+    fields["zero_offset"] = [z + 0.001 for z in cfg.zero_offset]
     return h.frame("SET_CONFIG", **fields)
 
 

@@ -81,21 +81,29 @@ def test_feedback_zero_offset_and_unknown_ids():
     assert m.unknown_frames == 4
 
 
-def test_unwrapper_many_turns_forward_and_back():
-    u = c610.Unwrapper()
-    assert u.update(8000) == 8000
-    total = 8000
+def _fb(m, count, rpm=0, ma=0, can_id=0x201, bus=0):
+    """Feed one frame of ESC ``can_id`` (default joint 0) at ``m.now_us``; its total."""
+    j = m.feed(bus, can_id, c610.pack_feedback(count, rpm, ma))
+    return m.total[j]
+
+
+def test_unwrap_many_turns_forward_and_back():
+    # no time passes between frames (now_us constant) and rpm 0: the prediction is 0, so
+    # each step goes the short way round
+    m = c610.MotorArray()
+    assert _fb(m, 8000) == 8000
     for k in range(1, 120):                     # +1000 counts per sample: ~14.6 rotor turns
-        assert u.update((8000 + 1000 * k) % 8192) == 8000 + 1000 * k
+        assert _fb(m, (8000 + 1000 * k) % 8192) == 8000 + 1000 * k
     total = 8000 + 1000 * 119
     for k in range(1, 300):                     # back down 2500 counts per sample (~91 turns)
-        assert u.update((total - 2500 * k) % 8192) == total - 2500 * k
+        assert _fb(m, (total - 2500 * k) % 8192) == total - 2500 * k
     # steps just under half a turn go the short way round, whichever way they wrap
-    u = c610.Unwrapper()
-    u.update(100)
-    assert u.update(100 + 4095) == 100 + 4095
-    assert u.update(100) == 100
-    assert u.update((100 - 4095) % 8192) == 100 - 4095
+    m = c610.MotorArray()
+    _fb(m, 100)
+    assert _fb(m, 100 + 4095) == 100 + 4095
+    assert _fb(m, 100) == 100
+    assert _fb(m, (100 - 4095) % 8192) == 100 - 4095
+    assert m.turn_lost == 0 and m.turn_ambiguous == 0
 
 
 def test_motor_array_unwraps_like_drain():
@@ -141,3 +149,127 @@ def test_plant_round_trip_many_turns():
             assert abs(m.q[j] - plant.q[j]) <= res * 1.01, (step, j, m.q[j], plant.q[j])
     for j in range(12):
         assert abs(plant.q[j]) > 7.0          # many output radians = dozens of rotor turns
+
+
+# ---- turn count across gaps (golden values worked by hand from the C610 format) -------
+# Rotor counts per microsecond at r rpm: r * 8192 / 60e6; the module's integer form is
+# r * dt // 7324. Joint 0 is ESC 1 on bus 0 (direction -1).
+
+def _at(m, t_us, count, rpm=0, ma=0, can_id=0x201):
+    m.now_us = t_us
+    return _fb(m, count, rpm, ma, can_id)
+
+
+def test_gap_turn_follows_the_speed_prediction():
+    # 10000 rpm for 5 ms = 0.8333 rotor turns = 6826.7 counts: the rotor went from count
+    # 1000 to 7827 (1000 + 6827). The shortest step (-1365) would lose a turn; the
+    # prediction (10000 * 5000 // 7324 = 6826) takes 6827.
+    m = c610.MotorArray()
+    assert _at(m, 0, 1000, 10000) == 1000
+    assert _at(m, 5000, 7827, 10000) == 7827
+    assert_close(m.q[0], -7827 * 2 * math.pi / (8192 * 36), 1e-12, "q")
+    # u = 5000^2 // 17044 + 10000 * 1000 // 7324 + 2 = 1466 + 1365 + 2 = 2833 < 4096:
+    # determined, and the data (1 count off the prediction) agrees
+    assert m.turn_lost == 0 and m.lost_new == 0 and m.turn_ambiguous == 0
+    # 5 ms = 5 frame periods: 4 frames missed
+    assert m.fb_received == [2, 0] and m.fb_missing == [4, 0]
+    # backwards through zero: -15000 rpm for 3 ms = -0.75 turn = -6144 counts
+    m2 = c610.MotorArray()
+    _at(m2, 0, 100, -15000)
+    assert _at(m2, 3000, (100 - 6144) % 8192, -15000) == 100 - 6144
+    assert m2.turn_lost == 0 and m2.fb_missing == [2, 0]
+
+
+def test_gap_lost_when_half_a_turn_fits():
+    # at rest (rpm 0) the uncertainty is dt^2 // 17044 + 2 counts (5000 rad/s^2 at the
+    # output: 5000 * dt^2 / 4 rad = 4094.x counts at 8.354 ms); half a turn is 4096
+    for dt, lost in ((8353, 0), (8354, 1)):
+        m = c610.MotorArray()
+        _at(m, 0, 10)
+        _at(m, dt, 10)
+        assert m.turn_lost == lost and m.lost_new == lost, dt
+        assert m.lost_us[0] == (dt if lost else 0)
+    # at 60 rad/s (20626 rpm) one tick of jitter adds 20626 * 1000 // 7324 = 2816
+    # counts: lost once dt^2 // 17044 >= 4096 - 2 - 2816 = 1278, i.e. from 4668 us
+    for dt, lost in ((4667, 0), (4668, 1)):
+        m = c610.MotorArray()
+        _at(m, 0, 0, 20626)
+        _at(m, dt, (20626 * dt // 7324) % 8192, 20626)
+        assert m.turn_lost == lost, dt
+    # a long silence (the issue's 0.5 s) is lost whatever the speeds; ARM must refuse it
+    m = c610.MotorArray()
+    _at(m, 0, 500)
+    _at(m, 500000, 500)
+    assert m.turn_lost == 1 and m.lost_us[0] == 500000
+
+
+def test_gap_ambiguous_choice_is_counted():
+    # rpm 0 both ends, 3 ms: u = 9e6 // 17044 + 2 = 530 counts; the count moved 1000
+    # (the data contradicts the bounds): the nearest turn is taken and counted
+    m = c610.MotorArray()
+    _at(m, 0, 4000)
+    assert _at(m, 3000, 5000) == 5000
+    assert m.turn_ambiguous == 1 and m.turn_lost == 0
+    assert _at(m, 6000, 5500) == 5500                # 500 <= 530: not ambiguous
+    assert m.turn_ambiguous == 1
+
+
+def test_clock_wrap_and_late_frames():
+    # the clock wraps at 2^30 us: 2^30 - 1000 -> 1000 is a 2 ms gap at 10000 rpm
+    m = c610.MotorArray()
+    _at(m, (1 << 30) - 1000, 8000, 10000)
+    assert _at(m, 1000, (8000 + 2731) % 8192, 10000) == 8000 + 2731   # 10000*2000//7324
+    assert m.fb_missing == [1, 0]
+    # a second frame of the motor in the same tick was late, not lost: one back
+    _at(m, 1000, (8000 + 2731) % 8192, 10000)
+    assert m.fb_missing == [0, 0] and m.fb_received == [3, 0]
+
+
+def test_rehome_clears_a_lost_turn_count_of_changed_offsets_only():
+    zero = [0.0] * 12
+    m = c610.MotorArray(zero)
+    for can_id in (0x201, 0x202):
+        _at(m, 0, 10, can_id=can_id)
+        _at(m, 100000, 10, can_id=can_id)
+    assert m.turn_lost == 0b11
+    same = list(zero)
+    same[0] = 0.5
+    m.rehome(same)
+    assert m.turn_lost == 0b10 and m.zero_offset is same
+    assert_close(m.q[0], -10 * 2 * math.pi / (8192 * 36) - 0.5, 1e-12, "q re-homed")
+
+
+def test_stuck_encoder_by_speed_and_by_current():
+    # the count stands while the speed reads 1000 rpm (>= 300): stuck once it has stood
+    # 10 ms, the turn count lost with it
+    m = c610.MotorArray()
+    for t in range(0, 10001, 1000):
+        _at(m, t, 2000, 1000 if t else 0)
+        if t < 10000:
+            assert m.stuck == 0, t
+    assert m.stuck == 1 and m.turn_lost == 1 and m.stuck_us[0] == 10000
+    # a count that stands while the current goes 0.5 A -> 4 A: the bands (mA)
+    # 500 -/+ (300 + 500 * 569 // 1024) = [-77, 1077] and 4000 -/+ (300 + 2222) =
+    # [1478, 6522] do not overlap from t = 12 ms; stuck once that has lasted 20 ms
+    m = c610.MotorArray()
+    for t in range(0, 32001, 1000):
+        _at(m, t, 77, 0, 500 if t < 12000 else 4000)
+        if t < 32000:
+            assert m.stuck == 0, t
+    assert m.stuck == 1 and m.stuck_us[0] == 32000
+    # ... but not when the rotor breaks away (the count changes) before then: a load that
+    # followed the torque, held by stiction
+    m = c610.MotorArray()
+    for t in range(0, 40001, 1000):
+        _at(m, t, 77 if t < 25000 else 78, 0, 500 if t < 12000 else 4000)
+    assert m.stuck == 0
+    # 0.5 A -> 3 A: 3000 - (300 + 1666) = 1034 <= 1077, consistent with a constant load
+    m = c610.MotorArray()
+    for t in range(0, 40001, 1000):
+        _at(m, t, 77, 0, 500 if t < 12000 else 3000)
+    assert m.stuck == 0
+    # the same current step on a turning rotor is no evidence
+    m = c610.MotorArray()
+    for k, t in enumerate(range(0, 40001, 1000)):
+        _at(m, t, 77 + k, 0, 500 if t < 12000 else 4000)
+    assert m.stuck == 0

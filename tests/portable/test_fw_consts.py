@@ -23,7 +23,7 @@ def test_mode_numbers():
 
 def test_status_bits():
     names = _same_as_schema(safety, "STATUS_")
-    assert len(names) == 12 and "STATUS_ARMED" in names and "STATUS_CONFIG_ERROR" in names
+    assert len(names) == 15 and "STATUS_ARMED" in names and "STATUS_CAN_LOSS" in names
     assert safety.FAULT_BITS == sum(getattr(schema, n) for n in names) & ~(
         schema.STATUS_ARMED | schema.STATUS_ESTOP)
 

@@ -3,17 +3,18 @@
 ``_fw_equiv.run`` drives the core open loop through random feedback, IMU samples, refused
 sends and host frames (saturating TORQUE / JOINT_PD / CARTESIAN commands, config changes,
 e-stops, faults, bad frames) and streams every output: CAN frames, host bytes and the exact
-float64 bits of the currents, torques and leg scales each tick. The digests below are those
-of the firmware before the tick-speed work (commit 114e252, CPython 3.11 and MicroPython
-1.29 agree); a change of any output bit changes them. A deliberate behaviour change
+float64 bits of the currents, torques and leg scales each tick. The digests below were
+pinned with protocol 1.1 (TELEMETRY's feedback counters; turn counts lost across silent
+motors refuse ARM until the script's SET_CONFIG re-homes them; CPython 3.11 and
+MicroPython 1.29 agree); a change of any output bit changes them. A deliberate behaviour change
 re-pins them (``python tests/fw_equiv_compare.py --base OLD_TREE`` shows what changed).
 """
 import _fw_equiv
 
 PINNED = {
-    1: "2a130b74d494a918fa9791e49888a2c0ba72a3955808c425d42d5d675677e78b",
-    2: "06d4d96ef30320cf97cb24a015c7875a068969b2975a4b267d74e416dd1fa374",
-    3: "1cb81f5d1c1ebb40ab96d032b39e9c26d37c643e5b3c3c9f3011598b913cb71a",
+    1: "6a348e203be78ad64772c51e54e55c8217d433b345da1a8e9531f3225df17de6",
+    2: "b6da17595e27eabd488a3b1030281e928f4b582632655207a6c98e2c48dc0773",
+    3: "6027fb68e3a73cce799aded5a2b6861b3f689e58efaf12c68c6760a4e2cd4105",
 }
 
 
@@ -33,12 +34,12 @@ def test_the_scenarios_exercise_saturation_faults_and_every_mode():
         if b[0] == 3 and len(b) == 9:
             acc[0] |= 1 << (b[5] | (b[6] << 8))
             acc[1] |= b[7] | (b[8] << 8)
-    for seed in (1, 2, 3):
+    for seed in (1, 2, 3, 4, 5):
         _fw_equiv.run(seed, 1500, sink)
     assert acc[0] == 0x1F, acc[0]        # IDLE DAMPING TORQUE JOINT_PD CARTESIAN_IMPEDANCE
     # ARMED ESTOP WATCHDOG FEEDBACK_LOST POSITION_LIMIT CURRENT_LIMIT THERMAL IMU LEG_SATURATED
-    # CAN_TX_ERROR CONFIG_ERROR
-    for bit in (1, 2, 4, 8, 16, 32, 64, 256, 512, 1024, 2048):
+    # CAN_TX_ERROR CONFIG_ERROR TURN_COUNT_LOST
+    for bit in (1, 2, 4, 8, 16, 32, 64, 256, 512, 1024, 2048, 4096):
         assert acc[1] & bit, (bit, acc[1])
 
 

@@ -27,6 +27,27 @@ def nack_for(msgs, seq):
     return n[0] if n else None
 
 
+def rehome(r, joints):
+    """Re-index ``joints`` in a known pose (the plant's true angles): SET_CONFIG with
+    zero_offset[j] = raw angle - true angle, the rest of the configuration unchanged."""
+    from firmware_py import config as config_mod
+    cfg = r.core.config
+    m = r.core.motors
+    fields = {}
+    for name in config_mod.FIELD_NAMES:
+        fields[name] = getattr(cfg, name)
+    zero = list(cfg.zero_offset)
+    for j in joints:
+        zero[j] = m.total[j] * m.k_q[j] - r.plant.q[j]
+    fields["zero_offset"] = zero
+    seq = r.send("SET_CONFIG", persist=0, **fields)
+    r.run(1)
+    msgs = r.out()
+    assert [m.name for m in msgs if getattr(m, "ack_seq", None) == seq][:1] == ["ACK"], msgs
+    for j in range(12):
+        assert abs(r.core.motors.q[j] - r.plant.q[j]) < 1e-4, (j, r.core.motors.q[j])
+
+
 def zero_frames(rig):
     for b in range(2):
         for can_id in (0x200, 0x1FF):
@@ -204,8 +225,15 @@ def test_feedback_lost_names_joint_damping_idle_and_blocks_arm():
     r.plant.silent[7] = False
     r.run(2)
     assert r.core.status & schema.STATUS_FEEDBACK_LOST   # latched until re-arm
+    # 65 ms without feedback: the rotor turn is unknown (TURN_COUNT_LOST, value the gap),
+    # and ARM is refused until joint 7 is re-homed (a new zero offset)
+    f = faults(r.out(), 12)
+    assert len(f) == 1 and f[0].joint == 7 and abs(f[0].value - 0.065) < 1e-6, f
+    ok, bad, _ = r.arm(expect_ok=False)
+    assert bad and bad[0].detail == "joint 7 turn count lost: rehome", bad
+    rehome(r, [7])
     r.arm()
-    assert not r.core.status & schema.STATUS_FEEDBACK_LOST
+    assert not r.core.status & (schema.STATUS_FEEDBACK_LOST | schema.STATUS_TURN_COUNT_LOST)
 
 
 def test_feedback_never_seen_at_boot():
@@ -339,6 +367,7 @@ def test_measured_overcurrent_fault_to_idle():
     r.start()
     r.torque([0.0] * 12)
     r.run(1)
+    r.plant.dq[5] = 0.5                       # (a turning rotor: the encoder is plausible)
     r.plant.current_offset_ma[5] = 9000       # the ESC reports 9 A on a 0 A set-point
     for _ in range(10):
         r.torque([0.0] * 12)
@@ -348,9 +377,48 @@ def test_measured_overcurrent_fault_to_idle():
     r.run(1)
     r.out()
     f = faults(r.log, 5)
-    assert len(f) == 1 and f[0].joint == 5 and abs(f[0].value + 9.0) < 1e-9, f
+    # the value: the measured current, 9 A of offset on the small set-point that friction
+    # compensation of the turning joint asks for
+    assert len(f) == 1 and f[0].joint == 5 and -9.2 < f[0].value < -8.8, f
+    assert abs(f[0].value - r.core.motors.current[5]) < 0.01
     assert r.core.mode == IDLE and not r.core.status & schema.STATUS_ARMED
     assert r.core.status & schema.STATUS_CURRENT_LIMIT
+    assert not r.core.status & schema.STATUS_ENCODER_STUCK
+
+
+def test_current_jump_on_a_still_rotor_trips_encoder_stuck():
+    """The ESC reports 8 A on a 0 A set-point (below the 8.5 A over-current trip) while the
+    rotor's count stays the same: no constant load fits both (the band at 0 A is +/-300
+    mA, at 8 A 8000 -/+ (300 + 4445) mA), and 20 ms later the count still has not moved:
+    ENCODER_STUCK naming the joint (value: how long the count stood), its turn count lost,
+    DAMPING, and ARM refused until it is re-homed."""
+    r = Rig()
+    r.start()
+    for _ in range(12):                        # the count stands for more than 10 ms
+        r.torque([0.0] * 12)
+        r.run(1)
+    r.out()
+    assert r.core.mode == TORQUE
+    r.plant.current_offset_ma[5] = 8000
+    for k in range(21):                        # (the frame is read one tick later)
+        r.torque([0.0] * 12)
+        r.run(1)
+        assert r.core.mode == TORQUE, k
+    r.torque([0.0] * 12)
+    r.run(1)
+    msgs = r.out()
+    stuck = faults(msgs, 13)
+    lost = faults(msgs, 12)
+    assert len(stuck) == 1 and stuck[0].joint == 5 and stuck[0].value > 0.030, stuck
+    assert len(lost) == 1 and lost[0].joint == 5
+    assert not faults(msgs, 5)
+    assert r.core.mode == DAMPING and not r.core.status & schema.STATUS_ARMED
+    assert r.core.status & schema.STATUS_ENCODER_STUCK
+    ok, bad, _ = r.arm(expect_ok=False)
+    assert bad and bad[0].detail == "joint 5 turn count lost: rehome"
+    r.plant.current_offset_ma[5] = 0
+    rehome(r, [5])
+    r.arm()
 
 
 def test_thermal_limit_derates_then_recovers():
@@ -481,6 +549,9 @@ def test_safety_unit_transitions():
 class _Cur:
     def __init__(self):
         self.current = [0.0] * 12
+        self.lost_new = 0               # (no feedback decoder events)
+        self.fb_received = [0, 0]
+        self.fb_missing = [0, 0]
 
 
 def test_overcurrent_pretest_skips_only_what_the_loop_would_leave_alone():

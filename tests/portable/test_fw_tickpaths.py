@@ -71,14 +71,11 @@ def test_apply_frames_equals_drain():
         offs = [0.01 * j - 0.05 for j in range(12)]
         a = c610.MotorArray(zero_offset=list(offs))
         b = c610.MotorArray(zero_offset=list(offs))
-        c = c610.MotorArray(zero_offset=list(offs))
-        d = c610.MotorArray(zero_offset=list(offs))
         for lo in range(0, len(frames), 7):
             batch = frames[lo:lo + 7]
+            a.now_us = b.now_us = 1000 * lo
             na = a.drain(bus, _Frames(batch), 64)
             nb = b.apply_frames(bus, batch)
-            nc = c610.MotorArray._apply_frames_index(c, bus, batch)
-            nd = c610.MotorArray._drain_index(d, bus, _Frames(batch), 64)
-            assert na == nb == nc == nd == len(batch)
-            assert _state(a) == _state(b) == _state(c) == _state(d)
+            assert na == nb == len(batch)
+            assert _state(a) == _state(b)
         assert a.unknown_frames > 0 and a.fresh == 0x3F << (6 * bus)

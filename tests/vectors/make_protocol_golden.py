@@ -184,7 +184,8 @@ def telemetry_fields():
         tau=[F_7E7D, F_7D7E] * 6, quat=[f32(0.5), f32(-0.5), f32(0.5), f32(-0.5)],
         gyro=[f32(0.01), f32(-0.02), f32(0.03)], accel=[f32(0.0), f32(0.0), f32(9.81)],
         rx_frames=1000, rx_crc_errors=3, rx_malformed=2, rx_oversize=1, rx_unknown=0x7E7E7E7E,
-        rx_rejected=0x7D7D7D7D, rx_seq_gaps=4, tick_us_max=987)
+        rx_rejected=0x7D7D7D7D, rx_seq_gaps=4, tick_us_max=987,
+        turn_ambiguous=0x7E, can_fb_received=[52016, 0x7D7E7D7E], can_fb_missing=[1, 0])
 
 
 def vector_specs(schema):
@@ -291,6 +292,17 @@ def generate():
     payload = value_bytes("I", 1, 77) + bytes([1, 2, 3, 0x7E, 0x7D, 6])
     decode_only.append(entry(ping, 20, dict(nonce=77), seal(body_bytes(ping.id, 20, payload)),
                              "6 appended bytes from a newer minor version are ignored"))
+    # A TELEMETRY of an older minor version (1.0: without the fields appended in 1.1): a
+    # newer decoder reads the appended fields as zero.
+    tele = schema.BY_NAME["TELEMETRY"]
+    fields = telemetry_fields()
+    base = [f for f in tele.fields if f.since == 0]
+    payload = b"".join(value_bytes(f.wtype, f.count, fields[f.name]) for f in base)
+    for f in tele.fields:
+        if f.since:
+            fields[f.name] = [0] * f.count if f.count > 1 else 0
+    decode_only.append(entry(tele, 22, fields, seal(body_bytes(tele.id, 22, payload)),
+                             "TELEMETRY of protocol 1.0: the fields of 1.1 read as zero"))
     jpd = schema.BY_NAME["JOINT_PD_COMMAND"]
     fields = dict(q_ref=[f32(0.0)] * 12, dq_ref=[f32(0.0)] * 12,
                   kp=[f32(1.0)] * 12, kd=[f32(0.1)] * 12, tau_ff=[f32(0.0)] * 12)
