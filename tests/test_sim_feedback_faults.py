@@ -1,0 +1,273 @@
+"""Feedback-integrity faults in the emulator (lockstep): the turn count across feedback gaps
+and dropped CAN frames, the stuck encoder, CAN loss accounting.
+
+The turn-count check runs every tick: before each firmware tick it reads the feedback
+frames waiting in the firmware's CAN receive queues (what that tick decodes) and, from
+the plant's true joint angle at the instant those frames were sampled, the angle each
+frame stands for (the unwrapping of its count nearest the true rotor position). The
+TELEMETRY of that tick (every tick: decimation 1) must then give that angle within
+0.01 rad on every joint whenever the firmware is armed, and a joint whose angle is ever
+off must have been reported lost (FAULT TURN_COUNT_LOST naming it). The same scenarios
+run with the firmware under the MicroPython unix port.
+"""
+import math
+import random
+import shutil
+
+import pytest
+
+from firmware_py import robot
+from host_sdk.cli_cmds.sim import TrotAfterStand
+from protocol import schema
+from sim_hil.runner import Emulator, StandController
+
+HAVE_MP = shutil.which("micropython") is not None
+FIRMWARES = ["cpython"] + (["micropython"] if HAVE_MP else [])
+CODE = {name: k for k, (name, _) in enumerate(schema.STATUS_BITS)}
+COUNTS_PER_RAD = 8192 * 36 / (2 * math.pi)
+TOL_RAD = 0.01
+
+
+class TurnTruth:
+    """Per-tick comparison of the firmware's q (TELEMETRY) with the true joint angles; a
+    controller wrapper for ``Emulator.run_for``. ``bad_armed``: (tick, joint, error) while
+    armed (must stay empty); ``off``: joint -> first tick its angle was off (must all be
+    reported lost); ``checked``: armed ticks compared."""
+
+    def __init__(self, emu, inner):
+        self.emu = emu
+        self.inner = inner
+        self.mount = list(emu.plant.mount_offsets)
+        self.ports = list(emu.plant.firmware_buses)
+        self.q_prev = None                 # true angles at the previous tick (frames' time)
+        self.expect = {}                   # firmware tick -> expected q (list, None = unknown)
+        self.current = [None] * 12
+        self.bad_armed = []
+        self.off = {}
+        self.checked = 0
+        self.armed_ticks = 0
+
+    def _frame_angle(self, j, count, q_true):
+        s = robot.DIRECTION_SIGNS[j]
+        c_true = math.floor(s * (q_true + self.mount[j]) * COUNTS_PER_RAD)
+        d = ((count - c_true + 4096) & 8191) - 4096
+        return s * (c_true + d) / COUNTS_PER_RAD - self.mount[j]
+
+    def __call__(self, emu):
+        q_now = [float(x) for x in emu.plant.state().q]
+        # the frames the next firmware tick decodes were sampled at the previous tick
+        if self.q_prev is not None:
+            for b, port in enumerate(self.ports):
+                for can_id, data in list(port.rx):
+                    k = can_id - 0x201
+                    if 0 <= k < 6 and len(data) >= 6:
+                        j = 6 * b + k
+                        count = (data[0] << 8) | data[1]
+                        self.current[j] = self._frame_angle(j, count, self.q_prev[j])
+        self.expect[emu.ticks + 1] = list(self.current)
+        self.q_prev = q_now
+        t = emu.host.telemetry
+        if t is not None and t.tick in self.expect:
+            exp = self.expect.pop(t.tick)
+            armed = bool(t.status & schema.STATUS_ARMED)
+            self.armed_ticks += armed
+            for j in range(12):
+                if exp[j] is None:
+                    continue
+                err = abs(t.q[j] - exp[j])
+                if err > TOL_RAD:
+                    self.off.setdefault(j, t.tick)
+                    if armed:
+                        self.bad_armed.append((t.tick, j, err))
+            self.checked += armed
+        for k in [k for k in self.expect if k < emu.ticks - 5]:
+            del self.expect[k]
+        return self.inner(emu)
+
+    def lost_reported(self):
+        return {f.joint for f in self.emu.host.faults if f.code == CODE["TURN_COUNT_LOST"]}
+
+    def assert_ok(self):
+        assert not self.bad_armed, self.bad_armed[:10]
+        missing = set(self.off) - self.lost_reported()
+        assert not missing, ("wrong turn counts not reported", self.off, self.lost_reported())
+
+
+def _trot(vx=0.5):
+    return StandController(stand_s=1.0, hold_s=0.2, after=TrotAfterStand(vx=vx))
+
+
+def _codes(emu, name):
+    return [f.joint for f in emu.host.faults if f.code == CODE[name]]
+
+
+# ---- turn count ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_long_feedback_gap_of_a_driven_leg_is_reported_and_refuses_arm(firmware):
+    """The issue's case: joint 4's feedback stops for 0.5 s while the leg is driven (here:
+    trotting). The firmware damps on FEEDBACK_LOST, and when the feedback comes back it
+    cannot know the rotor turn: TURN_COUNT_LOST naming joint 4, and ARM is refused with
+    that reason (before: q[4] off by whole turns, no fault, ARM accepted)."""
+    with Emulator(firmware=firmware, link="queue", initial="lying", seed=3) as emu:
+        ctl = _trot()
+        chk = TurnTruth(emu, ctl)
+        emu.run_for(1.6, chk)
+        assert ctl.phase == "after" and emu.status & schema.STATUS_ARMED
+        emu.faults.stop_feedback(4)
+        emu.run_for(0.5, chk)
+        emu.faults.clear()
+        emu.run_for(0.1, chk)
+        assert 4 in _codes(emu, "FEEDBACK_LOST")
+        assert _codes(emu, "TURN_COUNT_LOST") == [4]
+        assert emu.status & schema.STATUS_TURN_COUNT_LOST
+        assert not emu.status & schema.STATUS_ARMED
+        chk.assert_ok()
+        seq = emu.host.send("ARM")
+        emu.run_for(0.01)
+        kind, msg = emu.host.result(seq)
+        assert kind == "NACK" and msg.detail == "joint 4 turn count lost: rehome", msg
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_random_feedback_gaps_while_trotting(seed):
+    """Feedback of random joints stops for random 1..40 ms while the robot trots: every
+    armed tick the firmware's q agrees with the truth, and every gap it could not bridge
+    is reported (TURN_COUNT_LOST naming the joint)."""
+    rng = random.Random(seed)
+    with Emulator(firmware="cpython", link="queue", initial="lying", seed=seed) as emu:
+        ctl = _trot(vx=0.4 + 0.1 * (seed % 3))
+        chk = TurnTruth(emu, ctl)
+        emu.run_for(1.3, chk)
+        for _ in range(12):
+            j = rng.randrange(12)
+            emu.faults.stop_feedback(j)
+            emu.run_for(rng.randint(1, 40) * 1e-3, chk)
+            emu.faults.clear()
+            emu.run_for(rng.randint(20, 120) * 1e-3, chk)
+        chk.assert_ok()
+        assert chk.checked > 200
+
+
+def _drop_run(firmware, p, seconds=2.5, seed=5):
+    with Emulator(firmware=firmware, link="queue", initial="lying", seed=seed) as emu:
+        ctl = _trot()
+        chk = TurnTruth(emu, ctl)
+        emu.run_for(1.2, chk)
+        assert emu.status & schema.STATUS_ARMED
+        t0 = emu.host.telemetry
+        emu.faults.set_can_drop_rate(p)
+        emu.run_for(seconds, chk)
+        t1 = emu.host.telemetry
+        rx = [t1.can_fb_received[b] - t0.can_fb_received[b] for b in range(2)]
+        miss = [t1.can_fb_missing[b] - t0.can_fb_missing[b] for b in range(2)]
+        return chk, [(f.code, f.joint) for f in emu.host.faults], rx, miss, t1
+
+
+@pytest.mark.parametrize("p", [0.01, 0.10, 0.30])
+def test_can_drop_while_trotting_keeps_the_turn_count_or_reports_it(p):
+    chk, faults, rx, miss, t = _drop_run("cpython", p)
+    chk.assert_ok()
+    # the feedback accounting sees the drop rate (frames dropped at random on the bus)
+    for b in range(2):
+        share = miss[b] / float(rx[b] + miss[b])
+        assert abs(share - p) < 0.25 * p + 0.005, (b, share, p)
+    can_loss = (CODE["CAN_LOSS"], -1) in faults
+    assert can_loss == (p > 0.05), faults           # threshold: 5 % over 200 ms
+
+
+@pytest.mark.skipif(not HAVE_MP, reason="micropython not installed")
+def test_can_drop_with_the_micropython_firmware():
+    chk, faults, rx, miss, t = _drop_run("micropython", 0.10, seconds=1.5)
+    chk.assert_ok()
+    assert (CODE["CAN_LOSS"], -1) in faults
+    assert 0.07 < miss[0] / float(rx[0] + miss[0]) < 0.13
+
+
+def test_rehome_in_a_known_pose_clears_the_lost_turn_count():
+    """The documented re-index: with the joint in a known pose (here the emulator's true
+    angle stands for it), SET_CONFIG with zero_offset[j] = (q + zero_offset[j]) -
+    q_known clears the lost turn count, q reads the known angle, and ARM is accepted."""
+    from firmware_py import config as config_mod
+    with Emulator(firmware="cpython", link="queue", initial="lying", seed=2) as emu:
+        emu.host.hello()
+        emu.run_for(0.05)
+        emu.faults.stop_feedback(2)
+        emu.run_for(0.3)
+        emu.faults.clear()
+        emu.run_for(0.05)
+        assert _codes(emu, "TURN_COUNT_LOST") == [2]
+        core = emu.firmware
+        cfg = core.config
+        t = emu.host.telemetry
+        q_known = float(emu.plant.state().q[2])
+        fields = {name: getattr(cfg, name) for name in config_mod.FIELD_NAMES}
+        zero = list(cfg.zero_offset)
+        zero[2] = (t.q[2] + zero[2]) - q_known
+        fields["zero_offset"] = zero
+        seq = emu.host.send("SET_CONFIG", persist=0, **fields)
+        emu.run_for(0.01)
+        assert emu.host.result(seq) is not None and not emu.host.nacks, emu.host.nacks
+        assert abs(emu.host.telemetry.q[2] - q_known) < 1e-3
+        seq = emu.host.send("ARM")
+        emu.run_for(0.01)
+        assert emu.host.result(seq)[0] == "ACK", emu.host.result(seq)
+
+
+# ---- stuck encoder ----------------------------------------------------------------------
+
+def _stuck_run(firmware, joint, t_stick, trot=True, seed=0, step_rad=0.0):
+    with Emulator(firmware=firmware, link="queue", initial="lying", seed=seed) as emu:
+        ctl = _trot() if trot else StandController(stand_s=1.0)
+        emu.run_for(t_stick, ctl)
+        assert emu.status & schema.STATUS_ARMED
+        if step_rad:
+            # holding: the host moves the joint's target once the encoder is stuck
+            target = list(ctl.q_target)
+            emu.faults.stick_encoder(joint)
+            emu.run_for(0.05, ctl)
+            target[joint] += step_rad
+            ctl.q_target = target
+        else:
+            emu.faults.stick_encoder(joint)
+        t0 = emu.ticks
+        while emu.ticks - t0 < 1000 and not emu.status & schema.STATUS_ENCODER_STUCK:
+            emu.run_for(0.001, ctl)
+        latency_ms = emu.ticks - t0
+        emu.run_for(0.01, ctl)
+        return latency_ms, emu.mode_name, emu.status, _codes(emu, "ENCODER_STUCK"), \
+            _codes(emu, "TURN_COUNT_LOST")
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_stuck_encoder_while_trotting_is_detected_and_damped(firmware):
+    """stick_encoder while trotting: ENCODER_STUCK naming the joint, disarmed (DAMPING),
+    the turn count lost with it (before: armed until THERMAL_LIMIT)."""
+    latency, mode, status, stuck, lost = _stuck_run(firmware, 2, 2.5)
+    assert stuck == [2] and 2 in lost, (stuck, lost)
+    assert mode == "DAMPING" and not status & schema.STATUS_ARMED
+    assert latency < 200, latency
+
+
+def test_stuck_encoder_while_holding_is_detected_when_the_joint_is_moved():
+    """Standing still, a stuck encoder reads like a still joint; once the host moves that
+    joint's target (+0.4 rad), the measured current rises with no count change."""
+    latency, mode, status, stuck, lost = _stuck_run("cpython", 7, 1.5, trot=False,
+                                                    step_rad=0.4)
+    assert stuck == [7] and mode == "DAMPING", (stuck, mode)
+    assert latency < 200, latency
+
+
+def test_healthy_runs_latch_no_feedback_fault():
+    """Stand-up, hold and trot at several speeds and seeds: no ENCODER_STUCK,
+    TURN_COUNT_LOST or CAN_LOSS, and no ambiguous turn choice."""
+    for seed, vx in ((0, 0.5), (1, 0.3), (3, 0.6)):
+        with Emulator(firmware="cpython", link="queue", initial="lying", seed=seed) as emu:
+            emu.run_for(4.0, _trot(vx))
+            bad = [(f.code, f.joint) for f in emu.host.faults
+                   if f.code in (CODE["ENCODER_STUCK"], CODE["TURN_COUNT_LOST"],
+                                 CODE["CAN_LOSS"])]
+            assert not bad, (seed, bad)
+            t = emu.host.telemetry
+            assert t.turn_ambiguous == 0 and tuple(t.can_fb_missing) == (0, 0)
+            assert t.can_fb_received[0] > 23900       # 6 motors x 1 kHz x 4 s
