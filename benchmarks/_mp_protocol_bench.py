@@ -45,7 +45,8 @@ def sample_fields(name):
             "quat": [0.9998, 0.01, -0.015, 0.002], "gyro": [0.01, -0.02, 0.005],
             "accel": [0.12, -0.05, 9.79], "rx_frames": 98765, "rx_crc_errors": 2,
             "rx_malformed": 1, "rx_oversize": 0, "rx_unknown": 0, "rx_rejected": 3,
-            "rx_seq_gaps": 4, "tick_us_max": 612}
+            "rx_seq_gaps": 4, "tick_us_max": 612, "turn_ambiguous": 0,
+            "can_fb_received": [120000, 119990], "can_fb_missing": [0, 10]}
     if name == "JOINT_PD_COMMAND":
         return {"q_ref": [0.05 * i - 0.3 for i in range(12)],
                 "dq_ref": [0.01 * i for i in range(12)], "kp": [6.0 + 0.1 * i for i in range(12)],

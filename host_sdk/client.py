@@ -95,15 +95,16 @@ class Telemetry:
     ``armed``, ``estop``, ``last_cmd_seq``; per joint numpy arrays ``q`` (rad), ``dq``
     (rad/s), ``current`` (A, joint side: direction sign applied), ``tau`` (Nm, commanded after safety); ``quat``
     (w, x, y, z), ``gyro`` (rad/s), ``accel`` (m/s^2); ``link`` (the firmware's rx_*
-    counters), ``tick_us_max``; host side: ``rx_time`` (time.monotonic() at receipt),
+    counters), ``tick_us_max``; ``feedback`` (protocol 1.1, zeros from an older firmware:
+    ``turn_ambiguous``, per CAN bus ``can_fb_received`` and ``can_fb_missing``); host side: ``rx_time`` (time.monotonic() at receipt),
     ``rx_wall_ns`` (time.time_ns()), ``age_s`` (seconds since receipt), ``dropped`` (frames
     missing, by sequence number, just before this one) and ``nonfinite`` (a NaN field's
     name, or None).
     """
 
     __slots__ = ("seq", "tick", "timestamp_us", "mode", "status", "last_cmd_seq", "q", "dq",
-                 "current", "tau", "quat", "gyro", "accel", "link", "tick_us_max", "rx_time",
-                 "rx_wall_ns", "dropped", "nonfinite")
+                 "current", "tau", "quat", "gyro", "accel", "link", "tick_us_max", "feedback",
+                 "rx_time", "rx_wall_ns", "dropped", "nonfinite")
 
     def __init__(self, msg, rx_time, rx_wall_ns, dropped=0):
         self.seq = msg.seq
@@ -121,6 +122,9 @@ class Telemetry:
         self.accel = _ro(msg.accel)
         self.link = {k: getattr(msg, k) for k in _LINK_FIELDS}
         self.tick_us_max = msg.tick_us_max
+        self.feedback = {"turn_ambiguous": msg.turn_ambiguous,
+                         "can_fb_received": tuple(msg.can_fb_received),
+                         "can_fb_missing": tuple(msg.can_fb_missing)}
         self.rx_time = rx_time
         self.rx_wall_ns = rx_wall_ns
         self.dropped = dropped

@@ -211,7 +211,8 @@ class FakeFirmware:
             "rx_frames": st["frames"], "rx_crc_errors": st["crc_errors"],
             "rx_malformed": st["malformed"], "rx_oversize": st["oversize"],
             "rx_unknown": st["unknown"], "rx_rejected": 0, "rx_seq_gaps": 0,
-            "tick_us_max": 17,
+            "tick_us_max": 17, "turn_ambiguous": 3, "can_fb_received": [6000, 5994],
+            "can_fb_missing": [0, 6],
         }
         fields.update(self.telemetry_overrides)
         self.send("TELEMETRY", **fields)

@@ -302,6 +302,8 @@ def test_telemetry_typed_fields_and_age(fw):
         assert np.allclose(t.gyro, np.array([0.01, 0.02, 0.03], dtype=F32))
         assert t.tick >= 1 and t.timestamp_us == (t.tick * 1000) & 0xFFFFFFFF
         assert t.tick_us_max == 17
+        assert t.feedback == {"turn_ambiguous": 3, "can_fb_received": (6000, 5994),
+                              "can_fb_missing": (0, 6)}
         assert set(t.link) == {"rx_frames", "rx_crc_errors", "rx_malformed", "rx_oversize",
                                "rx_unknown", "rx_rejected", "rx_seq_gaps"}
         with pytest.raises(ValueError):

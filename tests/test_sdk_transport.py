@@ -72,7 +72,8 @@ class _MiniFirmware(threading.Thread):
                                   last_cmd_seq=0, q=[float(k)] * 12, dq=z, current=z, tau=z,
                                   quat=[1.0, 0, 0, 0], gyro=[0.0] * 3, accel=[0, 0, 9.81],
                                   rx_frames=0, rx_crc_errors=0, rx_malformed=0, rx_oversize=0,
-                                  rx_unknown=0, rx_rejected=0, rx_seq_gaps=0, tick_us_max=0)
+                                  rx_unknown=0, rx_rejected=0, rx_seq_gaps=0, tick_us_max=0,
+                                  turn_ambiguous=0, can_fb_received=[0, 0], can_fb_missing=[0, 0])
 
 
 def test_client_over_loopback_listener():
