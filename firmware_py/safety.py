@@ -17,13 +17,19 @@ State: ``armed``, ``estop`` (latched), ``mode`` (protocol.schema MODE_*), ``stat
 - Measured current above ``current_limit_a`` + 1.5 A for 10 consecutive frames of a motor
   (the ESC not following its set-point): CURRENT_LIMIT fault, disarm, IDLE.
 - Internal error (an exception in the tick): INTERNAL_ERROR, disarm, IDLE.
+- From the feedback decoder (``c610``): a rotor turn that a feedback gap leaves
+  undeterminable (TURN_COUNT_LOST, naming the joint) and a stuck encoder (ENCODER_STUCK,
+  which loses the turn count too): disarm, DAMPING, then IDLE; ARM is refused while a
+  joint's turn count is lost ("joint 4 turn count lost: rehome"), until a SET_CONFIG
+  changes that joint's zero offset (``MotorArray.rehome``).
 - Non-disarming faults: POSITION_LIMIT (a joint beyond its limit; the torque pushing it
   further out is removed and a restoring spring-damper acts), THERMAL_LIMIT (I^2t state
   above the continuous rating, sampled every 8 ticks; that motor is derated to the continuous current until
   it cools to 80 % of it), LEG_SATURATED (a leg's torques were scaled to fit the current
   limit), IMU_ERROR (no IMU sample for 100 ms, or a non-finite one), CAN_TX_ERROR (a CAN
   send refused), CONFIG_ERROR (the stored configuration was unusable, defaults in force,
-  or a persist failed).
+  or a persist failed), CAN_LOSS (a bus missed more than CAN_LOSS_PERCENT of its feedback
+  frames over CAN_LOSS_WINDOW_US).
 
 Every fault sets its STATUS bit and queues one FAULT (code = bit index, joint or -1, the
 value that tripped it in SI units, tick); joint faults report once per joint. Fault bits
