@@ -98,7 +98,6 @@ STUCK_CONFIRM_US = const(20000)
 STUCK_RPM = const(300)           # 0.87 rad/s at the output: >= 40 counts per ms
 STUCK_BAND0_MA = const(300)      # 2 * 0.021 Nm / (36 * 0.0069 Nm/A) = 169 mA, + 131 mA
 _STUCK_BAND_K = const(569)       # / 1024: 0.556 = 2 * 10 * 0.0069 / (36 * 0.0069)
-_BAND_OPEN = const(1000000)
 
 assert abs(_ACCEL_DIV - 4e12 / (ACCEL_MAX_RAD_S2 * COUNTS * GEAR / (2.0 * math.pi))) < 1.0
 assert abs(US_PER_RPM_COUNT - 60e6 / COUNTS) < 0.5
@@ -170,9 +169,12 @@ class MotorArray:
         self.last_us = [0] * NJ
         self.last_rpm = [0] * NJ
         self.still_us = [0] * NJ         # time of the joint's last count change
-        self.band_lo = [-_BAND_OPEN] * NJ
-        self.band_hi = [_BAND_OPEN] * NJ
-        self.inconsistent_us = [-1] * NJ    # since when no constant load fits (-1: fits)
+        self.band_lo = [0] * NJ              # the band of constant loads (mA, motor sign)
+        self.band_hi = [0] * NJ
+        # since when no constant load fits (-1: one fits; a band starts anew at the first
+        # frame after a count change, when still_us equals last_us)
+        self.inconsistent_us = [-1] * NJ
+        self.band_ma = [0] * NJ             # current (mA) of the band's latest frame
         self.turn_lost = 0
         self.lost_new = 0
         self.stuck = 0
@@ -199,6 +201,7 @@ class MotorArray:
             return -1
         return bus * MOTORS_PER_BUS + can_id - 0x201
 
+    @micropython.native
     def drain(self, bus, dev, limit):
         """Receive and apply up to ``limit`` frames from CAN bus object ``dev`` (bus index
         ``bus``, ``recv() -> (can_id, data) | None``); returns the number of frames read."""
@@ -214,8 +217,6 @@ class MotorArray:
             n += 1
         if n:
             self._decode(bus, rx, n)
-            for i in range(n):
-                rx[i] = None
         return n
 
     def apply_frames(self, bus, frames):
@@ -247,6 +248,7 @@ class MotorArray:
         blo = self.band_lo
         bhi = self.band_hi
         inc = self.inconsistent_us
+        mprev = self.band_ma
         now = self.now_us
         fresh = self.fresh
         bad = 0
@@ -267,11 +269,13 @@ class MotorArray:
             if ma >= 0x8000:
                 ma -= 0x10000
             if seen[j]:
-                dt = (now - t_last[j]) & 0x3FFFFFFF
+                tl = t_last[j]
+                dt = (now - tl) & 0x3FFFFFFF
                 r0 = r_last[j]
+                c0 = last[j]
                 dp = dt if dt < 16000 else 16000                        # GAP_MAX_US
                 p = ((rpm + r0) >> 1) * dp // 7324                      # US_PER_RPM_COUNT
-                e = ((count - last[j] - p + 4096) & 8191) - 4096        # nearest turn
+                e = ((count - c0 - p + 4096) & 8191) - 4096             # nearest turn
                 total = tot[j] + p + e
                 if dt > 1500:                                           # GAP_US: a gap
                     a = rpm if rpm >= 0 else -rpm
@@ -289,38 +293,42 @@ class MotorArray:
                     missed += (dt + 500) // 1000 - 1
                 elif dt < 500:
                     missed -= 1                  # (late, not lost: see fb_missing)
-                if count == last[j]:
-                    h = ma if ma >= 0 else -ma
-                    w = 300 + ((h * 569) >> 10)  # STUCK_BAND0_MA + 0.556 |i|
-                    lo = ma - w
-                    if lo > blo[j]:
-                        blo[j] = lo
-                    hi = ma + w
-                    if hi < bhi[j]:
-                        bhi[j] = hi
-                    s = (now - still[j]) & 0x3FFFFFFF
-                    if blo[j] > bhi[j]:
-                        if inc[j] < 0:
-                            inc[j] = now                 # no constant load fits from here
-                        elif ((now - inc[j]) & 0x3FFFFFFF) >= 20000 and s >= 10000:
-                            s = -s                       # (STUCK_CONFIRM_US, STUCK_MIN_US)
-                    if s < 0 or (s >= 10000 and (rpm >= 300 or rpm <= -300)):
-                        if s < 0:
-                            s = -s
-                        self.stuck |= 1 << j             # (STUCK_MIN_US, STUCK_RPM)
-                        self.stuck_us[j] = s
-                        self.lost_new |= 1 << j
-                        self.turn_lost |= 1 << j
-                        self.lost_us[j] = s
-                        still[j] = now
-                        blo[j] = -1000000
-                        bhi[j] = 1000000
-                        inc[j] = -1
+                if count == c0:
+                    c = inc[j]
+                    st = still[j]
+                    if st == tl:                         # the first frame at this count
+                        c = -2
+                    if ma != mprev[j] or c == -2:
+                        mprev[j] = ma
+                        h = ma if ma >= 0 else -ma
+                        w = 300 + ((h * 569) >> 10)      # STUCK_BAND0_MA + 0.556 |i|
+                        if c == -2:
+                            blo[j] = ma - w
+                            bhi[j] = ma + w
+                            inc[j] = -1
+                            c = -1
+                        else:
+                            lo = ma - w
+                            if lo > blo[j]:
+                                blo[j] = lo
+                            hi = ma + w
+                            if hi < bhi[j]:
+                                bhi[j] = hi
+                            if c == -1 and blo[j] > bhi[j]:
+                                inc[j] = now             # no constant load fits from here
+                                c = now
+                    if c >= 0 or rpm >= 300 or rpm <= -300:
+                        s = (now - st) & 0x3FFFFFFF
+                        if s >= 10000 and (rpm >= 300 or rpm <= -300 or (
+                                c >= 0 and ((now - c) & 0x3FFFFFFF) >= 20000)):
+                            self.stuck |= 1 << j         # (STUCK_MIN_US, STUCK_RPM,
+                            self.stuck_us[j] = s         # STUCK_CONFIRM_US)
+                            self.lost_new |= 1 << j
+                            self.turn_lost |= 1 << j
+                            self.lost_us[j] = s
+                            still[j] = now       # (a new band from the next frame)
                 else:
-                    still[j] = now
-                    blo[j] = -1000000
-                    bhi[j] = 1000000
-                    inc[j] = -1
+                    still[j] = now               # (the count changed: a new band)
             else:
                 total = count
                 seen[j] = 1
