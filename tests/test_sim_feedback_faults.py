@@ -129,13 +129,14 @@ def test_long_feedback_gap_of_a_driven_leg_is_reported_and_refuses_arm(firmware)
         assert kind == "NACK" and msg.detail == "joint 4 turn count lost: rehome", msg
 
 
-@pytest.mark.parametrize("seed", [11, 12, 13])
-def test_random_feedback_gaps_while_trotting(seed):
+@pytest.mark.parametrize("firmware,seed", [("cpython", 11), ("cpython", 12), ("cpython", 13)]
+                         + [("micropython", 11)] * HAVE_MP)
+def test_random_feedback_gaps_while_trotting(firmware, seed):
     """Feedback of random joints stops for random 1..40 ms while the robot trots: every
     armed tick the firmware's q agrees with the truth, and every gap it could not bridge
     is reported (TURN_COUNT_LOST naming the joint)."""
     rng = random.Random(seed)
-    with Emulator(firmware="cpython", link="queue", initial="lying", seed=seed) as emu:
+    with Emulator(firmware=firmware, link="queue", initial="lying", seed=seed) as emu:
         ctl = _trot(vx=0.4 + 0.1 * (seed % 3))
         chk = TurnTruth(emu, ctl)
         emu.run_for(1.3, chk)
@@ -249,10 +250,11 @@ def test_stuck_encoder_while_trotting_is_detected_and_damped(firmware):
     assert latency < 200, latency
 
 
-def test_stuck_encoder_while_holding_is_detected_when_the_joint_is_moved():
+@pytest.mark.parametrize("firmware", FIRMWARES)
+def test_stuck_encoder_while_holding_is_detected_when_the_joint_is_moved(firmware):
     """Standing still, a stuck encoder reads like a still joint; once the host moves that
     joint's target (+0.4 rad), the measured current rises with no count change."""
-    latency, mode, status, stuck, lost = _stuck_run("cpython", 7, 1.5, trot=False,
+    latency, mode, status, stuck, lost = _stuck_run(firmware, 7, 1.5, trot=False,
                                                     step_rad=0.4)
     assert stuck == [7] and mode == "DAMPING", (stuck, mode)
     assert latency < 200, latency
