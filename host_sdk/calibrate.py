@@ -443,6 +443,39 @@ def calibrate(robot, persist=True, verify_joints=tuple(range(NJ)), settings=None
         board=getattr(info, "board", ""), port=robot.port)
 
 
-__all__ = ["calibrate", "CalibrationError", "StopNotFound", "VerificationFailed",
+def reindex(robot, q_known, joints=None, persist=False):
+    """Re-index joints in a known pose, without homing: the firmware's documented way
+    (docs/firmware.md, "Re-homing a joint") to clear a lost turn count (TURN_COUNT_LOST)
+    when the robot's pose is known, e.g. every joint resting on its hard stop
+    (``robot.HOMING_STOP_RAD``).
+
+    ``q_known``: the 12 true joint angles (rad); ``joints``: the joints to re-index
+    (default: all). The robot is disarmed first (the firmware takes a new zero offset only
+    while disarmed); then, with the q it reads, ``zero_offset[j] = (q[j] + zero_offset[j])
+    - q_known[j]`` goes in with the rest of the configuration unchanged (``persist``: also
+    into the board's store). Returns the new zero offsets (tuple of 12)."""
+    joints = list(range(NJ)) if joints is None else [int(j) for j in joints]
+    q_known = [float(x) for x in q_known]
+    if len(q_known) != NJ:
+        raise CalibrationError("reindex: q_known needs %d angles, got %d" % (NJ, len(q_known)),
+                               phase="setup")
+    for j in joints:
+        if not 0 <= j < NJ:
+            raise CalibrationError("reindex: joint %r is not a joint index 0..11" % (j,),
+                                   joint=None, phase="setup")
+        if not math.isfinite(q_known[j]):
+            raise CalibrationError("reindex: q_known[%d] = %r is not finite" % (j, q_known[j]),
+                                   joint=j, phase="setup")
+    robot.disarm()
+    cfg = robot.get_config()
+    frame = robot.telemetry(wait=True)
+    zero = [float(x) for x in cfg.zero_offset]
+    for j in joints:
+        zero[j] = float(frame.q[j]) + zero[j] - q_known[j]
+    robot.set_config(cfg.replace(zero_offset=zero), persist=persist)
+    return tuple(zero)
+
+
+__all__ = ["calibrate", "reindex", "CalibrationError", "StopNotFound", "VerificationFailed",
            "HomingSettings", "CalibrationResult", "JointHoming", "homing_groups", "JOINT_LABELS",
            "joint_label"]

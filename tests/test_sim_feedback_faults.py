@@ -273,3 +273,52 @@ def test_healthy_runs_latch_no_feedback_fault():
             t = emu.host.telemetry
             assert t.turn_ambiguous == 0 and tuple(t.can_fb_missing) == (0, 0)
             assert t.can_fb_received[0] > 23900       # 6 motors x 1 kHz x 4 s
+
+
+# ---- re-homing through the SDK (real-time emulator, pty) ----------------------------------
+
+def test_calibrate_and_reindex_clear_a_lost_turn_count():
+    """After TURN_COUNT_LOST, ARM is refused naming the joint; ``pupper calibrate``'s flow
+    (host_sdk.calibrate.calibrate) re-homes every joint, so ARM is accepted again; the
+    re-index in a known pose (host_sdk.calibrate.reindex) does the same for one joint."""
+    import numpy as np
+
+    from host_sdk.calibrate import calibrate, reindex
+    from host_sdk.client import Pupper
+    from host_sdk.errors import CommandRejected
+    from sim_hil import board as sim_board
+    from sim_hil.plant import Plant
+
+    plant = Plant(initial="suspended", seed=3)
+    emu = Emulator(plant=plant, store=sim_board.calibrated_store(list(plant.mount_offsets)),
+                   link="pty")
+    emu.start()
+
+    def lose(r, j):
+        emu.faults.stop_feedback(j)
+        r.wait_for(lambda f: f.status & schema.STATUS_FEEDBACK_LOST, timeout=5.0)
+        emu.faults.clear()
+        r.wait_for(lambda f: f.status & schema.STATUS_TURN_COUNT_LOST, timeout=5.0)
+        with pytest.raises(CommandRejected) as e:
+            r.arm()
+        assert "joint %d turn count lost: rehome" % j in str(e.value)
+
+    try:
+        with Pupper.connect(emu.serial_path, timeout=5.0) as r:
+            lose(r, 4)
+            calibrate(r, persist=False, verify_joints=())
+            r.arm()
+            r.disarm()
+            lose(r, 8)
+            frame = r.wait_for(lambda f: f.mode_name == "IDLE"
+                               and float(np.abs(f.dq).max()) < 1e-3, timeout=20.0)
+            assert frame is not None
+            with emu.lock:
+                q_phys = [float(x) for x in emu.plant.state().q]
+            reindex(r, q_phys, joints=[8])
+            frame = r.telemetry(wait=True)
+            assert abs(float(frame.q[8]) - q_phys[8]) < 2e-3
+            r.arm()
+            r.disarm()
+    finally:
+        emu.close()
