@@ -100,15 +100,6 @@ class FrameWriter:
 _TELEMETRY_FMT = "<IIBIH12f12f12f12f4f3f3fIIIIIIIHI2I2I"
 _pack_into = struct.pack_into
 _crc32 = binascii.crc32
-# CPython: the whole TELEMETRY frame body in one precompiled pack (MicroPython has no
-# struct.Struct and keeps the allocation-free explicit-argument packs).
-try:
-    _S_TELEMETRY = struct.Struct("<BH" + _TELEMETRY_FMT[1:])
-    _S_CRC = struct.Struct("<I")
-except AttributeError:
-    _S_TELEMETRY = _S_CRC = None
-
-
 class TelemetryWriter:
     """TELEMETRY for the 1 kHz path without large heap allocations.
 
@@ -156,22 +147,6 @@ class TelemetryWriter:
         if _stuff_into is not None:
             return self.out_mv[0:_stuff_into(raw, n + 4, self.out)]
         return framing.FLAG_BYTES + framing.stuff(bytes(raw)) + framing.FLAG_BYTES
-
-    def _encode_struct(self, seq, tick, ts, mode, status, last_seq, q, dq, cur, tau, quat,
-                       imu, cnt):
-        """``encode`` for runtimes with ``struct.Struct`` (CPython): the same bytes, one
-        pack of the whole body; returns ``bytes``."""
-        raw = self.raw
-        _S_TELEMETRY.pack_into(raw, 0, self.id, seq, tick, ts, mode, status, last_seq,
-                               *q, *dq, *cur, *tau, quat[0], quat[1], quat[2], quat[3],
-                               *imu, *cnt)
-        n = self.n
-        _S_CRC.pack_into(raw, n, _crc32(self.body) & 0xFFFFFFFF)
-        return framing.FLAG_BYTES + framing.stuff(bytes(raw)) + framing.FLAG_BYTES
-
-    _encode_args = encode
-    if _S_TELEMETRY is not None:
-        encode = _encode_struct
 
 
 def _cut(s, n):
@@ -302,43 +277,6 @@ class Link:
         for arr in (q, dq, cur, tau, quat, imu, c):
             v.extend(arr)
         self._write(self._telemetry.encode(seq, v))
-
-    def _send_telemetry_state_struct(self, tick, ts, mode, status, q, dq, cur, tau, quat,
-                                     imu, tick_us_max, feedback):
-        """``send_telemetry_state`` for runtimes with ``struct.Struct`` (CPython): the same
-        frame, packed, checked and stuffed here in one step (``TelemetryWriter._encode_struct``
-        inlined)."""
-        w = self._tw
-        if w is None:                         # a schema this writer does not know
-            self._send_telemetry_state_args(tick, ts, mode, status, q, dq, cur, tau, quat,
-                                            imu, tick_us_max, feedback)
-            return
-        st = self.stats
-        seq = self.tx_seq
-        self.tx_seq = (seq + 1) & 0xFFFF
-        raw = w.raw
-        _S_TELEMETRY.pack_into(raw, 0, w.id, seq, tick & 0xFFFFFFFF, ts & 0xFFFFFFFF, mode,
-                               status, self.last_accepted_seq, *q, *dq, *cur, *tau,
-                               quat[0], quat[1], quat[2], quat[3], *imu,
-                               st["frames"] & 0xFFFFFFFF, st["crc_errors"] & 0xFFFFFFFF,
-                               st["malformed"] & 0xFFFFFFFF, st["oversize"] & 0xFFFFFFFF,
-                               st["unknown"] & 0xFFFFFFFF, self.rejected & 0xFFFFFFFF,
-                               self.seq_gaps & 0xFFFFFFFF, tick_us_max,
-                               feedback[0] & 0xFFFFFFFF, feedback[1] & 0xFFFFFFFF,
-                               feedback[2] & 0xFFFFFFFF, feedback[3] & 0xFFFFFFFF,
-                               feedback[4] & 0xFFFFFFFF)
-        _S_CRC.pack_into(raw, w.n, _crc32(w.body) & 0xFFFFFFFF)
-        # (framing.stuff and the flags, inlined: the buffer's own replace, which copies
-        # once even where there is nothing to escape, and one bytes formatting)
-        frame = b"\x7e%b\x7e" % raw.replace(b"\x7d", b"\x7d\x5d").replace(b"\x7e", b"\x7d\x5e")
-        try:
-            self.host.write(frame)
-        except Exception:
-            self.write_errors += 1
-
-    _send_telemetry_state_args = send_telemetry_state
-    if _S_TELEMETRY is not None:
-        send_telemetry_state = _send_telemetry_state_struct
 
     # ---- input --------------------------------------------------------------------
     def poll(self):

@@ -1,10 +1,8 @@
-"""The firmware's CPython-only fast paths equal the portable paths MicroPython runs.
-
-``TelemetryWriter.encode`` switches to a ``struct.Struct`` version when the interpreter has
-it; the portable version (``_encode_args``) is what the Teensy runs. Same inputs, same state and the same bytes, on random and edge-case data.
+"""The firmware's TELEMETRY writer (``link.TelemetryWriter``: explicit-argument packs into
+reused buffers, the one encoder CPython and MicroPython run) writes the schema's TELEMETRY
+frame: the same bytes as the codec's ``wire.encode_values``, on random and edge-case data.
 """
 import math
-import struct
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -23,14 +21,16 @@ _f32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
        arrays=st.lists(st.lists(_f32, min_size=12, max_size=12), min_size=4, max_size=4),
        quat=st.lists(_f32, min_size=4, max_size=4), imu=st.lists(_f32, min_size=6, max_size=6),
        cnt=st.lists(st.integers(0, 0xFFFF), min_size=13, max_size=13))
-def test_struct_telemetry_equals_the_portable_writer(seq, tick, ts, mode, status, last_seq,
-                                                     arrays, quat, imu, cnt):
+def test_telemetry_writer_equals_the_codec(seq, tick, ts, mode, status, last_seq,
+                                           arrays, quat, imu, cnt):
     w = link.TelemetryWriter()
     args = (seq, tick, ts, mode, status, last_seq, arrays[0], arrays[1], arrays[2],
             arrays[3], quat, imu, cnt)
-    fast = bytes(w._encode_struct(*args))
-    portable = bytes(link.TelemetryWriter._encode_args(w, *args))
-    assert fast == portable
+    fast = bytes(w.encode(*args))
+    values = [tick, ts, mode, status, last_seq]
+    for a in (arrays[0], arrays[1], arrays[2], arrays[3], quat, imu, cnt):
+        values.extend(a)
+    assert fast == bytes(wire.encode_values(wire.codec("TELEMETRY"), seq, values))
     # and both are the schema's TELEMETRY frame
     msgs = wire.Decoder().feed(fast)
     assert len(msgs) == 1 and msgs[0].name == "TELEMETRY" and msgs[0].seq == seq
@@ -42,8 +42,3 @@ def test_struct_telemetry_equals_the_portable_writer(seq, tick, ts, mode, status
     assert m.tick_us_max == cnt[7]
     assert (m.turn_ambiguous, list(m.can_fb_received), list(m.can_fb_missing)) == (
         cnt[8], cnt[9:11], cnt[11:13])
-
-
-def test_fast_paths_are_the_ones_in_use_on_cpython():
-    assert hasattr(struct, "Struct")
-    assert link.TelemetryWriter.encode is link.TelemetryWriter._encode_struct

@@ -1,6 +1,7 @@
-"""The CPython TELEMETRY send (``Link._send_telemetry_state_struct``: pack, CRC and stuffing
-in one step) writes exactly the bytes of the portable one (``_send_telemetry_state_args``,
-what MicroPython runs), counters and stuffing included, and keeps the sequence counter."""
+"""The TELEMETRY send (``Link.send_telemetry_state`` through ``TelemetryWriter``, the 1 kHz
+path) writes exactly the bytes of the generic ``FrameWriter`` path (the fallback for a
+schema the writer does not know), counters and stuffing included, and keeps the sequence
+counter."""
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -30,17 +31,14 @@ _big = st.integers(0, (1 << 40))
        status=st.integers(0, 0xFFF), arrays=st.lists(_arr, min_size=4, max_size=4),
        quat=st.lists(_f32, min_size=4, max_size=4), imu=st.lists(_f32, min_size=6, max_size=6),
        counters=st.lists(_big, min_size=7, max_size=7), tick_us=st.integers(0, 65535),
-       seq=st.integers(0, 0xFFFF), last=st.integers(0, 0xFFFF),
-       writer=st.booleans())
-def test_struct_send_equals_the_portable_send(tick, ts, mode, status, arrays, quat, imu,
-                                              counters, tick_us, seq, last, writer):
+       seq=st.integers(0, 0xFFFF), last=st.integers(0, 0xFFFF))
+def test_writer_send_equals_the_generic_send(tick, ts, mode, status, arrays, quat, imu,
+                                             counters, tick_us, seq, last):
     sinks = []
     links = []
     for _ in range(2):
         s = _Sink()
         lk = link.Link(s, _Handler())
-        if not writer:
-            lk._tw = None                    # the FrameWriter fallback
         lk.tx_seq = seq
         lk.last_accepted_seq = last
         for k, name in enumerate(("frames", "crc_errors", "malformed", "oversize", "unknown")):
@@ -52,8 +50,9 @@ def test_struct_send_equals_the_portable_send(tick, ts, mode, status, arrays, qu
     feedback = [c & 0xFFFFFFFF for c in counters[:5]]
     args = (tick, ts, mode, status, arrays[0], arrays[1], arrays[2], arrays[3], quat, imu,
             tick_us, feedback)
-    link.Link._send_telemetry_state_struct(links[0], *args)
-    link.Link._send_telemetry_state_args(links[1], *args)
+    links[0].send_telemetry_state(*args)
+    links[1]._tw = None                      # the FrameWriter fallback
+    links[1].send_telemetry_state(*args)
     assert sinks[0].out == sinks[1].out and len(sinks[0].out) == 1
     assert links[0].tx_seq == links[1].tx_seq == (seq + 1) & 0xFFFF
     m = wire.Decoder().feed(sinks[0].out[0])
@@ -63,11 +62,7 @@ def test_struct_send_equals_the_portable_send(tick, ts, mode, status, arrays, qu
         == feedback
 
 
-def test_cpython_sends_telemetry_the_struct_way():
-    assert link.Link.send_telemetry_state is link.Link._send_telemetry_state_struct
-
-
-def test_struct_send_escapes_flag_and_escape_bytes():
+def test_send_escapes_flag_and_escape_bytes():
     """Payload bytes 0x7D and 0x7E (here every float is one of them) are stuffed as the
     portable send stuffs them; the frame decodes to the same floats."""
     import struct
@@ -75,12 +70,14 @@ def test_struct_send_escapes_flag_and_escape_bytes():
                                                  b"\x7e\x7e\x7e\x3e")]
     arr = [vals[k % 3] for k in range(12)]
     outs = []
-    for fn in (link.Link._send_telemetry_state_struct, link.Link._send_telemetry_state_args):
+    for writer in (True, False):
         s = _Sink()
         lk = link.Link(s, _Handler())
+        if not writer:
+            lk._tw = None
         lk.tx_seq = 0x7E7D
         lk.last_accepted_seq = 0x7D7E
-        fn(lk, 0x7E7E7D7D, 0x7D7D7E7E, 0, 0x7E, arr, arr, arr, arr, vals + [0.0], arr[:6],
+        lk.send_telemetry_state(0x7E7E7D7D, 0x7D7D7E7E, 0, 0x7E, arr, arr, arr, arr, vals + [0.0], arr[:6],
            0x7E7D, [0x7E7D7E7D, 0x7D, 0x7E, 0x7E7E, 0x7D7D])
         outs.append(s.out)
     assert outs[0] == outs[1] and len(outs[0]) == 1

@@ -288,7 +288,8 @@ def test_telemetry_writer_matches_wire_codec():
         for i in range(58):
             seed = (seed * 1103515245 + 12345) & 0x7FFFFFFF
             fl.append(((seed % 40001) - 20000) * 0.00731)
-        cnt = [(seed >> i) & 0xFFFF for i in range(7)] + [k * 100] + [(seed >> i) & 0xFFFFF for i in range(5)]
+        cnt = ([(seed >> i) & 0xFFFF for i in range(7)] + [k * 100]
+               + [(seed >> i) & 0xFFFFF for i in range(5)])
         q, dq, cur, tau = fl[0:12], fl[12:24], fl[24:36], fl[36:48]
         quat, imu = fl[48:52], fl[52:58]
         tick, ts, mode, status, last = 0x7E7D0000 + k, 0xFFFFFFFF - k, k % 5, 0x7E7D >> (k % 8), k
