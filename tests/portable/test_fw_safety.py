@@ -591,3 +591,40 @@ def test_overcurrent_pretest_skips_only_what_the_loop_would_leave_alone():
             assert (a.status, a.mode, a.armed, a.fq_n) == (b.status, b.mode, b.armed, b.fq_n)
             assert a.fq_joint[:a.fq_n] == b.fq_joint[:b.fq_n]
             a.cmd_age_us = b.cmd_age_us = 0
+
+
+def test_can_loss_over_a_window_latches_without_disarming():
+    """CAN_LOSS: at the end of each 200 ms window, a bus that missed more than 5 % of its
+    expected feedback frames (received + missing, in that window) latches it (joint -1,
+    value: the missing share). 60 of 1200 is 5 % (not more), 63 of 1263 is 4.99 %, 64 of
+    1264 is 5.06 %: that trips."""
+    from firmware_py import config
+    s = S.Safety(config.Config())
+    m = _Cur()
+
+    def window(rx0, miss0, rx1, miss1):
+        for k in range(199):
+            s.update(1000, m, 0xFFF)
+        m.fb_received = [m.fb_received[0] + rx0, m.fb_received[1] + rx1]
+        m.fb_missing = [m.fb_missing[0] + miss0, m.fb_missing[1] + miss1]
+        s.update(1000, m, 0xFFF)             # the window ends
+    window(1140, 60, 1200, 0)
+    window(1200, 0, 1200, 63)
+    assert not s.status & S.STATUS_CAN_LOSS and s.fq_n == 0
+    window(1200, 0, 1200, 64)
+    assert s.status & S.STATUS_CAN_LOSS
+    assert s.fq_n == 1 and s.fq_code[0] == 14 and s.fq_joint[0] == -1
+    assert abs(s.fq_value[0] - 64.0 / 1264.0) < 1e-12
+
+
+def test_can_loss_does_not_disarm():
+    r = Rig()
+    r.start()
+    for k in range(210):
+        if k == 100:
+            r.core.motors.fb_missing[0] += 500       # as if 500 frames had gone missing
+        r.jpd([0.0] * 12)
+        r.run(1)
+    f = faults(r.out(), 14)
+    assert len(f) == 1 and f[0].joint == -1 and f[0].value > 0.05, f
+    assert r.core.mode == JPD and r.core.status & schema.STATUS_ARMED
