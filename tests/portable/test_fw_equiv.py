@@ -4,18 +4,19 @@
 sends and host frames (saturating TORQUE / JOINT_PD / CARTESIAN commands, config changes,
 e-stops, faults, bad frames) and streams every output: CAN frames, host bytes and the exact
 float64 bits of the currents, torques and leg scales each tick. The digests below were
-first those of the firmware before the tick-speed work (commit 114e252, CPython 3.11 and
-MicroPython 1.29 agree), re-pinned for the host session rules (a session ends on DISARM,
-the watchdog trip and host silence, and ARM then needs a HELLO: the scenario sends one
-before re-arming); a change of any output bit changes them. A deliberate behaviour change
+pinned with protocol 1.1 and the host session rules: TELEMETRY's feedback counters; turn
+counts lost across silent motors refuse ARM until the script's SET_CONFIG re-homes them; a
+session ends on DISARM, the watchdog trip and host silence, and ARM then needs a HELLO (the
+scenario sends one before re-arming). CPython 3.11 and MicroPython 1.29 agree; a change of
+any output bit changes them. A deliberate behaviour change
 re-pins them (``python tests/fw_equiv_compare.py --base OLD_TREE`` shows what changed).
 """
 import _fw_equiv
 
 PINNED = {
-    1: "74993630db14f467571ab5665e455c30acdf1f0f0e2947af993877f63cce3133",
-    2: "30568425cb5c4c3ed053e931be2e0142aeb193c16108e8d8418cfb4302ad8a8b",
-    3: "e99ff283537b3f4e16efce3b998d1db91ff55cfa417b4284ee6123bbdadcb3a5",
+    1: "88f2c891241e10ab53c6d1ef2f7a2de04cfc76b96d871eeb1067f832f22192b9",
+    2: "dab992b96e87465e134861f0a843c855eb8c5302cc420fe9158b31c45ae2b3ea",
+    3: "21b7a255993e7d082cf470830ef022fb29b4530cf20837ece430fa687af7a9cc",
 }
 
 
@@ -35,12 +36,12 @@ def test_the_scenarios_exercise_saturation_faults_and_every_mode():
         if b[0] == 3 and len(b) == 9:
             acc[0] |= 1 << (b[5] | (b[6] << 8))
             acc[1] |= b[7] | (b[8] << 8)
-    for seed in (1, 2, 3):
+    for seed in (1, 2, 3, 4, 5):
         _fw_equiv.run(seed, 1500, sink)
     assert acc[0] == 0x1F, acc[0]        # IDLE DAMPING TORQUE JOINT_PD CARTESIAN_IMPEDANCE
     # ARMED ESTOP WATCHDOG FEEDBACK_LOST POSITION_LIMIT CURRENT_LIMIT THERMAL IMU LEG_SATURATED
-    # CAN_TX_ERROR CONFIG_ERROR
-    for bit in (1, 2, 4, 8, 16, 32, 64, 256, 512, 1024, 2048):
+    # CAN_TX_ERROR CONFIG_ERROR TURN_COUNT_LOST
+    for bit in (1, 2, 4, 8, 16, 32, 64, 256, 512, 1024, 2048, 4096):
         assert acc[1] & bit, (bit, acc[1])
 
 
