@@ -2,6 +2,8 @@
 
 - ``pupper firmware build [--target T] [-o DIR]``: compile ``firmware_py`` and the portable
   protocol (.mpy, or .py for CircuitPython), write ``manifest.json`` and the loader.
+- ``pupper firmware build --target micropython-teensy41-image|qemu-m7-image --micropython SRC``:
+  build MicroPython itself with the firmware frozen in (``host_sdk.mpbuild``).
 - ``pupper firmware show DIR``: check an image against its manifest and summarise it.
 """
 import os
@@ -11,6 +13,7 @@ NAME = "firmware"
 HELP = "build a firmware image (.mpy + manifest) or show/verify one"
 
 _TARGETS = ("micropython-teensy4", "circuitpython", "unix")
+_NATIVE_TARGETS = ("micropython-teensy41-image", "qemu-m7-image")   # host_sdk.mpbuild
 
 
 def add_arguments(parser):
@@ -22,8 +25,9 @@ def add_arguments(parser):
                     "runtime and write manifest.json (versions, git revision, schema hash, "
                     "sha256 of every file) and the boot loader main.py. Reproducible: the "
                     "same sources give the same bytes.")
-    b.add_argument("--target", choices=_TARGETS, default="micropython-teensy4",
-                   help="board runtime (default: %(default)s)")
+    b.add_argument("--target", choices=_TARGETS + _NATIVE_TARGETS, default="micropython-teensy4",
+                   help="board runtime (default: %(default)s); the *-image targets build "
+                        "MicroPython itself with the firmware frozen in (needs --micropython)")
     b.add_argument("-o", "--output", metavar="DIR",
                    help="output directory (default: build/firmware/TARGET); must be absent, "
                         "empty or a previous image")
@@ -35,6 +39,15 @@ def add_arguments(parser):
     b.add_argument("--source", default=None, metavar="DIR",
                    help="source tree holding firmware_py/ and protocol/ (default: the "
                         "installed one)")
+    b.add_argument("--micropython", metavar="SRC", default=None,
+                   help="*-image targets: MicroPython source tree or tarball (e.g. "
+                        "../shared/micropython/micropython-src.tar.gz)")
+    b.add_argument("--allow-micropython-commit", metavar="HASH", default=None,
+                   help="*-image targets: build a MicroPython commit other than the pinned "
+                        "one (name it)")
+    b.add_argument("--make-var", action="append", default=[], metavar="NAME=VALUE",
+                   help="*-image targets: extra make variable for the port build (recorded "
+                        "in build-info.json)")
     b.set_defaults(_fw_run=_run_build)
 
     s = sub.add_parser("show", help="verify an image against its manifest and summarise it")
@@ -53,6 +66,8 @@ def run(args):
 
 
 def _run_build(args):
+    if args.target in _NATIVE_TARGETS:
+        return _run_build_native(args)
     from host_sdk import firmware_image
     out = args.output or os.path.join("build", "firmware", args.target)
     manifest = firmware_image.build_image(
@@ -60,6 +75,27 @@ def _run_build(args):
         entry=args.entry or firmware_image.DEFAULT_ENTRY, march=args.march)
     print("built %s" % os.path.abspath(out))
     for line in firmware_image.describe(manifest):
+        print("  " + line)
+    return 0
+
+
+def _run_build_native(args):
+    from host_sdk import mpbuild
+    for opt, value in (("--entry", args.entry), ("--march", args.march)):
+        if value is not None:
+            raise mpbuild.MicroPythonBuildError("%s does not apply to --target %s"
+                                                % (opt, args.target))
+    if not args.micropython:
+        raise mpbuild.MicroPythonBuildError(
+            "--target %s needs --micropython SRC (a MicroPython source tree or tarball, e.g. "
+            "%s)" % (args.target, mpbuild.DEFAULT_BUNDLE))
+    out = args.output or os.path.join("build", "firmware", args.target)
+    info = mpbuild.build(args.target, args.micropython, out, source_root=args.source,
+                         allow_commit=args.allow_micropython_commit,
+                         extra_make_vars=args.make_var,
+                         log=lambda msg: print(msg, file=sys.stderr))
+    print("built %s" % os.path.abspath(out))
+    for line in mpbuild.describe(info):
         print("  " + line)
     return 0
 
