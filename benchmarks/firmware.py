@@ -1,6 +1,7 @@
 """Firmware tick cost: full 12-joint CARTESIAN_IMPEDANCE ticks under MicroPython and CPython.
 
     python -m benchmarks.firmware [--json FILE] [--ticks N] [--repeats R]
+    python -m benchmarks.firmware --target qemu-m7 [--json FILE] [--ticks N]
 
 Each tick: 12 C610 feedback frames decoded and unwrapped, IMU + Mahony update, the
 Cartesian impedance law, safety monitors, torque -> current, 4 C610 command frames and
@@ -17,6 +18,21 @@ regime): median <= 60 us, p99 <= 150 us. A noisy VM: compare numbers from one ru
 ``--repeats`` the run with the lowest median is kept; scenario ``jpd_saturating`` times the
 tick with legs saturating (the Gym env's random actions); ``--rt auto`` (default) runs the
 MicroPython process under SCHED_FIFO when permitted (recorded in the output).
+
+``--target qemu-m7`` runs the same driver on an emulated Cortex-M7 instead: the qemu image
+(``host_sdk.mpbuild``, ports/qemu BOARD=MPS2_AN500, double floats, 768 KiB heap like the
+Teensy 4.1's) with the firmware and this driver frozen in, built from ``--micropython-src``
+(default: $PUPPER_MICROPYTHON_SRC or ../shared/micropython/micropython-src.tar.gz) or
+reused when its inputs are unchanged, under ``qemu-system-arm -icount shift=0``: one
+instruction is one ns of virtual time, so ``time.ticks_us()`` counts thousands of executed
+instructions, exactly and on any host. Reported per scenario: median / p99 instructions
+per tick, bytes allocated per tick (collector disabled), collections per 1000 ticks (the
+collector run between ticks with the 768 KiB heap, as ``firmware_py.main`` does), the
+instructions of one ``gc.collect()`` with the firmware's live heap, and an estimated
+Teensy 4.1 time: instructions x cycles-per-instruction / 600 MHz, with the CPI taken from
+MicroPython's published pystone time on the PYBv1.0 (STM32F405, Cortex-M4: about 2.44
+cycles per instruction) scaled by 0.63-0.70 for an STM32 Cortex-M7 (the midpoint, 0.665,
+for the point estimate; the range spans 0.63x to 1.0x, the latter if the M7 gained nothing).
 """
 import argparse
 import json
@@ -129,15 +145,147 @@ def _fmt(r):
     return s
 
 
+# Cortex-M7 conversion (see the module docstring and docs/benchmarks.md)
+PYBV10_CYCLES_PER_INSN = 2.44       # MicroPython pystone on PYBv1.0 (STM32F405, 168 MHz)
+M7_CPI_FACTOR = (0.63, 0.70)        # an STM32 Cortex-M7 needs 0.63-0.70x the M4's cycles
+TEENSY41_HZ = 600e6
+QEMU_SCENARIOS = ("cart", "cart_cmd_every_tick", "jpd_saturating")
+
+
+def teensy41_us(insns):
+    """(point estimate, low, high) microseconds on a 600 MHz Teensy 4.1 for ``insns``."""
+    mid = PYBV10_CYCLES_PER_INSN * sum(M7_CPI_FACTOR) / 2.0
+    lo = PYBV10_CYCLES_PER_INSN * M7_CPI_FACTOR[0]
+    hi = PYBV10_CYCLES_PER_INSN
+    return tuple(insns * cpi / TEENSY41_HZ * 1e6 for cpi in (mid, lo, hi))
+
+
+def qemu_scenario(image_dir, ticks, scenario):
+    """Run the frozen driver on a fresh qemu board; the driver's result with instruction
+    counts (1 virtual microsecond = 1000 instructions under -icount shift=0)."""
+    from host_sdk import mpbuild
+    with mpbuild.QemuBoard(image_dir, icount=True) as board:
+        out = board.exec("import _mp_firmware_bench as b, json\n"
+                         "print(json.dumps(b.run(%d, %r)))\n" % (ticks, scenario))
+    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+    if not lines:
+        raise SystemExit("no result from the qemu board for %s:\n%s" % (scenario, out))
+    r = json.loads(lines[-1])
+    res = {"scenario": scenario, "ticks": ticks,
+           "tick_insns_median": int(r["median_us"] * 1000),
+           "tick_insns_p99": int(r["p99_us"] * 1000),
+           "tick_insns_max": int(r["max_us"] * 1000),
+           "alloc_bytes_per_tick": r["heap_bytes_per_tick"],
+           "collections_per_1000_ticks": 1000.0 * r["idle_collections"] / ticks,
+           "gc_collect_insns": int(r["gc_collect_us"] * 1000),
+           "heap_live_bytes": r["heap_live_bytes"],
+           "heap_free_after_collect": r["heap_free_after_collect"],
+           "auto_gc_tick_insns_p99": int(r["auto_gc_p99_us"] * 1000),
+           "auto_gc_tick_insns_max": int(r["auto_gc_max_us"] * 1000),
+           "saturated_tick_fraction": r["saturated_tick_fraction"],
+           "mode_ok": r["mode_ok"]}
+    for key in ("median", "p99"):
+        mid, lo, hi = teensy41_us(res["tick_insns_" + key])
+        res["est_teensy41_us_" + key] = round(mid, 1)
+        res["est_teensy41_us_%s_range" % key] = [round(lo, 1), round(hi, 1)]
+    mid, lo, hi = teensy41_us(res["gc_collect_insns"])
+    res["est_teensy41_gc_collect_us"] = round(mid, 1)
+    res["est_teensy41_gc_collect_us_range"] = [round(lo, 1), round(hi, 1)]
+    return res
+
+
+def run_qemu(args):
+    from host_sdk import mpbuild
+    src = args.micropython_src or mpbuild.default_bundle(ROOT)
+    variant = ""
+    if args.make_var or args.cflags:     # a build variant: its own cached image
+        import hashlib
+        variant = "-" + hashlib.sha256(json.dumps([args.make_var, args.cflags]).encode()
+                                       ).hexdigest()[:10]
+    image = args.image_dir or (os.path.join(ROOT, "build", "firmware", "qemu-m7-image")
+                               if not variant else
+                               os.path.join(mpbuild.default_cache_dir(), "images",
+                                            "qemu-m7-image" + variant))
+    info = mpbuild.ensure_image("qemu-m7-image", src, image, source_root=ROOT,
+                                extra_make_vars=args.make_var, extra_cflags=args.cflags,
+                                log=lambda m: print(m, file=sys.stderr))
+    result = {"target": "qemu-m7",
+              "machine": "qemu-system-arm -machine %s -icount shift=0 (Cortex-M7, %s)"
+                         % (mpbuild.QEMU_MACHINE, " ".join(info["make_options"])),
+              "micropython_commit": info["micropython"]["commit"],
+              "image_input_key": info["input_key"], "cflags": info.get("cflags", ""),
+              "ticks": args.ticks,
+              "teensy41_estimate": {
+                  "clock_hz": TEENSY41_HZ,
+                  "cycles_per_insn": PYBV10_CYCLES_PER_INSN * sum(M7_CPI_FACTOR) / 2.0,
+                  "cycles_per_insn_range": [PYBV10_CYCLES_PER_INSN * M7_CPI_FACTOR[0],
+                                            PYBV10_CYCLES_PER_INSN],
+                  "source": "MicroPython's published pystone time on the PYBv1.0 (STM32F405, "
+                            "168 MHz) implies %.2f cycles/instruction; an STM32 Cortex-M7 "
+                            "needs %.2f-%.2fx of that (midpoint used; range 0.63x-1.0x)"
+                            % ((PYBV10_CYCLES_PER_INSN,) + M7_CPI_FACTOR)},
+              "scenarios": {}}
+    print("qemu-m7: %s" % result["machine"])
+    print("Teensy 4.1 estimate: insns x %.2f cycles/insn / 600 MHz (%s)"
+          % (result["teensy41_estimate"]["cycles_per_insn"],
+             result["teensy41_estimate"]["source"]))
+    for scenario in QEMU_SCENARIOS:
+        r = qemu_scenario(image, args.ticks, scenario)
+        result["scenarios"][scenario] = r
+        print("scenario %s (%s)" % (scenario, SCENARIOS[scenario]))
+        print("  tick: median %d insns, p99 %d insns (Teensy 4.1 est. %.0f us [%.0f-%.0f], "
+              "p99 %.0f us)" % (r["tick_insns_median"], r["tick_insns_p99"],
+                                r["est_teensy41_us_median"], r["est_teensy41_us_median_range"][0],
+                                r["est_teensy41_us_median_range"][1], r["est_teensy41_us_p99"]))
+        print("  heap: %.0f B allocated/tick, %.1f collections/1000 ticks, gc.collect() %d "
+              "insns (est. %.0f us) with %d B live%s"
+              % (r["alloc_bytes_per_tick"], r["collections_per_1000_ticks"],
+                 r["gc_collect_insns"], r["est_teensy41_gc_collect_us"], r["heap_live_bytes"],
+                 ", saturated %.0f%%" % (100 * r["saturated_tick_fraction"])
+                 if r["saturated_tick_fraction"] else ""))
+    cart = result["scenarios"]["cart"]
+    for key in ("tick_insns_median", "tick_insns_p99", "alloc_bytes_per_tick",
+                "est_teensy41_us_median", "est_teensy41_us_p99", "collections_per_1000_ticks",
+                "gc_collect_insns"):
+        result[key] = cart[key]
+    result["cmd_every_tick_insns_median"] = \
+        result["scenarios"]["cart_cmd_every_tick"]["tick_insns_median"]
+    result["jpd_saturating_insns_median"] = \
+        result["scenarios"]["jpd_saturating"]["tick_insns_median"]
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2, sort_keys=True)
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
-    ap.add_argument("--ticks", type=int, default=3000)
+    ap.add_argument("--target", choices=("unix", "qemu-m7"), default="unix",
+                    help="unix: the micropython unix port and CPython on this host (default); "
+                         "qemu-m7: the emulated Cortex-M7 (instruction counts)")
+    ap.add_argument("--micropython-src", default=None, metavar="SRC",
+                    help="qemu-m7: MicroPython source tree or tarball (default: "
+                         "$PUPPER_MICROPYTHON_SRC or ../shared/micropython/micropython-src.tar.gz)")
+    ap.add_argument("--image-dir", default=None, metavar="DIR",
+                    help="qemu-m7: where the image is built or reused (default: "
+                         "build/firmware/qemu-m7-image; variants in the cache)")
+    ap.add_argument("--make-var", action="append", default=[], metavar="NAME=VALUE",
+                    help="qemu-m7: extra make variable for the image (e.g. MICROPY_FLOAT_IMPL=float)")
+    ap.add_argument("--cflags", default="", metavar="FLAGS",
+                    help="qemu-m7: extra C flags for the image (e.g. "
+                         "-DMICROPY_OBJ_REPR=MICROPY_OBJ_REPR_C)")
+    ap.add_argument("--ticks", type=int, default=None,
+                    help="ticks per pass (default: 3000; qemu-m7: 2000)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--micropython", default=os.environ.get("PUPPER_MICROPYTHON", "micropython"))
     ap.add_argument("--rt", choices=("auto", "on", "off"), default="auto",
                     help="run MicroPython under SCHED_FIFO via chrt (auto: when permitted)")
     args = ap.parse_args(argv)
+    if args.target == "qemu-m7":
+        args.ticks = args.ticks or 2000
+        return run_qemu(args)
+    args.ticks = args.ticks or 3000
     exe = shutil.which(args.micropython)
     global _PREFIX
     _PREFIX = rt_prefix(args.rt) if exe else []

@@ -270,7 +270,9 @@ def open_source(src, cache_dir=None):
         identity = None
         origin = "tree"
     else:
-        raise MicroPythonBuildError("MicroPython source %s does not exist" % src)
+        raise MicroPythonBuildError("MicroPython source %s does not exist (the bundle is "
+                                    "../shared/micropython/micropython-src.tar.gz beside the "
+                                    "repository; $%s names another)" % (src, DEFAULT_BUNDLE_ENV))
     for need in ("py/mpconfig.h", "mpy-cross/Makefile", "tools/makemanifest.py"):
         if not os.path.isfile(os.path.join(top, need)):
             raise MicroPythonBuildError("%s is not a MicroPython source tree (no %s)"
@@ -443,10 +445,11 @@ def _mpy_cross(source, cache_dir, env, log):
     return exe
 
 
-def input_key(target, source, frozen, make_vars, toolchain):
+def input_key(target, source, frozen, make_vars, cflags, toolchain):
     """sha256 over everything that determines the image's bytes."""
     h = hashlib.sha256()
-    h.update(json.dumps({"builder": BUILDER_VERSION, "target": target, "source": source.identity,
+    h.update(json.dumps({"builder": BUILDER_VERSION, "target": target, "cflags": cflags,
+                         "source": source.identity,
                          "env": source.env, "make": list(make_vars), "toolchain": toolchain,
                          "frozen": frozen, "main": _sha256_bytes(FROZEN_MAIN_SOURCE.encode())},
                         sort_keys=True).encode())
@@ -461,13 +464,27 @@ def _objcopy(args):
                                     % (" ".join(args), p.stderr.strip()))
 
 
+def _make_vars(tgt, extra_make_vars):
+    """The target's make variables with ``extra_make_vars`` added (same name: replaced)."""
+    out = list(tgt.make_vars)
+    for item in extra_make_vars:
+        if isinstance(item, str):
+            if "=" not in item or not re.fullmatch(r"[A-Za-z_]\w*", item.split("=", 1)[0]):
+                raise MicroPythonBuildError("make variable %r is not NAME=VALUE" % item)
+            item = tuple(item.split("=", 1))
+        out = [kv for kv in out if kv[0] != item[0]] + [(item[0], item[1])]
+    return out
+
+
 def build(target, micropython, out_dir=None, source_root=None, allow_commit=None,
-          extra_make_vars=(), cache_dir=None, log=None):
+          extra_make_vars=(), extra_cflags="", cache_dir=None, log=None):
     """Build ``target`` from the MicroPython source ``micropython`` into ``out_dir``; returns
     the build info (a dict, also written as build-info.json).
 
     ``extra_make_vars`` are further ``NAME=VALUE`` make variables (e.g. an object
-    representation to measure); they are recorded in build-info.json and in the input key.
+    representation to measure), ``extra_cflags`` further C flags (shell-quoted, e.g.
+    ``-DMICROPY_OBJ_REPR=MICROPY_OBJ_REPR_C``); both are recorded in build-info.json and
+    are part of the input key.
     """
     tgt = get_native_target(target)
     log = log or (lambda msg: None)
@@ -478,13 +495,8 @@ def build(target, micropython, out_dir=None, source_root=None, allow_commit=None
     toolchain = toolchain_version()
     source = open_source(micropython, cache_dir)
     check_commit(source, allow_commit)
-    make_vars = list(tgt.make_vars)
-    for item in extra_make_vars:
-        if isinstance(item, str):
-            if "=" not in item:
-                raise MicroPythonBuildError("make variable %r is not NAME=VALUE" % item)
-            item = tuple(item.split("=", 1))
-        make_vars.append((item[0], item[1]))
+    make_vars = _make_vars(tgt, extra_make_vars)
+    cflags = (tgt.cflags + " " + (extra_cflags or "")).strip()
     files = frozen_files(target, root)
     meta = firmware_image.source_metadata(root)
     revision, dirty = firmware_image.git_info(root)
@@ -494,7 +506,7 @@ def build(target, micropython, out_dir=None, source_root=None, allow_commit=None
     try:
         stage = os.path.join(work, "frozen")
         listed = _stage_frozen(files, stage)
-        key = input_key(target, source, listed, make_vars, toolchain)
+        key = input_key(target, source, listed, make_vars, cflags, toolchain)
         manifest_path = os.path.join(work, "manifest.py")
         with open(manifest_path, "w", encoding="utf-8") as f:
             f.write(manifest_text(target, stage, files))
@@ -506,7 +518,7 @@ def build(target, micropython, out_dir=None, source_root=None, allow_commit=None
                 "BUILD=" + build_dir, "MICROPY_MPYCROSS=" + mpy_cross,
                 "FROZEN_MANIFEST=" + manifest_path, "-j" + _jobs()]
         args += ["%s=%s" % kv for kv in make_vars]
-        args.append("CFLAGS_EXTRA=" + (prefix_map + " " + tgt.cflags).strip())
+        args.append("CFLAGS_EXTRA=" + (prefix_map + " " + cflags).strip())
         t0 = time.monotonic()
         _run_make(args, env, "building ports/%s BOARD=%s" % (tgt.port, tgt.board), log)
         build_s = time.monotonic() - t0
@@ -535,6 +547,7 @@ def build(target, micropython, out_dir=None, source_root=None, allow_commit=None
                                 "git_tag": source.env.get("MICROPY_GIT_TAG"),
                                 "source": source.origin},
                 "make_options": ["%s=%s" % kv for kv in make_vars],
+                "cflags": cflags,
                 "source_date_epoch": int(env["SOURCE_DATE_EPOCH"]),
                 "toolchain": toolchain,
                 "firmware_version": meta["firmware_version"],
@@ -599,7 +612,7 @@ def load_build_info(out_dir):
 
 
 def ensure_image(target, micropython, out_dir, source_root=None, allow_commit=None,
-                 extra_make_vars=(), cache_dir=None, log=None):
+                 extra_make_vars=(), extra_cflags="", cache_dir=None, log=None):
     """The build info of ``out_dir``, rebuilt only when its input key differs."""
     tgt = get_native_target(target)
     root = os.path.abspath(source_root or firmware_image.repo_root())
@@ -608,15 +621,16 @@ def ensure_image(target, micropython, out_dir, source_root=None, allow_commit=No
         cache_dir = os.path.abspath(cache_dir or default_cache_dir())
         source = open_source(micropython, cache_dir)
         check_commit(source, allow_commit)
-        make_vars = list(tgt.make_vars) + [tuple(v.split("=", 1)) if isinstance(v, str)
-                                           else tuple(v) for v in extra_make_vars]
+        make_vars = _make_vars(tgt, extra_make_vars)
+        cflags = (tgt.cflags + " " + (extra_cflags or "")).strip()
         with tempfile.TemporaryDirectory() as tmp:
             listed = _stage_frozen(frozen_files(target, root), tmp)
-        key = input_key(target, source, listed, make_vars, toolchain_version())
+        key = input_key(target, source, listed, make_vars, cflags, toolchain_version())
         if info.get("input_key") == key:
             return info
     return build(target, micropython, out_dir, source_root=root, allow_commit=allow_commit,
-                 extra_make_vars=extra_make_vars, cache_dir=cache_dir, log=log)
+                 extra_make_vars=extra_make_vars, extra_cflags=extra_cflags,
+                 cache_dir=cache_dir, log=log)
 
 
 def describe(info):
@@ -625,7 +639,8 @@ def describe(info):
         "target            %s (ports/%s BOARD=%s)" % (info["target"], info["port"], info["board"]),
         "micropython       %s (%s)" % (info["micropython"]["commit"],
                                       info["micropython"].get("git_tag")),
-        "make options      %s" % " ".join(info["make_options"]),
+        "make options      %s%s" % (" ".join(info["make_options"]),
+                                    " CFLAGS_EXTRA+=%s" % info["cflags"] if info.get("cflags") else ""),
         "firmware version  %s, schema %s, git %s%s"
         % (info["firmware_version"], info["schema_hash_hex"], (info["git_revision"] or "?")[:12],
            " (dirty)" if info.get("git_dirty") else ""),
