@@ -41,6 +41,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 
 from host_sdk.bench.common import cpu_model
 
@@ -215,6 +216,7 @@ def run_qemu(args):
               "micropython_commit": info["micropython"]["commit"],
               "image_input_key": info["input_key"], "cflags": info.get("cflags", ""),
               "ticks": args.ticks,
+              "date": time.strftime("%Y-%m-%d", time.gmtime()),
               "teensy41_estimate": {
                   "clock_hz": TEENSY41_HZ,
                   "cycles_per_insn": PYBV10_CYCLES_PER_INSN * sum(M7_CPI_FACTOR) / 2.0,
@@ -273,8 +275,8 @@ def main(argv=None):
     ap.add_argument("--make-var", action="append", default=[], metavar="NAME=VALUE",
                     help="qemu-m7: extra make variable for the image (e.g. MICROPY_FLOAT_IMPL=float)")
     ap.add_argument("--cflags", default="", metavar="FLAGS",
-                    help="qemu-m7: extra C flags for the image (e.g. "
-                         "-DMICROPY_OBJ_REPR=MICROPY_OBJ_REPR_C)")
+                    help="qemu-m7: extra C flags for the image (write --cflags=FLAGS, e.g. "
+                         "--cflags=-DMICROPY_OBJ_REPR=MICROPY_OBJ_REPR_C)")
     ap.add_argument("--ticks", type=int, default=None,
                     help="ticks per pass (default: 3000; qemu-m7: 2000)")
     ap.add_argument("--repeats", type=int, default=3)
