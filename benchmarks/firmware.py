@@ -273,7 +273,8 @@ def main(argv=None):
                     help="qemu-m7: where the image is built or reused (default: "
                          "build/firmware/qemu-m7-image; variants in the cache)")
     ap.add_argument("--make-var", action="append", default=[], metavar="NAME=VALUE",
-                    help="qemu-m7: extra make variable for the image (e.g. MICROPY_FLOAT_IMPL=float)")
+                    help="qemu-m7: extra make variable for the image "
+                         "(e.g. MICROPY_FLOAT_IMPL=float)")
     ap.add_argument("--cflags", default="", metavar="FLAGS",
                     help="qemu-m7: extra C flags for the image (write --cflags=FLAGS, e.g. "
                          "--cflags=-DMICROPY_OBJ_REPR=MICROPY_OBJ_REPR_C)")

@@ -28,7 +28,6 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 import tarfile
 import tempfile
 import time
@@ -639,8 +638,8 @@ def describe(info):
         "target            %s (ports/%s BOARD=%s)" % (info["target"], info["port"], info["board"]),
         "micropython       %s (%s)" % (info["micropython"]["commit"],
                                       info["micropython"].get("git_tag")),
-        "make options      %s%s" % (" ".join(info["make_options"]),
-                                    " CFLAGS_EXTRA+=%s" % info["cflags"] if info.get("cflags") else ""),
+        "make options      %s" % " ".join(info["make_options"]),
+        "extra C flags     %s" % (info.get("cflags") or "-"),
         "firmware version  %s, schema %s, git %s%s"
         % (info["firmware_version"], info["schema_hash_hex"], (info["git_revision"] or "?")[:12],
            " (dirty)" if info.get("git_dirty") else ""),

@@ -298,15 +298,27 @@ def test_build_info_and_sums_describe_the_image(teensy_image):
     assert frozen["firmware_py/core.py"] == _sha(os.path.join(ROOT, "firmware_py", "core.py"))
 
 
-def test_qemu_image_is_reproducible(qemu_image, tmp_path):
+def test_qemu_image_is_reproducible(qemu_image, tmp_path, capsys):
+    """The CLI builds the same bytes into another directory; `show` verifies them."""
     out, info = qemu_image
-    again = mpbuild.build("qemu-m7-image", _bundle(), str(tmp_path / "again"), source_root=ROOT)
+    rc = cli.main(["firmware", "build", "--target", "qemu-m7-image", "--micropython",
+                   _bundle(), "-o", str(tmp_path / "again"), "--source", ROOT])
+    assert rc == 0
+    with open(os.path.join(tmp_path, "again", "build-info.json")) as f:
+        again = json.load(f)
     assert again["input_key"] == info["input_key"]
-    for name in ("firmware.elf", "firmware.bin"):
-        assert _sha(os.path.join(tmp_path, "again", name)) == _sha(os.path.join(out, name)), name
-    with open(os.path.join(out, "build-info.json")) as a, \
-            open(os.path.join(tmp_path, "again", "build-info.json")) as b:
-        assert a.read() == b.read()
+    assert cli.main(["firmware", "show", str(tmp_path / "again")]) == 0
+    assert "all files match build-info.json" in capsys.readouterr().out
+    with open(os.path.join(tmp_path, "again", "firmware.bin"), "r+b") as f:
+        f.seek(4096)
+        b = f.read(1)
+        f.seek(4096)
+        f.write(bytes([b[0] ^ 1]))
+    assert cli.main(["firmware", "show", str(tmp_path / "again")]) == 1
+    assert "does not match" in capsys.readouterr().err
+    assert again["files"] == info["files"]      # every output byte-identical (sha256)
+    with open(os.path.join(out, "build-info.json")) as a:
+        assert json.load(a) == again
 
 
 # ---- the portable tests on the emulated Cortex-M7 ----

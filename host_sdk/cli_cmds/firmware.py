@@ -4,7 +4,8 @@
   protocol (.mpy, or .py for CircuitPython), write ``manifest.json`` and the loader.
 - ``pupper firmware build --target micropython-teensy41-image|qemu-m7-image --micropython SRC``:
   build MicroPython itself with the firmware frozen in (``host_sdk.mpbuild``).
-- ``pupper firmware show DIR``: check an image against its manifest and summarise it.
+- ``pupper firmware show DIR``: check an image against its manifest (or a MicroPython image
+  against its build-info.json) and summarise it.
 """
 import os
 import sys
@@ -102,6 +103,9 @@ def _run_build_native(args):
 
 def _run_show(args):
     from host_sdk import firmware_image
+    if (not os.path.exists(os.path.join(args.image, firmware_image.MANIFEST_NAME))
+            and os.path.exists(os.path.join(args.image, "build-info.json"))):
+        return _run_show_native(args)
     manifest = firmware_image.verify_image(args.image)
     print("image %s: all files match the manifest" % os.path.abspath(args.image))
     for line in firmware_image.describe(manifest):
@@ -109,4 +113,19 @@ def _run_show(args):
     if args.files:
         for rel, f in sorted(manifest["files"].items()):
             print("  %s  %7d  %s" % (f["sha256"], f["size"], rel))
+    return 0
+
+
+def _run_show_native(args):
+    from host_sdk import mpbuild
+    info = mpbuild.load_build_info(args.image)
+    if info is None:
+        raise mpbuild.MicroPythonBuildError(
+            "image %s: a file does not match build-info.json (or it is unreadable)" % args.image)
+    print("image %s: all files match build-info.json" % os.path.abspath(args.image))
+    for line in mpbuild.describe(info):
+        print("  " + line)
+    if args.files:
+        for f in info["frozen"]:
+            print("  %s  %s" % (f["sha256"], f["path"]))
     return 0
