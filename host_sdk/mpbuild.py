@@ -444,11 +444,12 @@ def _mpy_cross(source, cache_dir, env, log):
     return exe
 
 
-def input_key(target, source, frozen, make_vars, cflags, toolchain):
-    """sha256 over everything that determines the image's bytes."""
+def input_key(target, source, frozen, make_vars, cflags, toolchain, revision):
+    """sha256 over everything that determines the image's bytes and its build-info.json
+    (``revision``: git revision and dirty flag of this repository, which it records)."""
     h = hashlib.sha256()
     h.update(json.dumps({"builder": BUILDER_VERSION, "target": target, "cflags": cflags,
-                         "source": source.identity,
+                         "source": source.identity, "revision": list(revision),
                          "env": source.env, "make": list(make_vars), "toolchain": toolchain,
                          "frozen": frozen, "main": _sha256_bytes(FROZEN_MAIN_SOURCE.encode())},
                         sort_keys=True).encode())
@@ -505,7 +506,7 @@ def build(target, micropython, out_dir=None, source_root=None, allow_commit=None
     try:
         stage = os.path.join(work, "frozen")
         listed = _stage_frozen(files, stage)
-        key = input_key(target, source, listed, make_vars, cflags, toolchain)
+        key = input_key(target, source, listed, make_vars, cflags, toolchain, (revision, dirty))
         manifest_path = os.path.join(work, "manifest.py")
         with open(manifest_path, "w", encoding="utf-8") as f:
             f.write(manifest_text(target, stage, files))
@@ -624,7 +625,8 @@ def ensure_image(target, micropython, out_dir, source_root=None, allow_commit=No
         cflags = (tgt.cflags + " " + (extra_cflags or "")).strip()
         with tempfile.TemporaryDirectory() as tmp:
             listed = _stage_frozen(frozen_files(target, root), tmp)
-        key = input_key(target, source, listed, make_vars, cflags, toolchain_version())
+        key = input_key(target, source, listed, make_vars, cflags, toolchain_version(),
+                        firmware_image.git_info(root))
         if info.get("input_key") == key:
             return info
     return build(target, micropython, out_dir, source_root=root, allow_commit=allow_commit,
