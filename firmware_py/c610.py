@@ -46,7 +46,11 @@ Stuck encoder. While a motor's count stays exactly the same, every frame narrows
 of constant external loads consistent with it: with the measured current i (mA) the load
 lies within ``i +/- (STUCK_BAND0_MA + 0.556 |i|)``, twice the sliding friction of the
 paper's model (0.021 Nm + 10 |tau_m|, as a holding stiction bound) in current units, plus
-131 mA of measurement margin. Once the band is empty (the torque changed by more than
+131 mA of measurement margin; between frames the band widens by
+``STUCK_DRIFT_MA_PER_MS`` on each side, since the external load is not constant either: a
+foot on the ground closes a chain through the body, and a joint of it can stand exactly
+still while its current ramps as the posture changes (the body raised or lowered). So a
+current ramp slower than about 45 mA/ms (20 / (1 - 0.556)) never trips. Once the band is empty (the torque changed by more than
 friction can hold against a constant load) and the count still has not changed
 ``STUCK_CONFIRM_US`` later (a healthy rotor whose load followed the torque - a stance
 leg, a closed chain through the ground - breaks away within a few ms of that), or a speed
@@ -98,6 +102,8 @@ STUCK_CONFIRM_US = const(20000)
 STUCK_RPM = const(300)           # 0.87 rad/s at the output: >= 40 counts per ms
 STUCK_BAND0_MA = const(300)      # 2 * 0.021 Nm / (36 * 0.0069 Nm/A) = 169 mA, + 131 mA
 _STUCK_BAND_K = const(569)       # / 1024: 0.556 = 2 * 10 * 0.0069 / (36 * 0.0069)
+STUCK_DRIFT_MA_PER_MS = const(20)  # the external load may drift this fast (closed chains)
+_STUCK_DRIFT_K = const(21)       # / 1024 per us: 20.5 mA/ms
 
 assert abs(_ACCEL_DIV - 4e12 / (ACCEL_MAX_RAD_S2 * COUNTS * GEAR / (2.0 * math.pi))) < 1.0
 assert abs(US_PER_RPM_COUNT - 60e6 / COUNTS) < 0.5
@@ -298,6 +304,10 @@ class MotorArray:
                     st = still[j]
                     if st == tl:                         # the first frame at this count
                         c = -2
+                    elif c == -1:
+                        g = (dt * 21) >> 10              # _STUCK_DRIFT_K
+                        blo[j] -= g                      # (the load may have drifted)
+                        bhi[j] += g
                     if ma != mprev[j] or c == -2:
                         mprev[j] = ma
                         h = ma if ma >= 0 else -ma

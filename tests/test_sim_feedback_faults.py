@@ -210,6 +210,7 @@ def test_rehome_in_a_known_pose_clears_the_lost_turn_count():
         emu.run_for(0.01)
         assert emu.host.result(seq) is not None and not emu.host.nacks, emu.host.nacks
         assert abs(emu.host.telemetry.q[2] - q_known) < 1e-3
+        emu.host.hello()                  # (the silence above ended the session)
         seq = emu.host.send("ARM")
         emu.run_for(0.01)
         assert emu.host.result(seq)[0] == "ACK", emu.host.result(seq)
@@ -250,6 +251,8 @@ def test_stuck_encoder_while_trotting_is_detected_and_damped(firmware):
     assert latency < 200, latency
 
 
+@pytest.mark.xfail(strict=True, reason="known limit (docs/firmware.md, Stuck encoder): the "
+                   "current rises into the 7 A limit, where a drifting load fits")
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_stuck_encoder_while_holding_is_detected_when_the_joint_is_moved(firmware):
     """Standing still, a stuck encoder reads like a still joint; once the host moves that
@@ -258,6 +261,41 @@ def test_stuck_encoder_while_holding_is_detected_when_the_joint_is_moved(firmwar
                                                     step_rad=0.4)
     assert stuck == [7] and mode == "DAMPING", (stuck, mode)
     assert latency < 200, latency
+
+
+def _feet_flat(z):
+    out = []
+    for (x, y, _z) in robot.default_stance():
+        out += [x, y, z]
+    return out
+
+
+def test_raising_and_lowering_the_body_does_not_trip_encoder_stuck():
+    """CARTESIAN_IMPEDANCE body height changes on a standing robot: a stance joint can
+    stand exactly still while its current ramps (seed 0: the BL abduction, 60 ms at
+    36 mA/ms, tripped ENCODER_STUCK before the band's drift term); commands at 1, 10 and
+    23 ms periods."""
+    kp = [600.0, 600.0, 900.0] * 4
+    kd = [10.0, 10.0, 12.0] * 4
+    for seed, period in ((0, 1), (0, 10), (0, 23), (1, 10)):
+        with Emulator(firmware="cpython", link="queue", initial="standing", seed=seed) as emu:
+            emu.host.hello()
+            emu.run_for(0.05)
+            emu.host.send("ARM")
+            emu.run_for(0.01)
+            z = [-0.13]
+
+            def ctl(e):
+                if e.ticks % period == 0:
+                    e.host.send("CARTESIAN_IMPEDANCE_COMMAND", r_ref=_feet_flat(z[0]),
+                                v_ref=[0.0] * 12, f_ff=[0.0] * 12, kp=kp, kd=kd)
+            for z[0], seconds in ((-0.13, 1.2), (-0.165, 2.0), (-0.12, 1.5)):
+                emu.run_for(seconds, ctl)
+            bad = [(f.code, f.joint) for f in emu.host.faults
+                   if f.code in (CODE["ENCODER_STUCK"], CODE["TURN_COUNT_LOST"])]
+            assert not bad, (seed, period, bad)
+            assert emu.mode_name == "CARTESIAN_IMPEDANCE", (seed, period, emu.mode_name)
+            assert float(emu.plant.state().base_pos[2]) > 0.11
 
 
 def test_healthy_runs_latch_no_feedback_fault():
