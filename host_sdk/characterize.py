@@ -22,8 +22,9 @@ Three measurements of one M2006 + C610 actuator, each as the paper made it:
 
 Acquisition, firmware in the loop:
 
-- ``SimDyno``: the emulator's ``dyno`` scene in lockstep (``sim_hil.runner.Emulator``, queue
-  link, the real firmware core, CPython or MicroPython). Commands go through the firmware's
+- ``SimDyno`` (``sim_hil.rigs``, found by name through ``host_sdk.extensions``; also
+  reachable as ``host_sdk.characterize.SimDyno``): the emulator's ``dyno`` scene in
+  lockstep (``sim_hil.runner.Emulator``, queue link, the real firmware core, CPython or MicroPython). Commands go through the firmware's
   TORQUE path: the wanted current ``i`` becomes the torque ``tau`` that the firmware's own
   actuator model (``firmware_py.actuator``) maps back to ``i`` at the measured speed; the
   firmware sends the C610 set-point over the emulated CAN bus. Measurements: the dyno's
@@ -45,7 +46,7 @@ import time
 
 import numpy as np
 
-from firmware_py import actuator, robot
+from firmware_py import robot
 from firmware_py import safety as fw_safety
 from host_sdk.errors import PupperError
 from protocol import schema
@@ -68,10 +69,6 @@ QUICK_CURRENTS_A = (-8.0, -3.0, 3.0, 8.0)
 QUICK_FREQS_HZ = (2.0, 10.0, 15.0, 20.0, 30.0)
 
 TICK_S = 1e-3
-Q_LIMIT_RAD = 6.28                 # firmware config bound is +/-2 pi (float32-safe value)
-Q_TRAVEL_RAD = 5.5                 # passes run within +/- this
-REPOSITION_SPEED_RAD_S = 20.0
-SPEED_SETTLE_S = 0.03              # extra settle after the load changes speed
 THERMAL_TAU_S = fw_safety.THERMAL_TAU_S
 THERMAL_TRIP_A2 = fw_safety.THERMAL_TRIP_A2
 THERMAL_PAUSE_ABOVE = 0.7          # of the trip level, predicted at the end of a step
@@ -231,221 +228,6 @@ class ThermalEstimate:
         if self.x_a2 <= target:
             return 0.0
         return self.tau_s * math.log(self.x_a2 / target)
-
-
-# ---- emulator acquisition -----------------------------------------------------------------
-
-class SimDyno:
-    """The emulator's dyno with the firmware in the loop (lockstep, queue link).
-
-    ``run(speed_rad_s, current, duration_s, record_after_s)`` holds the load at
-    ``speed_rad_s`` (joint side) while commanding ``current`` (A, joint side; a number or
-    ``f(t_s)``) through the firmware's TORQUE path, and returns the samples recorded after
-    ``record_after_s``: dict of arrays ``t_s``, ``current_cmd_a``, ``current_a``
-    (telemetry), ``speed_rad_s`` (telemetry), ``torque_nm`` (dyno sensor, joint side),
-    ``q_rad``, ``status``. Travel is managed: a run that would leave +/-``Q_TRAVEL_RAD``
-    first returns the shaft (zero current) to the start of a pass.
-    """
-
-    def __init__(self, firmware="cpython", seed=0, can="direct", current_limit_a=10.0,
-                 mp_options=None):
-        from sim_hil.dyno_rig import DynoRig
-        from sim_hil.plant import Plant
-        from sim_hil.runner import Emulator
-
-        self.joint = 0
-        self.sign = float(robot.DIRECTION_SIGNS[self.joint])
-        self.plant = Plant(scene="dyno", seed=int(seed), can=can)
-        self._rig = DynoRig(self.plant, self.joint)
-        try:
-            self.emu = Emulator(scene="dyno", seed=int(seed), can=can, firmware=firmware,
-                                link="queue", plant=self._rig, mp_options=mp_options)
-        except BaseException:
-            self.plant.close()
-            raise
-        self.host = self.emu.host
-        self.firmware = firmware
-        self.current_limit_a = float(current_limit_a)
-        self.thermal = ThermalEstimate()
-        self.sim_s = 0.0
-        self.cooling_s = 0.0
-        self.repositions = 0
-        self._speed = None
-        self._zero_tail = [0.0] * (robot.NUM_JOINTS - 1)
-        self._start()
-
-    # -- session ------------------------------------------------------------------------
-    def _wait(self, predicate, timeout_s, what):
-        if not self.emu.run_until(lambda e: predicate(), timeout_s):
-            raise CharacterizeError("emulator: no %s within %.2f s (firmware mode %s, "
-                                    "status %s)" % (what, timeout_s, self.emu.mode_name,
-                                                    self.emu.status))
-
-    def _request(self, name, **fields):
-        seq = self.host.send(name, **fields)
-        self._wait(lambda: self.host.result(seq) is not None, 0.2, "answer to " + name)
-        kind, msg = self.host.result(seq)
-        if kind == "NACK":
-            raise CharacterizeError("firmware refused %s: %s (code %d)"
-                                    % (name, msg.detail, msg.code))
-        return msg
-
-    def _start(self):
-        h = self.host
-        h.hello()
-        self._wait(lambda: h.hello_ack is not None and h.telemetry is not None, 0.5,
-                   "HELLO_ACK")
-        if h.hello_ack.result != 0:
-            raise CharacterizeError("firmware refused HELLO (result %d)" % h.hello_ack.result)
-        cfg = self._request("GET_CONFIG")
-        fields = {f.name: getattr(cfg, f.name) for f in schema.BY_NAME["SET_CONFIG"].fields
-                  if f.name != "persist"}
-        q_min = list(fields["q_min"])
-        q_max = list(fields["q_max"])
-        q_min[self.joint] = -Q_LIMIT_RAD
-        q_max[self.joint] = Q_LIMIT_RAD
-        fields.update(q_min=q_min, q_max=q_max, current_limit_a=self.current_limit_a,
-                      watchdog_timeout_ms=200)
-        self._request("SET_CONFIG", persist=0, **fields)
-        self._request("ARM")
-        self.set_speed(0.0)
-        self._send_current(0.0)
-        self._tick_n(20, 0.0)
-
-    def close(self):
-        self.emu.close()
-        self.plant.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def describe(self):
-        return {"kind": "emulator dyno (lockstep, firmware in the loop)",
-                "firmware": self.firmware, "joint": self.joint,
-                "current_limit_a": self.current_limit_a,
-                "measurement": "dyno torque sensor (plant), telemetry current and speed",
-                "command_path": "TORQUE_COMMAND through the firmware's actuator model",
-                "repositions": self.repositions, "cooling_s": self.cooling_s}
-
-    # -- low level ----------------------------------------------------------------------
-    @property
-    def q_rad(self):
-        """Physical shaft angle, joint side."""
-        return self.sign * self.plant.physics.angle_rad
-
-    def set_speed(self, speed_rad_s):
-        if self._speed != speed_rad_s:
-            self.plant.set_load_speed(self.sign * float(speed_rad_s))
-            self._speed = float(speed_rad_s)
-
-    def _send_current(self, current_a):
-        t = self.host.telemetry
-        w = t.dq[self.joint] if t is not None else 0.0
-        tau = actuator.torque_from_current(float(current_a), w)
-        self.host.send_values("TORQUE_COMMAND", [tau] + self._zero_tail)
-
-    def _check_mode(self):
-        if self.emu.mode != schema.MODE_TORQUE:
-            from sim_hil.runner import status_names
-            raise CharacterizeError(
-                "firmware left TORQUE mode (mode %s, status %s; faults %s)"
-                % (self.emu.mode_name, "|".join(status_names(self.emu.status)),
-                   [(f.code, f.joint) for f in self.host.faults][-5:]))
-
-    def _tick_n(self, n, current, rec=None, t0_s=0.0):
-        """Run ``n`` ticks commanding ``current`` (number or f(t)); optional recording."""
-        host = self.host
-        emu = self.emu
-        plant = self.plant
-        j = self.joint
-        sign = self.sign
-        const = not callable(current)
-        for k in range(n):
-            t = t0_s + k * TICK_S
-            i_cmd = current if const else current(t)
-            host.poll()
-            self._send_current(i_cmd)
-            if rec is not None and k >= rec["from"]:
-                tel = host.telemetry
-                rec["t_s"].append(t)
-                rec["current_cmd_a"].append(i_cmd)
-                rec["current_a"].append(tel.current[j])
-                rec["speed_rad_s"].append(tel.dq[j])
-                rec["torque_nm"].append(sign * plant.dyno_torque_nm())
-                rec["q_rad"].append(tel.q[j])
-                rec["status"].append(tel.status)
-            emu.step()
-        host.poll()
-        self.sim_s += n * TICK_S
-
-    def cool(self, seconds):
-        """Zero current at standstill for ``seconds`` (thermal pause)."""
-        self.set_speed(0.0)
-        n = int(round(seconds / TICK_S))
-        self._tick_n(n, 0.0)
-        self.thermal.advance(0.0, n * TICK_S)
-        self.cooling_s += n * TICK_S
-
-    def move_to(self, q_target):
-        """Return the shaft to ``q_target`` at zero current (load-driven), then stop."""
-        q = self.q_rad
-        if abs(q - q_target) > 0.05:
-            self.repositions += 1
-            v = math.copysign(REPOSITION_SPEED_RAD_S, q_target - q)
-            self.set_speed(v)
-            n = int(abs(q_target - q) / REPOSITION_SPEED_RAD_S / TICK_S)
-            self._tick_n(max(n, 1), 0.0)
-            self.thermal.advance(0.0, n * TICK_S)
-        self.set_speed(0.0)
-        self._tick_n(10, 0.0)
-        self.thermal.advance(0.0, 10 * TICK_S)
-
-    # -- experiments --------------------------------------------------------------------
-    def run(self, speed_rad_s, current, duration_s, record_after_s, current_rms_a=None):
-        """One constant-speed segment; see the class docstring."""
-        w = float(speed_rad_s)
-        dur = float(duration_s)
-        extra = SPEED_SETTLE_S if self._speed != w else 0.0
-        travel = abs(w) * (dur + extra)
-        if travel > 2.0 * Q_TRAVEL_RAD:
-            raise CharacterizeError("segment of %.2f s at %g rad/s needs %.1f rad of travel; "
-                                    "the rig has %.1f" % (dur, w, travel, 2 * Q_TRAVEL_RAD))
-        q_end = self.q_rad + math.copysign(travel, w) if w else self.q_rad
-        if w and abs(q_end) > Q_TRAVEL_RAD:
-            self.move_to(-math.copysign(Q_TRAVEL_RAD, w))
-            extra = SPEED_SETTLE_S
-        if abs(self.q_rad) > Q_TRAVEL_RAD + 0.3:
-            self.move_to(0.0)
-            extra = SPEED_SETTLE_S
-        if current_rms_a is None:
-            if callable(current):
-                ts = np.arange(0.0, dur, TICK_S)
-                current_rms_a = float(np.sqrt(np.mean([current(t) ** 2 for t in ts])))
-            else:
-                current_rms_a = abs(float(current))
-        pause = self.thermal.cooling_s(current_rms_a, dur + extra)
-        if pause > 0.0:
-            q_keep = self.q_rad
-            self.cool(pause)
-            self.move_to(q_keep)
-            extra = SPEED_SETTLE_S
-        self.set_speed(w)
-        if extra:
-            first = current if not callable(current) else current(0.0)
-            self._tick_n(int(round(extra / TICK_S)), first)
-        n = int(round(dur / TICK_S))
-        rec = {"from": int(round(record_after_s / TICK_S)), "t_s": [], "current_cmd_a": [],
-               "current_a": [], "speed_rad_s": [], "torque_nm": [], "q_rad": [],
-               "status": []}
-        self._tick_n(n, current, rec)
-        self.thermal.advance(current_rms_a, dur + extra)
-        self._check_mode()
-        out = {k: np.asarray(v, dtype=float) for k, v in rec.items() if k != "from"}
-        out["status"] = np.asarray(rec["status"], dtype=np.int64)
-        return out
 
 
 def measure_torque_current(rig, speeds_rad_s=DEFAULT_SPEEDS_RAD_S, currents_a=DEFAULT_CURRENTS_A,
@@ -975,3 +757,11 @@ def jsonable(x):
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
+
+
+def __getattr__(name):
+    # ``SimDyno`` lives in the emulator (``sim_hil.rigs``); resolved by name on first use.
+    if name == "SimDyno":
+        from host_sdk import extensions
+        return extensions.load("SimDyno")
+    raise AttributeError("module %r has no attribute %r" % (__name__, name))

@@ -17,9 +17,10 @@ velocity, electrical power and energy).
 
 Sessions hide where the robot is:
 
-- ``LockstepSession``: the emulator (``sim_hil.runner.Emulator``) in this process on its
-  queue link, stepped in simulated time (as fast as the machine allows, deterministic for a
-  seed). The firmware in the loop is the real core (CPython or the MicroPython port).
+- ``LockstepSession`` (``sim_hil.rigs``, found by name through ``host_sdk.extensions``;
+  also reachable as ``host_sdk.locomotion.LockstepSession``): the emulator
+  (``sim_hil.runner.Emulator``) in this process on its queue link, stepped in simulated
+  time (as fast as the machine allows, deterministic for a seed). The firmware in the loop is the real core (CPython or the MicroPython port).
 - ``ClientSession``: a connected ``host_sdk.Pupper`` (a real robot, or ``"sim"`` in real
   time over the emulator's pty); time is the wall clock.
 
@@ -40,6 +41,7 @@ import numpy as np
 
 from firmware_py import kinematics
 from firmware_py import robot as _robot
+from host_sdk import extensions
 from host_sdk.commands import CartesianImpedanceCommand, JointPDCommand
 from host_sdk.errors import InvalidCommand, PupperError
 from host_sdk.planner import GaitConfig, MotionCommand, PlannerConfig, TrotPlanner
@@ -320,173 +322,7 @@ def _wrap(a):
 
 
 # ---------------------------------------------------------------------------------------
-# Sessions
-
-class LockstepSession:
-    """The emulator in lockstep on its queue link (see the module docstring).
-
-    ``emulator``: an existing ``sim_hil.runner.Emulator`` built with ``link="queue"``, or
-    None to build one from ``firmware`` ("cpython" | "micropython"), ``seed``, ``can``,
-    ``initial`` and ``plant`` (e.g. a ``Plant`` with obstacles). ``power_sample_ms``: the
-    plant's electrical power is sampled every this many ticks (coprime with the 10 ms
-    controller period so the samples sweep its phase) and integrated into
-    ``energy_j`` / ``energy_net_j``.
-    """
-
-    kind = "lockstep"
-    has_ground_truth = True
-
-    def __init__(self, emulator=None, firmware="cpython", seed=0, can="direct",
-                 initial="lying", plant=None, power_sample_ms=3, mp_options=None):
-        from sim_hil.runner import Emulator
-        if emulator is None:
-            emulator = Emulator(scene="flat", seed=seed, can=can, firmware=firmware,
-                                link="queue", initial=initial, plant=plant,
-                                mp_options=mp_options)
-        if emulator.host is None:
-            raise LocomotionError("LockstepSession needs an Emulator with link='queue'")
-        self.emulator = emulator
-        self.host = emulator.host
-        self.port = "sim (lockstep, %s firmware)" % emulator.firmware_kind
-        self.energy_j = 0.0          # integral of max(0, total electrical power)
-        self.energy_net_j = 0.0      # integral of total electrical power (regen counted)
-        self._psample = max(1, int(power_sample_ms))
-        self._tele_last_seq = None
-        self.telemetry_frames = 0
-        self.telemetry_dropped = 0
-        self.host.on_message = self._on_message
-        self._connected = False
-        self.t0_s = emulator.sim_time_s
-
-    # -- link --------------------------------------------------------------------------
-    def _on_message(self, m):
-        # The firmware numbers every frame it sends (TELEMETRY, ACK, FAULT...) from one
-        # counter: a gap in it is a lost frame (counted as dropped telemetry, like the SDK).
-        last = self._tele_last_seq
-        if last is not None:
-            d = (m.seq - last) & 0xFFFF
-            if 1 < d < 0x8000:
-                self.telemetry_dropped += d - 1
-        self._tele_last_seq = m.seq
-        if m.name == "TELEMETRY":
-            self.telemetry_frames += 1
-
-    def _hook(self, emu):
-        if emu.ticks % self._psample == 0:
-            p = emu.plant.state().electrical_power_total_w
-            dt = self._psample * 1e-3
-            self.energy_net_j += p * dt
-            if p > 0.0:
-                self.energy_j += p * dt
-        return None
-
-    # it reads the plant through plant.state() only: Emulator.run_for may call it while the
-    # plant's asynchronous step is in flight (Plant.set_async)
-    _hook.async_safe = True
-
-    def _wait_for(self, predicate, timeout_s, what):
-        if not self.emulator.run_until(lambda e: predicate(), timeout_s, self._hook):
-            raise LocomotionError("emulator: no %s within %.3g s of simulated time"
-                                  % (what, timeout_s))
-
-    def connect(self, timeout_s=1.0):
-        """HELLO handshake and the first telemetry frame."""
-        if self._connected:
-            return
-        self.host.hello_ack = None
-        self.host.hello()
-        self._wait_for(lambda: self.host.hello_ack is not None, timeout_s, "HELLO_ACK")
-        if self.host.hello_ack.result != 0:
-            raise LocomotionError("firmware refused HELLO (code %d)" % self.host.hello_ack.result)
-        self._wait_for(lambda: self.host.telemetry is not None, timeout_s, "telemetry")
-        self._connected = True
-
-    def _request(self, name, timeout_s=1.0):
-        seq = self.host.send(name)
-        self._wait_for(lambda: self.host.result(seq) is not None, timeout_s,
-                       "answer to %s" % name)
-        kind, msg = self.host.result(seq)
-        if kind != "ACK":
-            raise LocomotionError("%s refused by the firmware: %s" % (
-                name, getattr(msg, "detail", msg)))
-
-    def arm(self):
-        """ARM. The firmware ends a session on DISARM, its watchdog and link silence, and
-        then refuses ARM ("no session"): HELLO again and ARM once more."""
-        self.connect()
-        try:
-            self._request("ARM")
-        except LocomotionError as e:
-            if "no session" not in str(e):
-                raise
-            self._connected = False
-            self.connect()
-            self._request("ARM")
-
-    def disarm(self):
-        try:
-            self._request("DISARM")
-        except LocomotionError:
-            pass
-
-    def send(self, command):
-        """Send a typed motion command (``JointPDCommand``, ``CartesianImpedanceCommand``)."""
-        name, fw = command.to_wire()
-        return self.host.send(name, **fw)
-
-    def wait(self, seconds):
-        """Advance ``seconds`` of simulated time."""
-        self.emulator.run_for(seconds, self._hook)
-
-    def telemetry(self):
-        m = self.host.telemetry
-        return None if m is None else Sample.from_message(m)
-
-    @property
-    def time_s(self):
-        return self.emulator.sim_time_s - self.t0_s
-
-    @property
-    def wall_s(self):
-        return self.emulator.wall_s
-
-    def plant_state(self):
-        return self.emulator.plant.state()
-
-    def link_stats(self):
-        """Host side: frames decoded, CRC/malformed errors, TELEMETRY received and dropped
-        (sequence gaps), NACKs, FAULTs; firmware side: its rx counters."""
-        d = dict(self.host.decoder.stats)
-        out = {"frames_rx": d.get("frames", 0), "crc_errors": d.get("crc_errors", 0),
-               "malformed": d.get("malformed", 0), "frames_tx": self.host.seq,
-               "telemetry_frames": self.telemetry_frames,
-               "telemetry_dropped": self.telemetry_dropped,
-               "nacks": len(self.host.nacks), "faults": len(self.host.faults)}
-        m = self.host.telemetry
-        if m is not None:
-            out["firmware"] = {k: getattr(m, k) for k in (
-                "rx_frames", "rx_crc_errors", "rx_malformed", "rx_seq_gaps", "rx_rejected")}
-        return out
-
-    def faults(self):
-        from protocol import schema
-        names = [n for n, _ in schema.STATUS_BITS]
-        return [{"code": f.code, "name": names[f.code] if 0 <= f.code < len(names) else
-                 str(f.code), "joint": f.joint, "value": f.value, "tick": f.tick}
-                for f in self.host.faults]
-
-    def nacks(self):
-        return [{"code": n.code, "detail": n.detail} for n in self.host.nacks]
-
-    def close(self):
-        self.emulator.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
+# Sessions (the emulator's lockstep session is ``sim_hil.rigs.LockstepSession``)
 
 class ClientSession:
     """A connected ``host_sdk.Pupper`` (real robot or real-time emulator); wall-clock time.
@@ -592,9 +428,8 @@ def open_session(port="sim", realtime=False, firmware=None, seed=None, plant=Non
     ``firmware``/``seed`` override the port's options; ``plant`` (lockstep only) replaces
     the emulator's plant (e.g. the Scramble scene)."""
     if is_sim_port(port) and not realtime:
-        from sim_hil.sdk_port import parse_port
-        opts = parse_port(port)
-        return LockstepSession(firmware=firmware or opts.get("firmware", "cpython"),
+        opts = extensions.load("parse_sim_port")(port)
+        return extensions.load("LockstepSession")(firmware=firmware or opts.get("firmware", "cpython"),
                                seed=opts.get("seed", 0) if seed is None else seed,
                                can=opts.get("can", "direct"),
                                initial=opts.get("initial", "lying"), plant=plant,
@@ -1049,3 +884,11 @@ class ProgressLine:
         if self.enabled and self.tty and self._shown:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def __getattr__(name):
+    # ``LockstepSession`` lives in the emulator (``sim_hil.rigs``); resolved by name on
+    # first use, so importing this module does not import the emulator.
+    if name == "LockstepSession":
+        return extensions.load("LockstepSession")
+    raise AttributeError("module %r has no attribute %r" % (__name__, name))

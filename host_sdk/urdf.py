@@ -1,9 +1,10 @@
 """The URDF of Pupper, generated from the emulator's MuJoCo model of the one robot description.
 
-``robot_description()`` compiles ``sim_hil.physics.robot_mjcf()`` (which is built from
-``firmware_py.robot``) with MuJoCo and reads the link tree back from the compiled model:
-body masses, centres of mass and inertia tensors (MuJoCo derives them from the geoms), joint
-axes and limits, joint damping and dry friction, and the geoms. So the URDF carries exactly
+``robot_description()`` compiles the emulator's ``sim_hil.physics.robot_mjcf()`` (built
+from ``firmware_py.robot``; found by name through ``host_sdk.extensions``) with MuJoCo and
+reads the link tree back from the compiled model: body masses, centres of mass and inertia
+tensors (MuJoCo derives them from the geoms), joint axes and limits, joint damping and dry
+friction, and the geoms. So the URDF carries exactly
 the numbers the emulator simulates, with no second derivation of the inertias. The foot
 spheres become fixed child links ``<LEG>_foot`` (a frame at each foot centre, with the
 sphere as collision), and the MuJoCo capsules become cylinders (collision) and cylinders with
@@ -151,9 +152,9 @@ def robot_description():
     """The ``RobotDescription`` read from the compiled MuJoCo model (see the module doc)."""
     import mujoco
 
-    from sim_hil import physics
+    from host_sdk import extensions
 
-    m = mujoco.MjModel.from_xml_string(physics.robot_mjcf())
+    m = mujoco.MjModel.from_xml_string(extensions.load("robot_mjcf")())
     gt = mujoco.mjtGeom
     links, joints = [], []
     link_of_body = {}

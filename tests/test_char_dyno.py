@@ -8,6 +8,7 @@ import pytest
 
 from host_sdk import characterize as ch
 from host_sdk.cli import main
+from sim_hil import rigs
 
 PAPER = {"kt_nm_per_a": 0.0069, "coulomb_nm": -0.021, "viscous_nm_s_per_rad": -0.0045,
          "load_dependent": -10.0}
@@ -87,7 +88,7 @@ def test_rig_refuses_a_segment_longer_than_its_travel():
             r = rig.run(20.0, 2.0, 0.3, 0.0)
             qs.extend(r["q_rad"])
         assert rig.repositions >= 2
-        assert max(abs(q) for q in qs) < ch.Q_LIMIT_RAD
+        assert max(abs(q) for q in qs) < rigs.Q_LIMIT_RAD
         assert rig.emu.mode_name == "TORQUE"
 
 

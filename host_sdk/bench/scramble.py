@@ -52,9 +52,10 @@ def scene_geoms(obstacles=OBSTACLES, lane_width_m=LANE_WIDTH_M):
 
 def make_plant(seed=0, obstacles=OBSTACLES):
     """The emulator's plant with the Scramble obstacles in its MuJoCo scene."""
-    from sim_hil.plant import Plant
+    from host_sdk import extensions
+    scramble_plant = extensions.load("scramble_plant")
     try:
-        return Plant(scene="flat", seed=seed, initial="lying", obstacles=scene_geoms(obstacles))
+        return scramble_plant(seed, scene_geoms(obstacles))
     except TypeError as e:  # an emulator without the obstacle hook
         raise BenchmarkError("this emulator's Plant does not accept obstacles (%s)" % e) from e
 

@@ -195,11 +195,11 @@ def _run_search(args, name, gait):
     from host_sdk.bench.search import apply_params, search
     from host_sdk.locomotion import GaitParams
     from host_sdk.locomotion import is_sim_port
-    from sim_hil.sdk_port import parse_port
+    from host_sdk import extensions
 
     if not is_sim_port(args.port):
         raise ValueError("--search runs in the emulator only (--port sim)")
-    seed = parse_port(args.port).get("seed", args.seed)
+    seed = extensions.load("parse_sim_port")(args.port).get("seed", args.seed)
     out = sys.stderr
 
     def progress(done, total, trial, best):

@@ -88,11 +88,11 @@ def run(args):
             raise ValueError("--method dyno needs the emulator (--port sim); a robot is "
                              "characterised with --method leg")
         if method == "dyno":
-            from sim_hil.sdk_port import parse_port
-            opts = parse_port(args.port)
+            from host_sdk import extensions
+            opts = extensions.load("parse_sim_port")(args.port)
             firmware = args.firmware or opts.get("firmware", "cpython")
             seed = args.seed if args.seed is not None else int(opts.get("seed", 0))
-            with ch.SimDyno(firmware=firmware, seed=seed, can=opts.get("can", "direct")) as rig:
+            with extensions.load("SimDyno")(firmware=firmware, seed=seed, can=opts.get("can", "direct")) as rig:
                 report = ch.characterize(rig, speeds, currents, freqs,
                                          bode_speed_rad_s=args.bode_speed,
                                          progress=_progress)

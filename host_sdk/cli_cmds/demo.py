@@ -34,7 +34,8 @@ def run(args):
     from host_sdk.cli_cmds._sdk_common import fail
     from host_sdk.cli_cmds.trot import print_link, summary
     from host_sdk.errors import PupperError
-    from host_sdk.locomotion import LockstepSession, ProgressLine, run_trot
+    from host_sdk import extensions
+    from host_sdk.locomotion import ProgressLine, run_trot
 
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         return fail(NAME, "--seconds must be a positive number, got %r" % args.seconds)
@@ -43,7 +44,7 @@ def run(args):
     t0 = time.perf_counter()
     try:
         progress = ProgressLine(enabled=not args.quiet)
-        with LockstepSession(firmware=args.firmware, seed=args.seed) as session:
+        with extensions.load("LockstepSession")(firmware=args.firmware, seed=args.seed) as session:
             startup = time.perf_counter() - t0
             traj = run_trot(session, vx=args.vx, seconds=args.seconds, mode=args.mode,
                             progress=progress)

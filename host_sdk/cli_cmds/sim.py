@@ -6,12 +6,17 @@
   (simulated time behind wall time), and a summary at the end (``ServeReporter``).
 - ``pupper sim run``: a scripted lockstep run (stand up from lying with JOINT_PD
   interpolation, hold, trot forward with the trot planner), reported as JSON.
+
+These are emulator commands: the emulator's parts (``Emulator``, ``StandController``,
+``SimError``, ``lag_report``) come by name from ``host_sdk.extensions`` when a command
+runs, so ``pupper --help`` and the SDK do not import ``sim_hil``.
 """
 import json
 import math
 import sys
 import time
 
+from host_sdk import extensions
 from host_sdk.view import add_view_arguments
 
 NAME = "sim"
@@ -112,9 +117,8 @@ class ServeReporter:
         """Warn if ticks were missed since the last warning (rate-limited)."""
         if self.last_report_s is not None and now_s - self.last_report_s < self.interval_s:
             return
-        from sim_hil.runner import lag_report
         rt = emu.realtime_stats()
-        line = lag_report(rt, self.reported_missed)
+        line = extensions.load("lag_report")(rt, self.reported_missed)
         if line is not None:
             self._say("WARNING: " + line)
             self.reported_missed = rt["missed_ticks"]
@@ -136,10 +140,11 @@ def _run_serve(args):
     import signal
     import threading
 
-    from sim_hil.runner import Emulator, status_names
-
+    from host_sdk.client import status_names
     from host_sdk.view import EmulatorTelemetry, ViewError, open_view_from_args
-    from sim_hil.errors import SimError
+
+    Emulator = extensions.load("Emulator")
+    SimError = extensions.load("SimError")
     emu = None
     try:
         mp_options = None
@@ -284,7 +289,10 @@ class TrotAfterStand:
 def scripted_run(seconds, firmware="cpython", can="direct", seed=0, vx=0.3, stand_s=1.0,
                  hold_s=0.5, progress=None):
     """The ``pupper sim run`` scenario; returns the report dict."""
-    from sim_hil.runner import Emulator, StandController, status_names
+    from host_sdk.client import status_names
+
+    Emulator = extensions.load("Emulator")
+    StandController = extensions.load("StandController")
 
     try:
         trot = TrotAfterStand(vx=vx)
@@ -393,7 +401,7 @@ def _run_scenario(args):
         sys.stderr.write("pupper sim run: --seconds must be a positive number, got %r\n"
                          % args.seconds)
         return 2
-    from sim_hil.errors import SimError
+    SimError = extensions.load("SimError")
     progress = _Progress(args.seconds, enabled=not args.quiet)
     try:
         report = scripted_run(args.seconds, firmware=args.firmware, can=args.can,
