@@ -24,10 +24,11 @@ Acquisition, firmware in the loop:
 
 - ``SimDyno`` (``sim_hil.rigs``, found by name through ``host_sdk.extensions``; also
   reachable as ``host_sdk.characterize.SimDyno``): the emulator's ``dyno`` scene in
-  lockstep (``sim_hil.runner.Emulator``, queue link, the real firmware core, CPython or MicroPython). Commands go through the firmware's
-  TORQUE path: the wanted current ``i`` becomes the torque ``tau`` that the firmware's own
-  actuator model (``firmware_py.actuator``) maps back to ``i`` at the measured speed; the
-  firmware sends the C610 set-point over the emulated CAN bus. Measurements: the dyno's
+  lockstep (``sim_hil.runner.Emulator``, queue link, the real firmware core, CPython or
+  MicroPython). Commands go through the firmware's TORQUE path: the wanted current ``i``
+  becomes the torque ``tau`` that the firmware's own actuator model
+  (``firmware_py.actuator``) maps back to ``i`` at the measured speed; the firmware sends
+  the C610 set-point over the emulated CAN bus. Measurements: the dyno's
   torque sensor (plant state), the firmware's telemetry current and speed. The firmware's
   position limits allow +/-6.28 rad, so the shaft cannot turn forever: every experiment
   is laid out in passes across that range, with a zero-current return in between (as a

@@ -20,7 +20,8 @@ Sessions hide where the robot is:
 - ``LockstepSession`` (``sim_hil.rigs``, found by name through ``host_sdk.extensions``;
   also reachable as ``host_sdk.locomotion.LockstepSession``): the emulator
   (``sim_hil.runner.Emulator``) in this process on its queue link, stepped in simulated
-  time (as fast as the machine allows, deterministic for a seed). The firmware in the loop is the real core (CPython or the MicroPython port).
+  time (as fast as the machine allows, deterministic for a seed). The firmware in the loop
+  is the real core (CPython or the MicroPython port).
 - ``ClientSession``: a connected ``host_sdk.Pupper`` (a real robot, or ``"sim"`` in real
   time over the emulator's pty); time is the wall clock.
 
@@ -429,12 +430,13 @@ def open_session(port="sim", realtime=False, firmware=None, seed=None, plant=Non
     the emulator's plant (e.g. the Scramble scene)."""
     if is_sim_port(port) and not realtime:
         opts = extensions.load("parse_sim_port")(port)
-        return extensions.load("LockstepSession")(firmware=firmware or opts.get("firmware", "cpython"),
-                               seed=opts.get("seed", 0) if seed is None else seed,
-                               can=opts.get("can", "direct"),
-                               initial=opts.get("initial", "lying"), plant=plant,
-                               mp_options=({"heapsize": opts["heapsize"]}
-                                           if "heapsize" in opts else None))
+        session = extensions.load("LockstepSession")
+        return session(firmware=firmware or opts.get("firmware", "cpython"),
+                       seed=opts.get("seed", 0) if seed is None else seed,
+                       can=opts.get("can", "direct"),
+                       initial=opts.get("initial", "lying"), plant=plant,
+                       mp_options=({"heapsize": opts["heapsize"]}
+                                   if "heapsize" in opts else None))
     if plant is not None:
         raise LocomotionError("a custom plant needs the lockstep emulator (port 'sim')")
     from host_sdk.client import Pupper

@@ -42,7 +42,8 @@ def _modules(package):
 
 def imported_modules(source, module_name, is_package=False):
     """Every module ``source`` imports (absolute dotted names, relative imports resolved;
-    ``from P import x`` counts as ``P.x``), including ``importlib.import_module("x")`` / ``__import__("x")`` with literal text."""
+    ``from P import x`` counts as ``P.x``), including ``importlib.import_module("x")`` and
+    ``__import__("x")`` with literal text."""
     tree = ast.parse(source)
     parts = module_name.split(".")
     out = set()

@@ -92,7 +92,8 @@ def run(args):
             opts = extensions.load("parse_sim_port")(args.port)
             firmware = args.firmware or opts.get("firmware", "cpython")
             seed = args.seed if args.seed is not None else int(opts.get("seed", 0))
-            with extensions.load("SimDyno")(firmware=firmware, seed=seed, can=opts.get("can", "direct")) as rig:
+            sim_dyno = extensions.load("SimDyno")
+            with sim_dyno(firmware=firmware, seed=seed, can=opts.get("can", "direct")) as rig:
                 report = ch.characterize(rig, speeds, currents, freqs,
                                          bode_speed_rad_s=args.bode_speed,
                                          progress=_progress)
