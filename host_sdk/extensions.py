@@ -39,18 +39,17 @@ class ExtensionMissing(PupperError):
     """A part named in a by-name table cannot be imported (says which and why)."""
 
 
-def resolve(target, what="extension"):
-    """The object a ``"module:attribute"`` text names (``what`` labels errors)."""
+def resolve(target, what="extension", hint=""):
+    """The object a ``"module:attribute"`` text names (``what`` labels errors, ``hint`` is
+    added when the module is not available)."""
     if not isinstance(target, str) or ":" not in target:
         raise ExtensionMissing("%s: expected 'module:attribute', got %r" % (what, target))
     mod_name, _, attr = target.partition(":")
     try:
         module = importlib.import_module(mod_name)
     except ModuleNotFoundError as e:
-        raise ExtensionMissing(
-            "%s %r needs the module %s, which is not available (%s); it is provided by "
-            "the emulator package (install the full 'pupper' distribution, or use a "
-            "robot's serial port)" % (what, target, mod_name, e)) from e
+        raise ExtensionMissing("%s %r needs the module %s, which is not available (%s)%s"
+                               % (what, target, mod_name, e, hint)) from e
     try:
         return getattr(module, attr)
     except AttributeError as e:
@@ -67,7 +66,9 @@ def load(name):
     if target is None:
         raise ExtensionMissing("unknown emulator part %r (known: %s)"
                                % (name, ", ".join(sorted(EMULATOR_PARTS))))
-    obj = resolve(target, "emulator part %r" % name)
+    obj = resolve(target, "emulator part %r" % name,
+                  "; it is provided by the emulator package (install the full 'pupper' "
+                  "distribution, or use a robot's serial port)")
     with _LOCK:
         _LOADED[name] = obj
     return obj

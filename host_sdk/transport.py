@@ -21,6 +21,7 @@ import time
 from collections import deque
 
 from host_sdk.errors import ConnectionFailed, LinkLost, TransportError
+from host_sdk.extensions import ExtensionMissing, resolve
 
 DEFAULT_BAUDRATE = 2_000_000   # ignored by USB CDC and ptys; matters for real UARTs
 DEFAULT_READ_TIMEOUT_S = 0.02  # how long read() blocks: bounds the reader thread's latency
@@ -260,11 +261,10 @@ def registered_transports():
 def _resolve(factory):
     if callable(factory):
         return factory
-    mod_name, _, attr = factory.partition(":")
     try:
-        return getattr(importlib.import_module(mod_name), attr)
-    except (ImportError, AttributeError) as e:
-        raise TransportError("transport factory %r cannot be loaded: %s" % (factory, e)) from e
+        return resolve(factory, "transport factory")
+    except ExtensionMissing as e:
+        raise TransportError(str(e)) from e
 
 
 def scheme_of(port):

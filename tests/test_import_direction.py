@@ -138,7 +138,8 @@ def test_unknown_or_missing_parts_say_which(monkeypatch):
     with pytest.raises(extensions.ExtensionMissing, match="unknown emulator part 'nope'"):
         extensions.load("nope")
     monkeypatch.setitem(extensions.EMULATOR_PARTS, "ghost", "no_such_package_xyz.rigs:X")
-    with pytest.raises(extensions.ExtensionMissing, match="no_such_package_xyz.rigs"):
+    with pytest.raises(extensions.ExtensionMissing,
+                       match="needs the module no_such_package_xyz.rigs.*emulator package"):
         extensions.load("ghost")
     monkeypatch.setitem(extensions.EMULATOR_PARTS, "ghost2", "sim_hil.rigs:NoSuchRig")
     with pytest.raises(extensions.ExtensionMissing, match="has no 'NoSuchRig'"):
