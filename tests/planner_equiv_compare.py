@@ -2,6 +2,7 @@
 compared bit for bit.
 
     python tests/planner_equiv_compare.py --base /tmp/base_s3 [--steps 4000] [--seeds 3]
+        [--mask-clamped]
 
 ``--base`` is a checkout of the reference tree (``git worktree add /tmp/base HEAD`` before
 changing the planner). Each tree runs in its own subprocess (``sys.path`` = that tree first)
@@ -10,7 +11,10 @@ and writes one text line per event: every ``TrotPlanner.step`` output (all field
 new output, of ``None`` (the latest) and of an older output, ``cartesian_targets``, the
 planner's public state (tick, time, body height, level feet, last output), the outputs of
 ``reset`` and ``run``, ``clip``, and every exception (type, message, ``leg``/``target``).
-The streams must be identical; the first difference is printed.
+The streams must be identical; the first difference is printed. With ``--mask-clamped``
+the foot positions and joint angles of clamped legs (out of reach or beyond the joint
+limits) are compared numerically instead and the largest difference printed, for a change
+of how targets are moved onto the workspace.
 
 Configurations: the defaults at 0.01 s and 0.001 s, the gait JSONs in ``gaits/`` (reference,
 tuned Sprint, tuned Scramble) through ``GaitParams.planner_config``, every named gait
@@ -56,6 +60,56 @@ def ser(x):
                                  "foot_velocities", "joint_angles", "clamped",
                                  "body_height_m", "command")) + ")"
     raise TypeError("cannot serialise %r (%s)" % (x, name))
+
+
+#: Set by ``--mask-clamped`` (environment PLANNER_EQUIV_MASK=1 in the workers): the foot
+#: positions and joint angles of clamped legs leave the exact stream and go to "CL" lines
+#: of their own, which ``main`` compares numerically (see ``_clamped_lines``).
+MASK = os.environ.get("PLANNER_EQUIV_MASK") == "1"
+_clamped = []
+
+
+def _masked(values, clamped, per_leg):
+    """``values`` (per-leg tuples, or 3 floats per leg) with clamped legs' entries as "C";
+    the removed floats are queued for a CL line."""
+    out = []
+    for leg in range(4):
+        part = values[leg] if per_leg else values[3 * leg:3 * leg + 3]
+        if clamped[leg]:
+            _clamped.append(("pos" if per_leg else "q",) + tuple(part))
+            out.append("C")
+        else:
+            out.append(ser(tuple(part)))
+    return "m(" + ",".join(out) + ")"
+
+
+def ser_out(o):
+    """``ser`` of a PlannerOutput, clamped legs masked when MASK."""
+    if not MASK:
+        return ser(o)
+    return "PO(" + ",".join((ser(o.tick), ser(o.time_s), ser(o.contacts),
+                             _masked(o.foot_positions, o.clamped, True),
+                             ser(o.foot_velocities),
+                             _masked(o.joint_angles, o.clamped, False), ser(o.clamped),
+                             ser(o.body_height_m), ser(o.command))) + ")"
+
+
+def ser_targets(t, o):
+    """``ser`` of joint or Cartesian targets of output ``o``, clamped legs masked when MASK."""
+    if not MASK:
+        return ser(t)
+    first = _masked(t[0], o.clamped, type(t).__name__ == "CartesianTargets")
+    return type(t).__name__ + "(" + first + "," + ser(t[1]) + ")"
+
+
+def _writer(lines):
+    """A line writer that puts queued CL lines right after the line that masked them."""
+    def w(line):
+        lines.append(line)
+        while _clamped:
+            kind, *values = _clamped.pop(0)
+            lines.append("CL %s %s" % (kind, " ".join(repr(v) for v in values)))
+    return w
 
 
 def ser_exc(e):
@@ -112,7 +166,7 @@ def _configs(rng, seed):
     # perturbed geometry (clamping happens often: tight joint limits, long/short legs)
     g0 = RobotGeometry()
     for k in range(2):
-        geo = RobotGeometry(
+        kw = dict(
             leg_origins_m=tuple(tuple(v + rng.uniform(-0.01, 0.01) for v in o)
                                 for o in g0.leg_origins_m),
             leg_sides=tuple(rng.choice([-1, 1]) if k else s for s in g0.leg_sides),
@@ -122,8 +176,17 @@ def _configs(rng, seed):
             q_min_rad=tuple(v * rng.uniform(0.3, 1.0) for v in g0.q_min_rad),
             q_max_rad=tuple(v * rng.uniform(0.3, 1.0) for v in g0.q_max_rad),
             max_joint_speed_rad_s=rng.uniform(2.0, 30.0))
-        out.append(("geometry%d" % k, PlannerConfig(geometry=geo, z_clearance_m=0.12,
-                                                    max_pitch_rad=0.5, max_roll_rad=0.5)))
+        # A tree whose planner takes the leg dimensions from the robot description refuses
+        # the perturbed ones (written as an exception line); the limits alone still vary.
+        for label, args in (("geometry%d" % k, kw),
+                            ("limits%d" % k, {n: kw[n] for n in ("q_min_rad", "q_max_rad",
+                                                                 "max_joint_speed_rad_s")})):
+            try:
+                out.append((label, PlannerConfig(geometry=RobotGeometry(**args),
+                                                 z_clearance_m=0.12, max_pitch_rad=0.5,
+                                                 max_roll_rad=0.5)))
+            except Exception as e:               # noqa: BLE001
+                out.append((label, e))
     # strict configs: unreachable targets raise
     out.append(("strict", PlannerConfig(clamp_unreachable=False)))
     geo = RobotGeometry(q_min_rad=tuple(0.6 * v for v in g0.q_min_rad),
@@ -188,12 +251,17 @@ def _worker(seed, steps, out_path):
     from host_sdk.planner import MotionCommand, TrotPlanner
     rng = random.Random(seed)
     lines = []
-    w = lines.append
+    w = _writer(lines)
     _command_cases(rng, MotionCommand, w, steps)
     for label, cfg in _configs(rng, seed):
         w("CONFIG %s" % label)
+        if isinstance(cfg, Exception):
+            w(ser_exc(cfg))
+            continue
+        rng = random.Random("%d %s" % (seed, label))   # each config's run on its own
         p = TrotPlanner(cfg)
-        w("init %s %s" % (ser(p.last_output), ser(p.joint_targets())))
+        w("init %s %s" % (ser_out(p.last_output), ser_targets(p.joint_targets(),
+                                                               p.last_output)))
         cmd = _random_command(rng, cfg, MotionCommand)
         history = []
         for k in range(steps):
@@ -209,7 +277,7 @@ def _worker(seed, steps, out_path):
                 try:
                     h = None if rng.random() < 0.5 else rng.uniform(0.05, 0.25)
                     p.reset(tick=rng.randrange(-50, 10 ** 6), body_height_m=h)
-                    w("reset %s" % ser(p.last_output))
+                    w("reset %s" % ser_out(p.last_output))
                 except Exception as e:           # noqa: BLE001
                     w(ser_exc(e))
             elif r < 0.053:
@@ -217,11 +285,11 @@ def _worker(seed, steps, out_path):
             try:
                 if r > 0.995:
                     outs = p.run(cmd, rng.randint(0, 5))
-                    w("run " + ";".join(ser(o) for o in outs))
+                    w("run " + ";".join(ser_out(o) for o in outs))
                     out = p.last_output
                 else:
                     out = p.step(cmd)
-                    w("step %s" % ser(out))
+                    w("step %s" % ser_out(out))
             except Exception as e:               # noqa: BLE001
                 w(ser_exc(e))
                 w("state %d %s %s" % (p.tick, ser(p.body_height_m), ser(p.feet_level)))
@@ -229,14 +297,14 @@ def _worker(seed, steps, out_path):
                     p.reset(body_height_m=None)
                 cmd = _random_command(rng, cfg, MotionCommand)
                 continue
-            w("jt %s" % ser(p.joint_targets(out)))
+            w("jt %s" % ser_targets(p.joint_targets(out), out))
             if rng.random() < 0.1:
-                w("jt-last %s" % ser(p.joint_targets()))
-                w("ct %s" % ser(p.cartesian_targets(out)))
-                w("ct-last %s" % ser(p.cartesian_targets()))
+                w("jt-last %s" % ser_targets(p.joint_targets(), p.last_output))
+                w("ct %s" % ser_targets(p.cartesian_targets(out), out))
+                w("ct-last %s" % ser_targets(p.cartesian_targets(), p.last_output))
             if history and rng.random() < 0.05:
                 old = history[rng.randrange(len(history))]
-                w("jt-old %s" % ser(p.joint_targets(old)))
+                w("jt-old %s" % ser_targets(p.joint_targets(old), old))
             if rng.random() < 0.02:
                 history.append(out)
             if rng.random() < 0.02:
@@ -247,9 +315,10 @@ def _worker(seed, steps, out_path):
         f.write("\n")
 
 
-def _run_tree(tree, seed, steps, out_path):
+def _run_tree(tree, seed, steps, out_path, mask):
     env = dict(os.environ)
     env["PYTHONPATH"] = tree
+    env["PLANNER_EQUIV_MASK"] = "1" if mask else "0"
     code = ("import sys; sys.path.insert(0, %r); sys.path.insert(1, %r); "
             "import planner_equiv_compare as m; "
             "assert m.__file__ and True; "
@@ -260,21 +329,61 @@ def _run_tree(tree, seed, steps, out_path):
     subprocess.run([sys.executable, "-c", code], check=True, cwd=tree, env=env)
 
 
+def _blocks(a, b):
+    """``(label, base lines, new lines)`` per CONFIG block (the preamble labelled "commands")."""
+    def split(lines):
+        out = {}
+        label = "commands"
+        for line in lines:
+            if line.startswith("CONFIG "):
+                label = line[7:]
+            out.setdefault(label, []).append(line)
+        return out
+    sa = split(a)
+    sb = split(b)
+    return [(label, sa.get(label, []), sb.get(label, [])) for label in
+            list(sa) + [k for k in sb if k not in sa]]
+
+
+def _clamped_lines(a, b, worst):
+    """Both streams without their CL lines (which are compared numerically into ``worst``);
+    a CL line left unmatched stays in, so the exact comparison reports it."""
+    ca = [line for line in a if line.startswith("CL ")]
+    cb = [line for line in b if line.startswith("CL ")]
+    if len(ca) != len(cb):
+        return a, b
+    for x, y in zip(ca, cb):
+        kind_a, *va = x.split()[1:]
+        kind_b, *vb = y.split()[1:]
+        if kind_a != kind_b or len(va) != len(vb):
+            return a, b
+        d = max(abs(float(p) - float(q)) for p, q in zip(va, vb))
+        slot = 0 if kind_a == "pos" else 1
+        worst[slot] = max(worst[slot], d)
+        worst[2] += 1
+    return ([line for line in a if not line.startswith("CL ")],
+            [line for line in b if not line.startswith("CL ")])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", required=True, help="reference tree")
     ap.add_argument("--new", default=ROOT, help="tree under test (default: this one)")
     ap.add_argument("--steps", type=int, default=4000, help="steps per config and seed")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--mask-clamped", action="store_true",
+                    help="compare clamped legs' foot positions and joint angles numerically "
+                         "(max |difference|), everything else bit for bit")
     args = ap.parse_args(argv)
     ok = True
     total = 0
+    worst = [0.0, 0.0, 0]          # max |dp| (m), max |dq| (rad), clamped values compared
     with tempfile.TemporaryDirectory() as d:
         for seed in range(args.seeds):
             paths = []
             for name, tree in (("base", args.base), ("new", args.new)):
                 path = os.path.join(d, "%s_%d.txt" % (name, seed))
-                _run_tree(os.path.realpath(tree), seed, args.steps, path)
+                _run_tree(os.path.realpath(tree), seed, args.steps, path, args.mask_clamped)
                 paths.append(path)
             with open(paths[0]) as f:
                 a = f.read().split("\n")
@@ -284,19 +393,31 @@ def main(argv=None):
             n_steps = sum(1 for line in a if line.startswith("step "))
             n_exc = sum(1 for line in a if line.startswith("EXC "))
             n_cl = sum(1 for line in a if line.startswith("step ") and "T" in line[5:])
-            if a == b:
+            differing = []
+            for label, xa, xb in _blocks(a, b):
+                if args.mask_clamped:
+                    xa, xb = _clamped_lines(xa, xb, worst)
+                if xa == xb:
+                    continue
+                differing.append(label)
+                for i, (x, y) in enumerate(zip(xa, xb)):
+                    if x != y:
+                        print("seed %d, config %s: FIRST DIFFERENCE at its line %d\n base: %s\n"
+                              " new:  %s" % (seed, label, i, x[:300], y[:300]))
+                        break
+                else:
+                    print("seed %d, config %s: lengths differ: %d vs %d"
+                          % (seed, label, len(xa), len(xb)))
+            if differing:
+                ok = False
+                print("seed %d: %d configs differ: %s" % (seed, len(differing),
+                                                          ", ".join(differing)))
+            else:
                 print("seed %d: identical (%d lines, %d steps, %d exceptions, %d steps with a "
                       "clamped leg)" % (seed, len(a), n_steps, n_exc, n_cl))
-                continue
-            ok = False
-            for i, (x, y) in enumerate(zip(a, b)):
-                if x != y:
-                    cfg = [line for line in a[:i] if line.startswith("CONFIG")][-1:]
-                    print("seed %d: FIRST DIFFERENCE at line %d (%s)\n base: %s\n new:  %s"
-                          % (seed, i, cfg, x[:600], y[:600]))
-                    break
-            else:
-                print("seed %d: lengths differ: %d vs %d" % (seed, len(a), len(b)))
+    if args.mask_clamped:
+        print("clamped legs: %d foot positions / joint angle triples compared, max |dp| %.3g m, "
+              "max |dq| %.3g rad" % (worst[2], worst[0], worst[1]))
     print("EQUIVALENT (%d lines)" % total if ok else "DIFFERENT")
     return 0 if ok else 1
 

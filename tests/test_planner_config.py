@@ -109,6 +109,22 @@ def test_geometry_errors():
 
 
 @pytest.mark.parametrize("field, value", [
+    ("upper_leg_m", 0.1), ("lower_leg_m", 0.12), ("abduction_offset_m", 0.03),
+    ("leg_sides", (1, 1, -1, -1)),
+    ("leg_origins_m", ((0.11, -0.047, 0.0), (0.1, 0.047, 0.0), (-0.1, -0.047, 0.0),
+                       (-0.1, 0.047, 0.0))),
+])
+def test_geometry_leg_dimensions_are_the_robot_description(field, value):
+    # The planner's IK is the firmware's, built on firmware_py.robot: other leg dimensions
+    # are refused, naming the field; the joint limits and the speed bound may differ.
+    e = _err(RobotGeometry, **{field: value})
+    assert e.field == field and "firmware_py.robot" in str(e)
+    g = RobotGeometry(q_min_rad=tuple(0.5 * v for v in robot.Q_MIN_RAD),
+                      max_joint_speed_rad_s=4.0)
+    assert g.upper_leg_m == robot.UPPER_LEG_M and g.max_joint_speed_rad_s == 4.0
+
+
+@pytest.mark.parametrize("field, value", [
     ("vx", float("nan")), ("vy", float("inf")), ("yaw_rate", "1"), ("body_height", -0.1),
     ("pitch", None), ("roll", True),
 ])

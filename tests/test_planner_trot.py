@@ -382,3 +382,37 @@ def test_outputs_are_valid_sdk_commands():
             assert max(abs(v) for v in t.dq_ref) <= p.config.geometry.max_joint_speed_rad_s
             JointPDCommand(q_ref=t.q_ref, dq_ref=t.dq_ref)
             CartesianImpedanceCommand(r_ref=o.foot_positions, v_ref=o.foot_velocities)
+
+
+def _bits(values):
+    return [v if v is None else v.hex() for v in values]
+
+
+@pytest.mark.parametrize("kw", [
+    {}, {"vx": 0.3}, {"vx": -0.0, "roll": 0.0}, {"body_height": 0.12, "pitch": 0.1},
+    {"vx": 1e308, "vy": 1e308}, {"vx": 1, "vy": 2}, {"vx": 1}, {"vy": -1}, {"yaw_rate": 2},
+    {"pitch": 0}, {"roll": 1}, {"vx": 5e-324, "body_height": 5e-324},
+])
+def test_motion_command_stores_each_value_as_float(kw):
+    # Golden: float(value) per field (numpy scalars too), -0.0 kept, defaults 0.0 / None.
+    for variant in (kw, {k: np.float64(v) for k, v in kw.items()}):
+        c = MotionCommand(**variant)
+        got = [c.vx, c.vy, c.yaw_rate, c.body_height, c.pitch, c.roll]
+        expect = [float(variant.get(n, 0.0)) for n in ("vx", "vy", "yaw_rate")] + [
+            None if "body_height" not in variant else float(variant["body_height"])] + [
+            float(variant.get(n, 0.0)) for n in ("pitch", "roll")]
+        assert [type(v) for v in got] == [type(v) for v in expect]
+        assert _bits(got) == _bits(expect)
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"yaw_rate": True}, "yaw_rate"), ({"vx": False}, "vx"), ({"vx": float("inf")}, "vx"),
+    ({"roll": float("nan")}, "roll"), ({"body_height": float("inf")}, "body_height"),
+    ({"body_height": 0.0}, "body_height"), ({"body_height": -0.1}, "body_height"),
+    ({"pitch": "0.1"}, "pitch"), ({"vy": [1.0]}, "vy"), ({"vx": np.float64("nan")}, "vx"),
+])
+def test_motion_command_refuses_bad_values_naming_the_field(kw, field):
+    from host_sdk.errors import InvalidCommand
+    with pytest.raises(InvalidCommand) as e:
+        MotionCommand(**kw)
+    assert e.value.field == field

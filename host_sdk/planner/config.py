@@ -260,13 +260,18 @@ class GaitConfig:
 # ---------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RobotGeometry:
-    """Leg geometry the inverse kinematics needs (m), legs FR, FL, BR, BL.
+    """Leg geometry and limits of the robot (m, rad), legs FR, FL, BR, BL.
 
     ``leg_origins_m``: abduction axis origin per leg (body frame); ``leg_sides``: +1 left,
     -1 right; the hip sits ``abduction_offset_m`` further out laterally; ``upper_leg_m``
     hip to knee, ``lower_leg_m`` knee to foot; ``q_min_rad`` / ``q_max_rad`` joint limits
     (12 each, index 3*leg + joint); ``max_joint_speed_rad_s`` bounds the joint velocity
     targets. Joint conventions as in ``firmware_py.robot``.
+
+    The planner solves its joint angles with the firmware's kinematics
+    (``firmware_py.kinematics``, built on ``firmware_py.robot``), so the leg dimensions
+    (origins, sides, offset, leg lengths) must be the robot description's; the joint
+    limits and the speed bound may be tighter or wider.
     """
 
     leg_origins_m: tuple = _robot.LEG_ORIGINS_M
@@ -292,6 +297,16 @@ class RobotGeometry:
                            _check_range("upper_leg_m", self.upper_leg_m, lo=0.0, lo_open=True))
         object.__setattr__(self, "lower_leg_m",
                            _check_range("lower_leg_m", self.lower_leg_m, lo=0.0, lo_open=True))
+        robot_dimensions = (
+            ("leg_origins_m", _matrix("LEG_ORIGINS_M", _robot.LEG_ORIGINS_M, NUM_LEGS, 3)),
+            ("leg_sides", _vector("LEG_SIDES", _robot.LEG_SIDES, NUM_LEGS)),
+            ("abduction_offset_m", float(_robot.ABDUCTION_OFFSET_M)),
+            ("upper_leg_m", float(_robot.UPPER_LEG_M)),
+            ("lower_leg_m", float(_robot.LOWER_LEG_M)))
+        for name, expected in robot_dimensions:
+            if getattr(self, name) != expected:
+                _fail(name, getattr(self, name), "must be firmware_py.robot's %r (the planner "
+                      "uses the firmware's kinematics)" % (expected,))
         qmin = _vector("q_min_rad", self.q_min_rad, 3 * NUM_LEGS)
         qmax = _vector("q_max_rad", self.q_max_rad, 3 * NUM_LEGS)
         for j in range(3 * NUM_LEGS):

@@ -1,112 +1,108 @@
-"""Analytic leg inverse kinematics in plain float math (no numpy: small-array overhead
-dominates at this size), for any ``RobotGeometry``.
+"""The planner's leg kinematics: the firmware's (``firmware_py.kinematics``) plus what a
+planner needs on top of it.
 
-``make_leg_ik(geometry)`` returns a closure ``ik(leg, x, y, z) -> (q_abd, q_hip, q_knee,
-clamped)``. For reachable targets it performs the same floating-point operations in the same
-order as ``firmware_py.kinematics.leg_ik`` and so returns bit-identical angles for the
-Pupper geometry (tests check equality). Unreachable targets are moved to the workspace
-boundary (straight or fully folded knee; a point inside the abduction offset is pushed just
-outside it) with ``clamped = True``, or raise ``UnreachableTarget`` when ``strict``.
+The inverse kinematics, forward kinematics and Jacobian are the firmware's functions, called
+as they are (so the planner's joint targets are exactly the angles the firmware would solve
+for the same foot positions). Added here, built on them:
+
+- ``workspace_point``: an out-of-reach target moved onto the reachable set (a planner keeps
+  going where the firmware's ``leg_ik`` raises);
+- ``solve_leg``: the firmware's IK, or the IK of the workspace point with ``clamped = True``
+  (or ``UnreachableTarget`` when ``strict``);
+- ``limit_to_joints``: angles clipped to the joint limits and the foot moved to where they
+  put it;
+- ``joint_velocities``: J(q)^-1 v with the firmware's Jacobian, bounded per joint.
 
 Conventions (``firmware_py.robot``): q = 0 leg straight down; abduction about +x, hip and
-knee about +y; knee-backward branch (knee <= 0).
+knee about +y; knee-backward branch (knee <= 0). The leg dimensions are the robot
+description's; ``RobotGeometry`` carries the joint limits and the speed bound.
 """
 import math
 
-from host_sdk.planner.config import RobotGeometry, UnreachableTarget
+from firmware_py import kinematics, robot
+from host_sdk.planner.config import UnreachableTarget
 
-#: Smallest r^2 (m^2) used for a target inside the abduction offset circle when clamping.
-_MIN_R2 = 1e-12
+#: Relative margin by which ``workspace_point`` stays inside the workspace boundary, so the
+#: firmware's IK accepts the point despite rounding (1e-12 of 0.19 m: 0.2 pm).
+WORKSPACE_MARGIN = 1e-12
 
-
-def make_leg_ik(geometry=None, strict=False):
-    """IK closure for ``geometry`` (default: Pupper v2 from ``firmware_py.robot``)."""
-    g = geometry if geometry is not None else RobotGeometry()
-    origins = g.leg_origins_m
-    l1 = g.upper_leg_m
-    l2 = g.lower_leg_m
-    d = g.abduction_offset_m
-    # Same rounding as the firmware's inline expressions: d*d, l1*l1, l2*l2, 2.0*l1*l2.
-    dd = d * d
-    l1l1 = l1 * l1
-    l2l2 = l2 * l2
-    den = 2.0 * l1 * l2
-    sds = tuple(s * d for s in g.leg_sides)
-    atan2 = math.atan2
-    sqrt = math.sqrt
-    acos = math.acos
-    sin = math.sin
-    cos = math.cos
-    pi = math.pi
-    two_pi = 2.0 * math.pi
-
-    def leg_ik(leg, x, y, z):
-        o = origins[leg]
-        rx = x - o[0]
-        ry = y - o[1]
-        rz = z - o[2]
-        clamped = False
-        r2 = ry * ry + rz * rz - dd
-        if r2 <= 0.0:
-            if strict:
-                raise UnreachableTarget("leg %d target (%g, %g, %g) inside the abduction offset"
-                                        % (leg, x, y, z), leg=leg, target=(x, y, z))
-            r2 = _MIN_R2
-            clamped = True
-        zp = -sqrt(r2)
-        q_abd = atan2(rz, ry) - atan2(zp, sds[leg])
-        if q_abd > pi:
-            q_abd -= two_pi
-        elif q_abd < -pi:
-            q_abd += two_pi
-        c = (rx * rx + zp * zp - l1l1 - l2l2) / den
-        if c > 1.0 or c < -1.0:
-            if strict:
-                raise UnreachableTarget("leg %d target (%g, %g, %g) out of reach"
-                                        % (leg, x, y, z), leg=leg, target=(x, y, z))
-            c = 1.0 if c > 1.0 else -1.0
-            clamped = True
-        q_knee = -acos(c)
-        q_hip = atan2(-rx, -zp) - atan2(l2 * sin(q_knee), l1 + l2 * cos(q_knee))
-        return (q_abd, q_hip, q_knee, clamped)
-
-    return leg_ik
+_MAX_REACH_M = (robot.UPPER_LEG_M + robot.LOWER_LEG_M) * (1.0 - WORKSPACE_MARGIN)
+_MIN_REACH_M = abs(robot.UPPER_LEG_M - robot.LOWER_LEG_M) * (1.0 + WORKSPACE_MARGIN)
+_MIN_AXIS_DISTANCE_M = robot.ABDUCTION_OFFSET_M * (1.0 + WORKSPACE_MARGIN)
 
 
-def make_leg_fk_jac(geometry=None):
-    """FK + Jacobian closure ``fk(leg, qa, qh, qk) -> (p, J)`` for ``geometry``.
+def workspace_point(leg, x, y, z):
+    """The reachable point closest in direction to target (x, y, z) of ``leg`` (body frame).
 
-    Same formulas as ``firmware_py.kinematics.leg_fk_jac``: ``p`` = foot (x, y, z) in the
-    body frame, ``J`` = 3x3 d p / d q as a tuple of rows.
+    Seen from the abduction axis, a target closer than the abduction offset is pushed
+    radially out to it (straight down if it lies on the axis). Then, in the leg's sagittal
+    plane (which the abduction angle fixes), the hip-to-target vector is scaled to the
+    reach of the leg: at most fully stretched, at least fully folded. The abduction angle
+    is unchanged, so the foot stays in the plane the target asked for.
     """
-    g = geometry if geometry is not None else RobotGeometry()
-    origins = g.leg_origins_m
-    l1 = g.upper_leg_m
-    l2 = g.lower_leg_m
-    sds = tuple(s * g.abduction_offset_m for s in g.leg_sides)
-    sin = math.sin
-    cos = math.cos
+    o = robot.LEG_ORIGINS_M[leg]
+    rx = x - o[0]
+    ry = y - o[1]
+    rz = z - o[2]
+    axis2 = ry * ry + rz * rz
+    min_axis = _MIN_AXIS_DISTANCE_M
+    if axis2 < min_axis * min_axis:
+        if axis2 == 0.0:
+            ry, rz = 0.0, -min_axis
+        else:
+            scale = min_axis / math.sqrt(axis2)
+            ry *= scale
+            rz *= scale
+        axis2 = ry * ry + rz * rz
+    offset = robot.ABDUCTION_OFFSET_M
+    sagittal_z = -math.sqrt(max(axis2 - offset * offset, 0.0))
+    side_offset = robot.LEG_SIDES[leg] * offset
+    # (ry, rz) = Rx(q_abd) (side_offset, sagittal_z): the sagittal plane's unit z axis is
+    # (-sin q_abd, cos q_abd) with these cosine and sine.
+    cos_abd = (side_offset * ry + sagittal_z * rz) / axis2
+    sin_abd = (side_offset * rz - sagittal_z * ry) / axis2
+    reach = math.sqrt(rx * rx + sagittal_z * sagittal_z)
+    target_reach = min(max(reach, _MIN_REACH_M), _MAX_REACH_M)
+    if reach == 0.0:
+        delta_z = -target_reach - sagittal_z
+    else:
+        k = target_reach / reach
+        rx *= k
+        delta_z = (k - 1.0) * sagittal_z
+    return (o[0] + rx, o[1] + ry - delta_z * sin_abd, o[2] + rz + delta_z * cos_abd)
 
-    def fk_jac(leg, qa, qh, qk):
-        sa = sin(qa)
-        ca = cos(qa)
-        sh = sin(qh)
-        ch = cos(qh)
-        shk = sin(qh + qk)
-        chk = cos(qh + qk)
-        sd = sds[leg]
-        xp = -l1 * sh - l2 * shk
-        zp = -l1 * ch - l2 * chk
-        o = origins[leg]
-        p = (o[0] + xp, o[1] + sd * ca - zp * sa, o[2] + sd * sa + zp * ca)
-        dxk = -l2 * chk
-        dzk = l2 * shk
-        jac = ((0.0, zp, dxk),
-               (-sd * sa - zp * ca, sa * xp, -sa * dzk),
-               (sd * ca - zp * sa, -ca * xp, ca * dzk))
-        return p, jac
 
-    return fk_jac
+def solve_leg(leg, x, y, z, strict=False):
+    """Joint angles ``(q_abd, q_hip, q_knee, clamped)`` placing ``leg``'s foot at (x, y, z).
+
+    Reachable: ``firmware_py.kinematics.leg_ik``, ``clamped = False``. Out of reach: the
+    angles of ``workspace_point`` with ``clamped = True``, or, when ``strict``,
+    ``UnreachableTarget`` naming the leg and target.
+    """
+    try:
+        qa, qh, qk = kinematics.leg_ik(leg, x, y, z)
+        return (qa, qh, qk, False)
+    except ValueError as e:
+        if strict:
+            raise UnreachableTarget(str(e), leg=leg, target=(x, y, z)) from None
+    qa, qh, qk = kinematics.leg_ik(leg, *workspace_point(leg, x, y, z))
+    return (qa, qh, qk, True)
+
+
+def limit_to_joints(leg, qa, qh, qk, q_min, q_max, strict=False, target=None):
+    """``(q_abd, q_hip, q_knee, x, y, z)``: the angles clipped to ``q_min`` / ``q_max`` (3 each)
+    and the foot where the clipped angles put it (``firmware_py.kinematics.leg_fk``).
+
+    When ``strict`` and an angle is outside its limits: ``UnreachableTarget`` naming the leg,
+    the ``target`` foot position and the angles.
+    """
+    q = [min(max(v, q_min[j]), q_max[j]) for j, v in enumerate((qa, qh, qk))]
+    if strict and q != [qa, qh, qk]:
+        raise UnreachableTarget(
+            "leg %d target (%g, %g, %g) needs joint angles (%g, %g, %g) outside the joint "
+            "limits" % ((leg,) + tuple(target) + (qa, qh, qk)), leg=leg, target=target)
+    x, y, z = kinematics.leg_fk(leg, q[0], q[1], q[2])
+    return (q[0], q[1], q[2], x, y, z)
 
 
 def solve3(m, b):
@@ -125,26 +121,17 @@ def solve3(m, b):
             (co2 * x + (bb * g - a * h) * y + (a * e - bb * d) * z) * inv)
 
 
-class LegIK:
-    """Object form of ``make_leg_ik`` / ``make_leg_fk_jac`` for one geometry."""
-
-    def __init__(self, geometry=None, strict=False):
-        self.geometry = geometry if geometry is not None else RobotGeometry()
-        self.solve = make_leg_ik(self.geometry, strict=strict)
-        self.fk_jac = make_leg_fk_jac(self.geometry)
-
-    def solve_all(self, feet):
-        """Joint angles (12, leg-major) for 4 foot positions; raises if any is unreachable."""
-        out = []
-        for leg in range(4):
-            x, y, z = feet[leg]
-            qa, qh, qk, clamped = self.solve(leg, x, y, z)
-            if clamped:
-                raise UnreachableTarget("leg %d target (%g, %g, %g) out of reach"
-                                        % (leg, x, y, z), leg=leg, target=(x, y, z))
-            out += (qa, qh, qk)
-        return tuple(out)
-
-    def fk(self, leg, qa, qh, qk):
-        """Foot position (x, y, z) of ``leg``."""
-        return self.fk_jac(leg, qa, qh, qk)[0]
+def joint_velocities(leg, qa, qh, qk, foot_velocity, max_speed_rad_s, scratch=None):
+    """Joint velocities (3, rad/s) moving ``leg``'s foot at ``foot_velocity`` (m/s, body
+    frame) at angles q: J(q)^-1 v with the firmware's Jacobian, each bounded to
+    +-``max_speed_rad_s``; zeros at a singular pose. ``scratch``: an optional list of >= 12
+    floats for ``kinematics.leg_fk_jac`` to write into.
+    """
+    j = scratch if scratch is not None else [0.0] * 12
+    kinematics.leg_fk_jac(leg, qa, qh, qk, j)
+    sol = solve3(((j[3], j[4], j[5]), (j[6], j[7], j[8]), (j[9], j[10], j[11])), foot_velocity)
+    if sol is None:
+        return (0.0, 0.0, 0.0)
+    lo = -max_speed_rad_s
+    return (min(max(sol[0], lo), max_speed_rad_s), min(max(sol[1], lo), max_speed_rad_s),
+            min(max(sol[2], lo), max_speed_rad_s))
