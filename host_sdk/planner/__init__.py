@@ -8,8 +8,8 @@ controller) rebuilt as pure-Python, deterministic, robot-agnostic parts.
     planner.joint_targets()                       # JOINT_PD q_ref, dq_ref (12 each)
 
 Modules: ``config`` (GaitConfig, PlannerConfig, RobotGeometry, errors), ``gait`` (contact
-schedule as pure functions of the tick), ``stance``, ``swing``, ``ik`` (the firmware's IK plus clamping),
-``trot`` (TrotPlanner, MotionCommand, PlannerOutput).
+schedule as pure functions of the tick), ``stance``, ``swing``, ``ik`` (the firmware's IK
+plus workspace and joint-limit clamping), ``trot`` (TrotPlanner, MotionCommand, PlannerOutput).
 """
 from host_sdk.planner.config import (GaitConfig, PlannerConfig, PlannerConfigError,
                                      RobotGeometry, UnreachableTarget)
