@@ -26,16 +26,22 @@ from host_sdk.planner.config import UnreachableTarget
 #: firmware's IK accepts the point despite rounding (1e-12 of 0.19 m: 0.2 pm).
 WORKSPACE_MARGIN = 1e-12
 
+#: Depth (m) below the hip circle to which ``workspace_point`` pushes a target that lies
+#: within the abduction offset of the abduction axis (where the leg's sagittal plane is
+#: undefined): small enough not to move the foot, large enough to fix the plane.
+MIN_SAGITTAL_DEPTH_M = 1e-6
+
 _MAX_REACH_M = (robot.UPPER_LEG_M + robot.LOWER_LEG_M) * (1.0 - WORKSPACE_MARGIN)
 _MIN_REACH_M = abs(robot.UPPER_LEG_M - robot.LOWER_LEG_M) * (1.0 + WORKSPACE_MARGIN)
-_MIN_AXIS_DISTANCE_M = robot.ABDUCTION_OFFSET_M * (1.0 + WORKSPACE_MARGIN)
+_MIN_AXIS_DISTANCE_M = math.sqrt(robot.ABDUCTION_OFFSET_M ** 2 + MIN_SAGITTAL_DEPTH_M ** 2)
 
 
 def workspace_point(leg, x, y, z):
     """The reachable point closest in direction to target (x, y, z) of ``leg`` (body frame).
 
     Seen from the abduction axis, a target closer than the abduction offset is pushed
-    radially out to it (straight down if it lies on the axis). Then, in the leg's sagittal
+    radially out to just beyond it (``MIN_SAGITTAL_DEPTH_M`` below the hip; straight down
+    if it lies on the axis). Then, in the leg's sagittal
     plane (which the abduction angle fixes), the hip-to-target vector is scaled to the
     reach of the leg: at most fully stretched, at least fully folded. The abduction angle
     is unchanged, so the foot stays in the plane the target asked for.
