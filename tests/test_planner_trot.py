@@ -354,6 +354,27 @@ def test_out_of_reach_is_clamped_or_raises():
     p = _planner(0.01, default_stance_m=far)
     o = p.step(MotionCommand())
     assert o.clamped == (True, True, False, False)
+    for leg in (FR, FL):
+        # The front feet reach 0.2 m ahead of their hips at 0.14 m down: out of the 0.19 m
+        # reach. Clamped: the leg stretched toward the target, and the reported foot is
+        # where the angles put it.
+        x, y, z = o.foot_positions[leg]
+        qa, qh, qk = o.joint_angles[3 * leg:3 * leg + 3]
+        assert kinematics.leg_fk(leg, qa, qh, qk) == (x, y, z)
+        # Target relative to the abduction axis: (0.20, -+0.053, -0.14); its sagittal plane
+        # is at abduction atan2(rz, ry) - atan2(-depth, side * 0.0395), with depth the
+        # distance below the hip in that plane.
+        side = -1.0 if leg == FR else 1.0
+        ry = side * 0.053
+        depth = math.sqrt(ry * ry + 0.14 ** 2 - 0.0395 ** 2)
+        assert qa == pytest.approx(math.atan2(-0.14, ry) - math.atan2(-depth, side * 0.0395),
+                                   abs=1e-9)
+        # In that plane the stretched leg (0.19 m) points from the hip at the target.
+        assert qk == pytest.approx(0.0, abs=1e-5)
+        assert qh == pytest.approx(math.atan2(-0.20, depth), abs=1e-5)
+        assert math.dist((x, y, z), far[leg]) == pytest.approx(math.hypot(0.20, depth) - 0.19,
+                                                               abs=1e-9)
+        assert p.joint_targets(o).dq_ref[3 * leg:3 * leg + 3] == (0.0, 0.0, 0.0)
     with pytest.raises(UnreachableTarget) as e:
         TrotPlanner(PlannerConfig(default_stance_m=far, clamp_unreachable=False))
     assert e.value.leg == 0
