@@ -20,7 +20,9 @@ Configurations: the defaults at 0.01 s and 0.001 s, the gait JSONs in ``gaits/``
 tuned Sprint, tuned Scramble) through ``GaitParams.planner_config``, every named gait
 (trot, pace, bound, walk, pronk, stand, from_frequency), random gait tables and durations,
 random alpha/beta/clearance/limits/stance, a perturbed geometry (origins, sides, leg
-lengths, joint limits), and strict configs (``clamp_unreachable=False``) driven out of
+lengths, joint limits; a tree whose planner takes the leg dimensions from
+``firmware_py.robot`` refuses it, written as one exception line), the perturbed joint
+limits and speed bound alone, and strict configs (``clamp_unreachable=False``) driven out of
 reach. Commands: random, changing at random intervals (new objects, equal-valued new
 objects, the same object again, ``body_height`` None, values beyond the limits, zero and
 non-zero tilt), with random ``reset(tick, body_height_m)`` calls in between.
