@@ -247,7 +247,8 @@ class TrotPlanner:
         schedule = self.gait.schedule[tick % self.gait.cycle_ticks]
         stance_k = self._stance_k
         z_target = -self._h_cmd
-        h = self._h + (self._h_cmd - self._h) * stance_k[4]
+        height_filter = stance_k[4]            # 1 - exp(-dt/tau), as for the stance feet
+        h = self._h + (self._h_cmd - self._h) * height_filter
         self._h = h
         dt = self._dt
         feet = []
