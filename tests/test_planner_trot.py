@@ -354,6 +354,27 @@ def test_out_of_reach_is_clamped_or_raises():
     p = _planner(0.01, default_stance_m=far)
     o = p.step(MotionCommand())
     assert o.clamped == (True, True, False, False)
+    for leg in (FR, FL):
+        # The front feet reach 0.2 m ahead of their hips at 0.14 m down: out of the 0.19 m
+        # reach. Clamped: the leg stretched toward the target, and the reported foot is
+        # where the angles put it.
+        x, y, z = o.foot_positions[leg]
+        qa, qh, qk = o.joint_angles[3 * leg:3 * leg + 3]
+        assert kinematics.leg_fk(leg, qa, qh, qk) == (x, y, z)
+        # Target relative to the abduction axis: (0.20, -+0.053, -0.14); its sagittal plane
+        # is at abduction atan2(rz, ry) - atan2(-depth, side * 0.0395), with depth the
+        # distance below the hip in that plane.
+        side = -1.0 if leg == FR else 1.0
+        ry = side * 0.053
+        depth = math.sqrt(ry * ry + 0.14 ** 2 - 0.0395 ** 2)
+        assert qa == pytest.approx(math.atan2(-0.14, ry) - math.atan2(-depth, side * 0.0395),
+                                   abs=1e-9)
+        # In that plane the stretched leg (0.19 m) points from the hip at the target.
+        assert qk == pytest.approx(0.0, abs=1e-5)
+        assert qh == pytest.approx(math.atan2(-0.20, depth), abs=1e-5)
+        assert math.dist((x, y, z), far[leg]) == pytest.approx(math.hypot(0.20, depth) - 0.19,
+                                                               abs=1e-9)
+        assert p.joint_targets(o).dq_ref[3 * leg:3 * leg + 3] == (0.0, 0.0, 0.0)
     with pytest.raises(UnreachableTarget) as e:
         TrotPlanner(PlannerConfig(default_stance_m=far, clamp_unreachable=False))
     assert e.value.leg == 0
@@ -382,3 +403,37 @@ def test_outputs_are_valid_sdk_commands():
             assert max(abs(v) for v in t.dq_ref) <= p.config.geometry.max_joint_speed_rad_s
             JointPDCommand(q_ref=t.q_ref, dq_ref=t.dq_ref)
             CartesianImpedanceCommand(r_ref=o.foot_positions, v_ref=o.foot_velocities)
+
+
+def _bits(values):
+    return [v if v is None else v.hex() for v in values]
+
+
+@pytest.mark.parametrize("kw", [
+    {}, {"vx": 0.3}, {"vx": -0.0, "roll": 0.0}, {"body_height": 0.12, "pitch": 0.1},
+    {"vx": 1e308, "vy": 1e308}, {"vx": 1, "vy": 2}, {"vx": 1}, {"vy": -1}, {"yaw_rate": 2},
+    {"pitch": 0}, {"roll": 1}, {"vx": 5e-324, "body_height": 5e-324},
+])
+def test_motion_command_stores_each_value_as_float(kw):
+    # Golden: float(value) per field (numpy scalars too), -0.0 kept, defaults 0.0 / None.
+    for variant in (kw, {k: np.float64(v) for k, v in kw.items()}):
+        c = MotionCommand(**variant)
+        got = [c.vx, c.vy, c.yaw_rate, c.body_height, c.pitch, c.roll]
+        expect = [float(variant.get(n, 0.0)) for n in ("vx", "vy", "yaw_rate")] + [
+            None if "body_height" not in variant else float(variant["body_height"])] + [
+            float(variant.get(n, 0.0)) for n in ("pitch", "roll")]
+        assert [type(v) for v in got] == [type(v) for v in expect]
+        assert _bits(got) == _bits(expect)
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"yaw_rate": True}, "yaw_rate"), ({"vx": False}, "vx"), ({"vx": float("inf")}, "vx"),
+    ({"roll": float("nan")}, "roll"), ({"body_height": float("inf")}, "body_height"),
+    ({"body_height": 0.0}, "body_height"), ({"body_height": -0.1}, "body_height"),
+    ({"pitch": "0.1"}, "pitch"), ({"vy": [1.0]}, "vy"), ({"vx": np.float64("nan")}, "vx"),
+])
+def test_motion_command_refuses_bad_values_naming_the_field(kw, field):
+    from host_sdk.errors import InvalidCommand
+    with pytest.raises(InvalidCommand) as e:
+        MotionCommand(**kw)
+    assert e.value.field == field
