@@ -165,10 +165,15 @@ def leg_currents(tau, dq, i_lim, i_out, b):
     return a
 
 
+# The model's constants as the tick's kernel (``all_currents``) takes them.
+MODEL = (_INV_BAND, C_NM, B_NM_S, K_NM_PER_A, L_NM_PER_A, SIGN_BAND_RAD_S, _NEG_BAND,
+         _K_MINUS_L, _K_PLUS_L)
+
+
 @micropython.native
-def all_currents(tau, dq, i_lim, i_out, scale):
+def all_currents(tau, dq, i_lim, model, i_out, scale):
     """``leg_currents`` for the four legs; ``scale[leg]`` receives each leg's factor.
-    Returns a bit mask of the saturated legs (scale < 1).
+    Returns a bit mask of the saturated legs (scale < 1). ``model``: ``MODEL``.
 
     One pass over the 12 joints does the unsaturated case (the same arithmetic as
     ``leg_currents``); a leg with a current beyond its limit is then scaled here with
@@ -177,15 +182,15 @@ def all_currents(tau, dq, i_lim, i_out, scale):
     scaled torques' currents as ``current_for_torque`` computes them, clamped. A factor of
     exactly 1 leaves the torques as they are (t * 1.0 == t), so their currents are the
     first pass's, only clamped. The tests pin this to ``leg_currents`` bit for bit."""
-    inv_band = _INV_BAND
-    c_nm = C_NM
-    b_nm = B_NM_S
-    k = K_NM_PER_A
-    el = L_NM_PER_A
-    band = SIGN_BAND_RAD_S
-    nband = _NEG_BAND
-    kml = _K_MINUS_L
-    kpl = _K_PLUS_L
+    inv_band = model[0]
+    c_nm = model[1]
+    b_nm = model[2]
+    k = model[3]
+    el = model[4]
+    band = model[5]
+    nband = model[6]
+    kml = model[7]
+    kpl = model[8]
     over = 0
     for j in range(12):
         w = dq[j]
@@ -286,13 +291,3 @@ def all_currents(tau, dq, i_lim, i_out, scale):
                     i_out[j] = -m
     return sat
 
-
-# CPython (the shim stands in for ``micropython``): ``all_currents`` with its joints written
-# out (``firmware_py._cpython``, CPython-only: MicroPython neither compiles nor imports it);
-# the tests pin both forms to ``leg_currents`` bit for bit.
-if micropython.__name__ != "micropython":
-    from firmware_py._cpython import written_out_all_currents
-
-    _all_currents_loop = all_currents
-    all_currents = written_out_all_currents()
-    del written_out_all_currents

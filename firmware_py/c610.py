@@ -419,36 +419,41 @@ class MotorArray:
         self.fresh = 0
         return f
 
-    @micropython.native
     def command_frames(self, bus, current_a):
-        """(data_0x200, data_0x1FF) for ``bus`` from 12 joint-side currents (A): set-point
-        sign * i * 1000 mA rounded half away from zero, clamped to +/-10000 (the six
-        joints written out: no loop, no set-point list; the tests hold the loop form)."""
-        b = bus * 6
-        km = self.k_ma
-        v = current_a[b] * km[b]
-        s0 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-              else (-int(0.5 - v) if v > -10000.0 else -10000))
-        v = current_a[b + 1] * km[b + 1]
-        s1 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-              else (-int(0.5 - v) if v > -10000.0 else -10000))
-        v = current_a[b + 2] * km[b + 2]
-        s2 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-              else (-int(0.5 - v) if v > -10000.0 else -10000))
-        v = current_a[b + 3] * km[b + 3]
-        s3 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-              else (-int(0.5 - v) if v > -10000.0 else -10000))
-        v = current_a[b + 4] * km[b + 4]
-        s4 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-              else (-int(0.5 - v) if v > -10000.0 else -10000))
-        v = current_a[b + 5] * km[b + 5]
-        s5 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
-              else (-int(0.5 - v) if v > -10000.0 else -10000))
-        return struct.pack(">hhhh", s0, s1, s2, s3), struct.pack(">hhhh", s4, s5, 0, 0)
+        """(data_0x200, data_0x1FF) for ``bus`` from 12 joint-side currents (A), as new
+        bytes (``command_frames_into``; the tick fills preallocated buffers instead)."""
+        lo = bytearray(8)
+        hi = bytearray(8)
+        command_frames_into(current_a, self.k_ma, bus, lo, hi)
+        return bytes(lo), bytes(hi)
 
-    # CPython (the shim stands in for ``micropython``): its form (``firmware_py._cpython``,
-    # which MicroPython never compiles and board images leave out)
-    if micropython.__name__ != "micropython":
-        from firmware_py._cpython import command_frames as _command_frames_struct
-        _command_frames_index = command_frames
-        command_frames = _command_frames_struct
+
+@micropython.native
+def command_frames_into(current_a, k_ma, bus, lo, hi):
+    """The 8 data bytes of the 0x200 and 0x1FF command frames of CAN bus ``bus`` (0 or 1;
+    joints 6 bus .. 6 bus + 5) into the bytearrays ``lo`` and ``hi``, from 12 joint-side
+    currents (A) and ``k_ma`` (``MotorArray.k_ma``: sign * 1000 mA/A per joint): set-point
+    k_ma * i rounded half away from zero, clamped to +/-10000."""
+    if bus < 0 or bus > 1:
+        raise ValueError("bus %d not in 0..1" % bus)
+    b = bus * 6
+    v = current_a[b] * k_ma[b]
+    s0 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+          else (-int(0.5 - v) if v > -10000.0 else -10000))
+    v = current_a[b + 1] * k_ma[b + 1]
+    s1 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+          else (-int(0.5 - v) if v > -10000.0 else -10000))
+    v = current_a[b + 2] * k_ma[b + 2]
+    s2 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+          else (-int(0.5 - v) if v > -10000.0 else -10000))
+    v = current_a[b + 3] * k_ma[b + 3]
+    s3 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+          else (-int(0.5 - v) if v > -10000.0 else -10000))
+    v = current_a[b + 4] * k_ma[b + 4]
+    s4 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+          else (-int(0.5 - v) if v > -10000.0 else -10000))
+    v = current_a[b + 5] * k_ma[b + 5]
+    s5 = ((int(v + 0.5) if v < 10000.0 else 10000) if v >= 0.0
+          else (-int(0.5 - v) if v > -10000.0 else -10000))
+    struct.pack_into(">hhhh", lo, 0, s0, s1, s2, s3)
+    struct.pack_into(">hhhh", hi, 0, s4, s5, 0, 0)

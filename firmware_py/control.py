@@ -32,15 +32,13 @@ MODE_CARTESIAN_IMPEDANCE = 4
 _fk_jac = kinematics.leg_fk_jac
 _sin = math.sin
 _cos = math.cos
-_L1 = robot.UPPER_LEG_M
-_L2 = robot.LOWER_LEG_M
-_ORIGINS = robot.LEG_ORIGINS_M
-_SD = tuple(side * robot.ABDUCTION_OFFSET_M for side in robot.LEG_SIDES)
 
-
-def idle(tau):
-    for j in range(12):
-        tau[j] = 0.0
+# The geometry the kernels take as arguments (from the one robot description):
+# ORIGINS: the abduction origin of each leg, flat (x, y, z) * 4; GEOMETRY: upper and lower
+# leg length and the signed abduction offset of legs 0..3.
+ORIGINS = tuple(o[k] for o in robot.LEG_ORIGINS_M for k in range(3))
+GEOMETRY = (robot.UPPER_LEG_M, robot.LOWER_LEG_M) + tuple(
+    side * robot.ABDUCTION_OFFSET_M for side in robot.LEG_SIDES)
 
 
 @micropython.native
@@ -61,39 +59,25 @@ def joint_pd(q, dq, q_ref, dq_ref, kp, kd, tau_ff, tau):
         tau[j] = kp[j] * (q_ref[j] - q[j]) + kd[j] * (dq_ref[j] - dq[j]) + tau_ff[j]
 
 
-# CPython (the shim stands in for ``micropython``): the law with the joints written out
-# (``firmware_py._cpython``, which MicroPython never compiles); MicroPython: the native loop.
-if micropython.__name__ != "micropython":
-    from firmware_py._cpython import joint_pd as _joint_pd_written_out
-
-    _joint_pd_loop = joint_pd
-    joint_pd = _joint_pd_written_out
-    del _joint_pd_written_out
-
-
 @micropython.native
-def cartesian_prepare(r_ref, v_ref, f_ff, kp, kd, c0):
+def cartesian_prepare(r_ref, v_ref, f_ff, kp, kd, origins, c0):
     """Once per accepted command: c0 = kp (r_ref - origin) + kd v_ref + f_ff per axis (the
-    part of F that does not depend on the measured state), so the 1 kHz law makes fewer
-    boxed floats."""
-    for leg in range(4):
-        o = _ORIGINS[leg]
-        for k in range(3):
-            j = 3 * leg + k
-            c0[j] = kp[j] * (r_ref[j] - o[k]) + kd[j] * v_ref[j] + f_ff[j]
+    part of F that does not depend on the measured state); ``origins``: ``ORIGINS``."""
+    for j in range(12):
+        c0[j] = kp[j] * (r_ref[j] - origins[j]) + kd[j] * v_ref[j] + f_ff[j]
 
 
 @micropython.native
-def cartesian_impedance(q, dq, c0, kp, kd, tau):
+def cartesian_impedance(q, dq, c0, kp, kd, geometry, tau):
     """CARTESIAN_IMPEDANCE torques from the prepared command (``cartesian_prepare``):
 
         F = kp (r_ref - r) + kd (v_ref - v) + f_ff = c0 - kp p - kd v
         tau = J^T F,   v = J dq
 
     with p = r - origin and J the foot position and Jacobian of ``kinematics.leg_fk_jac``
-    (the same equations, fused and sign-folded so that no intermediate list is written
-    and as few boxed floats as possible are made; the tests check this function against
-    ``leg_fk_jac``). With xn = -x_p and zn = -z_p (foot in the hip's sagittal plane):
+    (the same equations, fused and sign-folded so that no intermediate list is written;
+    the tests check this function against ``leg_fk_jac``); ``geometry``: ``GEOMETRY``.
+    With xn = -x_p and zn = -z_p (foot in the hip's sagittal plane):
 
         J = [[ 0,  -zn,      -L2 c_hk   ],
              [-z,  -sa xn,   -sa L2 s_hk],
@@ -101,9 +85,8 @@ def cartesian_impedance(q, dq, c0, kp, kd, tau):
     """
     sin = _sin
     cos = _cos
-    l1 = _L1
-    l2 = _L2
-    sds = _SD
+    l1 = geometry[0]
+    l2 = geometry[1]
     for leg in range(4):
         b = 3 * leg
         qa = q[b]
@@ -113,7 +96,7 @@ def cartesian_impedance(q, dq, c0, kp, kd, tau):
         hk = qh + q[b + 2]
         l2s = l2 * sin(hk)
         l2c = l2 * cos(hk)
-        sd = sds[leg]
+        sd = geometry[2 + leg]
         xn = l1 * sin(qh) + l2s
         zn = l1 * cos(qh) + l2c
         y = sd * ca + zn * sa
@@ -134,6 +117,39 @@ def cartesian_impedance(q, dq, c0, kp, kd, tau):
         tau[b] = y * fz - z * fy
         tau[b + 1] = cxn * fz - zn * fx - sxn * fy
         tau[b + 2] = cl * fz - l2c * fx - sl * fy
+
+
+@micropython.native
+def limit_positions(q, dq, q_min, q_max, stiffness, damping, tau):
+    """Position limits in the active modes: beyond a limit the outward torque is removed
+    and a restoring spring-damper (``stiffness`` Nm/rad, ``damping`` Nm s/rad) added.
+    Returns the bit mask of the joints beyond a limit (0: tau untouched), which the caller
+    latches as POSITION_LIMIT."""
+    mask = 0
+    for j in range(12):
+        x = q[j]
+        hi = q_max[j]
+        if x > hi:
+            t = tau[j]
+            if t > 0.0:
+                t = 0.0
+            v = dq[j]
+            if v < 0.0:
+                v = 0.0
+            tau[j] = t - stiffness * (x - hi) - damping * v
+            mask |= 1 << j
+        else:
+            lo = q_min[j]
+            if x < lo:
+                t = tau[j]
+                if t < 0.0:
+                    t = 0.0
+                v = dq[j]
+                if v > 0.0:
+                    v = 0.0
+                tau[j] = t + stiffness * (lo - x) - damping * v
+                mask |= 1 << j
+    return mask
 
 
 def cartesian_impedance_ref(q, dq, r_ref, v_ref, f_ff, kp, kd, tau, fk):

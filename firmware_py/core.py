@@ -22,9 +22,11 @@ tick latches INTERNAL_ERROR, disarms and sends zero current.
 differences, taken modulo 2^30, are used.
 """
 import math
+from array import array
 
-from firmware_py import FIRMWARE_VERSION, actuator, c610, control, robot, safety
+from firmware_py import FIRMWARE_VERSION, actuator, c610, control, kernels, robot, safety
 from firmware_py import config as config_mod
+from firmware_py.estimator import LIMITS as _ATTITUDE_LIMITS
 from firmware_py.estimator import Mahony
 from firmware_py.link import Link
 
@@ -48,6 +50,11 @@ _MAX_FRAMES_PER_BUS = const(64)
 _ID_TORQUE = const(0x10)
 _ID_JPD = const(0x11)
 _IDX_LEG_SATURATED = const(9)       # safety.bit_index(STATUS_LEG_SATURATED)
+_GEOMETRY = control.GEOMETRY
+_ORIGINS = control.ORIGINS
+_MODEL = actuator.MODEL
+_LIMIT_K = safety.LIMIT_STIFFNESS_NM_PER_RAD
+_LIMIT_D = safety.LIMIT_DAMPING_NM_S_PER_RAD
 
 assert safety.bit_index(safety.STATUS_LEG_SATURATED) == _IDX_LEG_SATURATED
 
@@ -199,18 +206,22 @@ class Core:
             self.safety.latch(safety.STATUS_CONFIG_ERROR)
         self.estimator = Mahony()
         self.link = Link(host, self, board, FIRMWARE_VERSION)
-        self.tau = [0.0] * NJ
+        # float state the kernels write in place (``kernels``: no float objects per tick)
+        self.tau = array("d", bytearray(8 * NJ))
         self._zero_frame = c610.pack_command(0, 0, 0, 0)
-        self.current_cmd = [0.0] * NJ
-        self._scale = [1.0] * 4
+        self.current_cmd = array("d", bytearray(8 * NJ))
+        self._scale = array("d", (1.0, 1.0, 1.0, 1.0))
+        self._frames = [(bytearray(8), bytearray(8)) for _ in self.buses]
         self._imu = [0.0] * 6
         self._imu_dt_us = 0
+        self._imu_step_us = 0             # the step that _imu_step_s holds
+        self._imu_step_s = 0.0
         self._unseen = (1 << NJ) - 1
         zeros = (0.0,) * NJ
         self._t_tau = zeros
         self._p_q = self._p_dq = self._p_kp = self._p_kd = self._p_ff = zeros
         self._c_kp = self._c_kd = zeros
-        self._c_c0 = [0.0] * NJ
+        self._c_c0 = array("d", bytearray(8 * NJ))
         self._tele_left = 0
         self._tick_us_max = 0
 
@@ -314,7 +325,12 @@ class Core:
                         d = self._imu_dt_us
                         if d > 50000:
                             d = 50000
-                        est.update(buf[0], buf[1], buf[2], buf[3], buf[4], buf[5], d * 1e-6)
+                        if d != self._imu_step_us:    # (a new step: a new float)
+                            self._imu_step_us = d
+                            self._imu_step_s = d * 1e-6
+                        kernels.attitude_update(est.q, est.bias, buf, est.kp, est.ki,
+                                                self._imu_step_s, _ATTITUDE_LIMITS)
+                        est.samples += 1
                     else:
                         est.init_from_accel(buf[3], buf[4], buf[5])
                     self._imu_dt_us = 0
@@ -341,22 +357,29 @@ class Core:
             q = motors.q
             dq = motors.dq
             if mode == MODE_CARTESIAN_IMPEDANCE:
-                control.cartesian_impedance(q, dq, self._c_c0, self._c_kp, self._c_kd, tau)
+                kernels.cartesian_impedance(q, dq, self._c_c0, self._c_kp, self._c_kd,
+                                            _GEOMETRY, tau)
             elif mode == MODE_JOINT_PD:
-                control.joint_pd(q, dq, self._p_q, self._p_dq, self._p_kp, self._p_kd,
+                kernels.joint_pd(q, dq, self._p_q, self._p_dq, self._p_kp, self._p_kd,
                                  self._p_ff, tau)
             elif mode == MODE_TORQUE:
-                control.torque(self._t_tau, tau)
+                kernels.torque(self._t_tau, tau)
             else:
-                control.damping(dq, self.config.damping_kd, tau)
+                kernels.damping(dq, self.config.damping_kd, tau)
             if mode >= MODE_TORQUE:
-                sfty.limit_positions(q, dq, tau)
+                cfg = self.config
+                beyond = kernels.limit_positions(q, dq, cfg.q_min, cfg.q_max, _LIMIT_K,
+                                                 _LIMIT_D, tau)
+                if beyond:
+                    for j in range(NJ):
+                        if (beyond >> j) & 1:
+                            sfty.latch(safety.STATUS_POSITION_LIMIT, j, q[j])
             bad = sfty.missing | self._unseen
             if bad:
                 for j in range(NJ):
                     if (bad >> j) & 1:
                         tau[j] = 0.0
-            sat = actuator.all_currents(tau, dq, sfty.i_lim, cur, self._scale)
+            sat = kernels.all_currents(tau, dq, sfty.i_lim, _MODEL, cur, self._scale)
             if sat:
                 # latch() is a no-op for a leg already reported while the bit is set
                 # (the common case of a leg that stays saturated): skip the call then.
@@ -373,8 +396,11 @@ class Core:
         # 6. C610 command frames
         failed = -1
         b = 0
+        frames = self._frames
+        k_ma = motors.k_ma
         for bus in self.buses:
-            lo, hi = motors.command_frames(b, cur)
+            lo, hi = frames[b]
+            kernels.command_frames_into(cur, k_ma, b, lo, hi)
             try:
                 if not bus.send(0x200, lo):
                     failed = b
@@ -522,7 +548,7 @@ class Core:
             r = self._cart_violation(msg)
             if r is not None:
                 return r
-        control.cartesian_prepare(rr, v, f, kp, kd, self._c_c0)
+        kernels.cartesian_prepare(rr, v, f, kp, kd, _ORIGINS, self._c_c0)
         self._c_kp = kp
         self._c_kd = kd
         s.command_accepted(MODE_CARTESIAN_IMPEDANCE)

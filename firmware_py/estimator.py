@@ -17,6 +17,7 @@ linear acceleration). Roll and pitch are observable and converge (time constant 
 roll/pitch errors stay bounded and the integral term removes their bias offset.
 """
 import math
+from array import array
 
 try:
     import micropython
@@ -32,6 +33,9 @@ _E_INT2 = E_INTEGRATE_MAX * E_INTEGRATE_MAX
 _sqrt = math.sqrt
 _A_MIN2 = (0.5 * G) ** 2
 _A_MAX2 = (1.5 * G) ** 2
+# The limits as ``attitude_update`` takes them: (|a|^2 lower and upper bound of an
+# accelerometer correction, |e|^2 bound of integration, |bias| bound).
+LIMITS = (_A_MIN2, _A_MAX2, _E_INT2, BIAS_MAX_RAD_S)
 
 
 def _clamp_bias(b):
@@ -42,15 +46,75 @@ def _clamp_bias(b):
     return b
 
 
+@micropython.native
+def attitude_update(q, bias, imu, kp, ki, dt, limits):
+    """One Mahony step (module doc) in place: ``q`` (w, x, y, z) and ``bias`` (3) updated
+    from ``imu`` (gyro rad/s, accel m/s^2: 6 values) over ``dt`` (s), with gains ``kp``,
+    ``ki`` and ``limits`` (``LIMITS``)."""
+    qw = q[0]
+    qx = q[1]
+    qy = q[2]
+    qz = q[3]
+    gx = imu[0]
+    gy = imu[1]
+    gz = imu[2]
+    ax = imu[3]
+    ay = imu[4]
+    az = imu[5]
+    a2 = ax * ax + ay * ay + az * az
+    if limits[0] < a2 < limits[1]:
+        inv = 1.0 / _sqrt(a2)
+        ax *= inv
+        ay *= inv
+        az *= inv
+        # Third row of R (body -> world) = world z axis in the body frame.
+        vx = 2.0 * (qx * qz - qw * qy)
+        vy = 2.0 * (qw * qx + qy * qz)
+        vz = qw * qw - qx * qx - qy * qy + qz * qz
+        ex = ay * vz - az * vy
+        ey = az * vx - ax * vz
+        ez = ax * vy - ay * vx
+        if ki > 0.0 and ex * ex + ey * ey + ez * ez < limits[2]:
+            k = ki * dt
+            bm = limits[3]                    # (_clamp_bias, inlined)
+            x = bias[0] - k * ex
+            bias[0] = bm if x > bm else (-bm if x < -bm else x)
+            x = bias[1] - k * ey
+            bias[1] = bm if x > bm else (-bm if x < -bm else x)
+            x = bias[2] - k * ez
+            bias[2] = bm if x > bm else (-bm if x < -bm else x)
+        gx += kp * ex - bias[0]
+        gy += kp * ey - bias[1]
+        gz += kp * ez - bias[2]
+    else:
+        gx -= bias[0]
+        gy -= bias[1]
+        gz -= bias[2]
+    h = 0.5 * dt
+    gx *= h
+    gy *= h
+    gz *= h
+    nw = qw - qx * gx - qy * gy - qz * gz
+    nx = qx + qw * gx + qy * gz - qz * gy
+    ny = qy + qw * gy - qx * gz + qz * gx
+    nz = qz + qw * gz + qx * gy - qy * gx
+    inv = 1.0 / _sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    q[0] = nw * inv
+    q[1] = nx * inv
+    q[2] = ny * inv
+    q[3] = nz * inv
+
+
 class Mahony:
-    """Mahony filter state: ``q`` (list w, x, y, z), integral ``bias`` (rad/s, estimated
-    gyro bias), gains ``kp`` (1/s) and ``ki`` (1/s^2)."""
+    """Mahony filter state: ``q`` (array('d') w, x, y, z), integral ``bias`` (array('d'),
+    rad/s, estimated gyro bias), gains ``kp`` (1/s) and ``ki`` (1/s^2)."""
 
     def __init__(self, kp=KP_DEFAULT, ki=KI_DEFAULT):
         self.kp = kp
         self.ki = ki
-        self.q = [1.0, 0.0, 0.0, 0.0]
-        self.bias = [0.0, 0.0, 0.0]
+        self.q = array("d", (1.0, 0.0, 0.0, 0.0))
+        self.bias = array("d", (0.0, 0.0, 0.0))
+        self._sample = [0.0] * 6
         self.initialised = False
         self.samples = 0
 
@@ -80,59 +144,17 @@ class Mahony:
         # q = Rz(0) Ry(pitch) Rx(roll)
         self.reset(cr * cp, sr * cp, cr * sp, -sr * sp)
 
-    @micropython.native
     def update(self, gx, gy, gz, ax, ay, az, dt):
-        """One sample: gyro (rad/s), accel (m/s^2), dt (s). Returns nothing."""
-        q = self.q
-        qw = q[0]
-        qx = q[1]
-        qy = q[2]
-        qz = q[3]
-        a2 = ax * ax + ay * ay + az * az
-        if _A_MIN2 < a2 < _A_MAX2:
-            inv = 1.0 / _sqrt(a2)
-            ax *= inv
-            ay *= inv
-            az *= inv
-            # Third row of R (body -> world) = world z axis in the body frame.
-            vx = 2.0 * (qx * qz - qw * qy)
-            vy = 2.0 * (qw * qx + qy * qz)
-            vz = qw * qw - qx * qx - qy * qy + qz * qz
-            ex = ay * vz - az * vy
-            ey = az * vx - ax * vz
-            ez = ax * vy - ay * vx
-            b = self.bias
-            if self.ki > 0.0 and ex * ex + ey * ey + ez * ez < _E_INT2:
-                k = self.ki * dt
-                bm = BIAS_MAX_RAD_S           # (_clamp_bias, inlined)
-                x = b[0] - k * ex
-                b[0] = bm if x > bm else (-bm if x < -bm else x)
-                x = b[1] - k * ey
-                b[1] = bm if x > bm else (-bm if x < -bm else x)
-                x = b[2] - k * ez
-                b[2] = bm if x > bm else (-bm if x < -bm else x)
-            kp = self.kp
-            gx += kp * ex - b[0]
-            gy += kp * ey - b[1]
-            gz += kp * ez - b[2]
-        else:
-            b = self.bias
-            gx -= b[0]
-            gy -= b[1]
-            gz -= b[2]
-        h = 0.5 * dt
-        gx *= h
-        gy *= h
-        gz *= h
-        nw = qw - qx * gx - qy * gy - qz * gz
-        nx = qx + qw * gx + qy * gz - qz * gy
-        ny = qy + qw * gy - qx * gz + qz * gx
-        nz = qz + qw * gz + qx * gy - qy * gx
-        inv = 1.0 / _sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-        q[0] = nw * inv
-        q[1] = nx * inv
-        q[2] = ny * inv
-        q[3] = nz * inv
+        """One sample: gyro (rad/s), accel (m/s^2), dt (s) (``attitude_update`` on this
+        filter's state). Returns nothing."""
+        imu = self._sample
+        imu[0] = gx
+        imu[1] = gy
+        imu[2] = gz
+        imu[3] = ax
+        imu[4] = ay
+        imu[5] = az
+        attitude_update(self.q, self.bias, imu, self.kp, self.ki, dt, LIMITS)
         self.samples += 1
 
     def roll_pitch_yaw(self):

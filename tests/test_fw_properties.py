@@ -175,7 +175,7 @@ def test_all_currents_equals_leg_currents_per_leg(tau, dq, lims):
     """The tick's one-pass ``all_currents`` (its own inline copy of the inverse model) gives
     exactly what ``leg_currents`` gives leg by leg: currents, scaled torques, scales, mask."""
     tau_a, out_a, scale = list(tau), [0.0] * 12, [0.0] * 4
-    mask = actuator.all_currents(tau_a, dq, lims, out_a, scale)
+    mask = actuator.all_currents(tau_a, dq, lims, actuator.MODEL, out_a, scale)
     tau_b, out_b = list(tau), [0.0] * 12
     want_mask = 0
     for leg in range(4):

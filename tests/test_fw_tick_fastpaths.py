@@ -1,10 +1,10 @@
-"""Hypothesis: the tick's fused saturation path (``actuator.all_currents``, CPython's
-written-out form and the loop form MicroPython runs) equals the reference ``leg_currents``
-(``current_for_torque`` + ``torque_scale_for_limit``) bit for bit, with inputs concentrated
-where the paths branch: zero and signed-zero torques, speeds at and inside the sign band,
-limits low enough that friction compensation alone exceeds them. Likewise every other
-CPython form of a tick path (``firmware_py._cpython``: command frames, joint PD, position
-limits; the batch feedback decode; the generated accept tests) against its portable form."""
+"""Hypothesis: the tick's fused saturation path (``actuator.all_currents``) equals the
+reference ``leg_currents`` (``current_for_torque`` + ``torque_scale_for_limit``) bit for
+bit, with inputs concentrated where the paths branch: zero and signed-zero torques, speeds
+at and inside the sign band, limits low enough that friction compensation alone exceeds
+them. The command frames equal their loop form; every remaining CPython form of a tick
+path (``firmware_py._cpython``: position limits; the batch feedback decode; the generated
+accept tests) equals its portable form."""
 import struct
 
 from hypothesis import given, settings
@@ -34,36 +34,14 @@ def test_fused_saturation_path_equals_leg_currents_bit_for_bit(tau, dq, lim):
         a = actuator.leg_currents(tau_b, dq, lim, out_b, 3 * leg)
         scales.append(a)
         want |= (a < 1.0) << leg
-    # both forms: CPython's (joints written out) and the loop form (what MicroPython runs)
-    for fn in (actuator.all_currents, actuator._all_currents_loop):
-        tau_a, out_a, scale = list(tau), [0.0] * 12, [0.0] * 4
-        mask = fn(tau_a, dq, lim, out_a, scale)
-        assert mask == want
-        assert _bits(scale) == _bits(scales)
-        assert _bits(tau_a) == _bits(tau_b)
-        assert _bits(out_a) == _bits(out_b)
-        for j in range(12):
-            assert abs(out_a[j]) <= lim[j]
-
-
-@settings(max_examples=300)
-@given(st.lists(st.one_of(_tau, st.floats(allow_nan=True)), min_size=12, max_size=12),
-       st.lists(st.one_of(_dq, st.floats(allow_nan=True)), min_size=12, max_size=12),
-       st.lists(st.one_of(_lim, st.floats(allow_nan=True)), min_size=12, max_size=12))
-def test_written_out_saturation_path_equals_the_loop_form_for_any_floats(tau, dq, lim):
-    """NaN, infinities and huge values included (where leg_currents' reference may differ
-    from the fused path, the two fused forms must still agree bit for bit)."""
-    res = []
-    for fn in (actuator.all_currents, actuator._all_currents_loop):
-        tau_a, out_a, scale = list(tau), [0.0] * 12, [0.0] * 4
-        mask = fn(tau_a, dq, lim, out_a, scale)
-        res.append((mask, _bits(scale), _bits(tau_a), _bits(out_a)))
-    assert res[0] == res[1]
-
-
-def test_cpython_uses_the_written_out_saturation_path():
-    assert actuator.all_currents is not actuator._all_currents_loop
-    assert actuator.all_currents.__module__ == "firmware_py.actuator"
+    tau_a, out_a, scale = list(tau), [0.0] * 12, [0.0] * 4
+    mask = actuator.all_currents(tau_a, dq, lim, actuator.MODEL, out_a, scale)
+    assert mask == want
+    assert _bits(scale) == _bits(scales)
+    assert _bits(tau_a) == _bits(tau_b)
+    assert _bits(out_a) == _bits(out_b)
+    for j in range(12):
+        assert abs(out_a[j]) <= lim[j]
 
 
 @settings(max_examples=300)
@@ -72,7 +50,7 @@ def test_cpython_uses_the_written_out_saturation_path():
                                            0.0015, -0.0025, 9.9994999, -9.9995])),
                 min_size=12, max_size=12),
        st.lists(st.sampled_from([1, -1]), min_size=12, max_size=12), st.integers(0, 1))
-def test_unrolled_command_frames_equal_the_loop_form(cur, signs, bus):
+def test_command_frames_equal_the_loop_form(cur, signs, bus):
     import os
     import sys
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "portable"))
@@ -84,9 +62,6 @@ def test_unrolled_command_frames_equal_the_loop_form(cur, signs, bus):
     m = c610.MotorArray(signs=signs)
     want = command_frames_loop(m, bus, cur)
     assert m.command_frames(bus, cur) == want
-    # both forms: CPython's (math.floor, precompiled pack) and the portable one (int)
-    assert c610.MotorArray._command_frames_struct(m, bus, cur) == want
-    assert c610.MotorArray._command_frames_index(m, bus, cur) == want
 
 
 _can_ids = st.one_of(st.integers(0x201, 0x206), st.integers(0x1F0, 0x210))
@@ -126,24 +101,11 @@ def test_apply_frames_equals_drain(bus, batches, offsets):
 def test_cpython_uses_the_struct_batch_path():
     from firmware_py import c610
     assert c610.MotorArray.apply_frames is c610.MotorArray._apply_frames_struct
-    assert c610.MotorArray.command_frames is c610.MotorArray._command_frames_struct
 
 
 _q = st.one_of(st.floats(-3.0, 3.0), st.floats(allow_nan=True),
                st.sampled_from([0.0, -0.0, -1.5, 1.5]))
 _arr12 = st.lists(_q, min_size=12, max_size=12)
-
-
-@settings(max_examples=300)
-@given(st.lists(_arr12, min_size=7, max_size=7))
-def test_written_out_joint_pd_equals_the_loop_form(a):
-    from firmware_py import control
-    tau_a, tau_b = [0.0] * 12, [0.0] * 12
-    control.joint_pd(a[0], a[1], tuple(a[2]), tuple(a[3]), tuple(a[4]), tuple(a[5]),
-                     tuple(a[6]), tau_a)
-    control._joint_pd_loop(a[0], a[1], tuple(a[2]), tuple(a[3]), tuple(a[4]), tuple(a[5]),
-                           tuple(a[6]), tau_b)
-    assert _bits(tau_a) == _bits(tau_b)
 
 
 @settings(max_examples=300)
@@ -171,8 +133,7 @@ def test_limit_positions_pretest_equals_the_loop(q, dq, tau, lims, inside):
 
 
 def test_cpython_uses_the_written_out_control_paths():
-    from firmware_py import control, safety
-    assert control.joint_pd is not control._joint_pd_loop
+    from firmware_py import safety
     assert safety.Safety.limit_positions is not safety.Safety._limit_positions_loop
 
 

@@ -6,10 +6,8 @@ from firmware_py import control, kinematics
 Z = [0.0] * 12
 
 
-def test_idle_and_damping():
+def test_damping():
     tau = [9.0] * 12
-    control.idle(tau)
-    assert tau == [0.0] * 12
     dq = [1.0, -2.0, 0.5] + [0.0] * 9
     control.damping(dq, 0.1, tau)
     assert_all_close(tau[0:3], [-0.1, 0.2, -0.05], 1e-12)
@@ -44,9 +42,9 @@ def test_joint_pd_hand_values():
 
 def _cart(q, dq, r_ref, v_ref, f_ff, kp, kd):
     c0 = [0.0] * 12
-    control.cartesian_prepare(r_ref, v_ref, f_ff, kp, kd, c0)
+    control.cartesian_prepare(r_ref, v_ref, f_ff, kp, kd, control.ORIGINS, c0)
     tau = [0.0] * 12
-    control.cartesian_impedance(q, dq, c0, kp, kd, tau)
+    control.cartesian_impedance(q, dq, c0, kp, kd, control.GEOMETRY, tau)
     return tau
 
 
@@ -108,3 +106,27 @@ def test_cartesian_reference_is_J_transpose_F():
         power_f = sum(F[k] * v[k] for k in range(3))
         power_tau = sum(ref[c] * t[c] for c in range(3))
         assert_close(power_tau, power_f, 1e-10)
+
+
+def test_limit_positions_spring_damper_and_mask():
+    lo = [-1.0] * 12
+    hi = [1.0] * 12
+    q = [0.0] * 12
+    dq = [0.0] * 12
+    tau = [0.5] * 12
+    assert control.limit_positions(q, dq, lo, hi, 5.0, 0.2, tau) == 0
+    assert tau == [0.5] * 12
+    q[1] = 1.1            # beyond q_max moving out: outward torque removed, spring + damper
+    dq[1] = 2.0
+    q[4] = -1.2           # beyond q_min moving back in: torque kept, no damping of the return
+    dq[4] = 3.0
+    tau[4] = -0.5         # outward (negative) torque removed
+    q[7] = 1.05           # beyond q_max moving back: inward torque kept
+    dq[7] = -1.0
+    tau[7] = -0.3
+    mask = control.limit_positions(q, dq, lo, hi, 5.0, 0.2, tau)
+    assert mask == (1 << 1) | (1 << 4) | (1 << 7)
+    assert_close(tau[1], 0.0 - 5.0 * 0.1 - 0.2 * 2.0, 1e-12)      # -0.9
+    assert_close(tau[4], 0.0 + 5.0 * 0.2 - 0.0, 1e-12)            # 1.0
+    assert_close(tau[7], -0.3 - 5.0 * 0.05 - 0.0, 1e-12)          # -0.55
+    assert tau[0] == 0.5 and tau[11] == 0.5

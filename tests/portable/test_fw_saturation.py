@@ -16,7 +16,7 @@ def _check(tau, dq, lim):
     tau_a = list(tau)
     out_a = [9.0] * 12
     scale = [9.0] * 4
-    mask = A.all_currents(tau_a, dq, lim, out_a, scale)
+    mask = A.all_currents(tau_a, dq, lim, A.MODEL, out_a, scale)
     tau_b = list(tau)
     out_b = [9.0] * 12
     want = 0
@@ -61,14 +61,14 @@ def test_saturation_by_friction_alone_keeps_scale_one_and_clamps():
     lim = [0.1] * 12
     out = [0.0] * 12
     scale = [0.0] * 4
-    assert A.all_currents(tau, dq, lim, out, scale) == 0
+    assert A.all_currents(tau, dq, lim, A.MODEL, out, scale) == 0
     assert scale == [1.0] * 4
     assert out[0] == 0.1 and out[1] == -0.1 and out[2] == 0.0
     _check(tau, dq, lim)
     # a torque in the direction of the friction current: scale 0 on that leg
     tau[0] = 0.001
     assert _check(tau, dq, lim) == 1
-    assert A.all_currents(tau, dq, lim, out, scale) == 1 and scale[0] == 0.0
+    assert A.all_currents(tau, dq, lim, A.MODEL, out, scale) == 1 and scale[0] == 0.0
     assert tau[0] == 0.0 and out[0] == 0.1
 
 
@@ -78,7 +78,7 @@ def test_scaled_leg_sits_on_the_limit():
     lim = [7.0] * 12
     out = [0.0] * 12
     scale = [0.0] * 4
-    assert A.all_currents(tau, dq, lim, out, scale) == 1
+    assert A.all_currents(tau, dq, lim, A.MODEL, out, scale) == 1
     assert 0.0 < scale[0] < 1.0 and scale[1:] == [1.0, 1.0, 1.0]
     assert abs(abs(out[0]) - 7.0) < 1e-9 and abs(out[1]) < 7.0 and abs(out[2]) < 7.0
     assert abs(tau[1] / tau[0] + 2.0 / 3.0) < 1e-12        # direction kept

@@ -1,0 +1,560 @@
+// pupper_kernels: the float-heavy inner loops of the firmware tick in C, for MicroPython
+// images (USER_C_MODULES). Each function computes exactly what its Python reference
+// computes (named in its comment; firmware_py.kernels picks this module when it is
+// importable), with the same double-precision operations in the same order, so results
+// are equal bit for bit (the build turns off fused multiply-add: -ffp-contract=off).
+//
+// Arguments are flat sequences of floats: a list or tuple (read with mp_obj_get_float) or
+// an array('d') / array('f') (read in place). Results go into preallocated arrays
+// (array('d') / array('f'): written in place, no allocation) or lists (a new float object
+// per element: works, but allocates). Functions return None or a small int bit mask, so
+// the caller's Python code needs to touch no float.
+
+#include <math.h>
+#include <string.h>
+
+#include "py/obj.h"
+#include "py/objarray.h"
+#include "py/runtime.h"
+
+#if !MICROPY_PY_BUILTINS_FLOAT || MICROPY_FLOAT_IMPL != MICROPY_FLOAT_IMPL_DOUBLE
+#error "pupper_kernels needs double-precision floats (MICROPY_FLOAT_IMPL_DOUBLE)"
+#endif
+
+#define NJ 12
+
+// ---- argument access ---------------------------------------------------------------
+
+// n floats of sequence o into dst; raises naming the argument when o is not one.
+static void load(mp_obj_t o, size_t n, double *dst, const char *name) {
+    if (mp_obj_is_type(o, &mp_type_list) || mp_obj_is_type(o, &mp_type_tuple)) {
+        size_t len;
+        mp_obj_t *items;
+        mp_obj_get_array(o, &len, &items);
+        if (len < n) {
+            goto bad;
+        }
+        for (size_t i = 0; i < n; i++) {
+            dst[i] = mp_obj_get_float(items[i]);
+        }
+        return;
+    }
+    mp_buffer_info_t buf;
+    if (mp_get_buffer(o, &buf, MP_BUFFER_READ)) {
+        if (buf.typecode == 'd' && buf.len >= n * sizeof(double)) {
+            memcpy(dst, buf.buf, n * sizeof(double));
+            return;
+        }
+        if (buf.typecode == 'f' && buf.len >= n * sizeof(float)) {
+            const float *f = buf.buf;
+            for (size_t i = 0; i < n; i++) {
+                dst[i] = f[i];
+            }
+            return;
+        }
+    }
+bad:
+    mp_raise_msg_varg(&mp_type_TypeError,
+        MP_ERROR_TEXT("%s: expected %d floats (list, tuple, array('d') or array('f'))"),
+        name, (int)n);
+}
+
+// A writable destination of n floats: an array('d'), array('f') or list (checked before
+// any result is computed, so a bad argument changes nothing).
+typedef struct {
+    double *d;
+    float *f;
+    mp_obj_t *items;
+} dest_t;
+
+static void dest(mp_obj_t o, size_t n, dest_t *out, const char *name) {
+    out->d = NULL;
+    out->f = NULL;
+    out->items = NULL;
+    if (mp_obj_is_type(o, &mp_type_list)) {
+        size_t len;
+        mp_obj_get_array(o, &len, &out->items);
+        if (len >= n) {
+            return;
+        }
+    } else {
+        mp_buffer_info_t buf;
+        if (mp_get_buffer(o, &buf, MP_BUFFER_WRITE)) {
+            if (buf.typecode == 'd' && buf.len >= n * sizeof(double)) {
+                out->d = buf.buf;
+                return;
+            }
+            if (buf.typecode == 'f' && buf.len >= n * sizeof(float)) {
+                out->f = buf.buf;
+                return;
+            }
+        }
+    }
+    mp_raise_msg_varg(&mp_type_TypeError,
+        MP_ERROR_TEXT("%s: expected a writable list, array('d') or array('f') of %d floats"),
+        name, (int)n);
+}
+
+static void store(const dest_t *o, size_t n, const double *src) {
+    if (o->d != NULL) {
+        memcpy(o->d, src, n * sizeof(double));
+    } else if (o->f != NULL) {
+        for (size_t i = 0; i < n; i++) {
+            o->f[i] = (float)src[i];
+        }
+    } else {
+        for (size_t i = 0; i < n; i++) {
+            o->items[i] = mp_obj_new_float(src[i]);
+        }
+    }
+}
+
+// math.sin / math.cos as MicroPython computes them: a domain error for +/-inf.
+static double checked(double y, double x) {
+    if (isnan(y) && !isnan(x)) {
+        mp_raise_ValueError(MP_ERROR_TEXT("math domain error"));
+    }
+    return y;
+}
+
+static double divide(double a, double b) {
+    if (b == 0.0) {
+        mp_raise_msg(&mp_type_ZeroDivisionError, MP_ERROR_TEXT("divide by zero"));
+    }
+    return a / b;
+}
+
+// ---- control laws (firmware_py.control) --------------------------------------------
+
+// damping(dq, kd, tau): tau = -kd * dq (control.damping)
+static mp_obj_t pk_damping(mp_obj_t dq_in, mp_obj_t kd_in, mp_obj_t tau_in) {
+    double dq[NJ], tau[NJ];
+    dest_t out;
+    load(dq_in, NJ, dq, "dq");
+    double kd = mp_obj_get_float(kd_in);
+    dest(tau_in, NJ, &out, "tau");
+    for (int j = 0; j < NJ; j++) {
+        tau[j] = -kd * dq[j];
+    }
+    store(&out, NJ, tau);
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_3(pk_damping_obj, pk_damping);
+
+// torque(tau_cmd, tau): tau = tau_cmd (control.torque)
+static mp_obj_t pk_torque(mp_obj_t cmd_in, mp_obj_t tau_in) {
+    double tau[NJ];
+    dest_t out;
+    load(cmd_in, NJ, tau, "tau_cmd");
+    dest(tau_in, NJ, &out, "tau");
+    store(&out, NJ, tau);
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_2(pk_torque_obj, pk_torque);
+
+// joint_pd(q, dq, q_ref, dq_ref, kp, kd, tau_ff, tau) (control.joint_pd)
+static mp_obj_t pk_joint_pd(size_t n_args, const mp_obj_t *args) {
+    double q[NJ], dq[NJ], qr[NJ], dqr[NJ], kp[NJ], kd[NJ], ff[NJ], tau[NJ];
+    dest_t out;
+    load(args[0], NJ, q, "q");
+    load(args[1], NJ, dq, "dq");
+    load(args[2], NJ, qr, "q_ref");
+    load(args[3], NJ, dqr, "dq_ref");
+    load(args[4], NJ, kp, "kp");
+    load(args[5], NJ, kd, "kd");
+    load(args[6], NJ, ff, "tau_ff");
+    dest(args[7], NJ, &out, "tau");
+    for (int j = 0; j < NJ; j++) {
+        tau[j] = kp[j] * (qr[j] - q[j]) + kd[j] * (dqr[j] - dq[j]) + ff[j];
+    }
+    store(&out, NJ, tau);
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_joint_pd_obj, 8, 8, pk_joint_pd);
+
+// cartesian_prepare(r_ref, v_ref, f_ff, kp, kd, origins, c0) (control.cartesian_prepare)
+static mp_obj_t pk_cartesian_prepare(size_t n_args, const mp_obj_t *args) {
+    double rr[NJ], v[NJ], ff[NJ], kp[NJ], kd[NJ], o[NJ], c0[NJ];
+    dest_t out;
+    load(args[0], NJ, rr, "r_ref");
+    load(args[1], NJ, v, "v_ref");
+    load(args[2], NJ, ff, "f_ff");
+    load(args[3], NJ, kp, "kp");
+    load(args[4], NJ, kd, "kd");
+    load(args[5], NJ, o, "origins");
+    dest(args[6], NJ, &out, "c0");
+    for (int j = 0; j < NJ; j++) {
+        c0[j] = kp[j] * (rr[j] - o[j]) + kd[j] * v[j] + ff[j];
+    }
+    store(&out, NJ, c0);
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_cartesian_prepare_obj, 7, 7, pk_cartesian_prepare);
+
+// cartesian_impedance(q, dq, c0, kp, kd, geometry, tau) (control.cartesian_impedance);
+// geometry = (upper leg, lower leg, side offset of legs 0..3)
+static mp_obj_t pk_cartesian_impedance(size_t n_args, const mp_obj_t *args) {
+    double q[NJ], dq[NJ], c0[NJ], kp[NJ], kd[NJ], g[6], tau[NJ];
+    dest_t out;
+    load(args[0], NJ, q, "q");
+    load(args[1], NJ, dq, "dq");
+    load(args[2], NJ, c0, "c0");
+    load(args[3], NJ, kp, "kp");
+    load(args[4], NJ, kd, "kd");
+    load(args[5], 6, g, "geometry");
+    dest(args[6], NJ, &out, "tau");
+    double l1 = g[0];
+    double l2 = g[1];
+    for (int leg = 0; leg < 4; leg++) {
+        int b = 3 * leg;
+        double qa = q[b];
+        double qh = q[b + 1];
+        double sa = checked(sin(qa), qa);
+        double ca = checked(cos(qa), qa);
+        double hk = qh + q[b + 2];
+        double l2s = l2 * checked(sin(hk), hk);
+        double l2c = l2 * checked(cos(hk), hk);
+        double sd = g[2 + leg];
+        double xn = l1 * checked(sin(qh), qh) + l2s;
+        double zn = l1 * checked(cos(qh), qh) + l2c;
+        double y = sd * ca + zn * sa;
+        double z = sd * sa - zn * ca;
+        double sxn = sa * xn;
+        double cxn = ca * xn;
+        double sl = sa * l2s;
+        double cl = ca * l2s;
+        double d0 = dq[b];
+        double d1 = dq[b + 1];
+        double d2 = dq[b + 2];
+        double vxn = zn * d1 + l2c * d2;
+        double vyn = z * d0 + sxn * d1 + sl * d2;
+        double vz = y * d0 + cxn * d1 + cl * d2;
+        double fx = c0[b] + kp[b] * xn + kd[b] * vxn;
+        double fy = c0[b + 1] - kp[b + 1] * y + kd[b + 1] * vyn;
+        double fz = c0[b + 2] - kp[b + 2] * z - kd[b + 2] * vz;
+        tau[b] = y * fz - z * fy;
+        tau[b + 1] = cxn * fz - zn * fx - sxn * fy;
+        tau[b + 2] = cl * fz - l2c * fx - sl * fy;
+    }
+    store(&out, NJ, tau);
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_cartesian_impedance_obj, 7, 7, pk_cartesian_impedance);
+
+// limit_positions(q, dq, q_min, q_max, stiffness, damping, tau) -> mask of the joints
+// beyond a limit (control.limit_positions)
+static mp_obj_t pk_limit_positions(size_t n_args, const mp_obj_t *args) {
+    double q[NJ], dq[NJ], lo[NJ], hi[NJ], tau[NJ];
+    dest_t out;
+    load(args[0], NJ, q, "q");
+    load(args[1], NJ, dq, "dq");
+    load(args[2], NJ, lo, "q_min");
+    load(args[3], NJ, hi, "q_max");
+    double k = mp_obj_get_float(args[4]);
+    double c = mp_obj_get_float(args[5]);
+    dest(args[6], NJ, &out, "tau");
+    int mask = 0;
+    for (int j = 0; j < NJ; j++) {
+        double x = q[j];
+        if (x > hi[j]) {
+            mask |= 1 << j;
+        } else if (x < lo[j]) {
+            mask |= 1 << j;
+        }
+    }
+    if (mask == 0) {
+        return MP_OBJ_NEW_SMALL_INT(0);      // (tau unchanged: not read, not written)
+    }
+    load(args[6], NJ, tau, "tau");
+    for (int j = 0; j < NJ; j++) {
+        double x = q[j];
+        if (x > hi[j]) {
+            double t = tau[j];
+            if (t > 0.0) {
+                t = 0.0;
+            }
+            double v = dq[j];
+            if (v < 0.0) {
+                v = 0.0;
+            }
+            tau[j] = t - k * (x - hi[j]) - c * v;
+        } else if (x < lo[j]) {
+            double t = tau[j];
+            if (t < 0.0) {
+                t = 0.0;
+            }
+            double v = dq[j];
+            if (v > 0.0) {
+                v = 0.0;
+            }
+            tau[j] = t + k * (lo[j] - x) - c * v;
+        }
+    }
+    store(&out, NJ, tau);
+    return MP_OBJ_NEW_SMALL_INT(mask);
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_limit_positions_obj, 7, 7, pk_limit_positions);
+
+// ---- actuator model (firmware_py.actuator) -----------------------------------------
+
+// model = (inv_band, C, B, K, L, band, -band, K - L, K + L), actuator.MODEL
+typedef struct {
+    double inv_band, c_nm, b_nm, k, el, band, nband, kml, kpl;
+} model_t;
+
+// current_for_torque's arithmetic (the three speed cases, as all_currents writes them)
+static double current_of(const model_t *m, double t, double w) {
+    double g;
+    if (w >= m->band) {
+        g = t + m->c_nm + m->b_nm * w;
+        return g >= 0.0 ? g / m->kml : g / m->kpl;
+    }
+    if (w <= m->nband) {
+        g = t - m->c_nm + m->b_nm * w;
+        return g >= 0.0 ? g / m->kpl : g / m->kml;
+    }
+    double s = w * m->inv_band;
+    g = t + m->c_nm * s + m->b_nm * w;
+    if (g >= 0.0) {
+        return g / (m->k - m->el * s);
+    }
+    return g / (m->k + m->el * s);
+}
+
+// all_currents(tau, dq, i_lim, model, i_out, scale) -> mask of saturated legs
+// (actuator.all_currents)
+static mp_obj_t pk_all_currents(size_t n_args, const mp_obj_t *args) {
+    double tau[NJ], dq[NJ], lim[NJ], cur[NJ], scale[4], p[9];
+    dest_t tau_out, cur_out, scale_out;
+    load(args[0], NJ, tau, "tau");
+    load(args[1], NJ, dq, "dq");
+    load(args[2], NJ, lim, "i_lim");
+    load(args[3], 9, p, "model");
+    dest(args[0], NJ, &tau_out, "tau");
+    dest(args[4], NJ, &cur_out, "i_out");
+    dest(args[5], 4, &scale_out, "scale");
+    model_t m = {p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8]};
+    int over = 0;
+    for (int j = 0; j < NJ; j++) {
+        double i = current_of(&m, tau[j], dq[j]);
+        cur[j] = i;
+        if (i > lim[j] || i < -lim[j]) {
+            over |= 1 << (j / 3);
+        }
+    }
+    int sat = 0;
+    for (int leg = 0; leg < 4; leg++) {
+        scale[leg] = 1.0;
+        if (!((over >> leg) & 1)) {
+            continue;
+        }
+        int b = 3 * leg;
+        double a = 1.0;
+        for (int j = b; j < b + 3; j++) {
+            double t = tau[j];
+            if (t == 0.0 || isnan(t)) {
+                continue;
+            }
+            double w = dq[j];
+            double f, dp, dn, x;
+            if (w >= m.band) {
+                f = m.c_nm + m.b_nm * w;
+                dp = m.kml;
+                dn = m.kpl;
+            } else if (w <= m.nband) {
+                f = -m.c_nm + m.b_nm * w;
+                dp = m.kpl;
+                dn = m.kml;
+            } else {
+                double s = w * m.inv_band;
+                f = m.c_nm * s + m.b_nm * w;
+                dp = m.k - m.el * s;
+                dn = m.k + m.el * s;
+            }
+            if (t > 0.0) {
+                x = lim[j] * dp;
+                if ((t + f) <= x) {
+                    continue;
+                }
+                x = (x - f) / t;
+            } else {
+                x = lim[j] * dn;
+                if ((t + f) >= -x) {
+                    continue;
+                }
+                x = (x + f) / -t;
+            }
+            if (x < a) {
+                a = x >= 0.0 ? x : 0.0;
+            }
+        }
+        scale[leg] = a;
+        if (a < 1.0) {
+            sat |= 1 << leg;
+            for (int j = b; j < b + 3; j++) {
+                double t = tau[j] * a;
+                tau[j] = t;
+                double i = current_of(&m, t, dq[j]);
+                if (i > lim[j]) {
+                    i = lim[j];
+                } else if (i < -lim[j]) {
+                    i = -lim[j];
+                }
+                cur[j] = i;
+            }
+        } else {
+            for (int j = b; j < b + 3; j++) {
+                if (cur[j] > lim[j]) {
+                    cur[j] = lim[j];
+                } else if (cur[j] < -lim[j]) {
+                    cur[j] = -lim[j];
+                }
+            }
+        }
+    }
+    if (sat) {
+        store(&tau_out, NJ, tau);
+    }
+    store(&cur_out, NJ, cur);
+    store(&scale_out, 4, scale);
+    return MP_OBJ_NEW_SMALL_INT(sat);
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_all_currents_obj, 6, 6, pk_all_currents);
+
+// ---- C610 command frames (firmware_py.c610) ----------------------------------------
+
+static int setpoint(double v) {
+    if (v >= 0.0) {
+        return v < 10000.0 ? (int)(v + 0.5) : 10000;
+    }
+    return v > -10000.0 ? -(int)(0.5 - v) : -10000;
+}
+
+static void put16(uint8_t *p, int s) {
+    p[0] = (uint8_t)((s >> 8) & 0xFF);
+    p[1] = (uint8_t)(s & 0xFF);
+}
+
+// command_frames_into(current_a, k_ma, bus, lo, hi): the 8 data bytes of the 0x200 and
+// 0x1FF frames of CAN bus ``bus`` into the bytearrays lo and hi (c610.command_frames_into)
+static mp_obj_t pk_command_frames_into(size_t n_args, const mp_obj_t *args) {
+    double cur[NJ], km[NJ];
+    load(args[0], NJ, cur, "current_a");
+    load(args[1], NJ, km, "k_ma");
+    mp_int_t bus = mp_obj_get_int(args[2]);
+    if (bus < 0 || bus > 1) {
+        mp_raise_msg_varg(&mp_type_ValueError, MP_ERROR_TEXT("bus %d not in 0..1"), (int)bus);
+    }
+    mp_buffer_info_t lo, hi;
+    mp_get_buffer_raise(args[3], &lo, MP_BUFFER_WRITE);
+    mp_get_buffer_raise(args[4], &hi, MP_BUFFER_WRITE);
+    if (lo.len < 8 || hi.len < 8) {
+        mp_raise_ValueError(MP_ERROR_TEXT("lo, hi: expected writable buffers of 8 bytes"));
+    }
+    int b = 6 * bus;
+    uint8_t *pl = lo.buf;
+    uint8_t *ph = hi.buf;
+    for (int k = 0; k < 4; k++) {
+        put16(pl + 2 * k, setpoint(cur[b + k] * km[b + k]));
+    }
+    put16(ph, setpoint(cur[b + 4] * km[b + 4]));
+    put16(ph + 2, setpoint(cur[b + 5] * km[b + 5]));
+    put16(ph + 4, 0);
+    put16(ph + 6, 0);
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_command_frames_into_obj, 5, 5, pk_command_frames_into);
+
+// ---- attitude estimator (firmware_py.estimator) ------------------------------------
+
+static double clamp_bias(double x, double bm) {
+    return x > bm ? bm : (x < -bm ? -bm : x);
+}
+
+// attitude_update(q, bias, imu, kp, ki, dt, limits) (estimator.attitude_update);
+// limits = (a_min^2, a_max^2, e_integrate_max^2, bias_max), estimator.LIMITS
+static mp_obj_t pk_attitude_update(size_t n_args, const mp_obj_t *args) {
+    double q[4], b[3], s[6], lim[4];
+    dest_t q_out, b_out;
+    load(args[0], 4, q, "q");
+    load(args[1], 3, b, "bias");
+    load(args[2], 6, s, "imu");
+    double kp = mp_obj_get_float(args[3]);
+    double ki = mp_obj_get_float(args[4]);
+    double dt = mp_obj_get_float(args[5]);
+    load(args[6], 4, lim, "limits");
+    dest(args[0], 4, &q_out, "q");
+    dest(args[1], 3, &b_out, "bias");
+    double qw = q[0], qx = q[1], qy = q[2], qz = q[3];
+    double gx = s[0], gy = s[1], gz = s[2], ax = s[3], ay = s[4], az = s[5];
+    double a2 = ax * ax + ay * ay + az * az;
+    bool bias_changed = false;
+    if (lim[0] < a2 && a2 < lim[1]) {
+        double inv = 1.0 / sqrt(a2);
+        ax *= inv;
+        ay *= inv;
+        az *= inv;
+        double vx = 2.0 * (qx * qz - qw * qy);
+        double vy = 2.0 * (qw * qx + qy * qz);
+        double vz = qw * qw - qx * qx - qy * qy + qz * qz;
+        double ex = ay * vz - az * vy;
+        double ey = az * vx - ax * vz;
+        double ez = ax * vy - ay * vx;
+        if (ki > 0.0 && ex * ex + ey * ey + ez * ez < lim[2]) {
+            double k = ki * dt;
+            b[0] = clamp_bias(b[0] - k * ex, lim[3]);
+            b[1] = clamp_bias(b[1] - k * ey, lim[3]);
+            b[2] = clamp_bias(b[2] - k * ez, lim[3]);
+            bias_changed = true;
+        }
+        gx += kp * ex - b[0];
+        gy += kp * ey - b[1];
+        gz += kp * ez - b[2];
+    } else {
+        gx -= b[0];
+        gy -= b[1];
+        gz -= b[2];
+    }
+    double h = 0.5 * dt;
+    gx *= h;
+    gy *= h;
+    gz *= h;
+    double nw = qw - qx * gx - qy * gy - qz * gz;
+    double nx = qx + qw * gx + qy * gz - qz * gy;
+    double ny = qy + qw * gy - qx * gz + qz * gx;
+    double nz = qz + qw * gz + qx * gy - qy * gx;
+    double inv = divide(1.0, sqrt(nw * nw + nx * nx + ny * ny + nz * nz));
+    q[0] = nw * inv;
+    q[1] = nx * inv;
+    q[2] = ny * inv;
+    q[3] = nz * inv;
+    if (bias_changed) {
+        store(&b_out, 3, b);
+    }
+    store(&q_out, 4, q);
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_attitude_update_obj, 7, 7, pk_attitude_update);
+
+// ---- the module --------------------------------------------------------------------
+
+static const mp_rom_map_elem_t pk_globals_table[] = {
+    { MP_ROM_QSTR(MP_QSTR___name__), MP_ROM_QSTR(MP_QSTR_pupper_kernels) },
+    { MP_ROM_QSTR(MP_QSTR_damping), MP_ROM_PTR(&pk_damping_obj) },
+    { MP_ROM_QSTR(MP_QSTR_torque), MP_ROM_PTR(&pk_torque_obj) },
+    { MP_ROM_QSTR(MP_QSTR_joint_pd), MP_ROM_PTR(&pk_joint_pd_obj) },
+    { MP_ROM_QSTR(MP_QSTR_cartesian_prepare), MP_ROM_PTR(&pk_cartesian_prepare_obj) },
+    { MP_ROM_QSTR(MP_QSTR_cartesian_impedance), MP_ROM_PTR(&pk_cartesian_impedance_obj) },
+    { MP_ROM_QSTR(MP_QSTR_limit_positions), MP_ROM_PTR(&pk_limit_positions_obj) },
+    { MP_ROM_QSTR(MP_QSTR_all_currents), MP_ROM_PTR(&pk_all_currents_obj) },
+    { MP_ROM_QSTR(MP_QSTR_command_frames_into), MP_ROM_PTR(&pk_command_frames_into_obj) },
+    { MP_ROM_QSTR(MP_QSTR_attitude_update), MP_ROM_PTR(&pk_attitude_update_obj) },
+};
+static MP_DEFINE_CONST_DICT(pk_globals, pk_globals_table);
+
+const mp_obj_module_t pupper_kernels_module = {
+    .base = { &mp_type_module },
+    .globals = (mp_obj_dict_t *)&pk_globals,
+};
+
+MP_REGISTER_MODULE(MP_QSTR_pupper_kernels, pupper_kernels_module);

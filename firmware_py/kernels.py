@@ -1,0 +1,42 @@
+"""The numeric kernels of the tick: the C module ``pupper_kernels`` where the image has
+it, else their Python references (portable).
+
+A MicroPython image built with ``USER_C_MODULES=firmware_native`` (the qemu Cortex-M7 and
+Teensy images) has ``pupper_kernels``: the same functions in C, with the same arithmetic
+in the same order, so the results are equal bit for bit (``tests/portable/
+test_fw_kernels.py`` pins every kernel to its reference on random inputs wherever the
+module is importable). Under CPython, the unix port and a stock MicroPython the Python
+references run, unchanged. With the C module a tick makes no float object: the kernels
+read lists, tuples or arrays and write the core's preallocated ``array('d')`` state in
+place, and return integer bit masks for the Python policy around them.
+
+- ``damping``, ``torque``, ``joint_pd``, ``cartesian_prepare``, ``cartesian_impedance``,
+  ``limit_positions``: ``firmware_py.control``;
+- ``all_currents``: ``firmware_py.actuator``;
+- ``command_frames_into``: ``firmware_py.c610``;
+- ``attitude_update``: ``firmware_py.estimator``.
+"""
+from firmware_py import actuator, c610, control, estimator
+
+try:
+    import pupper_kernels as native
+except ImportError:
+    native = None
+
+NATIVE = native is not None
+
+
+def _pick(name, reference):
+    return getattr(native, name, reference) if NATIVE else reference
+
+
+damping = _pick("damping", control.damping)
+torque = _pick("torque", control.torque)
+joint_pd = _pick("joint_pd", control.joint_pd)
+cartesian_prepare = _pick("cartesian_prepare", control.cartesian_prepare)
+cartesian_impedance = _pick("cartesian_impedance", control.cartesian_impedance)
+limit_positions = _pick("limit_positions", control.limit_positions)
+all_currents = _pick("all_currents", actuator.all_currents)
+command_frames_into = _pick("command_frames_into", c610.command_frames_into)
+attitude_update = _pick("attitude_update", estimator.attitude_update)
+del _pick

@@ -1,0 +1,265 @@
+"""The C kernels (``pupper_kernels``, compiled into the qemu Cortex-M7 and Teensy images)
+equal their Python references (``firmware_py.kernels``' sources) bit for bit, on many
+random inputs: ordinary values, branch edges (zero, signed zero, the actuator's sign band,
+joint limits, the C610 range), huge values, infinities and NaN, with the same exceptions
+where the reference raises. Runs wherever the C module is importable (the images: their
+portable test run); skipped elsewhere (CPython, the unix port, a stock MicroPython)."""
+import math
+import struct
+from array import array
+
+from firmware_py import actuator, c610, control, estimator, kernels
+
+N = 400                     # random cases per kernel
+NATIVE = kernels.native
+try:
+    import pytest
+    pytestmark = pytest.mark.skipif(NATIVE is None, reason="no pupper_kernels C module")
+except ImportError:          # MicroPython: the tests below return at once without it
+    pass
+
+INF = float("inf")
+NAN = float("nan")
+HUGE = float("1e300")        # (from a string: a frozen image's float32 constant table
+TINY = float("5e-324")       # cannot hold these literals)
+
+
+class Rng:
+    """Deterministic 31-bit LCG (portable: no ``random`` needed)."""
+
+    def __init__(self, seed):
+        self.x = seed
+
+    def u(self):
+        self.x = (self.x * 1103515245 + 12345) & 0x7FFFFFFF
+        return self.x / 2147483648.0
+
+    def uniform(self, lo, hi):
+        return lo + (hi - lo) * self.u()
+
+    def pick(self, seq):
+        return seq[int(self.u() * len(seq)) % len(seq)]
+
+    def value(self, lo, hi, specials, p_special=0.15):
+        if self.u() < p_special:
+            return self.pick(specials)
+        return self.uniform(lo, hi)
+
+    def vec(self, n, lo, hi, specials=(0.0, -0.0), p_special=0.15):
+        return [self.value(lo, hi, specials, p_special) for _ in range(n)]
+
+
+def _bits(x):
+    if x != x:
+        return "nan"
+    return struct.pack("<d", x)
+
+
+def _same(a, b, what):
+    assert len(a) == len(b), what
+    for i in range(len(a)):
+        assert _bits(a[i]) == _bits(b[i]), "%s[%d]: C %r != reference %r" % (what, i, a[i], b[i])
+
+
+def _run(fn, args):
+    """(result, exception type name) of fn(*args)."""
+    try:
+        return fn(*args), None
+    except Exception as e:
+        return None, type(e).__name__
+
+
+def _d(values):
+    return array("d", values)
+
+
+def _compare(name, ref, make_args, outputs, cases=N, seed=1):
+    """For ``cases`` argument sets (``make_args(rng)`` -> list; the indices ``outputs`` are
+    written by the kernel: each side gets its own copy), the C kernel and the reference
+    return the same value (or raise the same exception) and write the same bits."""
+    c_fn = getattr(NATIVE, name)
+    rng = Rng(seed)
+    for case in range(cases):
+        args = make_args(rng)
+        a_ref = list(args)
+        a_c = list(args)
+        for k in outputs:
+            a_ref[k] = _d(args[k])
+            a_c[k] = _d(args[k])
+        r_ref, e_ref = _run(ref, a_ref)
+        r_c, e_c = _run(c_fn, a_c)
+        what = "%s case %d" % (name, case)
+        assert e_c == e_ref, "%s: C raised %r, reference %r" % (what, e_c, e_ref)
+        if e_ref is not None:
+            continue
+        assert r_c == r_ref, "%s: C returned %r, reference %r" % (what, r_c, r_ref)
+        for k in outputs:
+            _same(a_c[k], a_ref[k], "%s arg %d" % (what, k))
+
+
+_ANGLE_SPECIALS = (0.0, -0.0, math.pi, -math.pi / 2, 1e-300, 50.0)
+_ANY = (0.0, -0.0, INF, -INF, NAN, HUGE, -HUGE, TINY)
+
+
+def test_control_laws_equal_their_references():
+    if NATIVE is None:
+        return
+    _compare("damping", control.damping,
+             lambda r: [r.vec(12, -60.0, 60.0, _ANY), r.value(0.0, 3.0, (0.0, 2.5)),
+                        [0.0] * 12], (2,))
+    _compare("torque", control.torque, lambda r: [r.vec(12, -4.0, 4.0, _ANY), [0.0] * 12],
+             (1,))
+    _compare("joint_pd", control.joint_pd,
+             lambda r: [r.vec(12, -3.0, 3.0, _ANY), r.vec(12, -60.0, 60.0, _ANY),
+                        tuple(r.vec(12, -3.0, 3.0)), tuple(r.vec(12, -60.0, 60.0)),
+                        tuple(r.vec(12, 0.0, 60.0)), tuple(r.vec(12, 0.0, 5.0)),
+                        tuple(r.vec(12, -4.0, 4.0)), [0.0] * 12], (7,))
+    _compare("cartesian_prepare", control.cartesian_prepare,
+             lambda r: [tuple(r.vec(12, -0.25, 0.25, _ANY)), tuple(r.vec(12, -10.0, 10.0)),
+                        tuple(r.vec(12, -100.0, 100.0)), tuple(r.vec(12, 0.0, 5000.0)),
+                        tuple(r.vec(12, 0.0, 250.0)), control.ORIGINS, [0.0] * 12], (6,))
+
+
+def test_cartesian_impedance_equals_its_reference():
+    if NATIVE is None:
+        return
+    # joint angles over several turns (sin/cos far from 0), with inf (math domain error)
+    _compare("cartesian_impedance", control.cartesian_impedance,
+             lambda r: [r.vec(12, -7.0, 7.0, _ANGLE_SPECIALS + (INF, NAN), 0.05),
+                        r.vec(12, -60.0, 60.0, _ANY, 0.05), tuple(r.vec(12, -500.0, 500.0)),
+                        tuple(r.vec(12, 0.0, 5000.0)), tuple(r.vec(12, 0.0, 250.0)),
+                        control.GEOMETRY, [0.0] * 12], (6,), cases=2 * N)
+
+
+def test_limit_positions_equals_its_reference():
+    if NATIVE is None:
+        return
+
+    def args(r):
+        lo = r.vec(12, -2.0, 0.0, (-1.309, -0.785))
+        hi = r.vec(12, 0.0, 2.0, (4.451, 0.785))
+        inside = r.u() < 0.3        # often every joint inside: the common case
+        q = [r.value(lo[j], hi[j], (lo[j], hi[j])) if inside else
+             r.value(-3.0, 3.0, (lo[j], hi[j], NAN, INF, -INF)) for j in range(12)]
+        return [q, r.vec(12, -60.0, 60.0, _ANY), lo, hi, 5.0, 0.2,
+                r.vec(12, -4.0, 4.0, _ANY)]
+    _compare("limit_positions", control.limit_positions, args, (6,), cases=2 * N)
+
+
+def test_all_currents_equals_its_reference():
+    if NATIVE is None:
+        return
+    band = actuator.SIGN_BAND_RAD_S
+    dq_specials = (0.0, -0.0, band, -band, 0.5 * band, -0.999 * band, 60.0, INF, NAN)
+
+    def args(r):
+        scale = r.pick((1.0, 3.0, 10.0))       # from unsaturated to mostly saturated
+        return [r.vec(12, -scale, scale, (0.0, -0.0, 8.0, -8.0, NAN, INF, HUGE)),
+                r.vec(12, -2.0 * band, 2.0 * band, dq_specials) if r.u() < 0.5
+                else r.vec(12, -60.0, 60.0, dq_specials),
+                r.vec(12, 0.1, 10.0, (0.1, 4.0, 7.0, 10.0)), actuator.MODEL,
+                [0.0] * 12, [0.0] * 4]
+    _compare("all_currents", actuator.all_currents, args, (0, 4, 5), cases=3 * N)
+
+
+def test_command_frames_equal_their_reference():
+    if NATIVE is None:
+        return
+    specials = (0.0, -0.0, 0.0005, -0.0005, 0.0015, -0.0025, 9.9995, -9.9995, 10.0,
+                -10.0, 9.9994999, 20.0, INF, -INF, NAN)
+    c_fn = NATIVE.command_frames_into
+    rng = Rng(7)
+    for case in range(N):
+        cur = rng.vec(12, -12.0, 12.0, specials, 0.3)
+        k_ma = [rng.pick((1000.0, -1000.0)) for _ in range(12)]
+        bus = case & 1
+        want = (bytearray(8), bytearray(8))
+        got = (bytearray(8), bytearray(8))
+        c610.command_frames_into(cur, k_ma, bus, want[0], want[1])
+        c_fn(_d(cur), k_ma, bus, got[0], got[1])
+        assert got == want, "case %d: %r != %r for %r" % (case, got, want, cur)
+    for bad in (-1, 2):
+        assert _run(c_fn, ([0.0] * 12, [1000.0] * 12, bad, bytearray(8), bytearray(8)))[1] \
+            == _run(c610.command_frames_into,
+                    ([0.0] * 12, [1000.0] * 12, bad, bytearray(8), bytearray(8)))[1] \
+            == "ValueError"
+
+
+def test_attitude_update_equals_its_reference():
+    if NATIVE is None:
+        return
+    g = estimator.G
+
+    def args(r):
+        w = r.uniform(-1.0, 1.0)
+        x = r.uniform(-1.0, 1.0)
+        y = r.uniform(-1.0, 1.0)
+        z = r.uniform(-1.0, 1.0)
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        q = [w / n, x / n, y / n, z / n]
+        if r.u() < 0.02:
+            q = [0.0, 0.0, 0.0, 0.0]              # 1 / 0: ZeroDivisionError in both
+        level = r.u() < 0.5                        # near 1 g (correction) or anything
+        acc = [r.uniform(-0.3, 0.3) * g, r.uniform(-0.3, 0.3) * g, r.uniform(0.8, 1.2) * g]
+        if not level:
+            acc = r.vec(3, -2.0 * g, 2.0 * g, (0.0, NAN, INF, HUGE), 0.1)
+        imu = r.vec(3, -10.0, 10.0, (0.0, 1e-9, NAN), 0.05) + acc
+        ki = r.pick((0.0, estimator.KI_DEFAULT, 5.0))
+        return [q, r.vec(3, -0.25, 0.25, (0.2, -0.2, 0.0)), imu,
+                r.pick((estimator.KP_DEFAULT, 0.0, 10.0)), ki,
+                r.pick((0.001, 0.002, 0.05, r.uniform(0.0, 0.05))), estimator.LIMITS]
+    _compare("attitude_update", estimator.attitude_update, args, (0, 1), cases=2 * N)
+
+
+def test_c_kernels_take_lists_tuples_and_float32_arrays():
+    """The C kernels read any sequence of floats and write arrays or lists alike (the
+    tests above use double arrays): list, tuple, array('f') in, list out."""
+    if NATIVE is None:
+        return
+    rng = Rng(3)
+    q = rng.vec(12, -2.0, 2.0)
+    dq = rng.vec(12, -20.0, 20.0)
+    qr = rng.vec(12, -2.0, 2.0)
+    gains = rng.vec(12, 0.0, 10.0)
+    want = _d([0.0] * 12)
+    control.joint_pd(q, dq, qr, dq, gains, gains, qr, want)
+    out = [0.0] * 12
+    NATIVE.joint_pd(tuple(q), _d(dq), qr, tuple(dq), _d(gains), gains, _d(qr), out)
+    _same(out, want, "list output")
+    f32 = array("f", q)
+    ref32 = _d([0.0] * 12)
+    control.joint_pd([float(x) for x in f32], dq, qr, dq, gains, gains, qr, ref32)
+    out32 = array("f", [0.0] * 12)
+    NATIVE.joint_pd(f32, dq, qr, dq, gains, gains, qr, out32)
+    for j in range(12):
+        assert out32[j] == array("f", [ref32[j]])[0]
+
+
+def test_c_kernels_refuse_bad_arguments_and_change_nothing():
+    """A short or non-float argument raises TypeError naming it, before any output is
+    written."""
+    if NATIVE is None:
+        return
+    tau = _d([7.0] * 12)
+    for bad_args, field in (
+            (([0.0] * 11, [0.0] * 12, [0.0] * 12, [0.0] * 12, [0.0] * 12, [0.0] * 12,
+              [0.0] * 12, tau), "q"),
+            (([0.0] * 12, [0.0] * 12, [0.0] * 12, [0.0] * 12, bytearray(96), [0.0] * 12,
+              [0.0] * 12, tau), "kp"),
+            (([0.0] * 12, [0.0] * 12, [0.0] * 12, [0.0] * 12, [0.0] * 12, [0.0] * 12,
+              [0.0] * 12, (0.0,) * 12), "tau")):
+        try:
+            NATIVE.joint_pd(*bad_args)
+            raise AssertionError("no error for a bad %s" % field)
+        except TypeError as e:
+            assert str(e).startswith(field + ":"), str(e)
+        assert list(tau) == [7.0] * 12
+
+
+def test_kernels_module_uses_the_c_module():
+    if NATIVE is None:
+        return
+    assert kernels.NATIVE
+    for name in ("damping", "torque", "joint_pd", "cartesian_prepare", "cartesian_impedance",
+                 "limit_positions", "all_currents", "command_frames_into", "attitude_update"):
+        assert getattr(kernels, name) is getattr(NATIVE, name), name
