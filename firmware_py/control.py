@@ -1,10 +1,11 @@
 """The control laws, joint torques in SI units (portable, allocation-light).
 
-Each law writes 12 joint torques (Nm) into a preallocated list ``tau``; inputs are the
-measured joint state ``q`` (rad), ``dq`` (rad/s) and the targets of the last accepted
-command (flat sequences of 12, index = 3 * leg + joint; Cartesian fields are 4 legs x
-(x, y, z) in the body frame). Torque -> current, saturation and safety come after
-(``actuator``, ``safety``).
+Each law writes 12 joint torques (Nm) into a preallocated ``tau`` (the core's array('d'));
+inputs are the measured joint state ``q`` (rad), ``dq`` (rad/s) and the targets of the last
+accepted command (flat sequences of 12, index = 3 * leg + joint; Cartesian fields are 4
+legs x (x, y, z) in the body frame). Torque -> current, saturation and safety come after
+(``actuator``, ``safety``). These functions are the Python references of the tick's
+kernels (``firmware_py.kernels``: a board image runs them in C, bit for bit the same).
 
 - IDLE: no torque (and the core sends zero current without the actuator model).
 - DAMPING: tau = -damping_kd * dq.

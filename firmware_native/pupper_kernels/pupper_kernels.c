@@ -35,7 +35,9 @@ static void load(mp_obj_t o, size_t n, double *dst, const char *name) {
             goto bad;
         }
         for (size_t i = 0; i < n; i++) {
-            dst[i] = mp_obj_get_float(items[i]);
+            mp_obj_t x = items[i];
+            // a float object read directly (the common case), anything else as float()
+            dst[i] = mp_obj_is_float(x) ? mp_obj_float_get(x) : mp_obj_get_float(x);
         }
         return;
     }
@@ -247,7 +249,6 @@ static mp_obj_t pk_limit_positions(size_t n_args, const mp_obj_t *args) {
     double q[NJ], dq[NJ], lo[NJ], hi[NJ], tau[NJ];
     dest_t out;
     load(args[0], NJ, q, "q");
-    load(args[1], NJ, dq, "dq");
     load(args[2], NJ, lo, "q_min");
     load(args[3], NJ, hi, "q_max");
     double k = mp_obj_get_float(args[4]);
@@ -265,6 +266,7 @@ static mp_obj_t pk_limit_positions(size_t n_args, const mp_obj_t *args) {
     if (mask == 0) {
         return MP_OBJ_NEW_SMALL_INT(0);      // (tau unchanged: not read, not written)
     }
+    load(args[1], NJ, dq, "dq");
     load(args[6], NJ, tau, "tau");
     for (int j = 0; j < NJ; j++) {
         double x = q[j];
