@@ -14,9 +14,10 @@ place, and return integer bit masks for the Python policy around them.
   ``limit_positions``: ``firmware_py.control``;
 - ``all_currents``: ``firmware_py.actuator``;
 - ``command_frames_into``: ``firmware_py.c610``;
-- ``attitude_update``: ``firmware_py.estimator``.
+- ``attitude_update``: ``firmware_py.estimator``;
+- ``pack_f32le_into``, ``crc32_append``: ``firmware_py.packing`` (host frames).
 """
-from firmware_py import actuator, c610, control, estimator
+from firmware_py import actuator, c610, control, estimator, packing
 
 try:
     import pupper_kernels as native
@@ -39,4 +40,6 @@ limit_positions = _pick("limit_positions", control.limit_positions)
 all_currents = _pick("all_currents", actuator.all_currents)
 command_frames_into = _pick("command_frames_into", c610.command_frames_into)
 attitude_update = _pick("attitude_update", estimator.attitude_update)
+pack_f32le_into = _pick("pack_f32le_into", packing.pack_f32le_into)
+crc32_append = _pick("crc32_append", packing.crc32_append)
 del _pick

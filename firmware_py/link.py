@@ -31,9 +31,9 @@ counts lost frames from gaps across everything it receives. Incoming sequence ga
 counted (``seq_gaps``; a HELLO restarts the count) and reported in TELEMETRY with the
 decoder's error counters.
 """
-import binascii
 import struct
 
+from firmware_py import kernels
 from protocol import framing, schema, wire
 
 try:
@@ -101,7 +101,7 @@ class FrameWriter:
     def encode(self, seq, values):
         raw = self.raw
         struct.pack_into(self.fmt, raw, 0, self.id, seq & 0xFFFF, *values)
-        struct.pack_into("<I", raw, self.n, binascii.crc32(self.body) & 0xFFFFFFFF)
+        _crc32_append(raw, self.n)
         if _stuff_into is not None:
             m = _stuff_into(raw, self.n + 4, self.out)
             return bytes(self.out_mv[0:m])
@@ -110,7 +110,11 @@ class FrameWriter:
 
 _TELEMETRY_FMT = "<IIBIH12f12f12f12f4f3f3fIIIIIIIHI2I2I"
 _pack_into = struct.pack_into
-_crc32 = binascii.crc32
+_pack_f32 = kernels.pack_f32le_into
+_crc32_append = kernels.crc32_append
+_SMALL_INT_MAX = const(0x3FFFFFFF)      # the largest small int of a 32-bit MicroPython
+
+
 class TelemetryWriter:
     """TELEMETRY for the 1 kHz path without large heap allocations.
 
@@ -145,16 +149,16 @@ class TelemetryWriter:
         raw = self.raw
         _pack_into("<BHIIBIH", raw, 0, self.id, seq, tick, ts, mode, status, last_seq)
         o = self.o_q
-        for v in (q, dq, cur, tau):
-            _pack_into("<12f", raw, o, v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7],
-                       v[8], v[9], v[10], v[11])
-            o += 48
-        _pack_into("<10f", raw, o, quat[0], quat[1], quat[2], quat[3], imu[0], imu[1], imu[2],
-                   imu[3], imu[4], imu[5])
+        _pack_f32(raw, o, q, 12)
+        _pack_f32(raw, o + 48, dq, 12)
+        _pack_f32(raw, o + 96, cur, 12)
+        _pack_f32(raw, o + 144, tau, 12)
+        _pack_f32(raw, o + 192, quat, 4)
+        _pack_f32(raw, o + 208, imu, 6)
         _pack_into("<IIIIIIIHIIIII", raw, self.o_cnt, cnt[0], cnt[1], cnt[2], cnt[3], cnt[4],
                    cnt[5], cnt[6], cnt[7], cnt[8], cnt[9], cnt[10], cnt[11], cnt[12])
         n = self.n
-        _pack_into("<I", raw, n, _crc32(self.body) & 0xFFFFFFFF)
+        _crc32_append(raw, n)
         if _stuff_into is not None:
             return self.out_mv[0:_stuff_into(raw, n + 4, self.out)]
         return framing.FLAG_BYTES + framing.stuff(bytes(raw)) + framing.FLAG_BYTES
@@ -265,31 +269,41 @@ class Link:
         ``feedback``: turn_ambiguous, can_fb_received[0..1], can_fb_missing[0..1]."""
         st = self.stats
         c = self._cnt
-        c[0] = st["frames"] & 0xFFFFFFFF
-        c[1] = st["crc_errors"] & 0xFFFFFFFF
-        c[2] = st["malformed"] & 0xFFFFFFFF
-        c[3] = st["oversize"] & 0xFFFFFFFF
-        c[4] = st["unknown"] & 0xFFFFFFFF
-        c[5] = self.rejected & 0xFFFFFFFF
-        c[6] = self.seq_gaps & 0xFFFFFFFF
+        c[0] = st["frames"]
+        c[1] = st["crc_errors"]
+        c[2] = st["malformed"]
+        c[3] = st["oversize"]
+        c[4] = st["unknown"]
+        c[5] = self.rejected
+        c[6] = self.seq_gaps
         c[7] = tick_us_max
-        c[8] = feedback[0] & 0xFFFFFFFF
-        c[9] = feedback[1] & 0xFFFFFFFF
-        c[10] = feedback[2] & 0xFFFFFFFF
-        c[11] = feedback[3] & 0xFFFFFFFF
-        c[12] = feedback[4] & 0xFFFFFFFF
+        c[8] = feedback[0]
+        c[9] = feedback[1]
+        c[10] = feedback[2]
+        c[11] = feedback[3]
+        c[12] = feedback[4]
+        # u32 fields wrap; masking only counters past the small ints keeps the common case
+        # free of big-int objects (x & 0xFFFFFFFF is one on a 32-bit MicroPython)
+        for i in range(13):
+            v = c[i]
+            if v > _SMALL_INT_MAX or v < 0:
+                c[i] = v & 0xFFFFFFFF
+        if tick > _SMALL_INT_MAX or tick < 0:
+            tick &= 0xFFFFFFFF
+        if ts > _SMALL_INT_MAX or ts < 0:
+            ts &= 0xFFFFFFFF
         seq = self.tx_seq                     # (_next_seq and _write, inlined)
         self.tx_seq = (seq + 1) & 0xFFFF
         w = self._tw
         if w is not None:
-            frame = w.encode(seq, tick & 0xFFFFFFFF, ts & 0xFFFFFFFF, mode, status,
+            frame = w.encode(seq, tick, ts, mode, status,
                              self.last_accepted_seq, q, dq, cur, tau, quat, imu, c)
             try:
                 self.host.write(frame)
             except Exception:
                 self.write_errors += 1
             return
-        v = [tick & 0xFFFFFFFF, ts & 0xFFFFFFFF, mode, status, self.last_accepted_seq]
+        v = [tick, ts, mode, status, self.last_accepted_seq]
         for arr in (q, dq, cur, tau, quat, imu, c):
             v.extend(arr)
         self._write(self._telemetry.encode(seq, v))

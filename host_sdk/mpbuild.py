@@ -10,13 +10,16 @@ that names it) unless ``allow_commit`` names the other commit explicitly. The bu
 1. collects the firmware with the same per-target selection as the ``.mpy`` slot images
    (``firmware_image.collect_sources`` for ``micropython-teensy4``: no CPython-only modules,
    no other boards' modules) and stages it, with the frozen boot ``main.py`` (Teensy) or the
-   benchmark driver and the portable tests (qemu), into a FROZEN_MANIFEST;
+   benchmark driver and the portable tests (qemu), into a FROZEN_MANIFEST, and stages the
+   C user module ``firmware_native/`` (``pupper_kernels``, the tick's float kernels) as
+   ``USER_C_MODULES`` for both boards;
 2. builds ``mpy-cross`` and the port out of tree (``BUILD=`` outside the source, so the
    source is only read), with ``SOURCE_DATE_EPOCH`` and the version strings fixed and every
    build path mapped away (``-ffile-prefix-map``), so the same inputs give the same bytes;
 3. writes ``firmware.hex`` (Teensy), ``firmware.bin``, ``firmware.elf``, ``SHA256SUMS`` and
    ``build-info.json`` (MicroPython commit, make options, firmware version, schema hash,
-   git revision of this repository, the frozen modules and a key over all inputs).
+   git revision of this repository, the frozen modules, the C module files and a key over
+   all inputs).
 
 ``ensure_image`` reuses a previous output whose input key matches (the tests and the qemu
 benchmark call it). ``QemuBoard`` runs the qemu image under ``qemu-system-arm`` and drives
@@ -42,7 +45,7 @@ after the mimxrt ``machine.CAN`` driver landed)."""
 BUILD_INFO_NAME = "build-info.json"
 SUMS_NAME = "SHA256SUMS"
 BUILD_INFO_FORMAT = "pupper-micropython-image/1"
-BUILDER_VERSION = 1            # bump when the build recipe changes (part of the input key)
+BUILDER_VERSION = 2            # bump when the build recipe changes (part of the input key)
 QEMU_HEAP_BYTES = 768 * 1024   # the Teensy 4.1's GC heap
 DEFAULT_BUNDLE_ENV = "PUPPER_MICROPYTHON_SRC"
 DEFAULT_BUNDLE = os.path.join("..", "shared", "micropython", "micropython-src.tar.gz")
@@ -372,6 +375,42 @@ def _stage_frozen(files, stage):
     return listed
 
 
+# The C user module directory (``pupper_kernels``, the tick's float kernels) compiled into
+# every image, relative to the repository; make gets the staged copy as USER_C_MODULES.
+NATIVE_MODULES_DIR = "firmware_native"
+
+
+def native_files(source_root=None):
+    """Sorted (path relative to the repository, absolute path) of the C user module files
+    (``firmware_native/``: sources, micropython.mk and micropython.cmake)."""
+    root = os.path.abspath(source_root or firmware_image.repo_root())
+    top = os.path.join(root, NATIVE_MODULES_DIR)
+    if not os.path.isfile(os.path.join(top, "pupper_kernels", "micropython.mk")):
+        raise MicroPythonBuildError("%s/pupper_kernels/micropython.mk is missing" % top)
+    out = []
+    for dirpath, dirnames, filenames in os.walk(top):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith((".", "__")))
+        for fn in filenames:
+            if fn.endswith((".c", ".h", ".mk", ".cmake")):
+                path = os.path.join(dirpath, fn)
+                out.append((os.path.relpath(path, root).replace(os.sep, "/"), path))
+    return sorted(out)
+
+
+def _stage_native(files, work):
+    """Copy the C user module into ``work``; (its staged directory, [(path, sha256)])."""
+    listed = []
+    for rel, path in files:
+        dest = os.path.join(work, *rel.split("/"))
+        os.makedirs(os.path.dirname(dest), exist_ok=True)
+        with open(path, "rb") as f:
+            data = f.read()
+        with open(dest, "wb") as f:
+            f.write(data)
+        listed.append((rel, _sha256_bytes(data)))
+    return os.path.join(work, NATIVE_MODULES_DIR), listed
+
+
 def manifest_text(target, stage, files):
     """The FROZEN_MANIFEST: the board's own manifest (Teensy: _boot.py mounting the
     filesystem, asyncio, ...) plus the staged files."""
@@ -444,11 +483,13 @@ def _mpy_cross(source, cache_dir, env, log):
     return exe
 
 
-def input_key(target, source, frozen, make_vars, cflags, toolchain, revision):
+def input_key(target, source, frozen, make_vars, cflags, toolchain, revision, native=()):
     """sha256 over everything that determines the image's bytes and its build-info.json
-    (``revision``: git revision and dirty flag of this repository, which it records)."""
+    (``revision``: git revision and dirty flag of this repository, which it records;
+    ``native``: (path, sha256) of the staged C user module files)."""
     h = hashlib.sha256()
     h.update(json.dumps({"builder": BUILDER_VERSION, "target": target, "cflags": cflags,
+                         "native": [list(item) for item in native],
                          "source": source.identity, "revision": list(revision),
                          "env": source.env, "make": list(make_vars), "toolchain": toolchain,
                          "frozen": frozen, "main": _sha256_bytes(FROZEN_MAIN_SOURCE.encode())},
@@ -506,7 +547,9 @@ def build(target, micropython, out_dir=None, source_root=None, allow_commit=None
     try:
         stage = os.path.join(work, "frozen")
         listed = _stage_frozen(files, stage)
-        key = input_key(target, source, listed, make_vars, cflags, toolchain, (revision, dirty))
+        native_dir, native = _stage_native(native_files(root), work)
+        key = input_key(target, source, listed, make_vars, cflags, toolchain, (revision, dirty),
+                        native)
         manifest_path = os.path.join(work, "manifest.py")
         with open(manifest_path, "w", encoding="utf-8") as f:
             f.write(manifest_text(target, stage, files))
@@ -518,6 +561,7 @@ def build(target, micropython, out_dir=None, source_root=None, allow_commit=None
                 "BUILD=" + build_dir, "MICROPY_MPYCROSS=" + mpy_cross,
                 "FROZEN_MANIFEST=" + manifest_path, "-j" + _jobs()]
         args += ["%s=%s" % kv for kv in make_vars]
+        args.append("USER_C_MODULES=" + native_dir)
         args.append("CFLAGS_EXTRA=" + (prefix_map + " " + cflags).strip())
         t0 = time.monotonic()
         _run_make(args, env, "building ports/%s BOARD=%s" % (tgt.port, tgt.board), log)
@@ -546,7 +590,9 @@ def build(target, micropython, out_dir=None, source_root=None, allow_commit=None
                 "micropython": {"commit": source.commit, "pinned": PINNED_MICROPYTHON_COMMIT,
                                 "git_tag": source.env.get("MICROPY_GIT_TAG"),
                                 "source": source.origin},
-                "make_options": ["%s=%s" % kv for kv in make_vars],
+                "make_options": (["%s=%s" % kv for kv in make_vars]
+                                 + ["USER_C_MODULES=" + NATIVE_MODULES_DIR]),
+                "native_modules": [{"path": rel, "sha256": digest} for rel, digest in native],
                 "cflags": cflags,
                 "source_date_epoch": int(env["SOURCE_DATE_EPOCH"]),
                 "toolchain": toolchain,
@@ -625,8 +671,9 @@ def ensure_image(target, micropython, out_dir, source_root=None, allow_commit=No
         cflags = (tgt.cflags + " " + (extra_cflags or "")).strip()
         with tempfile.TemporaryDirectory() as tmp:
             listed = _stage_frozen(frozen_files(target, root), tmp)
+            _, native = _stage_native(native_files(root), tmp)
         key = input_key(target, source, listed, make_vars, cflags, toolchain_version(),
-                        firmware_image.git_info(root))
+                        firmware_image.git_info(root), native)
         if info.get("input_key") == key:
             return info
     return build(target, micropython, out_dir, source_root=root, allow_commit=allow_commit,

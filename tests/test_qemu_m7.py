@@ -264,6 +264,7 @@ def test_teensy_image_holds_machine_can_and_the_frozen_firmware(teensy_image):
     symbols = set(line.split()[-1] for line in nm.splitlines() if line.strip())
     assert "machine_can_type" in symbols
     assert {"machine_can_send", "machine_can_recv"} <= symbols
+    assert "pupper_kernels_module" in symbols            # the C kernels are compiled in
     with open(os.path.join(out, "firmware.bin"), "rb") as f:
         data = f.read()
     names = _frozen_names(data)
@@ -286,6 +287,10 @@ def test_build_info_and_sums_describe_the_image(teensy_image):
     assert info["schema_hash"] == schema.schema_hash()
     assert "MICROPY_PY_SSL=0" in info["make_options"]
     assert "MICROPY_SSL_MBEDTLS=0" in info["make_options"]
+    assert "USER_C_MODULES=firmware_native" in info["make_options"]
+    native = {f["path"]: f["sha256"] for f in info["native_modules"]}
+    c_source = "firmware_native/pupper_kernels/pupper_kernels.c"
+    assert native[c_source] == _sha(os.path.join(ROOT, *c_source.split("/")))
     rev = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True,
                          text=True).stdout.strip()
     assert info["git_revision"] == rev
@@ -319,6 +324,17 @@ def test_qemu_image_is_reproducible(qemu_image, tmp_path, capsys):
     assert again["files"] == info["files"]      # every output byte-identical (sha256)
     with open(os.path.join(out, "build-info.json")) as a:
         assert json.load(a) == again
+
+
+def test_qemu_image_runs_the_c_kernels(qemu_image):
+    """The image the benchmark measures picks the C kernels, so test_fw_kernels.py runs its
+    comparisons with them there (instead of skipping)."""
+    out, info = qemu_image
+    assert "USER_C_MODULES=firmware_native" in info["make_options"]
+    with mpbuild.QemuBoard(out, icount=False, timeout_s=120) as board:
+        text = board.exec("import firmware_py.kernels as k\n"
+                          "print('NATIVE', k.NATIVE, k.joint_pd is k.native.joint_pd)\n")
+    assert "NATIVE True True" in text, text
 
 
 # ---- the portable tests on the emulated Cortex-M7 ----

@@ -538,6 +538,78 @@ static mp_obj_t pk_attitude_update(size_t n_args, const mp_obj_t *args) {
 }
 static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_attitude_update_obj, 7, 7, pk_attitude_update);
 
+// ---- host frames (firmware_py.packing) ---------------------------------------------
+
+// pack_f32le_into(buf, offset, src, n): the first n floats of src as little-endian float32
+// at buf[offset:offset + 4 n] (packing.pack_f32le_into: struct "<f" per element, which in
+// MicroPython rounds the double to the nearest float like this cast)
+#define PACK_F32_MAX 64
+static mp_obj_t pk_pack_f32le_into(size_t n_args, const mp_obj_t *args) {
+    mp_buffer_info_t buf;
+    mp_get_buffer_raise(args[0], &buf, MP_BUFFER_WRITE);
+    mp_int_t offset = mp_obj_get_int(args[1]);
+    mp_int_t n = mp_obj_get_int(args[3]);
+    if (n < 0 || n > PACK_F32_MAX) {
+        mp_raise_msg_varg(&mp_type_ValueError, MP_ERROR_TEXT("n %d not in 0..%d"), (int)n,
+            PACK_F32_MAX);
+    }
+    if (offset < 0 || (size_t)offset + 4 * (size_t)n > buf.len) {
+        mp_raise_msg_varg(&mp_type_ValueError,
+            MP_ERROR_TEXT("offset %d: %d float32 do not fit in %d bytes"), (int)offset, (int)n,
+            (int)buf.len);
+    }
+    double v[PACK_F32_MAX];
+    load(args[2], (size_t)n, v, "src");
+    uint8_t *p = (uint8_t *)buf.buf + offset;
+    for (mp_int_t i = 0; i < n; i++) {
+        union {
+            float f;
+            uint32_t u;
+        } bits;
+        bits.f = (float)v[i];
+        p[0] = (uint8_t)(bits.u & 0xFF);
+        p[1] = (uint8_t)((bits.u >> 8) & 0xFF);
+        p[2] = (uint8_t)((bits.u >> 16) & 0xFF);
+        p[3] = (uint8_t)(bits.u >> 24);
+        p += 4;
+    }
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_pack_f32le_into_obj, 4, 4, pk_pack_f32le_into);
+
+// CRC-32 (IEEE 802.3, reflected 0xEDB88320) a nibble at a time, as binascii.crc32 (uzlib)
+static const uint32_t crc32_nibble[16] = {
+    0x00000000, 0x1db71064, 0x3b6e20c8, 0x26d930ac, 0x76dc4190, 0x6b6b51f4,
+    0x4db26158, 0x5005713c, 0xedb88320, 0xf00f9344, 0xd6d6a3e8, 0xcb61b38c,
+    0x9b64c2b0, 0x86d3d2d4, 0xa00ae278, 0xbdbdf21c,
+};
+
+// crc32_append(buf, n): the CRC-32 of buf[0:n] as little-endian u32 at buf[n:n + 4]
+// (packing.crc32_append: binascii.crc32 and struct "<I"), without an integer object
+static mp_obj_t pk_crc32_append(mp_obj_t buf_in, mp_obj_t n_in) {
+    mp_buffer_info_t buf;
+    mp_get_buffer_raise(buf_in, &buf, MP_BUFFER_WRITE);
+    mp_int_t n = mp_obj_get_int(n_in);
+    if (n < 0 || (size_t)n + 4 > buf.len) {
+        mp_raise_msg_varg(&mp_type_ValueError,
+            MP_ERROR_TEXT("n %d: the CRC does not fit in %d bytes"), (int)n, (int)buf.len);
+    }
+    uint8_t *p = buf.buf;
+    uint32_t crc = 0xffffffff;
+    for (mp_int_t i = 0; i < n; i++) {
+        crc ^= p[i];
+        crc = crc32_nibble[crc & 0x0f] ^ (crc >> 4);
+        crc = crc32_nibble[crc & 0x0f] ^ (crc >> 4);
+    }
+    crc ^= 0xffffffff;
+    p[n] = (uint8_t)(crc & 0xFF);
+    p[n + 1] = (uint8_t)((crc >> 8) & 0xFF);
+    p[n + 2] = (uint8_t)((crc >> 16) & 0xFF);
+    p[n + 3] = (uint8_t)(crc >> 24);
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_2(pk_crc32_append_obj, pk_crc32_append);
+
 // ---- the module --------------------------------------------------------------------
 
 static const mp_rom_map_elem_t pk_globals_table[] = {
@@ -551,6 +623,8 @@ static const mp_rom_map_elem_t pk_globals_table[] = {
     { MP_ROM_QSTR(MP_QSTR_all_currents), MP_ROM_PTR(&pk_all_currents_obj) },
     { MP_ROM_QSTR(MP_QSTR_command_frames_into), MP_ROM_PTR(&pk_command_frames_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_attitude_update), MP_ROM_PTR(&pk_attitude_update_obj) },
+    { MP_ROM_QSTR(MP_QSTR_pack_f32le_into), MP_ROM_PTR(&pk_pack_f32le_into_obj) },
+    { MP_ROM_QSTR(MP_QSTR_crc32_append), MP_ROM_PTR(&pk_crc32_append_obj) },
 };
 static MP_DEFINE_CONST_DICT(pk_globals, pk_globals_table);
 

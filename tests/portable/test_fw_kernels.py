@@ -8,7 +8,7 @@ import math
 import struct
 from array import array
 
-from firmware_py import actuator, c610, control, estimator, kernels
+from firmware_py import actuator, c610, control, estimator, kernels, packing
 
 N = 400                     # random cases per kernel
 NATIVE = kernels.native
@@ -263,3 +263,51 @@ def test_kernels_module_uses_the_c_module():
     for name in ("damping", "torque", "joint_pd", "cartesian_prepare", "cartesian_impedance",
                  "limit_positions", "all_currents", "command_frames_into", "attitude_update"):
         assert getattr(kernels, name) is getattr(NATIVE, name), name
+
+
+def test_pack_f32le_into_equals_its_reference():
+    if NATIVE is None:
+        return
+    # float32 edges (from strings, like HUGE): the largest float32, just past it (rounds
+    # to inf), a tie between two float32, the smallest subnormal and below half of it
+    specials = (0.0, -0.0, INF, -INF, NAN, HUGE, -HUGE, TINY, float("3.4028235e38"),
+                float("3.4028236e38"), float("1.0000000596046448"), float("1e-45"),
+                float("7e-46"))
+    c_fn = NATIVE.pack_f32le_into
+    rng = Rng(11)
+    for case in range(N):
+        n = int(rng.u() * 13)
+        src = rng.vec(n + 2, -1e6, 1e6, specials, 0.3)
+        kind = case % 3
+        if kind == 1:
+            src = _d(src)
+        elif kind == 2:
+            src = tuple(src)
+        offset = int(rng.u() * 8)
+        want = bytearray(b"\xa5" * (offset + 4 * n + 3))
+        got = bytearray(want)
+        packing.pack_f32le_into(want, offset, src, n)
+        c_fn(got, offset, src, n)
+        assert got == want, "case %d: %r != %r for %r" % (case, got, want, src)
+    # a destination too small: both refuse (the C form before writing anything)
+    buf = bytearray(47)
+    assert _run(c_fn, (buf, 0, [1.0] * 12, 12))[1] == "ValueError"
+    assert buf == bytearray(47)
+    assert _run(packing.pack_f32le_into, (bytearray(47), 0, [1.0] * 12, 12))[1] == "ValueError"
+
+
+def test_crc32_append_equals_its_reference():
+    if NATIVE is None:
+        return
+    c_fn = NATIVE.crc32_append
+    rng = Rng(13)
+    for case in range(N):
+        n = int(rng.u() * 300)
+        data = bytearray(int(rng.u() * 256) for _ in range(n + 4))
+        want = bytearray(data)
+        got = bytearray(data)
+        packing.crc32_append(want, n)
+        c_fn(got, n)
+        assert got == want, "case %d (n %d): %r != %r" % (case, n, got[n:], want[n:])
+    assert _run(c_fn, (bytearray(7), 4))[1] == "ValueError"
+    assert _run(c_fn, (bytearray(7), -1))[1] == "ValueError"
