@@ -63,6 +63,7 @@ back one, since it was late, not lost).
 """
 import math
 import struct
+from array import array
 
 from firmware_py import robot
 
@@ -162,9 +163,10 @@ class MotorArray:
         self.k_dq = [s * RAD_S_PER_RPM for s in self.signs]
         self.k_i = [s * 0.001 for s in self.signs]
         self.zero_offset = zero_offset if zero_offset is not None else [0.0] * NJ
-        self.q = [0.0] * NJ
-        self.dq = [0.0] * NJ
-        self.current = [0.0] * NJ
+        self.q = array("d", [0.0] * NJ)
+        self.dq = array("d", [0.0] * NJ)
+        self.current = array("d", [0.0] * NJ)
+        self.last_ma = [0] * NJ
         self.total = [0] * NJ
         self.last = [0] * NJ
         self.seen = [0] * NJ
@@ -193,6 +195,8 @@ class MotorArray:
         self._one = [None]
         self._sp = [0] * 6
         self.k_ma = [s * 1000.0 for s in self.signs]
+        from firmware_py import kernels          # (kernels imports this module)
+        self._joint_state = kernels.joint_state
 
     def feed(self, bus, can_id, data):
         """Apply one received frame; returns the joint index, or -1 if not a feedback
@@ -241,13 +245,6 @@ class MotorArray:
         seen = self.seen
         last = self.last
         tot = self.total
-        qs = self.q
-        dqs = self.dq
-        cur = self.current
-        kq = self.k_q
-        kdq = self.k_dq
-        ki = self.k_i
-        zero = self.zero_offset
         t_last = self.last_us
         r_last = self.last_rpm
         still = self.still_us
@@ -255,8 +252,9 @@ class MotorArray:
         bhi = self.band_hi
         inc = self.inconsistent_us
         mprev = self.band_ma
+        ma_last = self.last_ma
         now = self.now_us
-        fresh = self.fresh
+        updated = 0
         bad = 0
         missed = 0
         for i in range(n):
@@ -347,11 +345,12 @@ class MotorArray:
             last[j] = count
             t_last[j] = now
             r_last[j] = rpm
-            qs[j] = total * kq[j] - zero[j]
-            dqs[j] = rpm * kdq[j]
-            cur[j] = ma * ki[j]
-            fresh |= 1 << j
-        self.fresh = fresh
+            ma_last[j] = ma
+            updated |= 1 << j
+        if updated:
+            self._joint_state(updated, tot, r_last, ma_last, self.k_q, self.k_dq, self.k_i,
+                              self.zero_offset, self.q, self.dq, self.current)
+        self.fresh |= updated
         self.frames += n
         if bad:
             self.unknown_frames += bad
@@ -392,6 +391,18 @@ class MotorArray:
         hi = bytearray(8)
         command_frames_into(current_a, self.k_ma, bus, lo, hi)
         return bytes(lo), bytes(hi)
+
+
+def joint_state(mask, total, rpm, ma, k_q, k_dq, k_i, zero, q, dq, current):
+    """Joint-side state of the joints in bit mask ``mask`` from their unwrapped counts
+    ``total``, speeds ``rpm`` and currents ``ma`` (mA): q (rad) = total k_q - zero,
+    dq (rad/s) = rpm k_dq, current (A) = ma k_i (the reference of
+    ``pupper_kernels.joint_state``)."""
+    for j in range(NJ):
+        if (mask >> j) & 1:
+            q[j] = total[j] * k_q[j] - zero[j]
+            dq[j] = rpm[j] * k_dq[j]
+            current[j] = ma[j] * k_i[j]
 
 
 @micropython.native

@@ -13,11 +13,14 @@ place, and return integer bit masks for the Python policy around them.
 - ``damping``, ``torque``, ``joint_pd``, ``cartesian_prepare``, ``cartesian_impedance``,
   ``limit_positions``: ``firmware_py.control``;
 - ``all_currents``: ``firmware_py.actuator``;
-- ``command_frames_into``: ``firmware_py.c610``;
+- ``command_frames_into``, ``joint_state`` (feedback counts to q, dq, current):
+  ``firmware_py.c610``;
 - ``attitude_update``: ``firmware_py.estimator``;
+- ``outside_band``, ``thermal_update``: ``firmware_py.safety`` (over-current and I^2t
+  monitors; the policy stays in Python);
 - ``pack_f32le_into``, ``crc32_append``: ``firmware_py.packing`` (host frames).
 """
-from firmware_py import actuator, c610, control, estimator, packing
+from firmware_py import actuator, c610, control, estimator, packing, safety
 
 try:
     import pupper_kernels as native
@@ -39,7 +42,10 @@ cartesian_impedance = _pick("cartesian_impedance", control.cartesian_impedance)
 limit_positions = _pick("limit_positions", control.limit_positions)
 all_currents = _pick("all_currents", actuator.all_currents)
 command_frames_into = _pick("command_frames_into", c610.command_frames_into)
+joint_state = _pick("joint_state", c610.joint_state)
 attitude_update = _pick("attitude_update", estimator.attitude_update)
+outside_band = _pick("outside_band", safety.outside_band)
+thermal_update = _pick("thermal_update", safety.thermal_update)
 pack_f32le_into = _pick("pack_f32le_into", packing.pack_f32le_into)
 crc32_append = _pick("crc32_append", packing.crc32_append)
 del _pick

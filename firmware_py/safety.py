@@ -42,6 +42,8 @@ Every fault sets its STATUS bit and queues one FAULT (code = bit index, joint or
 value that tripped it in SI units, tick); joint faults report once per joint. Fault bits
 stay latched until the next successful ARM (ESTOP: until CLEAR_ESTOP).
 """
+from array import array
+
 from firmware_py import actuator, robot
 from protocol import schema
 
@@ -99,6 +101,7 @@ OVERCURRENT_FRAMES = const(10)
 THERMAL_TAU_S = 30.0
 THERMAL_TRIP_A2 = actuator.CONTINUOUS_CURRENT_A ** 2
 THERMAL_RELEASE = 0.8
+_THERMAL_RELEASE_A2 = THERMAL_RELEASE * THERMAL_TRIP_A2
 THERMAL_EVERY = const(8)
 IMU_TIMEOUT_US = const(100000)
 FAULT_QUEUE = const(32)
@@ -138,7 +141,10 @@ class Safety:
         self.fb_age_us = [0] * NJ
         self.missing = 0                  # bit mask: feedback older than the timeout
         self.joint_masks = [0] * 16       # per fault bit index: joints reported
-        self.i2t = [0.0] * NJ             # A^2
+        self.i2t = array("d", [0.0] * NJ)  # A^2
+        from firmware_py import kernels   # (kernels imports this module)
+        self._outside_band = kernels.outside_band
+        self._thermal_update = kernels.thermal_update
         self.derated = 0                  # bit mask
         self.i_lim = [config.current_limit_a] * NJ
         self.over_frames = [0] * NJ
@@ -331,14 +337,7 @@ class Safety:
         # (no count running and every current within the band: every count stays 0. A NaN
         # fails the test and takes the loop, which leaves its count at 0. One straight-line
         # test: cheaper than max() and min() in both interpreters.)
-        nlim = -over_lim
-        if fresh and (self._over_any or not (
-                nlim <= cur[0] <= over_lim and nlim <= cur[1] <= over_lim
-                and nlim <= cur[2] <= over_lim and nlim <= cur[3] <= over_lim
-                and nlim <= cur[4] <= over_lim and nlim <= cur[5] <= over_lim
-                and nlim <= cur[6] <= over_lim and nlim <= cur[7] <= over_lim
-                and nlim <= cur[8] <= over_lim and nlim <= cur[9] <= over_lim
-                and nlim <= cur[10] <= over_lim and nlim <= cur[11] <= over_lim)):
+        if fresh and (self._over_any or self._outside_band(cur, -over_lim, over_lim, 12)):
             over = self.over_frames
             for j in range(12):
                 if (fresh >> j) & 1:
@@ -429,17 +428,15 @@ class Safety:
         x2 = self.i2t
         ilim = self.i_lim
         derated = self.derated
+        m = self._thermal_update(cur, x2, k, THERMAL_TRIP_A2, _THERMAL_RELEASE_A2)
         for j in range(12):
-            c = cur[j]
-            x = x2[j] + (c * c - x2[j]) * k
-            x2[j] = x
             jb = 1 << j
             if derated & jb:
-                if x < THERMAL_RELEASE * THERMAL_TRIP_A2:
+                if (m >> 12) & jb:
                     derated &= ~jb
-            elif x > THERMAL_TRIP_A2:
+            elif m & jb:
                 derated |= jb
-                self.latch(STATUS_THERMAL_LIMIT, j, x ** 0.5)
+                self.latch(STATUS_THERMAL_LIMIT, j, x2[j] ** 0.5)
             if derated & jb and lim > actuator.CONTINUOUS_CURRENT_A:
                 ilim[j] = actuator.CONTINUOUS_CURRENT_A
             else:
@@ -514,3 +511,31 @@ class Safety:
         n = self.fq_n
         self.fq_n = 0
         return n
+
+
+def outside_band(x, lo, hi, n):
+    """Bit mask of the ``i < n`` whose ``x[i]`` is not within ``[lo, hi]`` (NaN is
+    outside): the reference of ``pupper_kernels.outside_band``."""
+    mask = 0
+    for i in range(n):
+        if not (lo <= x[i] <= hi):
+            mask |= 1 << i
+    return mask
+
+
+def thermal_update(cur, i2t, k, trip, release):
+    """One first-order step of the 12 joints' I^2t estimate in place,
+    ``i2t += (cur^2 - i2t) k``; returns the mask of joints with ``i2t > trip`` plus the
+    mask of those with ``i2t < release`` shifted left by 12 (the reference of
+    ``pupper_kernels.thermal_update``)."""
+    above = 0
+    below = 0
+    for j in range(12):
+        c = cur[j]
+        x = i2t[j] + (c * c - i2t[j]) * k
+        i2t[j] = x
+        if x > trip:
+            above |= 1 << j
+        if x < release:
+            below |= 1 << j
+    return above | (below << 12)

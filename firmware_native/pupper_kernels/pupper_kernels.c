@@ -538,6 +538,97 @@ static mp_obj_t pk_attitude_update(size_t n_args, const mp_obj_t *args) {
 }
 static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_attitude_update_obj, 7, 7, pk_attitude_update);
 
+// ---- C610 feedback (firmware_py.c610) ----------------------------------------------
+
+static void put(const dest_t *o, size_t i, double v) {
+    if (o->d != NULL) {
+        o->d[i] = v;
+    } else if (o->f != NULL) {
+        o->f[i] = (float)v;
+    } else {
+        o->items[i] = mp_obj_new_float(v);
+    }
+}
+
+// joint_state(mask, total, rpm, ma, k_q, k_dq, k_i, zero, q, dq, current): for the joints
+// in mask, q = total k_q - zero, dq = rpm k_dq, current = ma k_i (c610.joint_state)
+static mp_obj_t pk_joint_state(size_t n_args, const mp_obj_t *args) {
+    mp_int_t mask = mp_obj_get_int(args[0]);
+    double total[NJ], rpm[NJ], ma[NJ], kq[NJ], kdq[NJ], ki[NJ], zero[NJ];
+    load(args[1], NJ, total, "total");
+    load(args[2], NJ, rpm, "rpm");
+    load(args[3], NJ, ma, "ma");
+    load(args[4], NJ, kq, "k_q");
+    load(args[5], NJ, kdq, "k_dq");
+    load(args[6], NJ, ki, "k_i");
+    load(args[7], NJ, zero, "zero");
+    dest_t q, dq, cur;
+    dest(args[8], NJ, &q, "q");
+    dest(args[9], NJ, &dq, "dq");
+    dest(args[10], NJ, &cur, "current");
+    for (size_t j = 0; j < NJ; j++) {
+        if ((mask >> j) & 1) {
+            put(&q, j, total[j] * kq[j] - zero[j]);
+            put(&dq, j, rpm[j] * kdq[j]);
+            put(&cur, j, ma[j] * ki[j]);
+        }
+    }
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_joint_state_obj, 11, 11, pk_joint_state);
+
+// ---- safety monitors (firmware_py.safety) ------------------------------------------
+
+// outside_band(x, lo, hi, n): bit mask of the i < n whose x[i] is not within [lo, hi]
+// (NaN is outside) (safety.outside_band)
+static mp_obj_t pk_outside_band(size_t n_args, const mp_obj_t *args) {
+    mp_int_t n = mp_obj_get_int(args[3]);
+    if (n < 0 || n > 30) {
+        mp_raise_msg_varg(&mp_type_ValueError, MP_ERROR_TEXT("n %d not in 0..30"), (int)n);
+    }
+    double x[30];
+    load(args[0], (size_t)n, x, "x");
+    double lo = mp_obj_get_float(args[1]);
+    double hi = mp_obj_get_float(args[2]);
+    mp_int_t mask = 0;
+    for (mp_int_t i = 0; i < n; i++) {
+        if (!(lo <= x[i] && x[i] <= hi)) {
+            mask |= (mp_int_t)1 << i;
+        }
+    }
+    return MP_OBJ_NEW_SMALL_INT(mask);
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_outside_band_obj, 4, 4, pk_outside_band);
+
+// thermal_update(cur, i2t, k, trip, release): per joint i2t += (cur^2 - i2t) k in place;
+// returns the mask of joints with i2t > trip, plus those with i2t < release shifted by 12
+// (safety.thermal_update)
+static mp_obj_t pk_thermal_update(size_t n_args, const mp_obj_t *args) {
+    double cur[NJ], x2[NJ];
+    load(args[0], NJ, cur, "cur");
+    load(args[1], NJ, x2, "i2t");
+    dest_t out;
+    dest(args[1], NJ, &out, "i2t");
+    double k = mp_obj_get_float(args[2]);
+    double trip = mp_obj_get_float(args[3]);
+    double release = mp_obj_get_float(args[4]);
+    mp_int_t above = 0, below = 0;
+    for (size_t j = 0; j < NJ; j++) {
+        double c = cur[j];
+        double x = x2[j] + (c * c - x2[j]) * k;
+        x2[j] = x;
+        if (x > trip) {
+            above |= (mp_int_t)1 << j;
+        }
+        if (x < release) {
+            below |= (mp_int_t)1 << j;
+        }
+    }
+    store(&out, NJ, x2);
+    return MP_OBJ_NEW_SMALL_INT(above | (below << NJ));
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_thermal_update_obj, 5, 5, pk_thermal_update);
+
 // ---- host frames (firmware_py.packing) ---------------------------------------------
 
 // pack_f32le_into(buf, offset, src, n): the first n floats of src as little-endian float32
@@ -623,6 +714,9 @@ static const mp_rom_map_elem_t pk_globals_table[] = {
     { MP_ROM_QSTR(MP_QSTR_all_currents), MP_ROM_PTR(&pk_all_currents_obj) },
     { MP_ROM_QSTR(MP_QSTR_command_frames_into), MP_ROM_PTR(&pk_command_frames_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_attitude_update), MP_ROM_PTR(&pk_attitude_update_obj) },
+    { MP_ROM_QSTR(MP_QSTR_joint_state), MP_ROM_PTR(&pk_joint_state_obj) },
+    { MP_ROM_QSTR(MP_QSTR_outside_band), MP_ROM_PTR(&pk_outside_band_obj) },
+    { MP_ROM_QSTR(MP_QSTR_thermal_update), MP_ROM_PTR(&pk_thermal_update_obj) },
     { MP_ROM_QSTR(MP_QSTR_pack_f32le_into), MP_ROM_PTR(&pk_pack_f32le_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_crc32_append), MP_ROM_PTR(&pk_crc32_append_obj) },
 };

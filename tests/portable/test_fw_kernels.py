@@ -8,7 +8,7 @@ import math
 import struct
 from array import array
 
-from firmware_py import actuator, c610, control, estimator, kernels, packing
+from firmware_py import actuator, c610, control, estimator, kernels, packing, safety
 
 N = 400                     # random cases per kernel
 NATIVE = kernels.native
@@ -311,3 +311,53 @@ def test_crc32_append_equals_its_reference():
         assert got == want, "case %d (n %d): %r != %r" % (case, n, got[n:], want[n:])
     assert _run(c_fn, (bytearray(7), 4))[1] == "ValueError"
     assert _run(c_fn, (bytearray(7), -1))[1] == "ValueError"
+
+
+def test_joint_state_equals_its_reference():
+    if NATIVE is None:
+        return
+    specials = (0, 1, -1, 8191, 8192, -8192, 32767, -32768, 1 << 29, -(1 << 29), 1 << 40)
+    rng = Rng(17)
+
+    def ints(n, lo, hi):
+        return [rng.pick(specials) if rng.u() < 0.2 else int(rng.uniform(lo, hi))
+                for _ in range(n)]
+
+    def args(r):
+        signs = [r.pick((1.0, -1.0)) for _ in range(12)]
+        return [int(r.u() * 4096), ints(12, -300000, 300000), ints(12, -9000, 9000),
+                ints(12, -10000, 10000), [s * c610.RAD_PER_COUNT for s in signs],
+                [s * c610.RAD_S_PER_RPM for s in signs], [s * 0.001 for s in signs],
+                r.vec(12, -4.0, 4.0, (0.0, -0.0, INF, NAN)), r.vec(12, -9.0, 9.0),
+                r.vec(12, -9.0, 9.0), r.vec(12, -9.0, 9.0)]
+    _compare("joint_state", c610.joint_state, args, (8, 9, 10))
+
+
+def test_outside_band_equals_its_reference():
+    if NATIVE is None:
+        return
+    lim = 7.5
+    specials = (lim, -lim, 7.500000000000001, -7.500000000000001, 0.0, -0.0, INF, -INF, NAN)
+    c_fn = NATIVE.outside_band
+    rng = Rng(19)
+    for case in range(N):
+        x = rng.vec(12, -9.0, 9.0, specials, 0.3)
+        if case % 2:
+            x = _d(x)
+        n = 12 if case % 3 else int(rng.u() * 13)
+        want = safety.outside_band(x, -lim, lim, n)
+        assert c_fn(x, -lim, lim, n) == want, "case %d: %r" % (case, x)
+    assert c_fn([NAN] * 12, -lim, lim, 12) == 0xFFF
+
+
+def test_thermal_update_equals_its_reference():
+    if NATIVE is None:
+        return
+    trip = safety.THERMAL_TRIP_A2
+    release = safety._THERMAL_RELEASE_A2
+
+    def args(r):
+        i2t = r.vec(12, 0.0, 1.2 * trip, (0.0, trip, release, trip * 0.9999, INF, NAN), 0.2)
+        cur = r.vec(12, -12.0, 12.0, (0.0, -0.0, 10.0, INF, NAN), 0.1)
+        return [cur, i2t, r.pick((8e-3 / safety.THERMAL_TAU_S, 0.5, 0.0)), trip, release]
+    _compare("thermal_update", safety.thermal_update, args, (1,))
