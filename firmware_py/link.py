@@ -42,12 +42,16 @@ except ImportError:
     from protocol import _mpshim as micropython
 const = micropython.const
 
-try:
-    from firmware_py._fast import stuff_into as _stuff_into
-    if _stuff_into(b"\x7e\x01", 2, bytearray(6)) != 5:
+# byte stuffing into a reused buffer: the C kernel where the image has it, else the viper
+# loop where the port has viper, else (CPython) protocol.framing.stuff
+_stuff_into = getattr(kernels.native, "stuff_into", None)
+if _stuff_into is None:
+    try:
+        from firmware_py._fast import stuff_into as _stuff_into
+        if _stuff_into(b"\x7e\x01", 2, bytearray(6)) != 5:
+            _stuff_into = None
+    except Exception:        # CPython, or a runtime without viper: portable fallback
         _stuff_into = None
-except Exception:        # CPython, or a runtime without viper: portable fallback
-    _stuff_into = None
 
 ERR_OK = const(0)
 ERR_UNKNOWN_MESSAGE = const(1)

@@ -701,6 +701,37 @@ static mp_obj_t pk_crc32_append(mp_obj_t buf_in, mp_obj_t n_in) {
 }
 static MP_DEFINE_CONST_FUN_OBJ_2(pk_crc32_append_obj, pk_crc32_append);
 
+// stuff_into(src, n, dst): RFC 1662 byte stuffing of src[0:n] into dst[1:], with a 0x7E
+// flag at dst[0] and after the data; returns the frame length (packing.stuff_into)
+static mp_obj_t pk_stuff_into(mp_obj_t src_in, mp_obj_t n_in, mp_obj_t dst_in) {
+    mp_buffer_info_t src, dst;
+    mp_get_buffer_raise(src_in, &src, MP_BUFFER_READ);
+    mp_get_buffer_raise(dst_in, &dst, MP_BUFFER_WRITE);
+    mp_int_t n = mp_obj_get_int(n_in);
+    if (n < 0 || (size_t)n > src.len || dst.len < 2 * (size_t)n + 2) {
+        mp_raise_msg_varg(&mp_type_ValueError,
+            MP_ERROR_TEXT("n %d: src holds %d bytes, dst %d (needs 2 n + 2)"), (int)n,
+            (int)src.len, (int)dst.len);
+    }
+    const uint8_t *s = src.buf;
+    uint8_t *d = dst.buf;
+    size_t j = 1;
+    d[0] = 0x7E;
+    for (mp_int_t i = 0; i < n; i++) {
+        uint8_t c = s[i];
+        if (c == 0x7E || c == 0x7D) {
+            d[j] = 0x7D;
+            d[j + 1] = c ^ 0x20;
+            j += 2;
+        } else {
+            d[j++] = c;
+        }
+    }
+    d[j] = 0x7E;
+    return MP_OBJ_NEW_SMALL_INT(j + 1);
+}
+static MP_DEFINE_CONST_FUN_OBJ_3(pk_stuff_into_obj, pk_stuff_into);
+
 // ---- the module --------------------------------------------------------------------
 
 static const mp_rom_map_elem_t pk_globals_table[] = {
@@ -719,6 +750,7 @@ static const mp_rom_map_elem_t pk_globals_table[] = {
     { MP_ROM_QSTR(MP_QSTR_thermal_update), MP_ROM_PTR(&pk_thermal_update_obj) },
     { MP_ROM_QSTR(MP_QSTR_pack_f32le_into), MP_ROM_PTR(&pk_pack_f32le_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_crc32_append), MP_ROM_PTR(&pk_crc32_append_obj) },
+    { MP_ROM_QSTR(MP_QSTR_stuff_into), MP_ROM_PTR(&pk_stuff_into_obj) },
 };
 static MP_DEFINE_CONST_DICT(pk_globals, pk_globals_table);
 

@@ -361,3 +361,30 @@ def test_thermal_update_equals_its_reference():
         cur = r.vec(12, -12.0, 12.0, (0.0, -0.0, 10.0, INF, NAN), 0.1)
         return [cur, i2t, r.pick((8e-3 / safety.THERMAL_TAU_S, 0.5, 0.0)), trip, release]
     _compare("thermal_update", safety.thermal_update, args, (1,))
+
+
+def test_stuff_into_equals_its_references():
+    """The C kernel, the portable reference and (where the port has viper) the viper loop
+    give the frame of protocol.framing (flag, stuffed bytes, flag)."""
+    if NATIVE is None:
+        return
+    from protocol import framing
+    impls = [NATIVE.stuff_into, packing.stuff_into]
+    try:
+        from firmware_py._fast import stuff_into as viper_stuff_into
+        impls.append(viper_stuff_into)
+    except Exception:
+        pass
+    rng = Rng(23)
+    for case in range(N // 4):
+        n = int(rng.u() * 300)
+        src = bytearray(rng.pick((0x7E, 0x7D, 0x5E, 0x5D, int(rng.u() * 256)))
+                        for _ in range(n + 3))
+        want = framing.FLAG_BYTES + framing.stuff(bytes(src[:n])) + framing.FLAG_BYTES
+        for fn in impls:
+            dst = bytearray(2 * n + 2)
+            m = fn(src, n, dst)
+            assert bytes(dst[:m]) == want, "case %d %r" % (case, fn)
+    for fn in (NATIVE.stuff_into, packing.stuff_into):
+        assert _run(fn, (bytearray(4), 4, bytearray(9)))[1] == "ValueError"
+        assert _run(fn, (bytearray(4), 5, bytearray(12)))[1] == "ValueError"

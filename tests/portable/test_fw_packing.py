@@ -43,3 +43,16 @@ def test_crc32_append_writes_the_crc_of_the_body():
         buf = bytearray(4)
         impl.crc32_append(buf, 0)
         assert bytes(buf) == b"\x00\x00\x00\x00"           # CRC-32 of nothing
+
+
+def test_stuff_into_makes_the_framed_bytes():
+    from protocol import framing
+    impls = [packing.stuff_into] + ([kernels.native.stuff_into] if kernels.NATIVE else [])
+    for impl in impls:
+        src = bytearray(b"\x01\x7e\x02\x7d\x7d\x5e\x7e") + bytearray(3)
+        dst = bytearray(2 * 7 + 2)
+        n = impl(src, 7, dst)
+        assert bytes(dst[:n]) == b"\x7e\x01\x7d\x5e\x02\x7d\x5d\x7d\x5d\x5e\x7d\x5e\x7e"
+        assert bytes(dst[:n]) == (framing.FLAG_BYTES + framing.stuff(bytes(src[:7]))
+                                  + framing.FLAG_BYTES)
+        assert impl(src, 0, bytearray(2)) == 2
