@@ -75,8 +75,8 @@ _ACCEPTED = (ERR_OK, "")        # on_command's answer to a valid command (no new
 # (half-widths x, y, z) is within the reach sphere, with margin: the box's corner lies at
 # sqrt(0.12^2 + 0.1^2 + 0.19^2) = 0.246 m < 0.25 m, far beyond float rounding.
 REACH_BOX_HALF_M = (0.12, 0.1, 0.19)
-_REACH_BOX_LO = []
-_REACH_BOX_HI = []
+_REACH_BOX_LO = array("d")
+_REACH_BOX_HI = array("d")
 for _o in robot.LEG_ORIGINS_M:
     for _k in range(3):
         _REACH_BOX_LO.append(_o[_k] - REACH_BOX_HALF_M[_k])
@@ -86,58 +86,34 @@ assert (REACH_BOX_HALF_M[0] ** 2 + REACH_BOX_HALF_M[1] ** 2 + REACH_BOX_HALF_M[2
         < 0.99 * FOOT_REACH_MAX_M * FOOT_REACH_MAX_M)
 
 
-def _gen_accept(name, arrays, extra, consts):
-    """A generated straight-line test ``name(*arrays, *extra) -> bool``: True only if every
-    element of every array lies within its bounds (chained comparisons, no allocation).
-    ``arrays``: (arg, lo, hi) with lo/hi expressions, ``%d`` standing for the element
-    index; ``extra``: further parameters (``x=NAME`` takes a default from ``consts``).
-    A NaN element makes it False (the exact scans then decide). Compiled with the native
-    emitter on MicroPython where available; None without ``exec``."""
-    terms = []
-    for arg, lo, hi in arrays:
-        for i in range(NJ):
-            terms.append("%s <= %s[%d] <= %s" % (lo.replace("%d", str(i)), arg, i,
-                                                 hi.replace("%d", str(i))))
-    args = [x[0] for x in arrays] + list(extra)
-    if micropython.__name__ != "micropython":
-        # CPython: one ``if`` per term (a comparison that feeds a branch is the one its
-        # interpreter specialises; inside an ``and`` chain's value half of them are not)
-        body = "".join("    if not %s:\n        return False\n" % t for t in terms)
-        src = "def %s(%s):\n%s    return True\n" % (name, ", ".join(args), body)
-    else:
-        src = "def %s(%s):\n    return (%s)\n" % (name, ", ".join(args),
-                                                   "\n            and ".join(terms))
-    decos = ("",)
-    if hasattr(micropython, "mem_info"):        # the real MicroPython (not the shim)
-        decos = ("@micropython.native\n", "")
-    for deco in decos:
-        g = {"micropython": micropython}
-        for k in consts:
-            g[k] = consts[k]
-        try:
-            exec(deco + src, g)
-            return g[name]
-        except Exception:   # no native emitter: plain bytecode; no exec at all: None
-            pass
-    return None
+# The accept tests of the motion commands: True only if every element of every array lies
+# within its bounds (kernels.outside_band: one C call per array on the images, no float
+# object; a NaN element makes it False and the exact scans then decide).
+_outside_band = kernels.outside_band
+_NEG_TAU = -TAU_CMD_MAX_NM
+_NEG_DQ = -DQ_REF_MAX_RAD_S
+_NEG_V = -V_REF_MAX_M_S
+_NEG_F = -F_FF_MAX_N
 
 
-_BOUNDS = {"_NT": -TAU_CMD_MAX_NM, "_PT": TAU_CMD_MAX_NM, "_NDQ": -DQ_REF_MAX_RAD_S,
-           "_PDQ": DQ_REF_MAX_RAD_S, "_NV": -V_REF_MAX_M_S, "_PV": V_REF_MAX_M_S,
-           "_NF": -F_FF_MAX_N, "_PF": F_FF_MAX_N, "_RL": _REACH_BOX_LO,
-           "_RH": _REACH_BOX_HI}
-# accept tests of the motion commands (bounds as default arguments: fast locals)
-_accept_torque = _gen_accept("_accept_torque", [("t", "nt", "pt")], ["nt=_NT", "pt=_PT"],
-                             _BOUNDS)
-_accept_jpd = _gen_accept(
-    "_accept_jpd", [("q", "ql[%d]", "qh[%d]"), ("dq", "ndq", "pdq"), ("kp", "0.0", "kpm"),
-                    ("kd", "0.0", "kdm"), ("ff", "nt", "pt")],
-    ["ql", "qh", "kpm", "kdm", "ndq=_NDQ", "pdq=_PDQ", "nt=_NT", "pt=_PT"], _BOUNDS)
-_accept_cart = _gen_accept(
-    "_accept_cart", [("r", "rl[%d]", "rh[%d]"), ("v", "nv", "pv"), ("f", "nf", "pf"),
-                     ("kp", "0.0", "kpm"), ("kd", "0.0", "kdm")],
-    ["kpm", "kdm", "rl=_RL", "rh=_RH", "nv=_NV", "pv=_PV", "nf=_NF", "pf=_PF"], _BOUNDS)
-del _gen_accept, _BOUNDS, _REACH_BOX_LO, _REACH_BOX_HI      # (a small heap: not needed)
+def _accept_torque(t):
+    return not _outside_band(t, _NEG_TAU, TAU_CMD_MAX_NM, NJ)
+
+
+def _accept_jpd(q, dq, kp, kd, ff, q_lo, q_hi, kp_max, kd_max):
+    return not (_outside_band(q, q_lo, q_hi, NJ)
+                or _outside_band(dq, _NEG_DQ, DQ_REF_MAX_RAD_S, NJ)
+                or _outside_band(kp, 0.0, kp_max, NJ)
+                or _outside_band(kd, 0.0, kd_max, NJ)
+                or _outside_band(ff, _NEG_TAU, TAU_CMD_MAX_NM, NJ))
+
+
+def _accept_cart(r, v, f, kp, kd, kp_max, kd_max):
+    return not (_outside_band(r, _REACH_BOX_LO, _REACH_BOX_HI, NJ)
+                or _outside_band(v, _NEG_V, V_REF_MAX_M_S, NJ)
+                or _outside_band(f, _NEG_F, F_FF_MAX_N, NJ)
+                or _outside_band(kp, 0.0, kp_max, NJ)
+                or _outside_band(kd, 0.0, kd_max, NJ))
 
 
 @micropython.native
@@ -579,8 +555,8 @@ class Core:
             return s.command_allowed()
         cfg = self.config
         mid = msg.msg_id
-        # The common case, a valid command, is accepted by one generated straight-line
-        # test (_accept_*); anything else takes the exact per-element scans, which find
+        # The common case, a valid command, is accepted by the quick bounds test
+        # (_accept_*); anything else takes the exact per-element scans, which find
         # and describe the first violation (or accept: a NaN fails the quick test but is
         # outside no bound of the scans; NaN/inf never get here, the link refuses them).
         if mid == _ID_JPD:
@@ -589,9 +565,8 @@ class Core:
             kp = msg.kp
             kd = msg.kd
             ff = msg.tau_ff
-            acc = _accept_jpd
-            if acc is None or not acc(qr, dq, kp, kd, ff, cfg.q_min, cfg.q_max, cfg.kp_max,
-                                      cfg.kd_max):
+            if not _accept_jpd(qr, dq, kp, kd, ff, cfg.q_min, cfg.q_max, cfg.kp_max,
+                               cfg.kd_max):
                 r = self._jpd_violation(msg)
                 if r is not None:
                     return r
@@ -607,8 +582,7 @@ class Core:
             return _ACCEPTED
         if mid == _ID_TORQUE:
             t = msg.tau
-            acc = _accept_torque
-            if acc is None or not acc(t):
+            if not _accept_torque(t):
                 r = _range_detail("tau", t, -TAU_CMD_MAX_NM, TAU_CMD_MAX_NM)
                 if r is not None:
                     return r
@@ -621,8 +595,7 @@ class Core:
         kp = msg.kp
         kd = msg.kd
         # (reach: every foot inside its box, REACH_BOX_HALF_M, is within reach)
-        acc = _accept_cart
-        if acc is None or not acc(rr, v, f, kp, kd, cfg.cart_kp_max, cfg.cart_kd_max):
+        if not _accept_cart(rr, v, f, kp, kd, cfg.cart_kp_max, cfg.cart_kd_max):
             r = self._cart_violation(msg)
             if r is not None:
                 return r

@@ -515,10 +515,13 @@ class Safety:
 
 def outside_band(x, lo, hi, n):
     """Bit mask of the ``i < n`` whose ``x[i]`` is not within ``[lo, hi]`` (NaN is
-    outside): the reference of ``pupper_kernels.outside_band``."""
+    outside); ``lo`` and ``hi`` are each a number or a sequence of per-element bounds. The
+    reference of ``pupper_kernels.outside_band``."""
+    lo_each = not isinstance(lo, (int, float))
+    hi_each = not isinstance(hi, (int, float))
     mask = 0
     for i in range(n):
-        if not (lo <= x[i] <= hi):
+        if not ((lo[i] if lo_each else lo) <= x[i] <= (hi[i] if hi_each else hi)):
             mask |= 1 << i
     return mask
 

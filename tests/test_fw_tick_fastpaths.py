@@ -148,7 +148,7 @@ def _within(v, lo, hi):
                          max_size=3),
        st.floats(0.0, 60.0), st.floats(0.0, 5.0))
 def test_generated_accept_tests_are_exactly_the_bounds(u, probes, kpm, kdm):
-    """``core._accept_*`` (on CPython one ``if`` per element) is True exactly when every
+    """``core._accept_*`` (``kernels.outside_band`` per array) is True exactly when every
     element lies within its bounds (False for NaN): valid commands with up to three elements
     replaced by probe values (bounds, just beyond, NaN, inf, random floats)."""
     from firmware_py import config, core, robot

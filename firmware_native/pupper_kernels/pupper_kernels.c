@@ -579,20 +579,32 @@ static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_joint_state_obj, 11, 11, pk_joint_
 
 // ---- safety monitors (firmware_py.safety) ------------------------------------------
 
+// n bounds: a number (every element) or a sequence of per-element bounds
+static void bounds(mp_obj_t o, size_t n, double *dst, const char *name) {
+    if (mp_obj_is_float(o) || mp_obj_is_int(o)) {
+        double v = mp_obj_get_float(o);
+        for (size_t i = 0; i < n; i++) {
+            dst[i] = v;
+        }
+    } else {
+        load(o, n, dst, name);
+    }
+}
+
 // outside_band(x, lo, hi, n): bit mask of the i < n whose x[i] is not within [lo, hi]
-// (NaN is outside) (safety.outside_band)
+// (NaN is outside); lo, hi: numbers or per-element sequences (safety.outside_band)
 static mp_obj_t pk_outside_band(size_t n_args, const mp_obj_t *args) {
     mp_int_t n = mp_obj_get_int(args[3]);
     if (n < 0 || n > 30) {
         mp_raise_msg_varg(&mp_type_ValueError, MP_ERROR_TEXT("n %d not in 0..30"), (int)n);
     }
-    double x[30];
+    double x[30], lo[30], hi[30];
     load(args[0], (size_t)n, x, "x");
-    double lo = mp_obj_get_float(args[1]);
-    double hi = mp_obj_get_float(args[2]);
+    bounds(args[1], (size_t)n, lo, "lo");
+    bounds(args[2], (size_t)n, hi, "hi");
     mp_int_t mask = 0;
     for (mp_int_t i = 0; i < n; i++) {
-        if (!(lo <= x[i] && x[i] <= hi)) {
+        if (!(lo[i] <= x[i] && x[i] <= hi[i])) {
             mask |= (mp_int_t)1 << i;
         }
     }

@@ -1,7 +1,8 @@
-"""Motion-command validation: the generated accept tests (``core._accept_*``) only ever let
+"""Motion-command validation: the quick accept tests (``core._accept_*``) only ever let
 through what the exact per-element scans accept, and take every valid command.
 
-``Core.on_command`` answers a valid command from one straight-line test and falls back to
+``Core.on_command`` answers a valid command from one quick bounds test per array
+(``kernels.outside_band``) and falls back to
 the exact scans (which find and describe the first violation) otherwise. Pinned here
 against a reference written from the rules (bounds, field order, NACK texts), on edge
 values (exact bounds, the next float beyond, -0.0, NaN, inf) and random commands, in both
@@ -171,8 +172,8 @@ def _check(core, mid, fields, ref, names, expect_mode):
     return want is None
 
 
-def test_the_accept_tests_are_generated_here():
-    # (exec exists on both interpreters used here: the quick path is what is measured)
+def test_the_accept_tests_exist():
+    # (the quick bounds tests, kernels.outside_band per array: what is measured)
     assert core_mod._accept_jpd is not None
     assert core_mod._accept_cart is not None
     assert core_mod._accept_torque is not None

@@ -347,7 +347,14 @@ def test_outside_band_equals_its_reference():
         n = 12 if case % 3 else int(rng.u() * 13)
         want = safety.outside_band(x, -lim, lim, n)
         assert c_fn(x, -lim, lim, n) == want, "case %d: %r" % (case, x)
+        # per-element bounds (a list, an array, mixed with a number)
+        lo = rng.vec(12, -9.0, 0.0, (-lim, 0.0, -0.0, NAN))
+        hi = _d(rng.vec(12, 0.0, 9.0, (lim, 0.0, INF)))
+        for bound_lo, bound_hi in ((lo, hi), (lo, lim), (-lim, hi)):
+            want = safety.outside_band(x, bound_lo, bound_hi, n)
+            assert c_fn(x, bound_lo, bound_hi, n) == want, "case %d: %r" % (case, x)
     assert c_fn([NAN] * 12, -lim, lim, 12) == 0xFFF
+    assert c_fn([1.0] * 12, 0, 2, 12) == 0 == safety.outside_band([1.0] * 12, 0, 2, 12)
 
 
 def test_thermal_update_equals_its_reference():
