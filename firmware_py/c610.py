@@ -197,6 +197,7 @@ class MotorArray:
         self.k_ma = [s * 1000.0 for s in self.signs]
         from firmware_py import kernels          # (kernels imports this module)
         self._joint_state = kernels.joint_state
+        self._decode_feedback = kernels.decode_feedback
 
     def feed(self, bus, can_id, data):
         """Apply one received frame; returns the joint index, or -1 if not a feedback
@@ -205,7 +206,7 @@ class MotorArray:
         before = self.unknown_frames
         one = self._one
         one[0] = (can_id, data)
-        self._decode(bus, one, 1)
+        self._decode_feedback(self, bus, one, 1)
         one[0] = None
         if self.unknown_frames != before:
             return -1
@@ -226,7 +227,7 @@ class MotorArray:
             rx[n] = fr
             n += 1
         if n:
-            self._decode(bus, rx, n)
+            self._decode_feedback(self, bus, rx, n)
         return n
 
     def apply_frames(self, bus, frames):
@@ -234,131 +235,8 @@ class MotorArray:
         optional ``recv_many(limit)`` returns them); returns their number."""
         n = len(frames)
         if n:
-            self._decode(bus, frames, n)
+            self._decode_feedback(self, bus, frames, n)
         return n
-
-    @micropython.native
-    def _decode(self, bus, frames, n):
-        """The one feedback decoder: frames[0:n] of bus ``bus`` at ``now_us`` (module doc:
-        mapping, turn prediction, stuck encoder, accounting)."""
-        base = bus * 6
-        seen = self.seen
-        last = self.last
-        tot = self.total
-        t_last = self.last_us
-        r_last = self.last_rpm
-        still = self.still_us
-        blo = self.band_lo
-        bhi = self.band_hi
-        inc = self.inconsistent_us
-        mprev = self.band_ma
-        ma_last = self.last_ma
-        now = self.now_us
-        updated = 0
-        bad = 0
-        missed = 0
-        for i in range(n):
-            fr = frames[i]
-            data = fr[1]
-            k = fr[0] - 0x201
-            if k < 0 or k >= 6 or len(data) < 6 or base + k >= 12:
-                bad += 1
-                continue
-            j = base + k
-            count = (data[0] << 8) | data[1]
-            rpm = (data[2] << 8) | data[3]
-            if rpm >= 0x8000:
-                rpm -= 0x10000
-            ma = (data[4] << 8) | data[5]
-            if ma >= 0x8000:
-                ma -= 0x10000
-            if seen[j]:
-                tl = t_last[j]
-                dt = (now - tl) & 0x3FFFFFFF
-                r0 = r_last[j]
-                c0 = last[j]
-                dp = dt if dt < 16000 else 16000                        # GAP_MAX_US
-                p = ((rpm + r0) >> 1) * dp // 7324                      # US_PER_RPM_COUNT
-                e = ((count - c0 - p + 4096) & 8191) - 4096             # nearest turn
-                total = tot[j] + p + e
-                if dt > 1500:                                           # GAP_US: a gap
-                    a = rpm if rpm >= 0 else -rpm
-                    b = r0 if r0 >= 0 else -r0
-                    if b > a:
-                        a = b
-                    if dt >= 16000 or dt * dt // 17044 + a * 1000 // 7324 + 2 >= 4096:
-                        self.lost_new |= 1 << j
-                        self.turn_lost |= 1 << j
-                        self.lost_us[j] = dt if dt < 100000000 else 100000000
-                    else:
-                        u = dt * dt // 17044 + a * 1000 // 7324 + 2
-                        if e > u or e < -u:
-                            self.turn_ambiguous += 1
-                    missed += (dt + 500) // 1000 - 1
-                elif dt < 500:
-                    missed -= 1                  # (late, not lost: see fb_missing)
-                if count == c0:
-                    c = inc[j]
-                    st = still[j]
-                    if st == tl:                         # the first frame at this count
-                        c = -2
-                    elif c == -1:
-                        g = (dt * 21) >> 10              # _STUCK_DRIFT_K
-                        blo[j] -= g                      # (the load may have drifted)
-                        bhi[j] += g
-                    if ma != mprev[j] or c == -2:
-                        mprev[j] = ma
-                        h = ma if ma >= 0 else -ma
-                        w = 300 + ((h * 569) >> 10)      # STUCK_BAND0_MA + 0.556 |i|
-                        if c == -2:
-                            blo[j] = ma - w
-                            bhi[j] = ma + w
-                            inc[j] = -1
-                            c = -1
-                        else:
-                            lo = ma - w
-                            if lo > blo[j]:
-                                blo[j] = lo
-                            hi = ma + w
-                            if hi < bhi[j]:
-                                bhi[j] = hi
-                            if c == -1 and blo[j] > bhi[j]:
-                                inc[j] = now             # no constant load fits from here
-                                c = now
-                    if c >= 0 or rpm >= 300 or rpm <= -300:
-                        s = (now - st) & 0x3FFFFFFF
-                        if s >= 10000 and (rpm >= 300 or rpm <= -300 or (
-                                c >= 0 and ((now - c) & 0x3FFFFFFF) >= 20000)):
-                            self.stuck |= 1 << j         # (STUCK_MIN_US, STUCK_RPM,
-                            self.stuck_us[j] = s         # STUCK_CONFIRM_US)
-                            self.lost_new |= 1 << j
-                            self.turn_lost |= 1 << j
-                            self.lost_us[j] = s
-                            still[j] = now       # (a new band from the next frame)
-                else:
-                    still[j] = now               # (the count changed: a new band)
-            else:
-                total = count
-                seen[j] = 1
-                still[j] = now
-            tot[j] = total
-            last[j] = count
-            t_last[j] = now
-            r_last[j] = rpm
-            ma_last[j] = ma
-            updated |= 1 << j
-        if updated:
-            self._joint_state(updated, tot, r_last, ma_last, self.k_q, self.k_dq, self.k_i,
-                              self.zero_offset, self.q, self.dq, self.current)
-        self.fresh |= updated
-        self.frames += n
-        if bad:
-            self.unknown_frames += bad
-        if bus < 2:
-            self.fb_received[bus] += n - bad
-            if missed:
-                m = self.fb_missing[bus] + missed
-                self.fb_missing[bus] = m if m > 0 else 0
 
     def rehome(self, zero_offset):
         """A new zero offset per joint (the configuration's list): joints whose offset
@@ -391,6 +269,131 @@ class MotorArray:
         hi = bytearray(8)
         command_frames_into(current_a, self.k_ma, bus, lo, hi)
         return bytes(lo), bytes(hi)
+
+
+@micropython.native
+def decode_feedback(m, bus, frames, n):
+    """The one feedback decoder: frames[0:n] (``(can_id, data)``) of bus ``bus`` into the
+    MotorArray ``m`` at ``m.now_us`` (module doc: mapping, turn prediction, stuck encoder,
+    accounting); the reference of ``pupper_kernels.decode_feedback``."""
+    base = bus * 6
+    seen = m.seen
+    last = m.last
+    tot = m.total
+    t_last = m.last_us
+    r_last = m.last_rpm
+    still = m.still_us
+    blo = m.band_lo
+    bhi = m.band_hi
+    inc = m.inconsistent_us
+    mprev = m.band_ma
+    ma_last = m.last_ma
+    now = m.now_us
+    updated = 0
+    bad = 0
+    missed = 0
+    for i in range(n):
+        fr = frames[i]
+        data = fr[1]
+        k = fr[0] - 0x201
+        if k < 0 or k >= 6 or len(data) < 6 or base + k >= 12:
+            bad += 1
+            continue
+        j = base + k
+        count = (data[0] << 8) | data[1]
+        rpm = (data[2] << 8) | data[3]
+        if rpm >= 0x8000:
+            rpm -= 0x10000
+        ma = (data[4] << 8) | data[5]
+        if ma >= 0x8000:
+            ma -= 0x10000
+        if seen[j]:
+            tl = t_last[j]
+            dt = (now - tl) & 0x3FFFFFFF
+            r0 = r_last[j]
+            c0 = last[j]
+            dp = dt if dt < 16000 else 16000                        # GAP_MAX_US
+            p = ((rpm + r0) >> 1) * dp // 7324                      # US_PER_RPM_COUNT
+            e = ((count - c0 - p + 4096) & 8191) - 4096             # nearest turn
+            total = tot[j] + p + e
+            if dt > 1500:                                           # GAP_US: a gap
+                a = rpm if rpm >= 0 else -rpm
+                b = r0 if r0 >= 0 else -r0
+                if b > a:
+                    a = b
+                if dt >= 16000 or dt * dt // 17044 + a * 1000 // 7324 + 2 >= 4096:
+                    m.lost_new |= 1 << j
+                    m.turn_lost |= 1 << j
+                    m.lost_us[j] = dt if dt < 100000000 else 100000000
+                else:
+                    u = dt * dt // 17044 + a * 1000 // 7324 + 2
+                    if e > u or e < -u:
+                        m.turn_ambiguous += 1
+                missed += (dt + 500) // 1000 - 1
+            elif dt < 500:
+                missed -= 1                  # (late, not lost: see fb_missing)
+            if count == c0:
+                c = inc[j]
+                st = still[j]
+                if st == tl:                         # the first frame at this count
+                    c = -2
+                elif c == -1:
+                    g = (dt * 21) >> 10              # _STUCK_DRIFT_K
+                    blo[j] -= g                      # (the load may have drifted)
+                    bhi[j] += g
+                if ma != mprev[j] or c == -2:
+                    mprev[j] = ma
+                    h = ma if ma >= 0 else -ma
+                    w = 300 + ((h * 569) >> 10)      # STUCK_BAND0_MA + 0.556 |i|
+                    if c == -2:
+                        blo[j] = ma - w
+                        bhi[j] = ma + w
+                        inc[j] = -1
+                        c = -1
+                    else:
+                        lo = ma - w
+                        if lo > blo[j]:
+                            blo[j] = lo
+                        hi = ma + w
+                        if hi < bhi[j]:
+                            bhi[j] = hi
+                        if c == -1 and blo[j] > bhi[j]:
+                            inc[j] = now             # no constant load fits from here
+                            c = now
+                if c >= 0 or rpm >= 300 or rpm <= -300:
+                    s = (now - st) & 0x3FFFFFFF
+                    if s >= 10000 and (rpm >= 300 or rpm <= -300 or (
+                            c >= 0 and ((now - c) & 0x3FFFFFFF) >= 20000)):
+                        m.stuck |= 1 << j         # (STUCK_MIN_US, STUCK_RPM,
+                        m.stuck_us[j] = s         # STUCK_CONFIRM_US)
+                        m.lost_new |= 1 << j
+                        m.turn_lost |= 1 << j
+                        m.lost_us[j] = s
+                        still[j] = now       # (a new band from the next frame)
+            else:
+                still[j] = now               # (the count changed: a new band)
+        else:
+            total = count
+            seen[j] = 1
+            still[j] = now
+        tot[j] = total
+        last[j] = count
+        t_last[j] = now
+        r_last[j] = rpm
+        ma_last[j] = ma
+        updated |= 1 << j
+    if updated:
+        m._joint_state(updated, tot, r_last, ma_last, m.k_q, m.k_dq, m.k_i, m.zero_offset,
+                       m.q, m.dq, m.current)
+    m.fresh |= updated
+    m.frames += n
+    if bad:
+        m.unknown_frames += bad
+    if bus < 2:
+        m.fb_received[bus] += n - bad
+        if missed:
+            t = m.fb_missing[bus] + missed
+            m.fb_missing[bus] = t if t > 0 else 0
 
 
 def joint_state(mask, total, rpm, ma, k_q, k_dq, k_i, zero, q, dq, current):

@@ -13,8 +13,8 @@ place, and return integer bit masks for the Python policy around them.
 - ``damping``, ``torque``, ``joint_pd``, ``cartesian_prepare``, ``cartesian_impedance``,
   ``limit_positions``: ``firmware_py.control``;
 - ``all_currents``: ``firmware_py.actuator``;
-- ``command_frames_into``, ``joint_state`` (feedback counts to q, dq, current):
-  ``firmware_py.c610``;
+- ``decode_feedback`` (C610 feedback frames: turn count, stuck encoder, accounting),
+  ``joint_state`` (counts to q, dq, current), ``command_frames_into``: ``firmware_py.c610``;
 - ``attitude_update``: ``firmware_py.estimator``;
 - ``outside_band``, ``thermal_update``: ``firmware_py.safety`` (over-current and I^2t
   monitors; the policy stays in Python);
@@ -43,6 +43,7 @@ limit_positions = _pick("limit_positions", control.limit_positions)
 all_currents = _pick("all_currents", actuator.all_currents)
 command_frames_into = _pick("command_frames_into", c610.command_frames_into)
 joint_state = _pick("joint_state", c610.joint_state)
+decode_feedback = _pick("decode_feedback", c610.decode_feedback)
 attitude_update = _pick("attitude_update", estimator.attitude_update)
 outside_band = _pick("outside_band", safety.outside_band)
 thermal_update = _pick("thermal_update", safety.thermal_update)

@@ -16,6 +16,7 @@
 #include "py/obj.h"
 #include "py/objarray.h"
 #include "py/runtime.h"
+#include "py/smallint.h"
 
 #if !MICROPY_PY_BUILTINS_FLOAT || MICROPY_FLOAT_IMPL != MICROPY_FLOAT_IMPL_DOUBLE
 #error "pupper_kernels needs double-precision floats (MICROPY_FLOAT_IMPL_DOUBLE)"
@@ -577,6 +578,229 @@ static mp_obj_t pk_joint_state(size_t n_args, const mp_obj_t *args) {
 }
 static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_joint_state_obj, 11, 11, pk_joint_state);
 
+// decode_feedback(m, bus, frames, n): c610.decode_feedback, the same integer arithmetic
+// (Python's floor division and arithmetic shifts on 64-bit values) on the MotorArray m's
+// lists, in place. Its int lists hold small ints; results are written back as ints.
+
+static mp_obj_t *int_list(mp_obj_t m, qstr attr, size_t n) {
+    mp_obj_t o = mp_load_attr(m, attr);
+    if (!mp_obj_is_type(o, &mp_type_list)) {
+        mp_raise_msg_varg(&mp_type_TypeError, MP_ERROR_TEXT("%q: expected a list"), attr);
+    }
+    size_t len;
+    mp_obj_t *items;
+    mp_obj_get_array(o, &len, &items);
+    if (len < n) {
+        mp_raise_msg_varg(&mp_type_ValueError, MP_ERROR_TEXT("%q: expected %d items"), attr,
+            (int)n);
+    }
+    return items;
+}
+
+static inline int64_t iv(mp_obj_t o) {
+    return mp_obj_is_small_int(o) ? MP_OBJ_SMALL_INT_VALUE(o) : (int64_t)mp_obj_get_ll(o);
+}
+
+static inline mp_obj_t ov(int64_t v) {
+    if (v >= MP_SMALL_INT_MIN && v <= MP_SMALL_INT_MAX) {
+        return MP_OBJ_NEW_SMALL_INT((mp_int_t)v);
+    }
+    return mp_obj_new_int_from_ll(v);           // (a big int, as Python's would be)
+}
+
+static inline int64_t floordiv(int64_t a, int64_t b) {         // b > 0
+    int64_t q = a / b;
+    return (a % b != 0 && a < 0) ? q - 1 : q;
+}
+
+static int64_t int_attr(mp_obj_t m, qstr attr) {
+    return iv(mp_load_attr(m, attr));
+}
+
+static void set_int_attr(mp_obj_t m, qstr attr, int64_t v) {
+    mp_store_attr(m, attr, ov(v));
+}
+
+static mp_obj_t pk_decode_feedback(size_t n_args, const mp_obj_t *args) {
+    mp_obj_t m = args[0];
+    mp_int_t bus = mp_obj_get_int(args[1]);
+    mp_int_t n = mp_obj_get_int(args[3]);
+    size_t nframes;
+    mp_obj_t *frames;
+    mp_obj_get_array(args[2], &nframes, &frames);
+    if (n < 0 || (size_t)n > nframes) {
+        mp_raise_msg_varg(&mp_type_ValueError, MP_ERROR_TEXT("n %d: %d frames"), (int)n,
+            (int)nframes);
+    }
+    mp_obj_t *seen = int_list(m, MP_QSTR_seen, NJ);
+    mp_obj_t *last = int_list(m, MP_QSTR_last, NJ);
+    mp_obj_t *tot = int_list(m, MP_QSTR_total, NJ);
+    mp_obj_t *t_last = int_list(m, MP_QSTR_last_us, NJ);
+    mp_obj_t *r_last = int_list(m, MP_QSTR_last_rpm, NJ);
+    mp_obj_t *still = int_list(m, MP_QSTR_still_us, NJ);
+    mp_obj_t *blo = int_list(m, MP_QSTR_band_lo, NJ);
+    mp_obj_t *bhi = int_list(m, MP_QSTR_band_hi, NJ);
+    mp_obj_t *inc = int_list(m, MP_QSTR_inconsistent_us, NJ);
+    mp_obj_t *mprev = int_list(m, MP_QSTR_band_ma, NJ);
+    mp_obj_t *ma_last = int_list(m, MP_QSTR_last_ma, NJ);
+    mp_obj_t *lost_us = int_list(m, MP_QSTR_lost_us, NJ);
+    mp_obj_t *stuck_us = int_list(m, MP_QSTR_stuck_us, NJ);
+    int64_t now = int_attr(m, MP_QSTR_now_us);
+    int64_t lost_new = int_attr(m, MP_QSTR_lost_new);
+    int64_t turn_lost = int_attr(m, MP_QSTR_turn_lost);
+    int64_t stuck = int_attr(m, MP_QSTR_stuck);
+    int64_t ambiguous = int_attr(m, MP_QSTR_turn_ambiguous);
+    int64_t base = (int64_t)bus * 6;
+    mp_int_t updated = 0;
+    int64_t bad = 0;
+    int64_t missed = 0;
+    for (mp_int_t i = 0; i < n; i++) {
+        size_t flen;
+        mp_obj_t *fr;
+        mp_obj_get_array(frames[i], &flen, &fr);
+        if (flen < 2) {
+            mp_raise_ValueError(MP_ERROR_TEXT("frame: expected (can_id, data)"));
+        }
+        mp_buffer_info_t data;
+        mp_get_buffer_raise(fr[1], &data, MP_BUFFER_READ);
+        const uint8_t *d = data.buf;
+        int64_t k = iv(fr[0]) - 0x201;
+        if (k < 0 || k >= 6 || data.len < 6 || base + k >= 12) {
+            bad += 1;
+            continue;
+        }
+        size_t j = (size_t)(base + k);
+        int64_t count = ((int64_t)d[0] << 8) | d[1];
+        int64_t rpm = ((int64_t)d[2] << 8) | d[3];
+        if (rpm >= 0x8000) {
+            rpm -= 0x10000;
+        }
+        int64_t ma = ((int64_t)d[4] << 8) | d[5];
+        if (ma >= 0x8000) {
+            ma -= 0x10000;
+        }
+        int64_t total;
+        if (iv(seen[j])) {
+            int64_t tl = iv(t_last[j]);
+            int64_t dt = (now - tl) & 0x3FFFFFFF;
+            int64_t r0 = iv(r_last[j]);
+            int64_t c0 = iv(last[j]);
+            int64_t dp = dt < 16000 ? dt : 16000;
+            int64_t p = floordiv(((rpm + r0) >> 1) * dp, 7324);
+            int64_t e = ((count - c0 - p + 4096) & 8191) - 4096;
+            total = iv(tot[j]) + p + e;
+            if (dt > 1500) {
+                int64_t a = rpm >= 0 ? rpm : -rpm;
+                int64_t b = r0 >= 0 ? r0 : -r0;
+                if (b > a) {
+                    a = b;
+                }
+                int64_t u = dt * dt / 17044 + a * 1000 / 7324 + 2;       // (all >= 0)
+                if (dt >= 16000 || u >= 4096) {
+                    lost_new |= (int64_t)1 << j;
+                    turn_lost |= (int64_t)1 << j;
+                    lost_us[j] = ov(dt < 100000000 ? dt : 100000000);
+                } else if (e > u || e < -u) {
+                    ambiguous += 1;
+                }
+                missed += (dt + 500) / 1000 - 1;
+            } else if (dt < 500) {
+                missed -= 1;
+            }
+            if (count == c0) {
+                int64_t c = iv(inc[j]);
+                int64_t st = iv(still[j]);
+                if (st == tl) {
+                    c = -2;
+                } else if (c == -1) {
+                    int64_t g = (dt * 21) >> 10;
+                    blo[j] = ov(iv(blo[j]) - g);
+                    bhi[j] = ov(iv(bhi[j]) + g);
+                }
+                if (ma != iv(mprev[j]) || c == -2) {
+                    mprev[j] = ov(ma);
+                    int64_t h = ma >= 0 ? ma : -ma;
+                    int64_t w = 300 + ((h * 569) >> 10);
+                    if (c == -2) {
+                        blo[j] = ov(ma - w);
+                        bhi[j] = ov(ma + w);
+                        inc[j] = ov(-1);
+                        c = -1;
+                    } else {
+                        int64_t lo = ma - w;
+                        if (lo > iv(blo[j])) {
+                            blo[j] = ov(lo);
+                        }
+                        int64_t hi = ma + w;
+                        if (hi < iv(bhi[j])) {
+                            bhi[j] = ov(hi);
+                        }
+                        if (c == -1 && iv(blo[j]) > iv(bhi[j])) {
+                            inc[j] = ov(now);
+                            c = now;
+                        }
+                    }
+                }
+                if (c >= 0 || rpm >= 300 || rpm <= -300) {
+                    int64_t sv = (now - st) & 0x3FFFFFFF;
+                    if (sv >= 10000 && (rpm >= 300 || rpm <= -300
+                                        || (c >= 0 && ((now - c) & 0x3FFFFFFF) >= 20000))) {
+                        stuck |= (int64_t)1 << j;
+                        stuck_us[j] = ov(sv);
+                        lost_new |= (int64_t)1 << j;
+                        turn_lost |= (int64_t)1 << j;
+                        lost_us[j] = ov(sv);
+                        still[j] = ov(now);
+                    }
+                }
+            } else {
+                still[j] = ov(now);
+            }
+        } else {
+            total = count;
+            seen[j] = MP_OBJ_NEW_SMALL_INT(1);
+            still[j] = ov(now);
+        }
+        tot[j] = ov(total);
+        last[j] = ov(count);
+        t_last[j] = ov(now);
+        r_last[j] = ov(rpm);
+        ma_last[j] = ov(ma);
+        updated |= (mp_int_t)1 << j;
+    }
+    set_int_attr(m, MP_QSTR_lost_new, lost_new);
+    set_int_attr(m, MP_QSTR_turn_lost, turn_lost);
+    set_int_attr(m, MP_QSTR_stuck, stuck);
+    set_int_attr(m, MP_QSTR_turn_ambiguous, ambiguous);
+    if (updated) {
+        mp_obj_t js[11] = {
+            MP_OBJ_NEW_SMALL_INT(updated), mp_load_attr(m, MP_QSTR_total),
+            mp_load_attr(m, MP_QSTR_last_rpm), mp_load_attr(m, MP_QSTR_last_ma),
+            mp_load_attr(m, MP_QSTR_k_q), mp_load_attr(m, MP_QSTR_k_dq),
+            mp_load_attr(m, MP_QSTR_k_i), mp_load_attr(m, MP_QSTR_zero_offset),
+            mp_load_attr(m, MP_QSTR_q), mp_load_attr(m, MP_QSTR_dq),
+            mp_load_attr(m, MP_QSTR_current),
+        };
+        pk_joint_state(11, js);
+    }
+    set_int_attr(m, MP_QSTR_fresh, int_attr(m, MP_QSTR_fresh) | updated);
+    set_int_attr(m, MP_QSTR_frames, int_attr(m, MP_QSTR_frames) + n);
+    if (bad) {
+        set_int_attr(m, MP_QSTR_unknown_frames, int_attr(m, MP_QSTR_unknown_frames) + bad);
+    }
+    if (bus < 2) {
+        mp_obj_t *received = int_list(m, MP_QSTR_fb_received, 2);
+        received[bus] = ov(iv(received[bus]) + n - bad);
+        if (missed) {
+            mp_obj_t *missing = int_list(m, MP_QSTR_fb_missing, 2);
+            int64_t t = iv(missing[bus]) + missed;
+            missing[bus] = ov(t > 0 ? t : 0);
+        }
+    }
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_decode_feedback_obj, 4, 4, pk_decode_feedback);
+
 // ---- safety monitors (firmware_py.safety) ------------------------------------------
 
 // n bounds: a number (every element) or a sequence of per-element bounds
@@ -758,6 +982,7 @@ static const mp_rom_map_elem_t pk_globals_table[] = {
     { MP_ROM_QSTR(MP_QSTR_command_frames_into), MP_ROM_PTR(&pk_command_frames_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_attitude_update), MP_ROM_PTR(&pk_attitude_update_obj) },
     { MP_ROM_QSTR(MP_QSTR_joint_state), MP_ROM_PTR(&pk_joint_state_obj) },
+    { MP_ROM_QSTR(MP_QSTR_decode_feedback), MP_ROM_PTR(&pk_decode_feedback_obj) },
     { MP_ROM_QSTR(MP_QSTR_outside_band), MP_ROM_PTR(&pk_outside_band_obj) },
     { MP_ROM_QSTR(MP_QSTR_thermal_update), MP_ROM_PTR(&pk_thermal_update_obj) },
     { MP_ROM_QSTR(MP_QSTR_pack_f32le_into), MP_ROM_PTR(&pk_pack_f32le_into_obj) },

@@ -395,3 +395,84 @@ def test_stuff_into_equals_its_references():
     for fn in (NATIVE.stuff_into, packing.stuff_into):
         assert _run(fn, (bytearray(4), 4, bytearray(9)))[1] == "ValueError"
         assert _run(fn, (bytearray(4), 5, bytearray(12)))[1] == "ValueError"
+
+
+_MOTOR_LISTS = ("seen", "last", "total", "last_us", "last_rpm", "still_us", "band_lo",
+                "band_hi", "inconsistent_us", "band_ma", "last_ma", "lost_us", "stuck_us",
+                "fb_received", "fb_missing")
+_MOTOR_INTS = ("lost_new", "turn_lost", "stuck", "turn_ambiguous", "frames", "unknown_frames",
+               "fresh", "now_us")
+
+
+def _same_motors(a, b, what):
+    for name in _MOTOR_LISTS:
+        assert list(getattr(a, name)) == list(getattr(b, name)), "%s: %s %r != %r" % (
+            what, name, list(getattr(a, name)), list(getattr(b, name)))
+    for name in _MOTOR_INTS:
+        assert getattr(a, name) == getattr(b, name), "%s: %s %r != %r" % (
+            what, name, getattr(a, name), getattr(b, name))
+    for name in ("q", "dq", "current"):
+        _same(getattr(a, name), getattr(b, name), "%s: %s" % (what, name))
+
+
+def test_decode_feedback_equals_its_reference():
+    """Random feedback streams on both buses (moving and standing rotors, current ramps,
+    speed readings past the stuck threshold, gaps up to 20 ms, late and doubled frames,
+    unknown ids, short frames, the clock wrapping at 2^30): the C decoder and the
+    reference leave every counter, band, mask and float of the MotorArray equal."""
+    if NATIVE is None:
+        return
+    ref = c610.MotorArray()
+    ref._decode_feedback = c610.decode_feedback
+    ref._joint_state = c610.joint_state
+    nat = c610.MotorArray()
+    assert nat._decode_feedback is NATIVE.decode_feedback
+    rng = Rng(29)
+    zero = rng.vec(12, -1.0, 1.0)
+    for arr in (ref, nat):
+        arr.rehome(list(zero))
+    counts = [int(rng.u() * 8192) for _ in range(12)]
+    rpms = [0] * 12
+    mas = [int(rng.uniform(-3000, 3000)) for _ in range(12)]
+    modes = [0] * 12
+    now = (1 << 30) - 40000                 # wraps after about 40 steps
+    for step in range(700):
+        r = rng.u()
+        now += 1000 if r < 0.8 else rng.pick((0, 300, 1600, 3000, 5000, 9000, 20000))
+        now &= 0x3FFFFFFF
+        for arr in (ref, nat):
+            arr.now_us = now
+        for bus in (0, 1):
+            frames = []
+            for k in range(6):
+                j = 6 * bus + k
+                if rng.u() < 0.05:
+                    modes[j] = int(rng.u() * 3)     # 0 moving, 1 standing, 2 standing + fast rpm
+                if rng.u() < 0.08:
+                    continue                         # a lost frame
+                if modes[j] == 0:
+                    rpms[j] = int(rng.uniform(-9000, 9000)) if rng.u() < 0.2 else rpms[j]
+                    counts[j] = (counts[j] + rpms[j] // 7 + int(rng.uniform(-50, 50))) % 8192
+                else:
+                    rpms[j] = rng.pick((0, 5, -5, 299, -299)) if modes[j] == 1 else \
+                        rng.pick((300, -300, 1200))
+                mas[j] += int(rng.uniform(-60, 60)) if rng.u() < 0.7 else \
+                    int(rng.uniform(-2500, 2500))
+                mas[j] = max(-32768, min(32767, mas[j]))
+                frames.append((0x201 + k, c610.pack_feedback(counts[j], rpms[j], mas[j])))
+                if rng.u() < 0.03:                   # the same motor twice in one tick
+                    frames.append((0x201 + k, c610.pack_feedback(counts[j], rpms[j], mas[j])))
+            if rng.u() < 0.05:
+                frames.append((0x207, bytes(8)))     # not a motor of ours
+            if rng.u() < 0.03:
+                frames.append((0x203, b"\x01\x02\x03"))   # too short
+            for arr in (ref, nat):
+                arr.apply_frames(bus, list(frames))
+            _same_motors(nat, ref, "step %d bus %d" % (step, bus))
+        if step % 50 == 49:
+            for arr in (ref, nat):
+                arr.lost_new = 0
+                arr.stuck = 0
+                arr.take_fresh()
+    assert ref.turn_lost and ref.stuck_us != [0] * 12 and ref.fb_missing[0] > 0
+    assert ref.turn_ambiguous >= 0 and ref.unknown_frames > 0
