@@ -155,6 +155,8 @@ class MotorArray:
     ``rehome``), ``lost_new`` / ``stuck`` masks of new events for the safety monitor (which
     clears them), ``lost_us`` / ``stuck_us`` per joint the gap or frozen time that tripped,
     ``turn_ambiguous`` ambiguous turn choices, ``fb_received`` / ``fb_missing`` per bus.
+    The per-joint lists and arrays are fixed objects (updated in place; the C decoder
+    keeps them in ``_decode_lists``).
     """
 
     def __init__(self, zero_offset=None, signs=robot.DIRECTION_SIGNS):
@@ -198,6 +200,12 @@ class MotorArray:
         from firmware_py import kernels          # (kernels imports this module)
         self._joint_state = kernels.joint_state
         self._decode_feedback = kernels.decode_feedback
+        # the per-joint sequences the C decoder works on (fixed objects; the zero offset,
+        # replaced by rehome, and the per-bus counters are read by name)
+        self._decode_lists = (self.seen, self.last, self.total, self.last_us, self.last_rpm,
+                              self.still_us, self.band_lo, self.band_hi, self.inconsistent_us,
+                              self.band_ma, self.last_ma, self.lost_us, self.stuck_us,
+                              self.k_q, self.k_dq, self.k_i, self.q, self.dq, self.current)
 
     def feed(self, bus, can_id, data):
         """Apply one received frame; returns the joint index, or -1 if not a feedback

@@ -580,19 +580,18 @@ static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_joint_state_obj, 11, 11, pk_joint_
 
 // decode_feedback(m, bus, frames, n): c610.decode_feedback, the same integer arithmetic
 // (Python's floor division and arithmetic shifts on 64-bit values) on the MotorArray m's
-// lists, in place. Its int lists hold small ints; results are written back as ints.
+// lists (m._decode_lists: the 13 per-joint int lists, k_q, k_dq, k_i, q, dq, current), in
+// place; results are written back as ints (small ints where they fit, as Python's).
 
-static mp_obj_t *int_list(mp_obj_t m, qstr attr, size_t n) {
-    mp_obj_t o = mp_load_attr(m, attr);
-    if (!mp_obj_is_type(o, &mp_type_list)) {
-        mp_raise_msg_varg(&mp_type_TypeError, MP_ERROR_TEXT("%q: expected a list"), attr);
+static mp_obj_t *int_list(mp_obj_t o, size_t n, const char *name) {
+    size_t len = 0;
+    mp_obj_t *items = NULL;
+    if (mp_obj_is_type(o, &mp_type_list)) {
+        mp_obj_get_array(o, &len, &items);
     }
-    size_t len;
-    mp_obj_t *items;
-    mp_obj_get_array(o, &len, &items);
     if (len < n) {
-        mp_raise_msg_varg(&mp_type_ValueError, MP_ERROR_TEXT("%q: expected %d items"), attr,
-            (int)n);
+        mp_raise_msg_varg(&mp_type_TypeError, MP_ERROR_TEXT("%s: expected a list of %d ints"),
+            name, (int)n);
     }
     return items;
 }
@@ -632,24 +631,33 @@ static mp_obj_t pk_decode_feedback(size_t n_args, const mp_obj_t *args) {
         mp_raise_msg_varg(&mp_type_ValueError, MP_ERROR_TEXT("n %d: %d frames"), (int)n,
             (int)nframes);
     }
-    mp_obj_t *seen = int_list(m, MP_QSTR_seen, NJ);
-    mp_obj_t *last = int_list(m, MP_QSTR_last, NJ);
-    mp_obj_t *tot = int_list(m, MP_QSTR_total, NJ);
-    mp_obj_t *t_last = int_list(m, MP_QSTR_last_us, NJ);
-    mp_obj_t *r_last = int_list(m, MP_QSTR_last_rpm, NJ);
-    mp_obj_t *still = int_list(m, MP_QSTR_still_us, NJ);
-    mp_obj_t *blo = int_list(m, MP_QSTR_band_lo, NJ);
-    mp_obj_t *bhi = int_list(m, MP_QSTR_band_hi, NJ);
-    mp_obj_t *inc = int_list(m, MP_QSTR_inconsistent_us, NJ);
-    mp_obj_t *mprev = int_list(m, MP_QSTR_band_ma, NJ);
-    mp_obj_t *ma_last = int_list(m, MP_QSTR_last_ma, NJ);
-    mp_obj_t *lost_us = int_list(m, MP_QSTR_lost_us, NJ);
-    mp_obj_t *stuck_us = int_list(m, MP_QSTR_stuck_us, NJ);
+    // the MotorArray's per-joint lists, fixed at its construction (``_decode_lists``)
+    size_t nl;
+    mp_obj_t *lists;
+    mp_obj_get_array(mp_load_attr(m, MP_QSTR__decode_lists), &nl, &lists);
+    if (nl != 19) {
+        mp_raise_ValueError(MP_ERROR_TEXT("_decode_lists: expected 19 sequences"));
+    }
+    mp_obj_t *seen = int_list(lists[0], NJ, "seen");
+    mp_obj_t *last = int_list(lists[1], NJ, "last");
+    mp_obj_t *tot = int_list(lists[2], NJ, "total");
+    mp_obj_t *t_last = int_list(lists[3], NJ, "last_us");
+    mp_obj_t *r_last = int_list(lists[4], NJ, "last_rpm");
+    mp_obj_t *still = int_list(lists[5], NJ, "still_us");
+    mp_obj_t *blo = int_list(lists[6], NJ, "band_lo");
+    mp_obj_t *bhi = int_list(lists[7], NJ, "band_hi");
+    mp_obj_t *inc = int_list(lists[8], NJ, "inconsistent_us");
+    mp_obj_t *mprev = int_list(lists[9], NJ, "band_ma");
+    mp_obj_t *ma_last = int_list(lists[10], NJ, "last_ma");
+    mp_obj_t *lost_us = int_list(lists[11], NJ, "lost_us");
+    mp_obj_t *stuck_us = int_list(lists[12], NJ, "stuck_us");
     int64_t now = int_attr(m, MP_QSTR_now_us);
     int64_t lost_new = int_attr(m, MP_QSTR_lost_new);
     int64_t turn_lost = int_attr(m, MP_QSTR_turn_lost);
     int64_t stuck = int_attr(m, MP_QSTR_stuck);
     int64_t ambiguous = int_attr(m, MP_QSTR_turn_ambiguous);
+    const int64_t lost_new0 = lost_new, turn_lost0 = turn_lost, stuck0 = stuck;
+    const int64_t ambiguous0 = ambiguous;
     int64_t base = (int64_t)bus * 6;
     mp_int_t updated = 0;
     int64_t bad = 0;
@@ -768,18 +776,24 @@ static mp_obj_t pk_decode_feedback(size_t n_args, const mp_obj_t *args) {
         ma_last[j] = ov(ma);
         updated |= (mp_int_t)1 << j;
     }
-    set_int_attr(m, MP_QSTR_lost_new, lost_new);
-    set_int_attr(m, MP_QSTR_turn_lost, turn_lost);
-    set_int_attr(m, MP_QSTR_stuck, stuck);
-    set_int_attr(m, MP_QSTR_turn_ambiguous, ambiguous);
+    // (the four event fields change rarely: stored only then)
+    if (lost_new != lost_new0) {
+        set_int_attr(m, MP_QSTR_lost_new, lost_new);
+    }
+    if (turn_lost != turn_lost0) {
+        set_int_attr(m, MP_QSTR_turn_lost, turn_lost);
+    }
+    if (stuck != stuck0) {
+        set_int_attr(m, MP_QSTR_stuck, stuck);
+    }
+    if (ambiguous != ambiguous0) {
+        set_int_attr(m, MP_QSTR_turn_ambiguous, ambiguous);
+    }
     if (updated) {
         mp_obj_t js[11] = {
-            MP_OBJ_NEW_SMALL_INT(updated), mp_load_attr(m, MP_QSTR_total),
-            mp_load_attr(m, MP_QSTR_last_rpm), mp_load_attr(m, MP_QSTR_last_ma),
-            mp_load_attr(m, MP_QSTR_k_q), mp_load_attr(m, MP_QSTR_k_dq),
-            mp_load_attr(m, MP_QSTR_k_i), mp_load_attr(m, MP_QSTR_zero_offset),
-            mp_load_attr(m, MP_QSTR_q), mp_load_attr(m, MP_QSTR_dq),
-            mp_load_attr(m, MP_QSTR_current),
+            MP_OBJ_NEW_SMALL_INT(updated), lists[2], lists[4], lists[10], lists[13],
+            lists[14], lists[15], mp_load_attr(m, MP_QSTR_zero_offset), lists[16], lists[17],
+            lists[18],
         };
         pk_joint_state(11, js);
     }
@@ -789,10 +803,12 @@ static mp_obj_t pk_decode_feedback(size_t n_args, const mp_obj_t *args) {
         set_int_attr(m, MP_QSTR_unknown_frames, int_attr(m, MP_QSTR_unknown_frames) + bad);
     }
     if (bus < 2) {
-        mp_obj_t *received = int_list(m, MP_QSTR_fb_received, 2);
+        mp_obj_t *received = int_list(mp_load_attr(m, MP_QSTR_fb_received), 2,
+            "fb_received");
         received[bus] = ov(iv(received[bus]) + n - bad);
         if (missed) {
-            mp_obj_t *missing = int_list(m, MP_QSTR_fb_missing, 2);
+            mp_obj_t *missing = int_list(mp_load_attr(m, MP_QSTR_fb_missing), 2,
+                "fb_missing");
             int64_t t = iv(missing[bus]) + missed;
             missing[bus] = ov(t > 0 ? t : 0);
         }

@@ -476,3 +476,37 @@ def test_decode_feedback_equals_its_reference():
                 arr.take_fresh()
     assert ref.turn_lost and ref.stuck_us != [0] * 12 and ref.fb_missing[0] > 0
     assert ref.turn_ambiguous >= 0 and ref.unknown_frames > 0
+
+
+def test_decode_feedback_turn_prediction_edges_equal_the_reference():
+    """Two frames per joint, the second after a gap, with the count placed at the edges of
+    the turn prediction: the predicted displacement p (floored, negative speeds included)
+    plus or minus the bound u and one count either side, and half a turn away. The C
+    decoder and the reference agree on every unwrapped count and ambiguity."""
+    if NATIVE is None:
+        return
+    rng = Rng(31)
+    for case in range(N // 2):
+        ref = c610.MotorArray()
+        ref._decode_feedback = c610.decode_feedback
+        ref._joint_state = c610.joint_state
+        nat = c610.MotorArray()
+        t0 = int(rng.u() * (1 << 30))
+        dt = rng.pick((1501, 1600, 2500, 4000, 6000, 8000, 12000, 15999, 16000))
+        frames0 = []
+        frames1 = []
+        for k in range(6):
+            r0 = int(rng.uniform(-9000, 9000))
+            rpm = r0 + int(rng.uniform(-400, 400))
+            c0 = int(rng.u() * 8192)
+            p = ((rpm + r0) >> 1) * min(dt, 16000) // 7324
+            u = dt * dt // 17044 + max(abs(rpm), abs(r0)) * 1000 // 7324 + 2
+            d = rng.pick((u - 1, u, u + 1, -u - 1, -u, -u + 1, 4095, 4096, -4096, -4097, 0))
+            frames0.append((0x201 + k, c610.pack_feedback(c0, r0, 0)))
+            frames1.append((0x201 + k, c610.pack_feedback((c0 + p + d) % 8192, rpm, 0)))
+        for arr in (ref, nat):
+            arr.now_us = t0
+            arr.apply_frames(0, frames0)
+            arr.now_us = (t0 + dt) & 0x3FFFFFFF
+            arr.apply_frames(0, frames1)
+        _same_motors(nat, ref, "case %d" % case)
