@@ -126,7 +126,7 @@ class TelemetryWriter:
     (a ``*args`` array, a 300-byte ``bytes``) scan far for a free run, so this writer
     packs the fields with explicit arguments into a reused buffer, stuffs it into a
     second reused buffer and returns a memoryview of the frame (valid until the next
-    call; host streams copy what they are given). Same bytes as
+    call, reused while the frame length repeats; host streams copy what they are given). Same bytes as
     ``wire.encode_values``. ``FAST`` is False if the schema's TELEMETRY layout is not the
     one this writer knows (then ``Link`` uses ``FrameWriter``)."""
 
@@ -140,6 +140,8 @@ class TelemetryWriter:
         self.body = memoryview(self.raw)[0:n]
         self.out = bytearray(2 * (n + framing.CRC_SIZE) + 2)
         self.out_mv = memoryview(self.out)
+        self._view = self.out_mv[0:0]
+        self._view_len = 0
         self.id = c.id
         # offsets in the frame body (after msg_id u8 + seq u16)
         self.o_q = 3 + 15
@@ -164,7 +166,11 @@ class TelemetryWriter:
         n = self.n
         _crc32_append(raw, n)
         if _stuff_into is not None:
-            return self.out_mv[0:_stuff_into(raw, n + 4, self.out)]
+            m = _stuff_into(raw, n + 4, self.out)
+            if m != self._view_len:              # (a frame of the same length: same view)
+                self._view_len = m
+                self._view = self.out_mv[0:m]
+            return self._view
         return framing.FLAG_BYTES + framing.stuff(bytes(raw)) + framing.FLAG_BYTES
 
 

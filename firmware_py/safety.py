@@ -142,6 +142,9 @@ class Safety:
         self.missing = 0                  # bit mask: feedback older than the timeout
         self.joint_masks = [0] * 16       # per fault bit index: joints reported
         self.i2t = array("d", [0.0] * NJ)  # A^2
+        self._over_for = None             # the current limit _over_lim / _over_neg are of
+        self._over_lim = 0.0
+        self._over_neg = 0.0
         from firmware_py import kernels   # (kernels imports this module)
         self._outside_band = kernels.outside_band
         self._thermal_update = kernels.thermal_update
@@ -332,12 +335,17 @@ class Safety:
             self._can_loss(motors)
         # over-current on fresh measurements
         lim = cfg.current_limit_a
-        over_lim = lim + OVERCURRENT_MARGIN_A
+        if lim is not self._over_for:           # (the bounds' floats made once per limit)
+            self._over_for = lim
+            self._over_lim = lim + OVERCURRENT_MARGIN_A
+            self._over_neg = -self._over_lim
+        over_lim = self._over_lim
         cur = motors.current
         # (no count running and every current within the band: every count stays 0. A NaN
         # fails the test and takes the loop, which leaves its count at 0. One straight-line
         # test: cheaper than max() and min() in both interpreters.)
-        if fresh and (self._over_any or self._outside_band(cur, -over_lim, over_lim, 12)):
+        if fresh and (self._over_any
+                      or self._outside_band(cur, self._over_neg, over_lim, 12)):
             over = self.over_frames
             for j in range(12):
                 if (fresh >> j) & 1:
