@@ -126,9 +126,10 @@ class TelemetryWriter:
     (a ``*args`` array, a 300-byte ``bytes``) scan far for a free run, so this writer
     packs the fields with explicit arguments into a reused buffer, stuffs it into a
     second reused buffer and returns a memoryview of the frame (valid until the next
-    call, reused while the frame length repeats; host streams copy what they are given). Same bytes as
-    ``wire.encode_values``. ``FAST`` is False if the schema's TELEMETRY layout is not the
-    one this writer knows (then ``Link`` uses ``FrameWriter``)."""
+    call, reused while the frame length repeats; host streams copy what they are
+    given). Same bytes as ``wire.encode_values``. ``FAST`` is False if the schema's
+    TELEMETRY layout is not the one this writer knows (then ``Link`` uses
+    ``FrameWriter``)."""
 
     FAST = _C_TELEMETRY.fmt == _TELEMETRY_FMT
 

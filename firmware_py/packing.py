@@ -1,6 +1,7 @@
 """Host-frame packing kernels: the Python references of ``pupper_kernels.pack_f32le_into``,
-``pupper_kernels.crc32_append`` and ``pupper_kernels.stuff_into`` (``firmware_py.kernels`` picks the C form where the
-image has it; ``tests/portable/test_fw_kernels.py`` pins the two to each other)."""
+``pupper_kernels.crc32_append`` and ``pupper_kernels.stuff_into`` (``firmware_py.kernels``
+picks the C form where the image has it; ``tests/portable/test_fw_kernels.py`` pins the
+two to each other)."""
 import binascii
 import struct
 
