@@ -119,6 +119,7 @@ def _timed_pass(core, plant, host, cmds, every, ticks, now, idle_gc, reserve, ti
     """``ticks`` timed ticks; with ``idle_gc`` the collector runs between ticks (untimed)
     whenever less than ``reserve`` bytes are free, as ``firmware_py.main.run`` does."""
     collections = 0
+    backwards = 0
     saturated = 0
     scale = core._scale
     gc.collect()
@@ -129,6 +130,9 @@ def _timed_pass(core, plant, host, cmds, every, ticks, now, idle_gc, reserve, ti
             t0 = _ticks()
             core.tick(now)
             d = _diff(_ticks(), t0)
+            if d < 0:        # the qemu board's ticks_us read backwards (a timer read race)
+                backwards += 1
+                d = 0
             times[i] = d if d < 65535 else 65535
         else:
             t0 = time.perf_counter_ns()
@@ -149,7 +153,7 @@ def _timed_pass(core, plant, host, cmds, every, ticks, now, idle_gc, reserve, ti
         p99 = vals[min(ticks - 1, (99 * ticks) // 100)] / 1000.0
         mx = vals[-1] / 1000.0
     return now, {"median_us": med, "p99_us": p99, "max_us": mx, "idle_collections": collections,
-                 "saturated_tick_fraction": saturated / ticks}
+                 "saturated_tick_fraction": saturated / ticks, "clock_backwards": backwards}
 
 
 def run(ticks=3000, scenario="cart"):

@@ -184,6 +184,9 @@ def qemu_scenario(image_dir, ticks, scenario):
            "auto_gc_tick_insns_p99": int(r["auto_gc_p99_us"] * 1000),
            "auto_gc_tick_insns_max": int(r["auto_gc_max_us"] * 1000),
            "saturated_tick_fraction": r["saturated_tick_fraction"],
+           # ticks whose clock read went backwards (counted as 0; they were stored
+           # modulo 2^16 as a 65 ms tick before)
+           "clock_backwards_ticks": r.get("clock_backwards", 0),
            "mode_ok": r["mode_ok"]}
     for key in ("median", "p99"):
         mid, lo, hi = teensy41_us(res["tick_insns_" + key])
