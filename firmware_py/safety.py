@@ -476,44 +476,6 @@ class Safety:
         if self.armed and self.tx_fail_us > self.config.feedback_timeout_ms * 1000:
             self.disarm()
 
-    @micropython.native
-    def limit_positions(self, q, dq, tau):
-        """Position limits in the active modes: beyond a limit the outward torque is
-        removed and a restoring spring-damper added; latches POSITION_LIMIT per joint."""
-        cfg = self.config
-        qmin = cfg.q_min
-        qmax = cfg.q_max
-        for j in range(12):
-            x = q[j]
-            hi = qmax[j]
-            if x > hi:
-                t = tau[j]
-                if t > 0.0:
-                    t = 0.0
-                v = dq[j]
-                if v < 0.0:
-                    v = 0.0
-                tau[j] = t - LIMIT_STIFFNESS_NM_PER_RAD * (x - hi) - LIMIT_DAMPING_NM_S_PER_RAD * v
-                self.latch(STATUS_POSITION_LIMIT, j, x)
-            else:
-                lo = qmin[j]
-                if x < lo:
-                    t = tau[j]
-                    if t < 0.0:
-                        t = 0.0
-                    v = dq[j]
-                    if v > 0.0:
-                        v = 0.0
-                    tau[j] = t + LIMIT_STIFFNESS_NM_PER_RAD * (lo - x) - LIMIT_DAMPING_NM_S_PER_RAD * v
-                    self.latch(STATUS_POSITION_LIMIT, j, x)
-
-    # CPython (the shim stands in for ``micropython``): a straight-line in-limits test in
-    # front of the loop (``firmware_py._cpython``, which MicroPython never compiles).
-    if micropython.__name__ != "micropython":
-        from firmware_py._cpython import limit_positions as _limit_positions_pretest
-        _limit_positions_loop = limit_positions
-        limit_positions = _limit_positions_pretest
-
     def take_faults(self):
         """Number of queued FAULT reports (read fq_* [0:n]); the queue is then empty."""
         n = self.fq_n

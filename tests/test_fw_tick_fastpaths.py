@@ -2,9 +2,8 @@
 reference ``leg_currents`` (``current_for_torque`` + ``torque_scale_for_limit``) bit for
 bit, with inputs concentrated where the paths branch: zero and signed-zero torques, speeds
 at and inside the sign band, limits low enough that friction compensation alone exceeds
-them. The command frames equal their loop form; every remaining CPython form of a tick
-path (``firmware_py._cpython``: position limits; the batch feedback decode; the generated
-accept tests) equals its portable form."""
+them. The command frames equal their loop form; the batch feedback decode equals the
+one-frame path; the accept tests are exactly their bounds."""
 import struct
 
 from hypothesis import given, settings
@@ -96,41 +95,6 @@ def test_apply_frames_equals_drain(bus, batches, offsets):
                 m.unknown_frames, m.turn_lost, m.stuck, m.turn_ambiguous, m.fb_received,
                 m.fb_missing) for m in ms]
         assert st0[0] == st0[1]
-
-
-_q = st.one_of(st.floats(-3.0, 3.0), st.floats(allow_nan=True),
-               st.sampled_from([0.0, -0.0, -1.5, 1.5]))
-_arr12 = st.lists(_q, min_size=12, max_size=12)
-
-
-@settings(max_examples=300)
-@given(q=_arr12, dq=_arr12, tau=_arr12,
-       lims=st.lists(st.tuples(st.floats(-2.0, 0.5), st.floats(-0.5, 2.0)), min_size=12,
-                     max_size=12),
-       inside=st.booleans())
-def test_limit_positions_pretest_equals_the_loop(q, dq, tau, lims, inside):
-    """CPython's limit_positions (a straight-line in-limits test, then the loop) changes the
-    torques and latches POSITION_LIMIT faults exactly as the loop alone."""
-    from firmware_py import config, safety
-    if inside:                       # mostly inside: the common case, and at the bounds
-        q = [min(max(x, lo), hi) if x == x else x for x, (lo, hi) in zip(q, lims)]
-    out = []
-    for fn in (safety.Safety.limit_positions, safety.Safety._limit_positions_loop):
-        s = safety.Safety(config.Config())
-        s.config.q_min = [lo for lo, _ in lims]
-        s.config.q_max = [hi for _, hi in lims]
-        t = list(tau)
-        fn(s, q, dq, t)
-        fn(s, q, dq, t)              # a second call: faults already reported
-        out.append((_bits(t), s.status, s.fq_n, s.fq_joint[:s.fq_n],
-                    _bits(s.fq_value[:s.fq_n]), list(s.joint_masks)))
-    assert out[0] == out[1]
-
-
-def test_cpython_uses_the_written_out_control_paths():
-    from firmware_py import safety
-    assert safety.Safety.limit_positions is not safety.Safety._limit_positions_loop
-
 
 
 _inside = st.lists(st.lists(st.floats(0.0, 1.0), min_size=12, max_size=12), min_size=5,

@@ -167,7 +167,6 @@ def test_frozen_selection_is_the_slot_image_selection():
     paths = set(rel for rel, _, _ in teensy)
     firmware = set(p for p in paths if p.startswith(("firmware_py/", "protocol/")))
     assert firmware == _expected_firmware_files()
-    assert "firmware_py/_cpython.py" not in paths
     assert "firmware_py/boards/micropython_teensy41.py" in paths
     assert paths - firmware == {"main.py"}                 # the frozen boot, nothing else
     qemu = set(rel for rel, _, _ in mpbuild.frozen_files("qemu-m7-image", ROOT))
