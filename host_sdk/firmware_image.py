@@ -343,15 +343,16 @@ def _has_function(src_path, func):
     return any(isinstance(n, ast.FunctionDef) and n.name == func for n in tree.body)
 
 
-def _check_output(out_dir):
-    """Refuse an output path that is neither absent, empty, nor a previous image."""
+def check_output_dir(out_dir, marker=MANIFEST_NAME, what="a Pupper image", error=BuildError):
+    """Refuse an output path that is neither absent, empty, nor a previous image (a
+    directory holding ``marker``); ``error`` is the exception class raised."""
     if os.path.lexists(out_dir):
         if not os.path.isdir(out_dir) or os.path.islink(out_dir):
-            raise BuildError("output %s exists and is not a directory" % out_dir)
+            raise error("output %s exists and is not a directory" % out_dir)
         entries = os.listdir(out_dir)
-        if entries and MANIFEST_NAME not in entries:
-            raise BuildError("output directory %s is not empty and is not a Pupper image; "
-                             "refusing to overwrite it (choose another -o)" % out_dir)
+        if entries and marker not in entries:
+            raise error("output directory %s is not empty and is not %s; refusing to "
+                        "overwrite it (choose another -o)" % (out_dir, what))
 
 
 def _install_output(staging, out_dir):
@@ -407,7 +408,7 @@ def build_image(out_dir, target="micropython-teensy4", source_root=None, entry=D
     compiler_version = mpy_cross_version(compiler)
 
     out_dir = os.path.abspath(out_dir)
-    _check_output(out_dir)
+    check_output_dir(out_dir)
     parent = os.path.dirname(out_dir)
     os.makedirs(parent, exist_ok=True)
     staging = tempfile.mkdtemp(prefix=".pupper-image-", dir=parent)

@@ -532,7 +532,8 @@ def build(target, micropython, out_dir=None, source_root=None, allow_commit=None
     root = os.path.abspath(source_root or firmware_image.repo_root())
     out_dir = os.path.abspath(out_dir or os.path.join("build", "firmware", target))
     cache_dir = os.path.abspath(cache_dir or default_cache_dir())
-    _check_output(out_dir)
+    firmware_image.check_output_dir(out_dir, BUILD_INFO_NAME, "a MicroPython image",
+                                    MicroPythonBuildError)
     toolchain = toolchain_version()
     source = open_source(micropython, cache_dir)
     check_commit(source, allow_commit)
@@ -630,17 +631,6 @@ def _parent(path):
     parent = os.path.dirname(path)
     os.makedirs(parent, exist_ok=True)
     return parent
-
-
-def _check_output(out_dir):
-    if os.path.lexists(out_dir):
-        if not os.path.isdir(out_dir) or os.path.islink(out_dir):
-            raise MicroPythonBuildError("output %s exists and is not a directory" % out_dir)
-        entries = os.listdir(out_dir)
-        if entries and BUILD_INFO_NAME not in entries:
-            raise MicroPythonBuildError("output directory %s is not empty and is not a "
-                                        "MicroPython image; refusing to overwrite it (choose "
-                                        "another -o)" % out_dir)
 
 
 def load_build_info(out_dir):
