@@ -496,7 +496,7 @@ class Pupper:
                         "telemetry_dropped": 0, "seq_resets": 0, "acks": 0, "nacks": 0,
                         "faults": 0, "timeouts": 0, "unsolicited": 0, "reconnects": 0,
                         "stream_overflow": 0, "callback_errors": 0,
-                        "session_renewals": 0}
+                        "session_renewals": 0, "stale_rejections": 0}
         self._callback_error_reported = False
         self._closed = False
         self._link_error = None
@@ -963,7 +963,13 @@ class Pupper:
         is silent longer than the watchdog and when the port is closed. A refusal for
         that ("no session ...") makes the client redo the HELLO handshake and send ARM
         once more (``stats["session_renewals"]`` counts it), so a script can disarm, wait
-        and arm again."""
+        and arm again.
+
+        Motion commands the firmware refused as "not armed" before this ARM took effect
+        (streamed while disarmed, or still in flight when the watchdog tripped) are
+        answered by the ARM itself: arm() drops those refusals instead of raising them
+        (``stats["stale_rejections"]`` counts them). Any other pending refusal is raised."""
+        self._drop_not_armed_rejections()
         try:
             self._request("ARM", {}, timeout=timeout)
         except CommandRejected as e:
@@ -974,7 +980,19 @@ class Pupper:
                 self._ensure_usable()
                 self._handshake()
             self._count("session_renewals")
+            self._drop_not_armed_rejections()
             self._request("ARM", {}, timeout=timeout)
+        # the firmware answers in order: a NACK that arrived before this ACK was for a
+        # frame sent before the ARM
+        self._drop_not_armed_rejections()
+
+    def _drop_not_armed_rejections(self):
+        with self._lock:
+            stale = [e for e in self._rejections if e.code == schema.ERR_WRONG_STATE
+                     and e.request in schema.COMMANDS and e.detail == "not armed"]
+            for e in stale:
+                self._rejections.remove(e)
+            self._counts["stale_rejections"] += len(stale)
 
     def disarm(self, timeout=None):
         """Leave control: the firmware damps the joints, then goes IDLE. Waits for ACK."""
@@ -1179,7 +1197,7 @@ class Pupper:
         ``telemetry_dropped`` (missing by sequence number), ``frames_tx``, ``bytes_tx``,
         ``acks``, ``nacks``, ``faults``, ``timeouts``, ``reconnects``, ``seq_resets``,
         ``stream_overflow``, ``callback_errors``, ``session_renewals`` (HELLOs redone by
-        ``arm``), and ``firmware`` (the firmware's own rx
+        ``arm``), ``stale_rejections`` ("not armed" refusals dropped by ``arm``), and ``firmware`` (the firmware's own rx
         counters from the latest telemetry)."""
         d = dict(self._decoder.stats)
         d["bytes_rx"] = d.pop("bytes")

@@ -257,6 +257,27 @@ def test_send_wait_raises_nack(fw):
         assert ei.value.detail == "not armed" and ei.value.request == "TORQUE_COMMAND"
 
 
+def test_arm_drops_not_armed_refusals_of_earlier_commands_only(fw):
+    # commands streamed while disarmed (or in flight when the watchdog tripped) are refused
+    # "not armed"; the ARM answers those, so arm() must not raise them ...
+    with connect(fw) as r:
+        seq = r.send(TorqueCommand(0.0))
+        assert poll(lambda: r.last_rejection is not None and r.last_rejection.seq == seq)
+        r.arm()
+        assert fw.armed and r.stats["stale_rejections"] == 1
+        r.send(TorqueCommand(0.0), wait=True)       # nothing stale is raised later either
+        # ... but any other refusal is still raised by the next call, arm() included
+        r.disarm()
+        fw.nack_all = (schema.ERR_OUT_OF_RANGE, "tau_ff[0]=99")
+        seq = r.send(TorqueCommand(0.0))
+        assert poll(lambda: r.last_rejection is not None and r.last_rejection.seq == seq)
+        fw.nack_all = None
+        with pytest.raises(CommandRejected) as ei:
+            r.arm()
+        assert ei.value.seq == seq and ei.value.code_name == "OUT_OF_RANGE"
+        assert r.stats["stale_rejections"] == 1
+
+
 def test_fire_and_forget_nack_raised_at_next_call(fw):
     with connect(fw) as r:
         seq = r.send(TorqueCommand(0.0))

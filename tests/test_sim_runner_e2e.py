@@ -91,8 +91,8 @@ def test_stopped_command_stream_trips_the_watchdog(rig):
         assert robot.telemetry().mode_name in ("DAMPING", "IDLE")
         assert emu.link.to_firmware.bytes_blocked > 0
     finally:
-        # stop commanding before the stream comes back: a command reaching the now
-        # disarmed firmware would be NACKed and raised by the next call (arm())
+        # stop commanding before the stream comes back; commands still in flight reach
+        # the disarmed firmware and are refused "not armed", which arm() drops
         cmd.stop()
         emu.faults.resume_host_stream()
     robot.arm()                                   # re-arm clears the latch
