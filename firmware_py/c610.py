@@ -14,10 +14,16 @@ Joint angle mapping (the emulator is its exact inverse): unwrapping starts at th
 sample's rotor count and follows whole rotor turns by prediction (below). With ``total``
 the unwrapped rotor count::
 
-    theta = total * 2 pi / (8192 * 36)        output angle, motor direction (rad)
-    q     = DIRECTION_SIGNS[j] * theta - zero_offset[j]
-    dq    = DIRECTION_SIGNS[j] * rpm * 2 pi / 60 / 36
+    theta = total * 2 pi / (8192 * 36)        rotor angle / 36, motor direction (rad)
     i     = DIRECTION_SIGNS[j] * current_mA / 1000          (joint side, A)
+    q     = DIRECTION_SIGNS[j] * theta - zero_offset[j] - WINDUP_RAD_PER_A * i
+    dq    = DIRECTION_SIGNS[j] * rpm * 2 pi / 60 / 36
+
+The wind-up term: the rotor angle is 36 (theta_out + tau / k) with the gearbox's torsional
+stiffness k and tau = 36 k_t i, so the rotor leads the output by 36 k_t i / k. ``q`` takes
+out the wind-up of the stiffest plausible gearbox (``robot.GEARBOX_STIFFNESS_NM_PER_RAD``,
+1.24e-4 rad/A): exact for the emulator's gearbox, and for any softer one it removes part of
+the error and never overshoots.
 
 and a joint-side current command i is sent as the set-point sign * i * 1000 mA, rounded
 half away from zero and clamped to +/-10000.
@@ -42,20 +48,26 @@ output-side bound: the actuator's 3.2 Nm negative-work peak plus as much again o
 load (ground reaction, impacts) over the reflected rotor inertia, 1.3e-3 kg m^2 (36^2 times
 the M2006 rotor's 1.0e-6 kg m^2; links only add inertia): 4.9e3, rounded up to 5000 rad/s^2.
 
-Stuck encoder. While a motor's count stays exactly the same, every frame narrows the band
-of constant external loads consistent with it: with the measured current i (mA) the load
-lies within ``i +/- (STUCK_BAND0_MA + 0.556 |i|)``, twice the sliding friction of the
-paper's model (0.021 Nm + 10 |tau_m|, as a holding stiction bound) in current units, plus
-131 mA of measurement margin; between frames the band widens by
-``STUCK_DRIFT_MA_PER_MS`` on each side, since the external load is not constant either: a
-foot on the ground closes a chain through the body, and a joint of it can stand exactly
-still while its current ramps as the posture changes (the body raised or lowered). So a
-current ramp slower than about 45 mA/ms (20 / (1 - 0.556)) never trips. Once the band is empty (the torque changed by more than
-friction can hold against a constant load) and the count still has not changed
-``STUCK_CONFIRM_US`` later (a healthy rotor whose load followed the torque - a stance
-leg, a closed chain through the ground - breaks away within a few ms of that), or a speed
-reading of ``STUCK_RPM`` or more with the count standing for ``STUCK_MIN_US``, the joint is
-marked stuck (``stuck``) and its turn count lost (the rotor moved unseen).
+Stuck encoder. The encoder is on the rotor, behind the gearbox's torsional compliance: the
+rotor angle is 36 (theta_out + tau / k), so a rotor whose output is blocked (a hard stop, a
+closed chain through the ground) still turns when its torque changes, unless friction
+between rotor and spring holds it. While a motor's count stays exactly the same, every
+frame narrows the band of spring torques (mA) consistent with it: with the measured
+current i the torque the gearbox holds lies within ``i +/- (STUCK_BAND0_MA + 0.556 |i|)``:
+twice the sliding friction of the paper's model (0.021 Nm + 10 |tau_m|, as a bound on
+stiction anywhere in the gearbox) in current units, 169 mA + 0.556 |i|, plus 172 mA, the
+spring torque of one rotor count in the stiffest plausible gearbox
+(``robot.GEARBOX_STIFFNESS_NM_PER_RAD``, 2000 Nm/rad; ``STUCK_COUNT_MA``: twice what a rotor
+moving within its count needs), plus 59 mA of measurement margin. With the output
+still too the spring torque cannot change, so an empty band (the current changed by more
+than friction and two counts of wind-up explain) means the rotor must have moved; it is
+implausible once the count still has not changed ``STUCK_CONFIRM_US`` later (the rotor
+follows its torque within a period of its resonance on the gearbox spring, 5 ms at 2000
+Nm/rad with the 1.3e-3 kg m^2 reflected rotor inertia). A count that stands while
+the output moves back against a rising torque by exactly the wind-up cannot be told from
+a stuck encoder; no such motion lasts in the benchmark runs. The second rule: a speed
+reading of ``STUCK_RPM`` or more with the count standing for ``STUCK_MIN_US``. Either way
+the joint is marked stuck (``stuck``) and its turn count lost (the rotor moved unseen).
 
 Feedback accounting per bus: ``fb_received`` (frames decoded) and ``fb_missing`` (on a
 gap, ``round(dt / 1 ms) - 1`` frames; a second frame of a motor in the same tick takes
@@ -85,6 +97,9 @@ MOTORS_PER_BUS = const(6)
 GEAR = robot.GEAR_RATIO
 RAD_PER_COUNT = 2.0 * math.pi / (COUNTS * GEAR)      # output rad per rotor count
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0 / GEAR          # output rad/s per rotor rpm
+# gearbox wind-up (output rad per A of motor current) of the stiffest plausible gearbox
+WINDUP_RAD_PER_A = (GEAR * robot.MOTOR_TORQUE_CONSTANT_NM_PER_A
+                    / robot.GEARBOX_STIFFNESS_NM_PER_RAD)
 
 _TIME_MASK = const(0x3FFFFFFF)
 
@@ -99,15 +114,18 @@ _ACCEL_DIV = const(17044)
 _QUANT_COUNTS = const(2)
 # Stuck encoder (module doc).
 STUCK_MIN_US = const(10000)
-STUCK_CONFIRM_US = const(20000)
+STUCK_CONFIRM_US = const(10000)
 STUCK_RPM = const(300)           # 0.87 rad/s at the output: >= 40 counts per ms
-STUCK_BAND0_MA = const(300)      # 2 * 0.021 Nm / (36 * 0.0069 Nm/A) = 169 mA, + 131 mA
+STUCK_BAND0_MA = const(400)      # 169 mA of friction, 172 mA of wind-up, 59 mA margin
 _STUCK_BAND_K = const(569)       # / 1024: 0.556 = 2 * 10 * 0.0069 / (36 * 0.0069)
-STUCK_DRIFT_MA_PER_MS = const(20)  # the external load may drift this fast (closed chains)
-_STUCK_DRIFT_K = const(21)       # / 1024 per us: 20.5 mA/ms
+# one rotor count of gearbox wind-up at the stiffest plausible gearbox, in mA of current
+STUCK_COUNT_MA = (robot.GEARBOX_STIFFNESS_NM_PER_RAD * RAD_PER_COUNT
+                  / (GEAR * robot.MOTOR_TORQUE_CONSTANT_NM_PER_A) * 1000.0)
 
 assert abs(_ACCEL_DIV - 4e12 / (ACCEL_MAX_RAD_S2 * COUNTS * GEAR / (2.0 * math.pi))) < 1.0
 assert abs(US_PER_RPM_COUNT - 60e6 / COUNTS) < 0.5
+assert STUCK_BAND0_MA >= 2.0 * robot.FRICTION_COULOMB_NM / (
+    GEAR * robot.MOTOR_TORQUE_CONSTANT_NM_PER_A) * 1000.0 + STUCK_COUNT_MA + 50.0
 
 
 def command_id(esc_id):
@@ -150,6 +168,7 @@ class MotorArray:
     (frames read, all joints). ``fresh`` is a bit mask of joints that reported since the last
     ``take_fresh()``. ``zero_offset`` is a list the configuration owns (read each frame).
     ``now_us`` is the clock of the tick that decodes (the core sets it each tick).
+    ``windup_rad_per_a`` is the gearbox wind-up q takes out (``WINDUP_RAD_PER_A``).
 
     Monitors (module doc): ``turn_lost`` mask of joints whose turn count is lost (until
     ``rehome``), ``lost_new`` / ``stuck`` masks of new events for the safety monitor (which
@@ -164,6 +183,7 @@ class MotorArray:
         self.k_q = [s * RAD_PER_COUNT for s in self.signs]
         self.k_dq = [s * RAD_S_PER_RPM for s in self.signs]
         self.k_i = [s * 0.001 for s in self.signs]
+        self.windup_rad_per_a = WINDUP_RAD_PER_A
         self.zero_offset = zero_offset if zero_offset is not None else [0.0] * NJ
         self.q = array("d", [0.0] * NJ)
         self.dq = array("d", [0.0] * NJ)
@@ -179,12 +199,11 @@ class MotorArray:
         self.last_us = [0] * NJ
         self.last_rpm = [0] * NJ
         self.still_us = [0] * NJ         # time of the joint's last count change
-        self.band_lo = [0] * NJ              # the band of constant loads (mA, motor sign)
+        self.band_lo = [0] * NJ              # the band of spring torques (mA, motor sign)
         self.band_hi = [0] * NJ
-        # since when no constant load fits (-1: one fits; a band starts anew at the first
+        # since when no spring torque fits (-1: one fits; a band starts anew at the first
         # frame after a count change, when still_us equals last_us)
         self.inconsistent_us = [-1] * NJ
-        self.band_ma = [0] * NJ             # current (mA) of the band's latest frame
         self.turn_lost = 0
         self.lost_new = 0
         self.stuck = 0
@@ -204,7 +223,7 @@ class MotorArray:
         # replaced by rehome, and the per-bus counters are read by name)
         self._decode_lists = (self.seen, self.last, self.total, self.last_us, self.last_rpm,
                               self.still_us, self.band_lo, self.band_hi, self.inconsistent_us,
-                              self.band_ma, self.last_ma, self.lost_us, self.stuck_us,
+                              self.last_ma, self.lost_us, self.stuck_us,
                               self.k_q, self.k_dq, self.k_i, self.q, self.dq, self.current)
 
     def feed(self, bus, can_id, data):
@@ -260,10 +279,15 @@ class MotorArray:
         self.requalify()
 
     def requalify(self):
-        """Recompute q after a zero-offset change (no new frame needed)."""
+        """Recompute q after a zero-offset change (no new frame needed): the joint state
+        of every joint seen, from its last frame."""
+        mask = 0
         for j in range(NJ):
             if self.seen[j]:
-                self.q[j] = self.total[j] * self.k_q[j] - self.zero_offset[j]
+                mask |= 1 << j
+        self._joint_state(mask, self.total, self.last_rpm, self.last_ma, self.k_q, self.k_dq,
+                          self.k_i, self.zero_offset, self.windup_rad_per_a, self.q, self.dq,
+                          self.current)
 
     def take_fresh(self):
         f = self.fresh
@@ -294,7 +318,6 @@ def decode_feedback(m, bus, frames, n):
     blo = m.band_lo
     bhi = m.band_hi
     inc = m.inconsistent_us
-    mprev = m.band_ma
     ma_last = m.last_ma
     now = m.now_us
     updated = 0
@@ -343,17 +366,10 @@ def decode_feedback(m, bus, frames, n):
             if count == c0:
                 c = inc[j]
                 st = still[j]
-                if st == tl:                         # the first frame at this count
-                    c = -2
-                elif c == -1:
-                    g = (dt * 21) >> 10              # _STUCK_DRIFT_K
-                    blo[j] -= g                      # (the load may have drifted)
-                    bhi[j] += g
-                if ma != mprev[j] or c == -2:
-                    mprev[j] = ma
+                if st == tl or ma != ma_last[j]:     # (a repeated current narrows nothing)
                     h = ma if ma >= 0 else -ma
-                    w = 300 + ((h * 569) >> 10)      # STUCK_BAND0_MA + 0.556 |i|
-                    if c == -2:
+                    w = 400 + ((h * 569) >> 10)      # STUCK_BAND0_MA + 0.556 |i|
+                    if st == tl:                     # the first frame at this count
                         blo[j] = ma - w
                         bhi[j] = ma + w
                         inc[j] = -1
@@ -366,12 +382,12 @@ def decode_feedback(m, bus, frames, n):
                         if hi < bhi[j]:
                             bhi[j] = hi
                         if c == -1 and blo[j] > bhi[j]:
-                            inc[j] = now             # no constant load fits from here
+                            inc[j] = now             # no spring torque fits from here
                             c = now
                 if c >= 0 or rpm >= 300 or rpm <= -300:
                     s = (now - st) & 0x3FFFFFFF
                     if s >= 10000 and (rpm >= 300 or rpm <= -300 or (
-                            c >= 0 and ((now - c) & 0x3FFFFFFF) >= 20000)):
+                            c >= 0 and ((now - c) & 0x3FFFFFFF) >= 10000)):
                         m.stuck |= 1 << j         # (STUCK_MIN_US, STUCK_RPM,
                         m.stuck_us[j] = s         # STUCK_CONFIRM_US)
                         m.lost_new |= 1 << j
@@ -392,7 +408,7 @@ def decode_feedback(m, bus, frames, n):
         updated |= 1 << j
     if updated:
         m._joint_state(updated, tot, r_last, ma_last, m.k_q, m.k_dq, m.k_i, m.zero_offset,
-                       m.q, m.dq, m.current)
+                       m.windup_rad_per_a, m.q, m.dq, m.current)
     m.fresh |= updated
     m.frames += n
     if bad:
@@ -404,16 +420,17 @@ def decode_feedback(m, bus, frames, n):
             m.fb_missing[bus] = t if t > 0 else 0
 
 
-def joint_state(mask, total, rpm, ma, k_q, k_dq, k_i, zero, q, dq, current):
+def joint_state(mask, total, rpm, ma, k_q, k_dq, k_i, zero, windup, q, dq, current):
     """Joint-side state of the joints in bit mask ``mask`` from their unwrapped counts
-    ``total``, speeds ``rpm`` and currents ``ma`` (mA): q (rad) = total k_q - zero,
-    dq (rad/s) = rpm k_dq, current (A) = ma k_i (the reference of
-    ``pupper_kernels.joint_state``)."""
+    ``total``, speeds ``rpm`` and currents ``ma`` (mA): current (A) = ma k_i,
+    q (rad) = total k_q - zero - current windup (``windup``: the gearbox wind-up, rad/A),
+    dq (rad/s) = rpm k_dq (the reference of ``pupper_kernels.joint_state``)."""
     for j in range(NJ):
         if (mask >> j) & 1:
-            q[j] = total[j] * k_q[j] - zero[j]
+            c = ma[j] * k_i[j]
+            current[j] = c
+            q[j] = total[j] * k_q[j] - zero[j] - c * windup
             dq[j] = rpm[j] * k_dq[j]
-            current[j] = ma[j] * k_i[j]
 
 
 @micropython.native

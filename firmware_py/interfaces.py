@@ -196,7 +196,7 @@ class FakePlant:
 
     Each joint is a rigid body of ``inertia`` (kg m^2) with viscous ``damping`` (Nm s/rad)
     driven by K * i, where i is its latest current set-point (joint side, no lag, no
-    friction); ``step(dt)`` reads the command frames sent since the last step, integrates
+    friction; the rotor count carries the gearbox wind-up of i); ``step(dt)`` reads the command frames sent since the last step, integrates
     and queues one feedback frame per (non-silenced) motor. ``q`` and ``dq`` are the
     physical joint state; ``mount`` the offsets (zero_offset for the firmware) chosen so
     that each motor starts 0.3 of a rotor turn into its first turn (the emulator's rule).
@@ -246,7 +246,10 @@ class FakePlant:
         return self.signs[j] * self.setpoint_ma[j] * 0.001
 
     def rotor_count(self, j):
+        """The rotor's count: its output angle plus the gearbox wind-up of the current it
+        drives (``c610.WINDUP_RAD_PER_A``; not of the faulty ESC's reported offset)."""
         theta = self.signs[j] * (self.q[j] + self.mount[j])
+        theta += self.setpoint_ma[j] * 0.001 * c610.WINDUP_RAD_PER_A
         return int(math.floor(theta * 36.0 / (2.0 * math.pi) * 8192.0)) % 8192
 
     def feedback(self, j):

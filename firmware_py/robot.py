@@ -68,6 +68,13 @@ MOTOR_TORQUE_CONSTANT_NM_PER_A = 0.0069     # at the rotor
 FRICTION_COULOMB_NM = 0.021                  # tau_f = -c*sgn(w) - b*w - k*sgn(w)*|tau_m|
 FRICTION_VISCOUS_NM_S_PER_RAD = 0.0045
 FRICTION_LOAD_DEPENDENT = 10.0               # times |tau_m| at the rotor
+# Torsional stiffness of the 36:1 gearbox between rotor (encoder) and output, as seen at the
+# output: the rotor angle is 36 (theta_out + tau / k). No published value for the M2006 P36;
+# industrial planetary gearheads of 15-40 Nm rated torque have 7e3-1.2e4 Nm/rad (2.1-3.5
+# Nm/arcmin), 250-600 Nm/rad per Nm rated, so 300-600 Nm/rad for this 1 Nm gearbox. This is
+# the stiffest plausible value (a few times that): the emulator's gearbox, and the bound the
+# firmware's stuck-encoder rule assumes (the least rotor motion a torque change can make).
+GEARBOX_STIFFNESS_NM_PER_RAD = 2000.0
 C610_MAX_CURRENT_MA = 10000
 MAX_CURRENT_A = 10.0
 CONTINUOUS_TORQUE_NM = 1.0

@@ -29,7 +29,7 @@ static uint8_t T8[8 * 256];      /* (stuff count << 3) | new state, 8 bits from 
 static uint8_t T7[8 * 128];      /* the same for 7 bits (the CRC's top 7 bits) */
 static uint16_t CRC8[256];       /* CRC-15 register after 8 more bits */
 static uint32_t HDR[2048 * 9];   /* header state per (ID, DLC): crc | count << 16 | state << 24 */
-static double COUNTS_PER_OUTPUT_RAD, RPM_PER_OUTPUT_RAD_S;
+static double COUNTS_PER_OUTPUT_RAD, RPM_PER_OUTPUT_RAD_S, WINDUP_COUNTS_PER_A;
 static PyObject *str_last_count;
 
 static void stuff_step(int state, int value, int nbits, int *count_out, int *state_out)
@@ -159,12 +159,12 @@ static double clamp16(double r)
     return r;
 }
 
-/* count = floor(sign * (q + mount) * C) % 8192; rpm = round(sign * dq * R) and mA =
+/* count = floor(sign * (q + mount) * C + cur * W) % 8192 (W: gearbox wind-up); rpm = round(sign * dq * R) and mA =
  * round(cur * 1000) saturated to int16. */
 static int quantise(double sign, double mount, double q, double dq, double cur, long *count,
                     long *rpm, long *ma)
 {
-    double x = sign * (q + mount) * COUNTS_PER_OUTPUT_RAD;
+    double x = sign * (q + mount) * COUNTS_PER_OUTPUT_RAD + cur * WINDUP_COUNTS_PER_A;
     if (py_round_check(x) < 0)
         return -1;
     double r = fmod(floor(x), COUNTS_PER_TURN);   /* exact for every finite double */
@@ -2650,6 +2650,8 @@ PyMODINIT_FUNC PyInit__accel(void)
     const double two_pi = 2.0 * 3.141592653589793;
     COUNTS_PER_OUTPUT_RAD = 36.0 * 8192 / two_pi;
     RPM_PER_OUTPUT_RAD_S = 36.0 * 60.0 / two_pi;
+    /* (robot.MOTOR_TORQUE_CONSTANT_NM_PER_A, robot.GEARBOX_STIFFNESS_NM_PER_RAD) */
+    WINDUP_COUNTS_PER_A = COUNTS_PER_OUTPUT_RAD * 36.0 * 0.0069 / 2000.0;
     build_tables();
     build_crc32_table();
     str_last_count = PyUnicode_InternFromString("_last_count");
@@ -2717,6 +2719,8 @@ PyMODINIT_FUNC PyInit__accel(void)
                            PyFloat_FromDouble(COUNTS_PER_OUTPUT_RAD)) < 0
         || PyModule_AddObject(m, "RPM_PER_OUTPUT_RAD_S",
                               PyFloat_FromDouble(RPM_PER_OUTPUT_RAD_S)) < 0
+        || PyModule_AddObject(m, "WINDUP_COUNTS_PER_A",
+                              PyFloat_FromDouble(WINDUP_COUNTS_PER_A)) < 0
         || PyModule_AddIntConstant(m, "COUNTS_PER_TURN", (long)COUNTS_PER_TURN) < 0
         || PyModule_AddIntConstant(m, "MAX_STREAM_CMDS", MAX_STREAM_CMDS) < 0
         || PyModule_AddStringConstant(m, "SOURCE_SHA256", ACCEL_SOURCE_SHA256) < 0) {

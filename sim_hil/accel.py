@@ -57,6 +57,7 @@ _WORDS_STRUCT = struct.Struct(">HHHH")
 _COUNTS = c610_virtual.COUNTS_PER_TURN
 _COUNTS_PER_OUTPUT_RAD = c610_virtual._COUNTS_PER_OUTPUT_RAD
 _RPM_PER_OUTPUT_RAD_S = c610_virtual._RPM_PER_OUTPUT_RAD_S
+_WINDUP = c610_virtual.WINDUP_COUNTS_PER_A
 
 
 # ---- references ---------------------------------------------------------------------------
@@ -69,7 +70,8 @@ def frame_bits(can_id, data):
 def feedback_values(sign, mount_rad, q, dq, current_a):
     """(count, rpm, mA) a C610 reports for joint angle ``q``/speed ``dq`` (physical
     convention) and motor current ``current_a`` (VirtualC610.feedback's quantisation)."""
-    count = math.floor(sign * (q + mount_rad) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
+    count = math.floor(sign * (q + mount_rad) * _COUNTS_PER_OUTPUT_RAD
+                       + current_a * _WINDUP) % _COUNTS
     rpm = round(sign * dq * _RPM_PER_OUTPUT_RAD_S)
     if rpm > 32767 or rpm < -32768:
         rpm = 32767 if rpm > 0 else -32768
@@ -167,7 +169,8 @@ def bus_stream(tb, t0, t1, sent, fb_min, plan, q, dq, cur, memo, cmd_sink, route
     pack = _FB_STRUCT.pack
     for k, c, fid, sign, mount, _, hdr in plan:
         # feedback_values, inlined
-        count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
+        count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD
+                      + cur[k] * _WINDUP) % _COUNTS
         rpm = round(sign * dq[k] * _RPM_PER_OUTPUT_RAD_S)
         if rpm > 32767 or rpm < -32768:
             rpm = 32767 if rpm > 0 else -32768
@@ -399,6 +402,7 @@ def _load_native():
                       "'python3 -m pip install -e .' or 'python3 setup.py build_ext --inplace'")
     if (_accel.COUNTS_PER_OUTPUT_RAD != _COUNTS_PER_OUTPUT_RAD
             or _accel.RPM_PER_OUTPUT_RAD_S != _RPM_PER_OUTPUT_RAD_S
+            or _accel.WINDUP_COUNTS_PER_A != _WINDUP
             or _accel.COUNTS_PER_TURN != _COUNTS):
         return None, "sim_hil._accel was built for other C610 constants"
     ns = types.SimpleNamespace(

@@ -6,8 +6,12 @@ four big-endian int16 current set-points in mA, slot = (ID - 1) % 4; the C610 cl
 rotor turn), 2-3 rotor speed (int16 rpm), 4-5 measured current (int16 mA), 6-7 zero.
 
 Joint mapping (the exact inverse of the firmware's): the motor's true output angle is
-``theta_true = sign * (q_phys + mount)``; the reported rotor count is
-``floor(theta_true * 36 / (2 pi) * 8192) mod 8192`` (encoder quantisation), the rotor speed
+``theta_true = sign * (q_phys + mount)``; the encoder sits on the rotor, behind the gearbox's
+torsional compliance (``robot.GEARBOX_STIFFNESS_NM_PER_RAD``, k), which the motor's torque
+``36 * k_t * i`` winds up, so the reported rotor count is
+``floor(theta_true * 36 / (2 pi) * 8192 + i * WINDUP_COUNTS_PER_A) mod 8192`` with
+``WINDUP_COUNTS_PER_A = 36 / (2 pi) * 8192 * 36 k_t / k`` (5.8 counts per A: a rotor moves
+when its torque changes, even against a blocked output; encoder quantisation), the rotor speed
 ``round(sign * dq_phys * 36 * 60 / (2 pi))`` rpm (rpm quantisation, saturating to int16), the
 current ``round(1000 * i)`` mA in the motor's direction. Faults: ``feedback_stopped`` (the
 controller stays silent) and ``encoder_stuck`` (the angle freezes at its last value and the
@@ -29,6 +33,9 @@ MAX_SETPOINT_MA = robot.C610_MAX_CURRENT_MA
 _TWO_PI = 2.0 * math.pi
 _COUNTS_PER_OUTPUT_RAD = GEAR_RATIO * COUNTS_PER_TURN / _TWO_PI
 _RPM_PER_OUTPUT_RAD_S = GEAR_RATIO * 60.0 / _TWO_PI
+# rotor counts of gearbox wind-up per A of motor current (module doc)
+WINDUP_COUNTS_PER_A = (_COUNTS_PER_OUTPUT_RAD * GEAR_RATIO * robot.MOTOR_TORQUE_CONSTANT_NM_PER_A
+                       / robot.GEARBOX_STIFFNESS_NM_PER_RAD)
 _FB = struct.Struct(">HhhH")
 _CMD = struct.Struct(">hhhh")
 # Bumped whenever any controller's fault flags change: the plant re-checks which buses have
@@ -55,9 +62,11 @@ def feedback_frame_id(esc_id):
     return FEEDBACK_ID_BASE + esc_id
 
 
-def rotor_count(theta_true_rad):
-    """Encoder count 0..8191 of the rotor for a true output angle (rad, motor direction)."""
-    return math.floor(theta_true_rad * _COUNTS_PER_OUTPUT_RAD) % COUNTS_PER_TURN
+def rotor_count(theta_true_rad, current_a=0.0):
+    """Encoder count 0..8191 of the rotor for a true output angle (rad, motor direction) and
+    motor current (A, motor direction: the gearbox wind-up)."""
+    return math.floor(theta_true_rad * _COUNTS_PER_OUTPUT_RAD
+                      + current_a * WINDUP_COUNTS_PER_A) % COUNTS_PER_TURN
 
 
 def rotor_rpm(omega_out_rad_s):
@@ -165,7 +174,8 @@ class VirtualC610:
 
     def feedback(self, q_phys, dq_phys, current_a):
         theta = self.sign * (q_phys + self.mount_rad)
-        count = math.floor(theta * _COUNTS_PER_OUTPUT_RAD) % COUNTS_PER_TURN
+        count = math.floor(theta * _COUNTS_PER_OUTPUT_RAD
+                           + current_a * WINDUP_COUNTS_PER_A) % COUNTS_PER_TURN
         rpm = round(self.sign * dq_phys * _RPM_PER_OUTPUT_RAD_S)
         if rpm > 32767 or rpm < -32768:
             rpm = 32767 if rpm > 0 else -32768

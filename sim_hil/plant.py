@@ -60,6 +60,7 @@ _CMD = "command"     # sink of command frames in the bus timing model (feedback:
 _COUNTS = c610_virtual.COUNTS_PER_TURN
 _COUNTS_PER_OUTPUT_RAD = c610_virtual._COUNTS_PER_OUTPUT_RAD
 _RPM_PER_OUTPUT_RAD_S = c610_virtual._RPM_PER_OUTPUT_RAD_S
+_WINDUP = c610_virtual.WINDUP_COUNTS_PER_A
 _MAX_MA = c610_virtual.MAX_SETPOINT_MA
 _NJ = robot.NUM_JOINTS
 _SIGNS_ALL = np.array(robot.DIRECTION_SIGNS, dtype=float)
@@ -396,7 +397,8 @@ class Plant:
             pos += 1
         for k, c, fid, sign, mount, ka, hdr in self._bus_fb[b]:
             # VirtualC610.feedback, inlined (same arithmetic)
-            count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
+            count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD
+                          + cur[k] * _WINDUP) % _COUNTS
             rpm = round(sign * dq[k] * _RPM_PER_OUTPUT_RAD_S)
             if rpm > 32767 or rpm < -32768:
                 rpm = 32767 if rpm > 0 else -32768

@@ -158,8 +158,9 @@ def test_feedback_values_matches_the_c610():
         q, dq, cur = rnd.uniform(-4, 4), rnd.uniform(-60, 60), rnd.uniform(-12, 12)
         fid, data = c.feedback(q, dq, cur)
         assert struct.unpack(">HhhH", data)[:3] == PY.feedback_values(-1, 0.25, q, dq, cur)
-    # q = one output revolution / 72 = half a rotor turn: count 4096; 1 rad/s -> 344 rpm
-    assert PY.feedback_values(1, 0.0, 2 * math.pi / 72, 1.0, 1.0) == (4096, 344, 1000)
+    # q = one output revolution / 72 = half a rotor turn: count 4096, plus 1 A of gearbox
+    # wind-up (36 * 0.0069 / 2000 rad = 5.83 counts): 4101; 1 rad/s -> 344 rpm
+    assert PY.feedback_values(1, 0.0, 2 * math.pi / 72, 1.0, 1.0) == (4101, 344, 1000)
 
 
 # ---- bus stream ---------------------------------------------------------------------

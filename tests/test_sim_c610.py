@@ -13,18 +13,20 @@ QUANTUM_RAD = 2 * math.pi / 8192 / 36          # one encoder count at the output
 
 
 def test_golden_feedback_positive():
-    # theta = 0.1 rad -> 0.1*36/(2 pi)*8192 = 4693.67 -> 4693 = 0x1255;
-    # 1.0 rad/s -> 36*60/(2 pi) = 343.77 rpm -> 344 = 0x0158; 1.234 A -> 1234 mA = 0x04D2.
+    # theta = 0.1 rad -> 0.1*36/(2 pi)*8192 = 4693.66, plus the gearbox wind-up of 1.234 A
+    # (36 * 0.0069 Nm/A * 1.234 A / 2000 Nm/rad = 1.533e-4 rad = 7.19 counts) = 4700.86
+    # -> 4700 = 0x125C; 1.0 rad/s -> 36*60/(2 pi) = 343.77 rpm -> 344 = 0x0158;
+    # 1.234 A -> 1234 mA = 0x04D2.
     m = c610.VirtualC610(esc_id=2, sign=1, mount_rad=0.0)
-    assert m.feedback(0.1, 1.0, 1.234) == (0x202, bytes.fromhex("1255015804d20000"))
+    assert m.feedback(0.1, 1.0, 1.234) == (0x202, bytes.fromhex("125c015804d20000"))
 
 
 def test_golden_feedback_negative_sign_and_mount():
-    # sign -1, mount 0.15, q = 0.1 -> theta = -0.25 -> -11734.18 -> floor -11735 -> mod 8192
-    # = 4649 = 0x1229; dq = 1.0 -> motor -1.0 rad/s -> -344 rpm = 0xFEA8 (int16);
-    # -2.5 A -> -2500 mA = 0xF63C.
+    # sign -1, mount 0.15, q = 0.1 -> theta = -0.25 -> -11734.16, wind-up of -2.5 A (motor
+    # direction) -14.57 counts -> -11748.73 -> floor -11749 -> mod 8192 = 4635 = 0x121B;
+    # dq = 1.0 -> motor -1.0 rad/s -> -344 rpm = 0xFEA8 (int16); -2.5 A -> -2500 mA = 0xF63C.
     m = c610.VirtualC610(esc_id=5, sign=-1, mount_rad=0.15)
-    assert m.feedback(0.1, 1.0, -2.5) == (0x205, bytes.fromhex("1229fea8f63c0000"))
+    assert m.feedback(0.1, 1.0, -2.5) == (0x205, bytes.fromhex("121bfea8f63c0000"))
 
 
 def test_golden_negative_angle_wraps_and_speed_saturates():
@@ -67,12 +69,24 @@ def test_faults_stop_feedback_and_stuck_encoder():
     assert m.feedback(0.3, 0.5, 1.0) is None
     m.clear_faults()
     _, c = m.feedback(0.3, 0.5, 1.0)
-    assert struct.unpack(">H", c[0:2])[0] == c610.rotor_count(0.3)
+    assert struct.unpack(">H", c[0:2])[0] == c610.rotor_count(0.3, 1.0)
+
+
+def test_a_blocked_output_s_rotor_moves_with_its_torque():
+    # The encoder is on the rotor, behind the gearbox's compliance: with the output held at
+    # 0, 10 A winds a 2000 Nm/rad gearbox by 36 * 0.0069 * 10 / 2000 = 1.242e-3 rad at the
+    # output, 58.30 rotor counts (-10 A: -58.30 -> floor -59 -> 8133); 0.2 A -> 1.17 counts.
+    m = c610.VirtualC610(1, sign=1)
+    counts = [struct.unpack(">H", m.feedback(0.0, 0.0, i)[1][0:2])[0]
+              for i in (0.0, 0.1, 0.2, 10.0, -10.0)]
+    assert counts == [0, 0, 1, 58, 8133]
 
 
 class FirmwareStyleDecoder:
     """The firmware's side of the mapping, written from the brief: unwrap the rotor angle
-    from the first sample by shortest steps, theta = rotor / 36, q = sign * theta - zero."""
+    from the first sample by shortest steps, theta = rotor / 36, q = sign * theta - zero
+    less the wind-up of a 2000 Nm/rad gearbox under the joint-side current i,
+    36 * 0.0069 Nm/A * i / 2000 Nm/rad."""
 
     def __init__(self, sign, zero_offset):
         self.sign = sign
@@ -92,9 +106,10 @@ class FirmwareStyleDecoder:
                 self.turns += 1
         self.last = count
         theta = (self.turns * 2 * math.pi + count * 2 * math.pi / 8192) / 36
-        q = self.sign * theta - self.zero
+        i = self.sign * ma / 1000.0
+        q = self.sign * theta - self.zero - 36 * 0.0069 * i / 2000.0
         dq = self.sign * rpm * 2 * math.pi / 60 / 36
-        return q, dq, self.sign * ma / 1000.0
+        return q, dq, i
 
 
 @pytest.mark.parametrize("joint", range(12))

@@ -251,12 +251,12 @@ def test_stuck_encoder_while_trotting_is_detected_and_damped(firmware):
     assert latency < 200, latency
 
 
-@pytest.mark.xfail(strict=True, reason="known limit (docs/firmware.md, Stuck encoder): the "
-                   "current rises into the 7 A limit, where a drifting load fits")
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_stuck_encoder_while_holding_is_detected_when_the_joint_is_moved(firmware):
     """Standing still, a stuck encoder reads like a still joint; once the host moves that
-    joint's target (+0.4 rad), the measured current rises with no count change."""
+    joint's target (+0.4 rad), the measured current rises with no count change, which no
+    gearbox allows: its rotor winds up with the torque (before: not detected, the band of
+    loads drifting 20 mA/ms still fitted at the 7 A limit)."""
     latency, mode, status, stuck, lost = _stuck_run(firmware, 7, 1.5, trot=False,
                                                     step_rad=0.4)
     assert stuck == [7] and mode == "DAMPING", (stuck, mode)
@@ -271,10 +271,11 @@ def _feet_flat(z):
 
 
 def test_raising_and_lowering_the_body_does_not_trip_encoder_stuck():
-    """CARTESIAN_IMPEDANCE body height changes on a standing robot: a stance joint can
-    stand exactly still while its current ramps (seed 0: the BL abduction, 60 ms at
-    36 mA/ms, tripped ENCODER_STUCK before the band's drift term); commands at 1, 10 and
-    23 ms periods."""
+    """CARTESIAN_IMPEDANCE body height changes on a standing robot: a stance joint's
+    output can stand exactly still while its current ramps through the closed chain (seed
+    0: the BL abduction, 60 ms at 36 mA/ms); its rotor still turns with the gearbox's
+    wind-up, so the count changes. (With a rigid encoder, the band without drift trips
+    here); commands at 1, 10 and 23 ms periods."""
     kp = [600.0, 600.0, 900.0] * 4
     kd = [10.0, 10.0, 12.0] * 4
     for seed, period in ((0, 1), (0, 10), (0, 23), (1, 10)):

@@ -15,7 +15,8 @@ QUANTUM_RAD = 2 * math.pi / 8192 / 36
 
 
 class MiniFirmware:
-    """Just enough firmware: the brief's mapping, a joint PD, C610 command frames."""
+    """Just enough firmware: the brief's mapping (q less the wind-up of a 2000 Nm/rad
+    gearbox, 36 * 0.0069 Nm/A * i / 2000 Nm/rad), a joint PD, C610 command frames."""
 
     def __init__(self, plant, zero_offsets, joints=range(12)):
         self.plant = plant
@@ -46,9 +47,9 @@ class MiniFirmware:
                 self.last[j] = count
                 s = robot.DIRECTION_SIGNS[j]
                 theta = (self.turns[j] * 2 * math.pi + count * 2 * math.pi / 8192) / 36
-                self.q[j] = s * theta - self.zero[j]
-                self.dq[j] = s * rpm * 2 * math.pi / 60 / 36
                 self.i_meas[j] = s * ma / 1000.0
+                self.q[j] = s * theta - self.zero[j] - 36 * 0.0069 * self.i_meas[j] / 2000.0
+                self.dq[j] = s * rpm * 2 * math.pi / 60 / 36
 
     @property
     def ready(self):
@@ -200,7 +201,7 @@ def test_dyno_through_can_peak_torque_and_mapping_over_many_turns():
     st = p.state()
     assert abs(st.shaft_angle_rad) > 2 * math.pi            # many output turns
     assert st.q[0] == pytest.approx(sign * st.shaft_angle_rad)
-    assert worst <= QUANTUM_RAD * 1.0001
+    assert worst <= QUANTUM_RAD * 1.0001 + 1e-7     # (+ the mA rounding of the wind-up)
     p.close()
 
 

@@ -551,36 +551,42 @@ static void put(const dest_t *o, size_t i, double v) {
     }
 }
 
-// joint_state(mask, total, rpm, ma, k_q, k_dq, k_i, zero, q, dq, current): for the joints
-// in mask, q = total k_q - zero, dq = rpm k_dq, current = ma k_i (c610.joint_state)
-static mp_obj_t pk_joint_state(size_t n_args, const mp_obj_t *args) {
-    mp_int_t mask = mp_obj_get_int(args[0]);
+// joint_state(mask, total, rpm, ma, k_q, k_dq, k_i, zero, windup, q, dq, current): for the
+// joints in mask, current = ma k_i, q = total k_q - zero - current windup, dq = rpm k_dq
+// (c610.joint_state)
+static void joint_state_into(mp_int_t mask, const mp_obj_t *args, double windup,
+    const mp_obj_t *out) {
     double total[NJ], rpm[NJ], ma[NJ], kq[NJ], kdq[NJ], ki[NJ], zero[NJ];
-    load(args[1], NJ, total, "total");
-    load(args[2], NJ, rpm, "rpm");
-    load(args[3], NJ, ma, "ma");
-    load(args[4], NJ, kq, "k_q");
-    load(args[5], NJ, kdq, "k_dq");
-    load(args[6], NJ, ki, "k_i");
-    load(args[7], NJ, zero, "zero");
+    load(args[0], NJ, total, "total");
+    load(args[1], NJ, rpm, "rpm");
+    load(args[2], NJ, ma, "ma");
+    load(args[3], NJ, kq, "k_q");
+    load(args[4], NJ, kdq, "k_dq");
+    load(args[5], NJ, ki, "k_i");
+    load(args[6], NJ, zero, "zero");
     dest_t q, dq, cur;
-    dest(args[8], NJ, &q, "q");
-    dest(args[9], NJ, &dq, "dq");
-    dest(args[10], NJ, &cur, "current");
+    dest(out[0], NJ, &q, "q");
+    dest(out[1], NJ, &dq, "dq");
+    dest(out[2], NJ, &cur, "current");
     for (size_t j = 0; j < NJ; j++) {
         if ((mask >> j) & 1) {
-            put(&q, j, total[j] * kq[j] - zero[j]);
+            double c = ma[j] * ki[j];
+            put(&cur, j, c);
+            put(&q, j, total[j] * kq[j] - zero[j] - c * windup);
             put(&dq, j, rpm[j] * kdq[j]);
-            put(&cur, j, ma[j] * ki[j]);
         }
     }
+}
+
+static mp_obj_t pk_joint_state(size_t n_args, const mp_obj_t *args) {
+    joint_state_into(mp_obj_get_int(args[0]), args + 1, mp_obj_get_float(args[8]), args + 9);
     return mp_const_none;
 }
-static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_joint_state_obj, 11, 11, pk_joint_state);
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_joint_state_obj, 12, 12, pk_joint_state);
 
 // decode_feedback(m, bus, frames, n): c610.decode_feedback, the same integer arithmetic
 // (Python's floor division and arithmetic shifts on 64-bit values) on the MotorArray m's
-// lists (m._decode_lists: the 13 per-joint int lists, k_q, k_dq, k_i, q, dq, current), in
+// lists (m._decode_lists: the 12 per-joint int lists, k_q, k_dq, k_i, q, dq, current), in
 // place; results are written back as ints (small ints where they fit, as Python's).
 
 static mp_obj_t *int_list(mp_obj_t o, size_t n, const char *name) {
@@ -635,8 +641,8 @@ static mp_obj_t pk_decode_feedback(size_t n_args, const mp_obj_t *args) {
     size_t nl;
     mp_obj_t *lists;
     mp_obj_get_array(mp_load_attr(m, MP_QSTR__decode_lists), &nl, &lists);
-    if (nl != 19) {
-        mp_raise_ValueError(MP_ERROR_TEXT("_decode_lists: expected 19 sequences"));
+    if (nl != 18) {
+        mp_raise_ValueError(MP_ERROR_TEXT("_decode_lists: expected 18 sequences"));
     }
     mp_obj_t *seen = int_list(lists[0], NJ, "seen");
     mp_obj_t *last = int_list(lists[1], NJ, "last");
@@ -647,10 +653,9 @@ static mp_obj_t pk_decode_feedback(size_t n_args, const mp_obj_t *args) {
     mp_obj_t *blo = int_list(lists[6], NJ, "band_lo");
     mp_obj_t *bhi = int_list(lists[7], NJ, "band_hi");
     mp_obj_t *inc = int_list(lists[8], NJ, "inconsistent_us");
-    mp_obj_t *mprev = int_list(lists[9], NJ, "band_ma");
-    mp_obj_t *ma_last = int_list(lists[10], NJ, "last_ma");
-    mp_obj_t *lost_us = int_list(lists[11], NJ, "lost_us");
-    mp_obj_t *stuck_us = int_list(lists[12], NJ, "stuck_us");
+    mp_obj_t *ma_last = int_list(lists[9], NJ, "last_ma");
+    mp_obj_t *lost_us = int_list(lists[10], NJ, "lost_us");
+    mp_obj_t *stuck_us = int_list(lists[11], NJ, "stuck_us");
     int64_t now = int_attr(m, MP_QSTR_now_us);
     int64_t lost_new = int_attr(m, MP_QSTR_lost_new);
     int64_t turn_lost = int_attr(m, MP_QSTR_turn_lost);
@@ -718,18 +723,10 @@ static mp_obj_t pk_decode_feedback(size_t n_args, const mp_obj_t *args) {
             if (count == c0) {
                 int64_t c = iv(inc[j]);
                 int64_t st = iv(still[j]);
-                if (st == tl) {
-                    c = -2;
-                } else if (c == -1) {
-                    int64_t g = (dt * 21) >> 10;
-                    blo[j] = ov(iv(blo[j]) - g);
-                    bhi[j] = ov(iv(bhi[j]) + g);
-                }
-                if (ma != iv(mprev[j]) || c == -2) {
-                    mprev[j] = ov(ma);
+                if (st == tl || ma != iv(ma_last[j])) {
                     int64_t h = ma >= 0 ? ma : -ma;
-                    int64_t w = 300 + ((h * 569) >> 10);
-                    if (c == -2) {
+                    int64_t w = 400 + ((h * 569) >> 10);
+                    if (st == tl) {
                         blo[j] = ov(ma - w);
                         bhi[j] = ov(ma + w);
                         inc[j] = ov(-1);
@@ -752,7 +749,7 @@ static mp_obj_t pk_decode_feedback(size_t n_args, const mp_obj_t *args) {
                 if (c >= 0 || rpm >= 300 || rpm <= -300) {
                     int64_t sv = (now - st) & 0x3FFFFFFF;
                     if (sv >= 10000 && (rpm >= 300 || rpm <= -300
-                                        || (c >= 0 && ((now - c) & 0x3FFFFFFF) >= 20000))) {
+                                        || (c >= 0 && ((now - c) & 0x3FFFFFFF) >= 10000))) {
                         stuck |= (int64_t)1 << j;
                         stuck_us[j] = ov(sv);
                         lost_new |= (int64_t)1 << j;
@@ -790,12 +787,12 @@ static mp_obj_t pk_decode_feedback(size_t n_args, const mp_obj_t *args) {
         set_int_attr(m, MP_QSTR_turn_ambiguous, ambiguous);
     }
     if (updated) {
-        mp_obj_t js[11] = {
-            MP_OBJ_NEW_SMALL_INT(updated), lists[2], lists[4], lists[10], lists[13],
-            lists[14], lists[15], mp_load_attr(m, MP_QSTR_zero_offset), lists[16], lists[17],
-            lists[18],
+        mp_obj_t js[7] = {
+            lists[2], lists[4], lists[9], lists[12], lists[13], lists[14],
+            mp_load_attr(m, MP_QSTR_zero_offset),
         };
-        pk_joint_state(11, js);
+        joint_state_into(updated, js,
+            mp_obj_get_float(mp_load_attr(m, MP_QSTR_windup_rad_per_a)), lists + 15);
     }
     set_int_attr(m, MP_QSTR_fresh, int_attr(m, MP_QSTR_fresh) | updated);
     set_int_attr(m, MP_QSTR_frames, int_attr(m, MP_QSTR_frames) + n);

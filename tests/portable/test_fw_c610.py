@@ -45,19 +45,21 @@ def test_command_frames_golden_both_kinds():
 
 def test_feedback_golden():
     # ESC id 3 on bus 1 = joint 8 (BR knee, direction +1):
-    # angle 0x1FFF = 8191, rpm 0xFF9C = -100, current 0x01F4 = 500 mA
+    # angle 0x1FFF = 8191, rpm 0xFF9C = -100, current 0x01F4 = 500 mA; q without the wind-up
+    # of a 2000 Nm/rad gearbox, 36 * 0.0069 Nm/A * 0.5 A / 2000 Nm/rad = 6.21e-5 rad
     data = bytes([0x1F, 0xFF, 0xFF, 0x9C, 0x01, 0xF4, 0x00, 0x00])
+    windup = 36 * 0.0069 * 0.5 / 2000
     assert c610.unpack_feedback(data) == (8191, -100, 500)
     m = c610.MotorArray()
     assert m.feed(1, 0x203, data) == 8
     assert m.total[8] == 8191
-    assert_close(m.q[8], 8191 * 2 * math.pi / (8192 * 36), 1e-12, "q")
+    assert_close(m.q[8], 8191 * 2 * math.pi / (8192 * 36) - windup, 1e-12, "q")
     assert_close(m.dq[8], -100 * 2 * math.pi / 60 / 36, 1e-12, "dq")
     assert_close(m.current[8], 0.5, 1e-12, "current")
     # the same frame for ESC 3 on bus 0 = joint 2 (FR knee, +1); ESC 1 bus 0 = joint 0 (-1)
     assert m.feed(0, 0x203, data) == 2
     assert m.feed(0, 0x201, data) == 0
-    assert_close(m.q[0], -8191 * 2 * math.pi / (8192 * 36), 1e-12, "q0")
+    assert_close(m.q[0], -8191 * 2 * math.pi / (8192 * 36) + windup, 1e-12, "q0")
     assert_close(m.dq[0], 100 * 2 * math.pi / 60 / 36, 1e-12, "dq0")
     assert_close(m.current[0], -0.5, 1e-12, "current0")
     assert m.fresh == (1 << 8) | (1 << 2) | 1
@@ -249,25 +251,26 @@ def test_stuck_encoder_by_speed_and_by_current():
             assert m.stuck == 0, t
     assert m.stuck == 1 and m.turn_lost == 1 and m.stuck_us[0] == 10000
     # a count that stands while the current goes 0.5 A -> 4 A: the bands (mA)
-    # 500 -/+ (300 + 500 * 569 // 1024) = [-77, 1077] and 4000 -/+ (300 + 2222) =
-    # [1478, 6522] do not overlap from t = 12 ms; stuck once that has lasted 20 ms
+    # 500 -/+ (400 + 500 * 569 // 1024) = [-177, 1177] and 4000 -/+ (400 + 2222) =
+    # [1378, 6622] do not overlap from t = 12 ms; stuck once that has lasted 10 ms
     m = c610.MotorArray()
-    for t in range(0, 32001, 1000):
+    for t in range(0, 22001, 1000):
         _at(m, t, 77, 0, 500 if t < 12000 else 4000)
-        if t < 32000:
+        if t < 22000:
             assert m.stuck == 0, t
-    assert m.stuck == 1 and m.stuck_us[0] == 32000
-    # ... but not when the rotor breaks away (the count changes) before then: a load that
-    # followed the torque, held by stiction
+    assert m.stuck == 1 and m.stuck_us[0] == 22000
+    # ... but not when the rotor moves (the count changes) before then
     m = c610.MotorArray()
     for t in range(0, 40001, 1000):
-        _at(m, t, 77 if t < 25000 else 78, 0, 500 if t < 12000 else 4000)
+        _at(m, t, 77 if t < 20000 else 78, 0, 500 if t < 12000 else 4000)
     assert m.stuck == 0
-    # 0.5 A -> 3 A: 3000 - (300 + 1666) = 1034 <= 1077, consistent with a constant load
-    m = c610.MotorArray()
-    for t in range(0, 40001, 1000):
-        _at(m, t, 77, 0, 500 if t < 12000 else 3000)
-    assert m.stuck == 0
+    # the edge: 0.5 A -> 3.5 A: 3500 - (400 + 1944) = 1156 <= 1177, a spring torque fits;
+    # 0.5 A -> 3.6 A: 3600 - (400 + 2000) = 1200 > 1177, none does
+    for ma, stuck in ((3500, 0), (3600, 1)):
+        m = c610.MotorArray()
+        for t in range(0, 40001, 1000):
+            _at(m, t, 77, 0, 500 if t < 12000 else ma)
+        assert m.stuck == stuck, ma
     # the same current step on a turning rotor is no evidence
     m = c610.MotorArray()
     for k, t in enumerate(range(0, 40001, 1000)):

@@ -7,16 +7,17 @@ float64 bits of the currents, torques and leg scales each tick. The digests belo
 pinned with protocol 1.1 and the host session rules: TELEMETRY's feedback counters; turn
 counts lost across silent motors refuse ARM until the script's SET_CONFIG re-homes them; a
 session ends on DISARM, the watchdog trip and host silence, and ARM then needs a HELLO (the
-scenario sends one before re-arming). CPython 3.11 and MicroPython 1.29 agree; a change of
+scenario sends one before re-arming); q net of the gearbox wind-up, the stuck-encoder band
+without drift. CPython 3.11 and MicroPython 1.29 agree; a change of
 any output bit changes them. A deliberate behaviour change
 re-pins them (``python tests/fw_equiv_compare.py --base OLD_TREE`` shows what changed).
 """
 import _fw_equiv
 
 PINNED = {
-    1: "88f2c891241e10ab53c6d1ef2f7a2de04cfc76b96d871eeb1067f832f22192b9",
-    2: "dab992b96e87465e134861f0a843c855eb8c5302cc420fe9158b31c45ae2b3ea",
-    3: "21b7a255993e7d082cf470830ef022fb29b4530cf20837ece430fa687af7a9cc",
+    1: "65c0455f5fd3cf712ba68a28d7139408d7ed1c9a2c7d5f7126486c80b52cb24a",
+    2: "8d2bdae9a3f74e54d9da7609be01024b8013e93dafabd555e450f13ae2dfea3d",
+    3: "a0cca44932b0a829617ebb5a08d2efa794b564e7f45e295186188c9e7db0b737",
 }
 
 

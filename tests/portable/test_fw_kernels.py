@@ -328,9 +328,10 @@ def test_joint_state_equals_its_reference():
         return [int(r.u() * 4096), ints(12, -300000, 300000), ints(12, -9000, 9000),
                 ints(12, -10000, 10000), [s * c610.RAD_PER_COUNT for s in signs],
                 [s * c610.RAD_S_PER_RPM for s in signs], [s * 0.001 for s in signs],
-                r.vec(12, -4.0, 4.0, (0.0, -0.0, INF, NAN)), r.vec(12, -9.0, 9.0),
+                r.vec(12, -4.0, 4.0, (0.0, -0.0, INF, NAN)),
+                r.pick((c610.WINDUP_RAD_PER_A, 0.0, -1e-3, 0.37, INF)), r.vec(12, -9.0, 9.0),
                 r.vec(12, -9.0, 9.0), r.vec(12, -9.0, 9.0)]
-    _compare("joint_state", c610.joint_state, args, (8, 9, 10))
+    _compare("joint_state", c610.joint_state, args, (9, 10, 11))
 
 
 def test_outside_band_equals_its_reference():
@@ -398,7 +399,7 @@ def test_stuff_into_equals_its_references():
 
 
 _MOTOR_LISTS = ("seen", "last", "total", "last_us", "last_rpm", "still_us", "band_lo",
-                "band_hi", "inconsistent_us", "band_ma", "last_ma", "lost_us", "stuck_us",
+                "band_hi", "inconsistent_us", "last_ma", "lost_us", "stuck_us",
                 "fb_received", "fb_missing")
 _MOTOR_INTS = ("lost_new", "turn_lost", "stuck", "turn_ambiguous", "frames", "unknown_frames",
                "fresh", "now_us")
@@ -456,8 +457,11 @@ def test_decode_feedback_equals_its_reference():
                 else:
                     rpms[j] = rng.pick((0, 5, -5, 299, -299)) if modes[j] == 1 else \
                         rng.pick((300, -300, 1200))
-                mas[j] += int(rng.uniform(-60, 60)) if rng.u() < 0.7 else \
-                    int(rng.uniform(-2500, 2500))
+                r = rng.u()
+                if r < 0.6:
+                    mas[j] += int(rng.uniform(-60, 60))
+                elif r < 0.8:
+                    mas[j] += int(rng.uniform(-2500, 2500))   # (else: the same current)
                 mas[j] = max(-32768, min(32767, mas[j]))
                 frames.append((0x201 + k, c610.pack_feedback(counts[j], rpms[j], mas[j])))
                 if rng.u() < 0.03:                   # the same motor twice in one tick

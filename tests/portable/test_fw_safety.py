@@ -29,7 +29,8 @@ def nack_for(msgs, seq):
 
 def rehome(r, joints):
     """Re-index ``joints`` in a known pose (the plant's true angles): SET_CONFIG with
-    zero_offset[j] = raw angle - true angle, the rest of the configuration unchanged."""
+    zero_offset[j] = raw angle (q + zero_offset) - true angle, the rest of the
+    configuration unchanged."""
     from firmware_py import config as config_mod
     cfg = r.core.config
     m = r.core.motors
@@ -38,7 +39,7 @@ def rehome(r, joints):
         fields[name] = getattr(cfg, name)
     zero = list(cfg.zero_offset)
     for j in joints:
-        zero[j] = m.total[j] * m.k_q[j] - r.plant.q[j]
+        zero[j] = m.q[j] + zero[j] - r.plant.q[j]
     fields["zero_offset"] = zero
     seq = r.send("SET_CONFIG", persist=0, **fields)
     r.run(1)
@@ -555,8 +556,8 @@ def test_measured_overcurrent_fault_to_idle():
 
 def test_current_jump_on_a_still_rotor_trips_encoder_stuck():
     """The ESC reports 8 A on a 0 A set-point (below the 8.5 A over-current trip) while the
-    rotor's count stays the same: no constant load fits both (the band at 0 A is +/-300
-    mA, at 8 A 8000 -/+ (300 + 4445) mA), and 20 ms later the count still has not moved:
+    rotor's count stays the same: no spring torque fits both (the band at 0 A is +/-400
+    mA, at 8 A 8000 -/+ (400 + 4445) mA), and 10 ms later the count still has not moved:
     ENCODER_STUCK naming the joint (value: how long the count stood), its turn count lost,
     DAMPING, and ARM refused until it is re-homed."""
     r = Rig()
@@ -567,7 +568,7 @@ def test_current_jump_on_a_still_rotor_trips_encoder_stuck():
     r.out()
     assert r.core.mode == TORQUE
     r.plant.current_offset_ma[5] = 8000
-    for k in range(21):                        # (the frame is read one tick later)
+    for k in range(11):                        # (the frame is read one tick later)
         r.torque([0.0] * 12)
         r.run(1)
         assert r.core.mode == TORQUE, k
@@ -576,7 +577,7 @@ def test_current_jump_on_a_still_rotor_trips_encoder_stuck():
     msgs = r.out()
     stuck = faults(msgs, 13)
     lost = faults(msgs, 12)
-    assert len(stuck) == 1 and stuck[0].joint == 5 and stuck[0].value > 0.030, stuck
+    assert len(stuck) == 1 and stuck[0].joint == 5 and stuck[0].value > 0.020, stuck
     assert len(lost) == 1 and lost[0].joint == 5
     assert not faults(msgs, 5)
     assert r.core.mode == DAMPING and not r.core.status & schema.STATUS_ARMED
@@ -584,6 +585,7 @@ def test_current_jump_on_a_still_rotor_trips_encoder_stuck():
     ok, bad, _ = r.arm(expect_ok=False)
     assert bad and bad[0].detail == "joint 5 turn count lost: rehome"
     r.plant.current_offset_ma[5] = 0
+    r.run(2)                                   # (the true current read again)
     rehome(r, [5])
     r.arm()
 
