@@ -21,6 +21,8 @@ from host_sdk.cli_cmds.sim import TrotAfterStand
 from protocol import schema
 from sim_hil.runner import Emulator, StandController
 
+from benchmarks.stuck_encoder import stuck_run
+
 HAVE_MP = shutil.which("micropython") is not None
 FIRMWARES = ["cpython"] + (["micropython"] if HAVE_MP else [])
 CODE = {name: k for k, (name, _) in enumerate(schema.STATUS_BITS)}
@@ -218,37 +220,14 @@ def test_rehome_in_a_known_pose_clears_the_lost_turn_count():
 
 # ---- stuck encoder ----------------------------------------------------------------------
 
-def _stuck_run(firmware, joint, t_stick, trot=True, seed=0, step_rad=0.0):
-    with Emulator(firmware=firmware, link="queue", initial="lying", seed=seed) as emu:
-        ctl = _trot() if trot else StandController(stand_s=1.0)
-        emu.run_for(t_stick, ctl)
-        assert emu.status & schema.STATUS_ARMED
-        if step_rad:
-            # holding: the host moves the joint's target once the encoder is stuck
-            target = list(ctl.q_target)
-            emu.faults.stick_encoder(joint)
-            emu.run_for(0.05, ctl)
-            target[joint] += step_rad
-            ctl.q_target = target
-        else:
-            emu.faults.stick_encoder(joint)
-        t0 = emu.ticks
-        while emu.ticks - t0 < 1000 and not emu.status & schema.STATUS_ENCODER_STUCK:
-            emu.run_for(0.001, ctl)
-        latency_ms = emu.ticks - t0
-        emu.run_for(0.01, ctl)
-        return latency_ms, emu.mode_name, emu.status, _codes(emu, "ENCODER_STUCK"), \
-            _codes(emu, "TURN_COUNT_LOST")
-
-
 @pytest.mark.parametrize("firmware", FIRMWARES)
 def test_stuck_encoder_while_trotting_is_detected_and_damped(firmware):
     """stick_encoder while trotting: ENCODER_STUCK naming the joint, disarmed (DAMPING),
     the turn count lost with it (before: armed until THERMAL_LIMIT)."""
-    latency, mode, status, stuck, lost = _stuck_run(firmware, 2, 2.5)
+    latency, mode, status, stuck, lost = stuck_run(firmware, 2, 2.5)
     assert stuck == [2] and 2 in lost, (stuck, lost)
     assert mode == "DAMPING" and not status & schema.STATUS_ARMED
-    assert latency < 200, latency
+    assert latency < 50, latency                 # (simulated ms: the issue's goal)
 
 
 @pytest.mark.parametrize("firmware", FIRMWARES)
@@ -257,10 +236,10 @@ def test_stuck_encoder_while_holding_is_detected_when_the_joint_is_moved(firmwar
     joint's target (+0.4 rad), the measured current rises with no count change, which no
     gearbox allows: its rotor winds up with the torque (before: not detected, the band of
     loads drifting 20 mA/ms still fitted at the 7 A limit)."""
-    latency, mode, status, stuck, lost = _stuck_run(firmware, 7, 1.5, trot=False,
+    latency, mode, status, stuck, lost = stuck_run(firmware, 7, 1.5, trot=False,
                                                     step_rad=0.4)
-    assert stuck == [7] and mode == "DAMPING", (stuck, mode)
-    assert latency < 200, latency
+    assert stuck == [7] and 7 in lost and mode == "DAMPING", (stuck, lost, mode)
+    assert latency < 50, latency
 
 
 def _feet_flat(z):
