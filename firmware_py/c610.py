@@ -19,14 +19,14 @@ the unwrapped rotor count::
     q     = DIRECTION_SIGNS[j] * theta - zero_offset[j] - WINDUP_RAD_PER_A * i
     dq    = DIRECTION_SIGNS[j] * rpm * 2 pi / 60 / 36
 
+and a joint-side current command i is sent as the set-point sign * i * 1000 mA, rounded
+half away from zero and clamped to +/-10000.
+
 The wind-up term: the rotor angle is 36 (theta_out + tau / k) with the gearbox's torsional
 stiffness k and tau = 36 k_t i, so the rotor leads the output by 36 k_t i / k. ``q`` takes
 out the wind-up of the stiffest plausible gearbox (``robot.GEARBOX_STIFFNESS_NM_PER_RAD``,
 1.24e-4 rad/A): exact for the emulator's gearbox, and for any softer one it removes part of
 the error and never overshoots.
-
-and a joint-side current command i is sent as the set-point sign * i * 1000 mA, rounded
-half away from zero and clamped to +/-10000.
 
 Turn count across feedback gaps. A frame gives the rotor angle only modulo one turn, so
 the unwrapper predicts the rotor's displacement since the joint's previous frame from the
@@ -60,7 +60,7 @@ spring torque of one rotor count in the stiffest plausible gearbox
 (``robot.GEARBOX_STIFFNESS_NM_PER_RAD``, 2000 Nm/rad; ``STUCK_COUNT_MA``: twice what a rotor
 moving within its count needs), plus 59 mA of measurement margin. With the output
 still too the spring torque cannot change, so an empty band (the current changed by more
-than friction and two counts of wind-up explain) means the rotor must have moved; it is
+than friction and a count of wind-up explain) means the rotor must have moved; it is
 implausible once the count still has not changed ``STUCK_CONFIRM_US`` later (the rotor
 follows its torque within a period of its resonance on the gearbox spring, 5 ms at 2000
 Nm/rad with the 1.3e-3 kg m^2 reflected rotor inertia). A count that stands while
