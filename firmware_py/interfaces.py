@@ -196,8 +196,9 @@ class FakePlant:
 
     Each joint is a rigid body of ``inertia`` (kg m^2) with viscous ``damping`` (Nm s/rad)
     driven by K * i, where i is its latest current set-point (joint side, no lag, no
-    friction; the rotor count carries the gearbox wind-up of i); ``step(dt)`` reads the command frames sent since the last step, integrates
-    and queues one feedback frame per (non-silenced) motor. ``q`` and ``dq`` are the
+    friction; the rotor count carries the gearbox wind-up of i); ``step(dt)`` reads the
+    command frames sent since the last step, integrates and queues one feedback frame per
+    (non-silenced) motor. ``q`` and ``dq`` are the
     physical joint state; ``mount`` the offsets (zero_offset for the firmware) chosen so
     that each motor starts 0.3 of a rotor turn into its first turn (the emulator's rule).
     ``external`` adds a torque per joint (Nm); ``current_offset_ma`` is added to the
