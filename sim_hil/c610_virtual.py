@@ -11,8 +11,9 @@ torsional compliance (``robot.GEARBOX_STIFFNESS_NM_PER_RAD``, k), which the moto
 ``36 * k_t * i`` winds up, so the reported rotor count is
 ``floor(theta_true * 36 / (2 pi) * 8192 + i * WINDUP_COUNTS_PER_A) mod 8192`` with
 ``WINDUP_COUNTS_PER_A = 36 / (2 pi) * 8192 * 36 k_t / k`` (5.8 counts per A: a rotor moves
-when its torque changes, even against a blocked output; encoder quantisation), the rotor speed
-``round(sign * dq_phys * 36 * 60 / (2 pi))`` rpm (rpm quantisation, saturating to int16), the
+when its torque changes, even against a blocked output; encoder quantisation), the rotor
+speed ``round(sign * dq_phys * 36 * 60 / (2 pi))`` rpm (the output's: the wind-up's rate, at
+most 46 rpm, is left out; rpm quantisation, saturating to int16), the
 current ``round(1000 * i)`` mA in the motor's direction. Faults: ``feedback_stopped`` (the
 controller stays silent) and ``encoder_stuck`` (the angle freezes at its last value and the
 speed, derived from the encoder, reads 0).
