@@ -43,7 +43,7 @@ import sys
 import tempfile
 import time
 
-from host_sdk.bench.common import cpu_model
+from host_sdk.paper_benchmarks.common import cpu_model
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "benchmarks", "_mp_firmware_bench.py")

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from host_sdk.bench.common import machine_info
+from host_sdk.paper_benchmarks.common import machine_info
 from host_sdk.planner import MotionCommand, PlannerConfig, TrotPlanner
 
 

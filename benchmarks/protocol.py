@@ -26,7 +26,7 @@ import sys
 import time
 
 from benchmarks._mp_protocol_bench import MESSAGES, sample_fields
-from host_sdk.bench.common import machine_info
+from host_sdk.paper_benchmarks.common import machine_info
 from protocol import host, wire
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

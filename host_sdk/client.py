@@ -12,7 +12,9 @@
 
 A background thread reads the port, decodes frames (``protocol.wire``) and dispatches them:
 TELEMETRY to ``telemetry()``, streams and callbacks; ACK/NACK/PONG/CONFIG to the request
-waiting for them. Acknowledged requests (``protocol.schema.ACKED``) block until ACK or NACK
+waiting for them. On a lockstep transport (the emulator in simulated time, ``"sim:
+clock=lockstep"``) there is no thread: whoever waits reads, each read advancing the
+emulator, and timeouts count the transport's clock; everything else is the same code. Acknowledged requests (``protocol.schema.ACKED``) block until ACK or NACK
 or the timeout; motion commands are fire-and-forget unless ``send(..., wait=True)``, and a
 NACK to one is raised by the next call (and kept in ``last_rejection``).
 
@@ -319,7 +321,8 @@ class TelemetryStream:
         self._cond = threading.Condition()
         self._maxsize = maxsize
         self._remaining = max_frames
-        self._end = None if seconds is None else time.monotonic() + seconds
+        self._clock = client._clock
+        self._end = None if seconds is None else self._clock.now_s() + seconds
         self._timeout = client.timeout if timeout is None else timeout
         self._closed = False
         self.frames = 0
@@ -348,7 +351,7 @@ class TelemetryStream:
             raise StopIteration
         with self._cond:
             while not self._buf:
-                now = time.monotonic()
+                now = self._clock.now_s()
                 if self._end is not None and now >= self._end:
                     break
                 client = self._client
@@ -359,8 +362,10 @@ class TelemetryStream:
                 wait = self._timeout
                 if self._end is not None:
                     wait = min(wait, self._end - now)
-                if not self._cond.wait(wait) and not self._buf:
-                    if self._end is not None and time.monotonic() >= self._end:
+                arrived = (self._read_until_frame(wait) if client._lockstep
+                           else self._cond.wait(wait))
+                if not arrived and not self._buf:
+                    if self._end is not None and self._clock.now_s() >= self._end:
                         break
                     if not client._closed and client._link_error is None:
                         raise Timeout(client._silence("no telemetry for %.3g s on %r" % (
@@ -375,6 +380,16 @@ class TelemetryStream:
         if self._remaining is not None:
             self._remaining -= 1
         return frame
+
+    def _read_until_frame(self, seconds):
+        """Lockstep transport: read (advancing the emulator) until a frame is here or
+        ``seconds`` of its clock have passed; whether one is."""
+        client = self._client
+        end = self._clock.now_s() + seconds
+        while not self._buf and self._clock.now_s() < end:
+            if not (client._reading and client._receive_once()):
+                break
+        return bool(self._buf)
 
     def close(self):
         if not self._closed:
@@ -501,8 +516,11 @@ class Pupper:
         self._closed = False
         self._link_error = None
         self._reader = None
+        self._reading = False
         self._gen = 0
         self._transport = None
+        self._clock = _transport.WALL_CLOCK
+        self._lockstep = False
         self.info = None
         self._open()
         try:
@@ -510,8 +528,9 @@ class Pupper:
         except BaseException:
             self._shutdown(disarm=False)
             raise
-        _LIVE.add(self)
-        _install_exit_hooks(handle_signals)
+        if not self._lockstep:   # a lockstep emulator ends with this process and must not
+            _LIVE.add(self)      # be stepped from inside a signal handler
+            _install_exit_hooks(handle_signals)
 
     @classmethod
     def connect(cls, port="sim", timeout=DEFAULT_TIMEOUT_S, session_id=None, **kwargs):
@@ -562,7 +581,7 @@ class Pupper:
         with self._conn_lock:
             if self._closed:
                 return
-            if disarm and self._link_error is None and self._reader is not None:
+            if disarm and self._link_error is None and self._reading:
                 self._safe_disarm(CLOSE_DISARM_TIMEOUT_S)
             self._closed = True
             self._stop_reader()
@@ -587,10 +606,15 @@ class Pupper:
         self._transport = _transport.open_port(self._port_arg, baudrate=self._baudrate,
                                                **self._transport_options)
         self._transport.reset_input()
+        self._clock = self._transport.clock
+        self._lockstep = bool(self._transport.lockstep)
         self._decoder.reset()
         self._rx_last_seq = None
         self._link_error = None
         self._gen += 1
+        self._reading = True
+        if self._lockstep:      # the waiting caller reads (``_receive_once``)
+            return
         self._reader = threading.Thread(target=self._read_loop, args=(self._transport, self._gen),
                                         name="pupper-reader %s" % self.port, daemon=True)
         self._reader.start()
@@ -598,6 +622,7 @@ class Pupper:
     def _stop_reader(self):
         """Stop the reader thread and close the transport (which unblocks its read)."""
         self._gen += 1
+        self._reading = False
         if self._transport is not None:
             self._transport.close()
         r = self._reader
@@ -610,7 +635,8 @@ class Pupper:
         hello = _Pending("HELLO", ("HELLO_ACK",))
         with self._lock:
             self._hello = hello
-        deadline = time.monotonic() + timeout
+        clock = self._clock
+        deadline = clock.now_s() + timeout
         interval = max(0.05, min(0.25, timeout / 4.0))
         hello_seqs = []
         try:
@@ -624,13 +650,13 @@ class Pupper:
                         "proto_major": schema.PROTOCOL_MAJOR,
                         "proto_minor": schema.PROTOCOL_MINOR,
                         "session_id": self.session_id, "schema_hash": schema.schema_hash()})
-                remaining = deadline - time.monotonic()
-                if hello.event.wait(max(0.0, min(interval, remaining))):
+                remaining = deadline - clock.now_s()
+                if self._await(hello.event, max(0.0, min(interval, remaining))):
                     break
                 if self._link_error is not None:
                     raise LinkLost("link lost during handshake on %r: %s"
                                    % (self.port, self._link_error))
-                if time.monotonic() >= deadline:
+                if clock.now_s() >= deadline:
                     raise ConnectTimeout(
                         "no HELLO_ACK from %r within %.3g s (is the firmware running, is this "
                         "the right port?)" % (self.port, timeout), request="HELLO",
@@ -718,29 +744,69 @@ class Pupper:
             return self.info
 
     def _read_loop(self, t, gen):
-        decoder = self._decoder
-        while gen == self._gen:
+        while gen == self._gen and self._receive_once(t, gen):
+            pass
+
+    def _receive_once(self, t=None, gen=None):
+        """Read the transport once and dispatch what it brought; False once the link is
+        lost. The reader thread's loop, and on a lockstep transport the waiting caller's
+        step (each read there advances the emulator when nothing is waiting)."""
+        if t is None:
+            t, gen = self._transport, self._gen
+        try:
+            data = t.read(65536)
+        except Exception as e:  # LinkLost, or anything a backend throws
+            if gen == self._gen:
+                self._on_link_lost(e)
+            return False
+        if not data or gen != self._gen:
+            return True
+        now = time.monotonic()
+        self._rx_bytes_at = now
+        msgs = self._decoder.feed(data)
+        if not msgs:
+            return True
+        self._rx_frame_at = now
+        wall = time.time_ns()
+        for m in msgs:
             try:
-                data = t.read(65536)
-            except Exception as e:  # LinkLost, or anything a backend throws
-                if gen == self._gen:
-                    self._on_link_lost(e)
-                return
-            if not data or gen != self._gen:
-                continue
-            now = time.monotonic()
-            self._rx_bytes_at = now
-            msgs = decoder.feed(data)
-            if not msgs:
-                continue
-            self._rx_frame_at = now
-            wall = time.time_ns()
-            for m in msgs:
-                try:
-                    self._dispatch(m, now, wall)
-                except Exception:  # never let one frame kill the reader
-                    self._count("callback_errors")
-                    traceback.print_exc()
+                self._dispatch(m, now, wall)
+            except Exception:  # never let one frame kill the reader
+                self._count("callback_errors")
+                traceback.print_exc()
+        return True
+
+    def _await(self, event, timeout):
+        """``event.wait(timeout)``; on a lockstep transport, read (advancing the emulator)
+        until the event is set or ``timeout`` seconds of its clock have passed."""
+        if not self._lockstep:
+            return event.wait(timeout)
+        end = self._clock.now_s() + timeout
+        while not event.is_set():
+            if self._clock.now_s() >= end or not (self._reading and self._receive_once()):
+                return event.is_set()
+        return True
+
+    def _wait_for_frames(self, seconds):
+        """Let frames arrive for up to ``seconds`` (caller holds ``_lock``): a wait on the
+        condition the reader thread notifies, or on a lockstep transport one read."""
+        if self._lockstep:
+            if self._reading:
+                self._receive_once()
+        else:
+            self._cond.wait(seconds)
+
+    def _take_waiting(self):
+        """On a lockstep transport: dispatch the bytes already waiting (what the emulator
+        sent while its clock slept), without advancing it."""
+        if self._lockstep:
+            while self._reading and self._transport.in_waiting and self._receive_once():
+                pass
+
+    @property
+    def transport(self):
+        """The open ``Transport`` (e.g. the ``sim`` transport's ``emulator``)."""
+        return self._transport
 
     def _on_link_lost(self, error):
         with self._lock:
@@ -946,7 +1012,7 @@ class Pupper:
                     self._pending.pop(seq, None)
                 raise
             p.sent_at = time.monotonic()
-        if not p.event.wait(timeout):
+        if not self._await(p.event, timeout):
             with self._lock:
                 self._pending.pop(seq, None)
             self._count("timeouts")
@@ -1083,7 +1149,7 @@ class Pupper:
             return seq
         if timeout is None:
             timeout = self.timeout
-        if not p.event.wait(timeout):
+        if not self._await(p.event, timeout):
             with self._lock:
                 self._cmd_waiters.pop(seq, None)
             self._count("timeouts")
@@ -1103,23 +1169,25 @@ class Pupper:
             timeout = self.timeout
         with self._lock:
             seen = self._frames_seen
+            self._take_waiting()
             if self._latest is not None and not wait:
                 return self._latest
-            end = time.monotonic() + timeout
+            clock = self._clock
+            end = clock.now_s() + timeout
             while self._latest is None or (wait and self._frames_seen == seen):
                 self._ensure_usable()
-                left = end - time.monotonic()
+                left = end - clock.now_s()
                 if left <= 0:
                     raise Timeout(self._silence("no telemetry from %r within %.3g s" % (
                         self.port, timeout)), request="TELEMETRY", timeout_s=timeout)
-                self._cond.wait(left)
+                self._wait_for_frames(left)
             return self._latest
 
     def wait_for(self, predicate, timeout=None):
         """Wait for a TELEMETRY frame for which ``predicate(frame)`` is true; returns it."""
         if timeout is None:
             timeout = self.timeout
-        end = time.monotonic() + timeout
+        end = self._clock.now_s() + timeout
         with self.stream(timeout=timeout) as s:
             latest = self._latest
             if latest is not None and predicate(latest):
@@ -1127,7 +1195,7 @@ class Pupper:
             for frame in s:
                 if predicate(frame):
                     return frame
-                if time.monotonic() >= end:
+                if self._clock.now_s() >= end:
                     break
         raise Timeout(self._silence("no telemetry frame satisfying the condition within "
                                     "%.3g s" % timeout), request="TELEMETRY",

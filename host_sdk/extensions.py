@@ -1,7 +1,7 @@
 """The emulator's parts the SDK uses, found by name and imported on first use.
 
 ``host_sdk`` never imports the emulator package ``sim_hil``: the few emulator objects that
-SDK code needs (the lockstep session behind ``--port sim``, the characterisation dyno, the
+SDK code needs (the characterisation dyno, the
 Scramble plant, the MuJoCo model the URDF is read from, the ``pupper sim`` command's
 emulator) are named here as ``"module:attribute"`` text and loaded by ``load(name)``. This
 is the pattern of python-can's interface table (``can.interfaces.BACKENDS``: interface name
@@ -25,7 +25,6 @@ EMULATOR_PARTS = {
     "lag_report": "sim_hil.runner:lag_report",
     "SimError": "sim_hil.errors:SimError",
     "parse_sim_port": "sim_hil.sdk_port:parse_port",
-    "LockstepSession": "sim_hil.rigs:LockstepSession",
     "SimDyno": "sim_hil.rigs:SimDyno",
     "scramble_plant": "sim_hil.rigs:scramble_plant",
     "robot_mjcf": "sim_hil.physics:robot_mjcf",

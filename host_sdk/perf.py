@@ -29,7 +29,7 @@ import sys
 import tempfile
 import time
 
-from host_sdk.bench.common import machine_info as _common_machine_info
+from host_sdk.paper_benchmarks.common import machine_info as _common_machine_info
 from host_sdk.errors import PupperError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -11,6 +11,13 @@ when used. A port string selects one:
 - ``sim`` (or ``sim:OPTIONS``): the emulator. Its backend is registered by
   ``sim_hil.sdk_port``, imported on first use, so this package never imports the emulator.
 
+Two kinds of peer: one that runs on its own (a board, the real-time emulator), whose bytes
+the client reads on a background thread, and one that runs only when read (``lockstep =
+True``: the emulator stepped in simulated time). A lockstep transport's ``read`` returns
+what is waiting or, when nothing is, advances the peer one step first; its ``clock``
+counts the peer's time, so the client waits in the calling thread and its timeouts are
+in that time (see ``Transport``).
+
 Third parties add a kind with ``register_transport(scheme, factory)``; ``factory(port, *,
 baudrate, timeout_s, **options)`` returns a ``Transport`` (or an object with the same
 methods). A factory may also be given as ``"module:attribute"`` text, imported lazily.
@@ -27,15 +34,39 @@ DEFAULT_BAUDRATE = 2_000_000   # ignored by USB CDC and ptys; matters for real U
 DEFAULT_READ_TIMEOUT_S = 0.02  # how long read() blocks: bounds the reader thread's latency
 
 
+class WallClock:
+    """The clock of a peer that runs on its own: monotonic seconds and ``time.sleep``."""
+
+    @staticmethod
+    def now_s():
+        return time.monotonic()
+
+    @staticmethod
+    def sleep(seconds):
+        if seconds > 0:
+            time.sleep(seconds)
+
+
+WALL_CLOCK = WallClock()
+
+
 class Transport:
     """A bidirectional byte stream.
 
     ``read(max_bytes)`` returns what arrived (blocking at most ``timeout_s``; ``b""`` when
     nothing did); ``write(data)`` sends all of ``data``; ``close()`` is idempotent. Both
     raise ``LinkLost`` when the device went away. ``port`` is the string it was opened with.
+
+    ``clock`` (``now_s()``, ``sleep(seconds)``) is the peer's time; ``lockstep`` says the
+    peer advances only inside ``read`` (which then never waits: it steps the peer when
+    nothing is waiting) and ``clock.sleep``; ``in_waiting`` is the number of bytes that
+    ``read`` would return without advancing it.
     """
 
     port = None
+    clock = WALL_CLOCK
+    lockstep = False
+    in_waiting = 0
 
     def read(self, max_bytes=65536):
         raise NotImplementedError

@@ -1,15 +1,12 @@
-"""The emulated rigs the SDK drives: the lockstep session, the dyno, the Scramble plant.
+"""The emulated rigs the SDK drives: the dyno and the Scramble plant.
 
 These are the emulator's extensions of the SDK. ``host_sdk`` finds them by name in its
 table ``host_sdk.extensions.EMULATOR_PARTS`` and imports this module on first use, so the
-SDK never imports the emulator; this module implements the SDK's interfaces (the session
-of ``host_sdk.locomotion``, the rig of ``host_sdk.characterize``) and raises their errors.
+SDK never imports the emulator; this module implements the SDK's interfaces (the rig of
+``host_sdk.characterize``) and raises its errors. The robot is driven through the SDK
+client (``host_sdk.Pupper``) on the lockstep ``sim`` transport (``sim_hil.sdk_port``), as
+``open_session("sim")`` drives it for the trot.
 
-- ``LockstepSession``: the emulator (``sim_hil.runner.Emulator``) in this process on its
-  queue link, stepped in simulated time (as fast as the machine allows, deterministic for a
-  seed); the firmware in the loop is the real core (CPython or the MicroPython port). It is
-  what ``open_session("sim")`` gives (``pupper demo``, ``pupper trot --port sim``, the
-  benchmarks, ``pupper teleop --port sim``).
 - ``SimDyno``: the ``dyno`` scene in lockstep for ``host_sdk.characterize`` (see there).
 - ``scramble_plant``: the plant with the Scramble course's obstacles in its MuJoCo scene.
 """
@@ -19,11 +16,10 @@ import numpy as np
 
 from firmware_py import actuator, robot
 from host_sdk.characterize import TICK_S, CharacterizeError, ThermalEstimate
-from host_sdk.locomotion import LocomotionError, Sample
-from protocol import schema
+from host_sdk.client import Mode, Pupper, status_names
+from host_sdk.commands import TorqueCommand
 from sim_hil.dyno_rig import DynoRig
 from sim_hil.plant import Plant
-from sim_hil.runner import Emulator, status_names
 
 # the dyno's travel: the firmware's position limits, and the passes laid out within them
 Q_LIMIT_RAD = 6.28                 # firmware config bound is +/-2 pi (float32-safe value)
@@ -31,172 +27,9 @@ Q_TRAVEL_RAD = 5.5                 # passes run within +/- this
 REPOSITION_SPEED_RAD_S = 20.0
 SPEED_SETTLE_S = 0.03              # extra settle after the load changes speed
 
-class LockstepSession:
-    """The emulator in lockstep on its queue link (see the module docstring).
-
-    ``emulator``: an existing ``sim_hil.runner.Emulator`` built with ``link="queue"``, or
-    None to build one from ``firmware`` ("cpython" | "micropython"), ``seed``, ``can``,
-    ``initial`` and ``plant`` (e.g. a ``Plant`` with obstacles). ``power_sample_ms``: the
-    plant's electrical power is sampled every this many ticks (coprime with the 10 ms
-    controller period so the samples sweep its phase) and integrated into
-    ``energy_j`` / ``energy_net_j``.
-    """
-
-    kind = "lockstep"
-    has_ground_truth = True
-
-    def __init__(self, emulator=None, firmware="cpython", seed=0, can="direct",
-                 initial="lying", plant=None, power_sample_ms=3, mp_options=None):
-        if emulator is None:
-            emulator = Emulator(scene="flat", seed=seed, can=can, firmware=firmware,
-                                link="queue", initial=initial, plant=plant,
-                                mp_options=mp_options)
-        if emulator.host is None:
-            raise LocomotionError("LockstepSession needs an Emulator with link='queue'")
-        self.emulator = emulator
-        self.host = emulator.host
-        self.port = "sim (lockstep, %s firmware)" % emulator.firmware_kind
-        self.energy_j = 0.0          # integral of max(0, total electrical power)
-        self.energy_net_j = 0.0      # integral of total electrical power (regen counted)
-        self._psample = max(1, int(power_sample_ms))
-        self._tele_last_seq = None
-        self.telemetry_frames = 0
-        self.telemetry_dropped = 0
-        self.host.on_message = self._on_message
-        self._connected = False
-        self.t0_s = emulator.sim_time_s
-
-    # -- link --------------------------------------------------------------------------
-    def _on_message(self, m):
-        # The firmware numbers every frame it sends (TELEMETRY, ACK, FAULT...) from one
-        # counter: a gap in it is a lost frame (counted as dropped telemetry, like the SDK).
-        last = self._tele_last_seq
-        if last is not None:
-            d = (m.seq - last) & 0xFFFF
-            if 1 < d < 0x8000:
-                self.telemetry_dropped += d - 1
-        self._tele_last_seq = m.seq
-        if m.name == "TELEMETRY":
-            self.telemetry_frames += 1
-
-    def _hook(self, emu):
-        if emu.ticks % self._psample == 0:
-            p = emu.plant.state().electrical_power_total_w
-            dt = self._psample * 1e-3
-            self.energy_net_j += p * dt
-            if p > 0.0:
-                self.energy_j += p * dt
-        return None
-
-    # it reads the plant through plant.state() only: Emulator.run_for may call it while the
-    # plant's asynchronous step is in flight (Plant.set_async)
-    _hook.async_safe = True
-
-    def _wait_for(self, predicate, timeout_s, what):
-        if not self.emulator.run_until(lambda e: predicate(), timeout_s, self._hook):
-            raise LocomotionError("emulator: no %s within %.3g s of simulated time"
-                                  % (what, timeout_s))
-
-    def connect(self, timeout_s=1.0):
-        """HELLO handshake and the first telemetry frame."""
-        if self._connected:
-            return
-        self.host.hello_ack = None
-        self.host.hello()
-        self._wait_for(lambda: self.host.hello_ack is not None, timeout_s, "HELLO_ACK")
-        if self.host.hello_ack.result != 0:
-            raise LocomotionError("firmware refused HELLO (code %d)" % self.host.hello_ack.result)
-        self._wait_for(lambda: self.host.telemetry is not None, timeout_s, "telemetry")
-        self._connected = True
-
-    def _request(self, name, timeout_s=1.0):
-        seq = self.host.send(name)
-        self._wait_for(lambda: self.host.result(seq) is not None, timeout_s,
-                       "answer to %s" % name)
-        kind, msg = self.host.result(seq)
-        if kind != "ACK":
-            raise LocomotionError("%s refused by the firmware: %s" % (
-                name, getattr(msg, "detail", msg)))
-
-    def arm(self):
-        """ARM. The firmware ends a session on DISARM, its watchdog and link silence, and
-        then refuses ARM ("no session"): HELLO again and ARM once more."""
-        self.connect()
-        try:
-            self._request("ARM")
-        except LocomotionError as e:
-            if "no session" not in str(e):
-                raise
-            self._connected = False
-            self.connect()
-            self._request("ARM")
-
-    def disarm(self):
-        try:
-            self._request("DISARM")
-        except LocomotionError:
-            pass
-
-    def send(self, command):
-        """Send a typed motion command (``JointPDCommand``, ``CartesianImpedanceCommand``)."""
-        name, fw = command.to_wire()
-        return self.host.send(name, **fw)
-
-    def wait(self, seconds):
-        """Advance ``seconds`` of simulated time."""
-        self.emulator.run_for(seconds, self._hook)
-
-    def telemetry(self):
-        m = self.host.telemetry
-        return None if m is None else Sample.from_message(m)
-
-    @property
-    def time_s(self):
-        return self.emulator.sim_time_s - self.t0_s
-
-    @property
-    def wall_s(self):
-        return self.emulator.wall_s
-
-    def plant_state(self):
-        return self.emulator.plant.state()
-
-    def link_stats(self):
-        """Host side: frames decoded, CRC/malformed errors, TELEMETRY received and dropped
-        (sequence gaps), NACKs, FAULTs; firmware side: its rx counters."""
-        d = dict(self.host.decoder.stats)
-        out = {"frames_rx": d.get("frames", 0), "crc_errors": d.get("crc_errors", 0),
-               "malformed": d.get("malformed", 0), "frames_tx": self.host.seq,
-               "telemetry_frames": self.telemetry_frames,
-               "telemetry_dropped": self.telemetry_dropped,
-               "nacks": len(self.host.nacks), "faults": len(self.host.faults)}
-        m = self.host.telemetry
-        if m is not None:
-            out["firmware"] = {k: getattr(m, k) for k in (
-                "rx_frames", "rx_crc_errors", "rx_malformed", "rx_seq_gaps", "rx_rejected")}
-        return out
-
-    def faults(self):
-        names = [n for n, _ in schema.STATUS_BITS]
-        return [{"code": f.code, "name": names[f.code] if 0 <= f.code < len(names) else
-                 str(f.code), "joint": f.joint, "value": f.value, "tick": f.tick}
-                for f in self.host.faults]
-
-    def nacks(self):
-        return [{"code": n.code, "detail": n.detail} for n in self.host.nacks]
-
-    def close(self):
-        self.emulator.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
 class SimDyno:
-    """The emulator's dyno with the firmware in the loop (lockstep, queue link).
+    """The emulator's dyno with the firmware in the loop, driven through ``host_sdk.Pupper``
+    on the lockstep ``sim`` transport (``client``; its emulator is ``emu``).
 
     ``run(speed_rad_s, current, duration_s, record_after_s)`` holds the load at
     ``speed_rad_s`` (joint side) while commanding ``current`` (A, joint side; a number or
@@ -213,13 +46,18 @@ class SimDyno:
         self.sign = float(robot.DIRECTION_SIGNS[self.joint])
         self.plant = Plant(scene="dyno", seed=int(seed), can=can)
         self._rig = DynoRig(self.plant, self.joint)
+        port = "sim:scene=dyno,clock=lockstep,seed=%d,can=%s,firmware=%s" % (
+            int(seed), can, firmware)
+        if mp_options and "heapsize" in mp_options:
+            port += ",heapsize=%s" % mp_options["heapsize"]
         try:
-            self.emu = Emulator(scene="dyno", seed=int(seed), can=can, firmware=firmware,
-                                link="queue", plant=self._rig, mp_options=mp_options)
+            self.client = Pupper.connect(port, timeout=0.5, session_id=0x5EED,
+                                         plant=self._rig)
         except BaseException:
             self.plant.close()
             raise
-        self.host = self.emu.host
+        self.emu = self.client.transport.emulator
+        self._clock = self.client.transport.clock
         self.firmware = firmware
         self.current_limit_a = float(current_limit_a)
         self.thermal = ThermalEstimate()
@@ -228,48 +66,31 @@ class SimDyno:
         self.repositions = 0
         self._speed = None
         self._zero_tail = [0.0] * (robot.NUM_JOINTS - 1)
-        self._start()
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
 
     # -- session ------------------------------------------------------------------------
-    def _wait(self, predicate, timeout_s, what):
-        if not self.emu.run_until(lambda e: predicate(), timeout_s):
-            raise CharacterizeError("emulator: no %s within %.2f s (firmware mode %s, "
-                                    "status %s)" % (what, timeout_s, self.emu.mode_name,
-                                                    self.emu.status))
-
-    def _request(self, name, **fields):
-        seq = self.host.send(name, **fields)
-        self._wait(lambda: self.host.result(seq) is not None, 0.2, "answer to " + name)
-        kind, msg = self.host.result(seq)
-        if kind == "NACK":
-            raise CharacterizeError("firmware refused %s: %s (code %d)"
-                                    % (name, msg.detail, msg.code))
-        return msg
-
     def _start(self):
-        h = self.host
-        h.hello()
-        self._wait(lambda: h.hello_ack is not None and h.telemetry is not None, 0.5,
-                   "HELLO_ACK")
-        if h.hello_ack.result != 0:
-            raise CharacterizeError("firmware refused HELLO (result %d)" % h.hello_ack.result)
-        cfg = self._request("GET_CONFIG")
-        fields = {f.name: getattr(cfg, f.name) for f in schema.BY_NAME["SET_CONFIG"].fields
-                  if f.name != "persist"}
-        q_min = list(fields["q_min"])
-        q_max = list(fields["q_max"])
+        """Open the joint's travel (position limits), set the current limit and a 200 ms
+        watchdog, ARM, and settle at zero current."""
+        client = self.client
+        cfg = client.get_config()
+        q_min = list(cfg.q_min)
+        q_max = list(cfg.q_max)
         q_min[self.joint] = -Q_LIMIT_RAD
         q_max[self.joint] = Q_LIMIT_RAD
-        fields.update(q_min=q_min, q_max=q_max, current_limit_a=self.current_limit_a,
-                      watchdog_timeout_ms=200)
-        self._request("SET_CONFIG", persist=0, **fields)
-        self._request("ARM")
+        client.set_config(cfg, q_min=q_min, q_max=q_max,
+                          current_limit_a=self.current_limit_a, watchdog_timeout_ms=200)
+        client.arm()
         self.set_speed(0.0)
         self._send_current(0.0)
         self._tick_n(20, 0.0)
 
     def close(self):
-        self.emu.close()
+        self.client.close(disarm=False)
         self.plant.close()
 
     def __enter__(self):
@@ -298,22 +119,22 @@ class SimDyno:
             self._speed = float(speed_rad_s)
 
     def _send_current(self, current_a):
-        t = self.host.telemetry
-        w = t.dq[self.joint] if t is not None else 0.0
-        tau = actuator.torque_from_current(float(current_a), w)
-        self.host.send_values("TORQUE_COMMAND", [tau] + self._zero_tail)
+        t = self.client.telemetry()
+        tau = actuator.torque_from_current(float(current_a), t.dq[self.joint])
+        self.client.send(TorqueCommand([tau] + self._zero_tail))
 
     def _check_mode(self):
-        if self.emu.mode != schema.MODE_TORQUE:
+        t = self.client.telemetry()
+        if t.mode != Mode.TORQUE:
             raise CharacterizeError(
                 "firmware left TORQUE mode (mode %s, status %s; faults %s)"
-                % (self.emu.mode_name, "|".join(status_names(self.emu.status)),
-                   [(f.code, f.joint) for f in self.host.faults][-5:]))
+                % (t.mode_name, "|".join(status_names(t.status)),
+                   [(f["code"], f["joint"]) for f in self.client.faults][-5:]))
 
     def _tick_n(self, n, current, rec=None, t0_s=0.0):
         """Run ``n`` ticks commanding ``current`` (number or f(t)); optional recording."""
-        host = self.host
-        emu = self.emu
+        client = self.client
+        sleep = self._clock.sleep
         plant = self.plant
         j = self.joint
         sign = self.sign
@@ -321,10 +142,9 @@ class SimDyno:
         for k in range(n):
             t = t0_s + k * TICK_S
             i_cmd = current if const else current(t)
-            host.poll()
             self._send_current(i_cmd)
             if rec is not None and k >= rec["from"]:
-                tel = host.telemetry
+                tel = client.telemetry()
                 rec["t_s"].append(t)
                 rec["current_cmd_a"].append(i_cmd)
                 rec["current_a"].append(tel.current[j])
@@ -332,8 +152,8 @@ class SimDyno:
                 rec["torque_nm"].append(sign * plant.dyno_torque_nm())
                 rec["q_rad"].append(tel.q[j])
                 rec["status"].append(tel.status)
-            emu.step()
-        host.poll()
+            sleep(TICK_S)
+        client.telemetry()
         self.sim_s += n * TICK_S
 
     def cool(self, seconds):

@@ -2,9 +2,15 @@
 
 Importing this module registers the transport scheme ``sim`` in ``host_sdk.transport``
 (the SDK imports it on first use of ``"sim"``). Opening the port starts an ``Emulator`` in
-this process in real time (a background thread) with its host link on a pty, and opens
-that pty with pyserial exactly as a real ``/dev/ttyACM0``; closing the transport (the
-client's ``close()``) stops the emulator.
+this process, one of two ways; closing the transport (the client's ``close()``) stops it.
+
+- ``clock=realtime`` (the default): the emulator runs at 1 kHz on a background thread with
+  its host link on a pty, which the transport opens with pyserial exactly as a real
+  ``/dev/ttyACM0``.
+- ``clock=lockstep``: the emulator runs only when the client reads (``LockstepTransport``):
+  in simulated time, as fast as the machine allows, the same trace for the same seed. The
+  client then needs no thread; ``pupper demo``, ``pupper trot --port sim`` and the
+  benchmarks drive the robot this way.
 
 Options ride in the port string, URL-query style (``&`` or ``,`` between them)::
 
@@ -16,7 +22,9 @@ Keys: ``firmware`` (cpython|micropython), ``scene`` (flat|dyno), ``seed`` (int),
 (direct|virtual), ``initial`` (lying|standing|suspended: lifted, for ``pupper calibrate``),
 ``calibrated`` (1|0), ``heapsize`` (the MicroPython heap, e.g. 2M), ``link`` (pty, the
 default, or queue: the in-process byte queues instead of a pty, a little faster, same
-behaviour).
+behaviour; lockstep always uses the queues), ``clock`` (realtime|lockstep). A lockstep
+transport also takes a ``plant`` keyword (a ``sim_hil.plant.Plant``, e.g. with the Scramble
+course's obstacles): ``Pupper.connect("sim:clock=lockstep", plant=p)``.
 """
 import threading
 import weakref
@@ -35,9 +43,11 @@ OPTION_CHOICES = {
     "calibrated": ("1", "0", "true", "false", "yes", "no"),
     "link": ("pty", "queue"),
     "host_link": ("relay", "direct"),
+    "clock": ("realtime", "lockstep"),
 }
 OPTION_KEYS = ("firmware", "scene", "seed", "can", "initial", "calibrated", "heapsize",
-               "link", "host_link")
+               "link", "host_link", "clock")
+POWER_SAMPLE_TICKS = 3      # lockstep energy meter: coprime with the 10 ms control period
 
 
 _RUNNING = weakref.WeakSet()
@@ -103,6 +113,12 @@ def emulator_kwargs(options):
     for key in ("firmware", "scene", "seed", "can", "initial", "calibrated", "link"):
         if key in options:
             kw[key] = options[key]
+    if options.get("clock") == "lockstep":
+        if options.get("link", "queue") != "queue" or options.get("host_link") == "direct":
+            raise SimPortError("sim port: clock=lockstep runs on the in-process queue link; "
+                               "it cannot take link=%s / host_link=%s" % (
+                                   options.get("link"), options.get("host_link")))
+        kw["link"] = "queue"
     mp = {}
     if "heapsize" in options:
         mp["heapsize"] = options["heapsize"]
@@ -125,6 +141,11 @@ class SimTransport(SerialTransport):
         SerialTransport.__init__(self, emulator.serial_path, **kwargs)
         self.port = port
         self.serial_path = emulator.serial_path
+
+    def ground_truth(self):
+        """The plant's state now (``sim_hil.plant.PlantState``), between two ticks."""
+        with self.emulator.lock:
+            return self.emulator.plant.state()
 
     def close(self):
         try:
@@ -158,6 +179,8 @@ class SimQueueTransport(Transport):
     def reset_input(self):
         self._q.reset_input_buffer()
 
+    ground_truth = SimTransport.ground_truth
+
     @property
     def is_open(self):
         return self._q.is_open
@@ -171,22 +194,127 @@ class SimQueueTransport(Transport):
                 _RUNNING.discard(self.emulator)
 
 
-def open_sim(port, baudrate=None, timeout_s=None, **options):
+class LockstepClock:
+    """Simulated time of a lockstep emulator: ``sleep`` runs it (``Emulator.run_for``)."""
+
+    def __init__(self, transport):
+        self._transport = transport
+
+    def now_s(self):
+        return self._transport.emulator.sim_time_s
+
+    def sleep(self, seconds):
+        if seconds > 0:
+            self._transport.advance(seconds)
+
+
+class LockstepTransport(Transport):
+    """The SDK end of an emulator's queue link, in lockstep: the emulator advances only
+    when the client reads and nothing is waiting (one tick) or when ``clock.sleep``
+    runs it (``Emulator.run_for``, with the plant's asynchronous step). Same seed, same
+    bytes. ``close()`` stops the emulator.
+
+    While it runs, the plant's total electrical power is sampled every
+    ``POWER_SAMPLE_TICKS`` ticks and integrated: ``energy_j`` (the positive part) and
+    ``energy_net_j`` (regeneration counted); ``ground_truth()`` is ``plant.state()``.
+    """
+
+    lockstep = True
+
+    def __init__(self, port, emulator, power_sample_ticks=POWER_SAMPLE_TICKS):
+        self.emulator = emulator
+        self.port = port
+        self.serial_path = None
+        self._q = emulator.link.host
+        self._q.timeout = 0
+        emulator.host = None        # this transport is the host end: run_for polls nothing else
+        self.clock = LockstepClock(self)
+        self.energy_j = 0.0
+        self.energy_net_j = 0.0
+        self._power_every = max(1, int(power_sample_ticks))
+        from sim_hil.runner import TICK_S
+        self._tick_s = TICK_S
+
+    def _meter(self, emu):
+        # reads the plant through plant.state() only: run_for may call it while the plant's
+        # asynchronous step is in flight (Plant.set_async)
+        if emu.ticks % self._power_every == 0:
+            p = emu.plant.state().electrical_power_total_w
+            dt = self._power_every * 1e-3
+            self.energy_net_j += p * dt
+            if p > 0.0:
+                self.energy_j += p * dt
+        return None
+
+    _meter.async_safe = True
+
+    def advance(self, seconds):
+        """Run the emulator ``seconds`` of simulated time."""
+        if not self._q.is_open:
+            raise LinkLost("sim port %r closed" % self.port)
+        self.emulator.run_for(seconds, self._meter)
+
+    @property
+    def in_waiting(self):
+        return self._q.in_waiting if self._q.is_open else 0
+
+    def read(self, max_bytes=65536):
+        if not self._q.is_open:
+            raise LinkLost("sim port %r closed" % self.port)
+        if not self._q.in_waiting:
+            self.emulator.run_for(self._tick_s, self._meter)
+        return self._q.read(max_bytes)
+
+    def write(self, data):
+        if not self._q.is_open:
+            raise LinkLost("sim port %r closed" % self.port)
+        self._q.write(data)
+
+    def reset_input(self):
+        self._q.reset_input_buffer()
+
+    def ground_truth(self):
+        """The plant's state now (``sim_hil.plant.PlantState``)."""
+        return self.emulator.plant.state()
+
+    @property
+    def is_open(self):
+        return self._q.is_open
+
+    def close(self):
+        try:
+            self._q.close()
+        finally:
+            self.emulator.close()
+            with _LOCK:
+                _RUNNING.discard(self.emulator)
+
+
+def open_sim(port, baudrate=None, timeout_s=None, plant=None, **options):
     """Transport factory of the ``sim`` scheme (see the module docstring)."""
     from host_sdk import transport as tr
     from sim_hil.runner import Emulator
 
-    kw = emulator_kwargs(parse_port(port))
+    parsed = parse_port(port)
+    kw = emulator_kwargs(parsed)
+    lockstep = parsed.get("clock") == "lockstep"
+    if plant is not None:
+        if not lockstep:
+            raise SimPortError("sim port %r: a plant= keyword needs clock=lockstep" % (port,))
+        kw["plant"] = plant
     try:
         emu = Emulator(**kw)
     except SimError as e:
         raise SimPortError("sim port %r: emulator did not start: %s" % (port, e)) from e
     try:
-        emu.start()
-        if kw["link"] == "queue":
+        if lockstep:
+            t = LockstepTransport(port, emu)
+        elif kw["link"] == "queue":
+            emu.start()
             t = SimQueueTransport(port, emu, tr.DEFAULT_READ_TIMEOUT_S if timeout_s is None
                                   else timeout_s)
         else:
+            emu.start()
             t = SimTransport(port, emu,
                              baudrate=baudrate or tr.DEFAULT_BAUDRATE,
                              timeout_s=(tr.DEFAULT_READ_TIMEOUT_S if timeout_s is None

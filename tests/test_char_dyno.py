@@ -19,8 +19,9 @@ def quick_report():
     with ch.SimDyno(firmware="cpython", seed=0) as rig:
         rep = ch.characterize(rig, ch.QUICK_SPEEDS_RAD_S, ch.QUICK_CURRENTS_A,
                               ch.QUICK_FREQS_HZ)
-        rep["_rig_state"] = {"mode": rig.emu.mode_name, "faults": list(rig.host.faults),
-                             "nacks": list(rig.host.nacks)}
+        rep["_rig_state"] = {"mode": rig.client.telemetry().mode_name,
+                             "faults": rig.client.faults,
+                             "nacks": rig.client.stats["nacks"]}
     return rep
 
 
@@ -64,7 +65,7 @@ def test_measured_points_follow_the_paper_and_stiction_shows_at_rest(quick_repor
     st = quick_report["friction_fit"]["stiction"]
     assert 0.1 < st["max_relative_error"] < 0.5
     assert quick_report["_rig_state"]["mode"] == "TORQUE"
-    assert quick_report["_rig_state"]["nacks"] == []
+    assert quick_report["_rig_state"]["nacks"] == 0
 
 
 def test_micropython_firmware_gives_the_same_measurement():

@@ -4,7 +4,8 @@
   by-name tables (``host_sdk.extensions.EMULATOR_PARTS``, ``host_sdk.transport``'s
   providers) and imports them on first use.
 - ``sim_hil`` imports ``host_sdk`` only in the modules that extend the SDK (the ``sim``
-  transport and the emulated rigs), and those are the modules the SDK's tables name.
+  transport and the emulated rigs, which drive the robot through the SDK's client), and
+  those are the modules the SDK's tables name.
 - ``protocol`` and ``firmware_py`` import neither.
 """
 import ast
@@ -22,7 +23,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # sim_hil's SDK extensions, and the host_sdk modules (interfaces) each may import
 SIM_EXTENSIONS = {
     "sim_hil.sdk_port": {"host_sdk.errors", "host_sdk.transport"},
-    "sim_hil.rigs": {"host_sdk.characterize", "host_sdk.locomotion"},
+    "sim_hil.rigs": {"host_sdk.characterize", "host_sdk.client", "host_sdk.commands"},
 }
 
 
@@ -149,7 +150,7 @@ def test_unknown_or_missing_parts_say_which(monkeypatch):
 def test_importing_the_sdk_and_its_cli_loads_no_emulator():
     code = ("import sys\n"
             "import host_sdk, host_sdk.locomotion, host_sdk.characterize, host_sdk.urdf\n"
-            "import host_sdk.bench.scramble, host_sdk.cli, host_sdk.extensions\n"
+            "import host_sdk.paper_benchmarks.scramble, host_sdk.cli, host_sdk.extensions\n"
             "from host_sdk.cli_cmds import sim, bench, characterize, demo, trot, urdf\n"
             "host_sdk.cli.build_parser()\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'sim_hil'))\n")

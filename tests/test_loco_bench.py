@@ -5,10 +5,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from host_sdk.bench import scramble, sprint
-from host_sdk.bench.search import apply_params, search
+from host_sdk.paper_benchmarks import scramble, sprint
+from host_sdk.paper_benchmarks.search import apply_params, search
 from host_sdk.cli import main
-from host_sdk.locomotion import GaitParams, LockstepSession
+from host_sdk.locomotion import GaitParams, open_session
 
 
 def test_sprint_cli_short_course(tmp_path, capsys):
@@ -48,7 +48,7 @@ def _fault_after(joint, t_trot_s):
 
 def test_injected_fault_fails_the_sprint_with_the_reason():
     state, progress = _fault_after(4, 0.3)
-    with LockstepSession() as s:
+    with open_session("sim") as s:
         state["session"] = s
         r, tr = sprint.run_sprint(distance_m=2.0, session=s, progress=progress)
     assert r["failed"] and r["score_m_s"] is None and r["time_s"] is None
@@ -111,7 +111,7 @@ def test_scramble_runs_up_to_the_first_obstacle(tmp_path):
     assert 0.4 < r["score_s"] < 3.0 and r["time_s"] == r["score_s"]
     assert [o["name"] for o in r["course"]["obstacles"]] == ["scramble_step1",
                                                              "scramble_step2"]
-    from host_sdk.bench.plots import plot_benchmark
+    from host_sdk.paper_benchmarks.plots import plot_benchmark
     png = tmp_path / "scr.png"
     plot_benchmark(tr, r, str(png), obstacles=r["course"]["obstacles"], lane_half_width_m=0.5)
     assert png.read_bytes()[:4] == b"\x89PNG"
@@ -139,7 +139,7 @@ def test_search_two_trials_two_workers(tmp_path, capsys):
 
 
 def test_search_argument_checks():
-    from host_sdk.bench.common import BenchmarkError
+    from host_sdk.paper_benchmarks.common import BenchmarkError
     with pytest.raises(BenchmarkError):
         search(trials=0)
     with pytest.raises(BenchmarkError):

@@ -4,7 +4,7 @@ import json
 import numpy as np
 
 from host_sdk.cli import main
-from host_sdk.locomotion import GaitParams, LockstepSession, run_trot
+from host_sdk.locomotion import GaitParams, open_session, run_trot
 
 
 def _png(path):
@@ -41,7 +41,7 @@ def test_trot_cli_cartesian_mode(tmp_path, capsys):
 
 
 def test_run_trot_record_and_odometry():
-    with LockstepSession(seed=1) as s:
+    with open_session("sim:seed=1") as s:
         tr = run_trot(s, vx=0.4, seconds=2.0)
     assert not tr.failed
     sl = tr.trot_slice()
@@ -70,7 +70,7 @@ def test_bad_arguments_fail_clearly(capsys):
 def test_mode_argument_validated():
     import pytest
     from host_sdk.errors import InvalidCommand
-    with LockstepSession() as s:
+    with open_session("sim") as s:
         with pytest.raises(InvalidCommand):
             run_trot(s, mode="torque", seconds=0.1)
     with pytest.raises(InvalidCommand):
@@ -81,7 +81,7 @@ def test_attitude_estimate_from_a_standing_start():
     """The emulator's "standing" start gives a free-fall first IMU sample (0, 0, 0); the
     firmware must not initialise its attitude from it (it read upside down: roll = pi)."""
     from host_sdk.locomotion import roll_pitch_yaw
-    with LockstepSession(initial="standing") as s:
+    with open_session("sim:initial=standing") as s:
         s.connect()
         s.wait(0.6)
         est = roll_pitch_yaw(s.telemetry().quat)

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from host_sdk.bench import metrics
+from host_sdk.paper_benchmarks import metrics
 from host_sdk.errors import InvalidCommand
 from host_sdk.locomotion import (PHASE_STAND, PHASE_TROT, GaitParams, LegOdometry,
                                  Trajectory, roll_pitch_yaw)

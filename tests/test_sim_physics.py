@@ -161,7 +161,7 @@ def test_speed_flags_leave_the_physics_bit_identical(scene):
     """Island discovery and the mid-phase are off for speed only: with them back on, the
     same torques give the same qpos/qvel/sensors bit for bit, through contacts, hard stops,
     falls and (scene obstacles) boxes under the feet."""
-    from host_sdk.bench import scramble
+    from host_sdk.paper_benchmarks import scramble
     obstacles = scramble.scene_geoms() if scene == "obstacles" else ()
     if scene == "obstacles":
         # the robot starts over the first box's front edge, so feet land on and beside it

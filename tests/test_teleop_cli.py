@@ -195,14 +195,14 @@ def test_the_real_live_view_takes_what_teleop_publishes():
     the view off with a 'view error' event)."""
     view_mod = pytest.importorskip("host_sdk.view")
     pytest.importorskip("foxglove")
-    from host_sdk.locomotion import LockstepSession
+    from host_sdk.locomotion import open_session
     from host_sdk.teleop import StatusLine, TeleopDriver, TeleopSettings
     from host_sdk.teleop.gamepad import ReplayGamepad, load_recording
     pytest.importorskip("evdev")
     settings = TeleopSettings()
     view = view_mod.LiveView(port=0, max_rate_hz=None)
     try:
-        with LockstepSession(seed=0) as session:
+        with open_session("sim:seed=0") as session:
             d = TeleopDriver(session, ReplayGamepad(settings, load_recording(FIXTURE)),
                              settings=settings, start_active=False, view=view,
                              status=StatusLine(enabled=False), max_seconds=3.5)

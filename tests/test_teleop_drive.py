@@ -4,7 +4,7 @@ it; end of file stands it and ends; a firmware fault or a stopped command stream
 and shows on the status lines; CARTESIAN_IMPEDANCE drives too."""
 import pytest
 
-from host_sdk.locomotion import LockstepSession
+from host_sdk.locomotion import open_session
 from host_sdk.teleop import ScriptedKeys, StatusLine, TeleopDriver, TeleopSettings
 from host_sdk.teleop.control import InputSource
 
@@ -20,7 +20,7 @@ def repeat(key, t0, t1, hz=30.0):
 
 def drive(chunks, seconds, **kwargs):
     settings = TeleopSettings(deadman_s=0.5)
-    with LockstepSession(seed=0) as session:
+    with open_session("sim:seed=0") as session:
         src = kwargs.pop("source", None) or ScriptedKeys(settings, chunks, quit_at_end=False,
                                                          eof_at_s=kwargs.pop("eof_at_s", None))
         status = StatusLine(enabled=False)
@@ -131,7 +131,7 @@ class FaultAt(InputSource):
 
 def run_with_fault(inject_name):
     settings = TeleopSettings()
-    with LockstepSession(seed=0) as session:
+    with open_session("sim:seed=0") as session:
         faults = session.emulator.faults
         inject = {"feedback": lambda: faults.stop_feedback(4),
                   "stream": faults.stop_host_stream}[inject_name]
@@ -142,10 +142,10 @@ def run_with_fault(inject_name):
         d = TeleopDriver(session, FaultAt(keys, 3.0, inject), settings=settings,
                          status=StatusLine(enabled=False), record=True, max_seconds=4.5)
         s = d.run()
-        sent_after = session.host.seq
+        sent_after = session.client.stats["frames_tx"]
         session.wait(0.2)
         final = session.telemetry()
-        assert session.host.seq == sent_after        # nothing sent once faulted
+        assert session.client.stats["frames_tx"] == sent_after        # nothing sent once faulted
         assert not final.status & 1                  # disarmed (ARMED bit clear)
         assert len(disarms) == 1                     # DISARM sent, once, at the fault
         fault_row = first(d.trace, lambda r: r["phase"] == "fault")
@@ -196,7 +196,7 @@ def test_activate_after_a_fault_stands_up_again_and_deactivate_disarms():
     script += [(4.0, ACTIVATE_TOGGLE, None), (6.5, ACTIVATE_TOGGLE, None),
                (7.0, TROT_TOGGLE, None)]
     settings = TeleopSettings()
-    with LockstepSession(seed=0) as session:
+    with open_session("sim:seed=0") as session:
         faults = session.emulator.faults
         src = FaultAt(ScriptedInput(script), [(2.5, faults.stop_host_stream),
                                               (3.5, faults.resume_host_stream)])

@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("evdev")
 
-from host_sdk.locomotion import LockstepSession  # noqa: E402
+from host_sdk.locomotion import open_session  # noqa: E402
 from host_sdk.teleop import StatusLine, TeleopDriver, TeleopSettings  # noqa: E402
 from host_sdk.teleop.gamepad import ReplayGamepad, load_recording  # noqa: E402
 
@@ -30,7 +30,7 @@ def first(trace, pred, after=0.0):
 def replay():
     settings = TeleopSettings(deadman_s=0.5)
     rec = load_recording(FIXTURE)
-    with LockstepSession(seed=0) as session:
+    with open_session("sim:seed=0") as session:
         src = ReplayGamepad(settings, rec)
         d = TeleopDriver(session, src, settings=settings, start_active=False,
                          status=StatusLine(enabled=False), record=True, max_seconds=20.0)

@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 from firmware_py import robot  # noqa: E402
 from host_sdk import scene, urdf  # noqa: E402
 from host_sdk.cli_cmds.trot import ViewedSession  # noqa: E402
-from host_sdk.locomotion import LockstepSession, run_trot  # noqa: E402
+from host_sdk.locomotion import open_session, run_trot  # noqa: E402
 
 TROT_S = 1.62          # the instant shown: seconds into the trot
 
@@ -113,7 +113,7 @@ def draw_scene(ax, msgs):
 
 def main(path):
     capture = Capture()
-    with LockstepSession() as session:
+    with open_session("sim") as session:
         driven = ViewedSession(session, capture)
         run_trot(driven, vx=0.4, seconds=TROT_S, progress=driven.progress(
             lambda *a: None))

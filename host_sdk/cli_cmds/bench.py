@@ -153,7 +153,7 @@ def _print_result(r):
 
 
 def _run_one(args, name):
-    from host_sdk.bench.common import write_json
+    from host_sdk.paper_benchmarks.common import write_json
     from host_sdk.cli_cmds._sdk_common import fail
     from host_sdk.errors import PupperError
     from host_sdk.locomotion import ProgressLine
@@ -168,11 +168,11 @@ def _run_one(args, name):
                   firmware=args.firmware, timeout_s=args.timeout, progress=progress,
                   mode=args.mode)
         if name == "sprint":
-            from host_sdk.bench.sprint import run_sprint
+            from host_sdk.paper_benchmarks.sprint import run_sprint
             result, traj = run_sprint(**kw)
             obstacles = ()
         else:
-            from host_sdk.bench.scramble import run_scramble
+            from host_sdk.paper_benchmarks.scramble import run_scramble
             result, traj = run_scramble(**kw)
             obstacles = result["course"]["obstacles"]
         progress.done()
@@ -183,7 +183,7 @@ def _run_one(args, name):
         write_json(args.json, result)
         print("result: %s" % args.json)
     if args.plot:
-        from host_sdk.bench.plots import plot_benchmark
+        from host_sdk.paper_benchmarks.plots import plot_benchmark
         plot_benchmark(traj, result, args.plot, obstacles=obstacles,
                        lane_half_width_m=result["rules"]["lane_half_width_m"])
         print("plot: %s" % args.plot)
@@ -191,8 +191,8 @@ def _run_one(args, name):
 
 
 def _run_search(args, name, gait):
-    from host_sdk.bench.common import write_json
-    from host_sdk.bench.search import apply_params, search
+    from host_sdk.paper_benchmarks.common import write_json
+    from host_sdk.paper_benchmarks.search import apply_params, search
     from host_sdk.locomotion import GaitParams
     from host_sdk.locomotion import is_sim_port
     from host_sdk import extensions

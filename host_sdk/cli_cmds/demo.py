@@ -30,12 +30,11 @@ def add_arguments(parser):
 
 
 def run(args):
-    from host_sdk.bench.common import write_json
+    from host_sdk.paper_benchmarks.common import write_json
     from host_sdk.cli_cmds._sdk_common import fail
     from host_sdk.cli_cmds.trot import print_link, summary
     from host_sdk.errors import PupperError
-    from host_sdk import extensions
-    from host_sdk.locomotion import ProgressLine, run_trot
+    from host_sdk.locomotion import ProgressLine, open_session, run_trot
 
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         return fail(NAME, "--seconds must be a positive number, got %r" % args.seconds)
@@ -44,7 +43,7 @@ def run(args):
     t0 = time.perf_counter()
     try:
         progress = ProgressLine(enabled=not args.quiet)
-        with extensions.load("LockstepSession")(firmware=args.firmware, seed=args.seed) as session:
+        with open_session("sim", firmware=args.firmware, seed=args.seed) as session:
             startup = time.perf_counter() - t0
             traj = run_trot(session, vx=args.vx, seconds=args.seconds, mode=args.mode,
                             progress=progress)
@@ -71,7 +70,7 @@ def run(args):
     if s["failed"]:
         print("FAILED: %s" % s["failure_reason"])
     if args.plot:
-        from host_sdk.bench.plots import plot_demo
+        from host_sdk.paper_benchmarks.plots import plot_demo
         plot_demo(traj, args.plot, title="pupper demo: %.2f m in %.1f s (%.2f m/s), %s "
                   "firmware" % (s["forward_distance_m"], s["trot_seconds"],
                                 s["average_speed_m_s"], args.firmware))

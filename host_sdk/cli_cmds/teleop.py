@@ -21,18 +21,16 @@ def _view_module():
 
 
 def add_arguments(parser):
-    parser.add_argument("--port", default=None,
-                        help="serial path (/dev/ttyACM0, the emulator's /dev/pts/N), pyserial "
-                             "URL, or 'sim' / 'sim:OPTIONS': the emulator in this process, in "
-                             "lockstep kept at the wall clock (default: $PUPPER_PORT or 'sim')")
+    from host_sdk.cli_cmds._sdk_common import add_gait_arguments, add_session_arguments
+
+    add_session_arguments(parser, "serial path (/dev/ttyACM0, the emulator's /dev/pts/N), "
+                          "pyserial URL, or 'sim' / 'sim:OPTIONS': the emulator in this "
+                          "process, in lockstep kept at the wall clock (default: "
+                          "$PUPPER_PORT or 'sim')")
     parser.add_argument("--input", choices=("keyboard", "gamepad"), default="keyboard",
                         help="keyboard in this terminal, or a gamepad over evdev (needs the "
                              "'gamepad' extra) (default: %(default)s)")
-    parser.add_argument("--mode", choices=("joint_pd", "cartesian"), default=None,
-                        help="firmware mode for the planner's targets (default: the gait's, "
-                             "joint_pd)")
-    parser.add_argument("--gait", metavar="FILE", help="gait parameters JSON (see "
-                        "docs/benchmarks.md)")
+    add_gait_arguments(parser)
     parser.add_argument("--gamepad", metavar="DEVICE", default=None,
                         help="evdev device (/dev/input/eventN; default: the first DualShock 4 "
                              "or gamepad found)")
@@ -46,14 +44,6 @@ def add_arguments(parser):
                              "stands (default: %(default)s)")
     parser.add_argument("--seconds", type=float, default=None, metavar="S",
                         help="end after S seconds (default: until Esc / Ctrl-C)")
-    parser.add_argument("--realtime", action="store_true",
-                        help="with --port sim: the emulator in real time behind its pty, "
-                             "driven through the SDK client (the real robot's path)")
-    parser.add_argument("--firmware", choices=("cpython", "micropython"), default=None,
-                        help="emulator firmware (default: the port's, cpython)")
-    parser.add_argument("--seed", type=int, default=None, help="emulator seed")
-    parser.add_argument("--timeout", type=float, default=3.0, metavar="S",
-                        help="handshake timeout on a serial port (default: %(default)s)")
     parser.add_argument("--summary", metavar="FILE", help="write a JSON summary at exit "
                         "(distance travelled, time per phase, faults, link, event log)")
     parser.add_argument("--quiet", action="store_true", help="no status line")
@@ -86,7 +76,7 @@ def _make_source(args, settings):
 
 
 def run(args):
-    from host_sdk.bench.common import write_json
+    from host_sdk.paper_benchmarks.common import write_json
     from host_sdk.cli_cmds._sdk_common import DEFAULT_PORT, fail
     from host_sdk.errors import PupperError
     from host_sdk.locomotion import GaitParams, is_sim_port, open_session

@@ -9,10 +9,11 @@ HELP = "stand up from lying and trot with the trot planner (JOINT_PD or CARTESIA
 
 
 def add_arguments(parser):
-    parser.add_argument("--port", default=None,
-                        help="serial path (/dev/ttyACM0, an emulator pty), pyserial URL, or "
-                             "'sim' / 'sim:OPTIONS' for the emulator in lockstep (default: "
-                             "$PUPPER_PORT or 'sim')")
+    from host_sdk.cli_cmds._sdk_common import add_gait_arguments, add_session_arguments
+
+    add_session_arguments(parser, "serial path (/dev/ttyACM0, an emulator pty), pyserial URL, "
+                          "or 'sim' / 'sim:OPTIONS' for the emulator in lockstep (default: "
+                          "$PUPPER_PORT or 'sim')")
     parser.add_argument("--vx", type=float, default=0.4, help="forward speed, m/s "
                         "(default: %(default)s)")
     parser.add_argument("--vy", type=float, default=0.0, help="sideways speed (left), m/s "
@@ -21,24 +22,11 @@ def add_arguments(parser):
                         "rad/s (default: %(default)s)")
     parser.add_argument("--seconds", type=float, default=10.0,
                         help="seconds of trotting after the stand-up (default: %(default)s)")
-    parser.add_argument("--mode", choices=("joint_pd", "cartesian"), default=None,
-                        help="firmware mode for the planner's targets: joint targets through "
-                             "IK (JOINT_PD) or foot targets (CARTESIAN_IMPEDANCE) (default: "
-                             "the gait's, joint_pd)")
-    parser.add_argument("--gait", metavar="FILE", help="gait parameters JSON (see "
-                        "docs/benchmarks.md; e.g. gaits/reference.json)")
+    add_gait_arguments(parser)
     parser.add_argument("--kp", type=float, default=None, metavar="NM_PER_RAD",
                         help="JOINT_PD stiffness for every joint (overrides the gait)")
     parser.add_argument("--kd", type=float, default=None, metavar="NM_S_PER_RAD",
                         help="JOINT_PD damping for every joint (overrides the gait)")
-    parser.add_argument("--realtime", action="store_true",
-                        help="with --port sim: run the emulator in real time behind its pty "
-                             "and drive it through the SDK client (the real robot's path)")
-    parser.add_argument("--firmware", choices=("cpython", "micropython"), default=None,
-                        help="emulator firmware (default: the port's, cpython)")
-    parser.add_argument("--seed", type=int, default=None, help="emulator seed")
-    parser.add_argument("--timeout", type=float, default=3.0, metavar="S",
-                        help="handshake timeout on a serial port (default: %(default)s)")
     parser.add_argument("--json", metavar="FILE", help="write the summary and the trajectory "
                         "(every 5th row) as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress display")
@@ -113,7 +101,7 @@ class ViewedSession:
 
 
 def run(args):
-    from host_sdk.bench.common import write_json
+    from host_sdk.paper_benchmarks.common import write_json
     from host_sdk.cli_cmds._sdk_common import DEFAULT_PORT, fail
     from host_sdk.errors import PupperError
     from host_sdk.locomotion import GaitParams, ProgressLine, open_session, run_trot

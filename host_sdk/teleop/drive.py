@@ -30,23 +30,18 @@ import math
 import sys
 import time
 
-from host_sdk.client import Telemetry
+from host_sdk.client import status_names
 from host_sdk.errors import PupperError
-from host_sdk.locomotion import (GaitParams, LegOdometry, _command_for, roll_pitch_yaw,
-                                 run_trot, status_names)
+from host_sdk.locomotion import (CONTROL_MODES, GaitParams, LegOdometry, command_for,
+                                 roll_pitch_yaw, run_trot, wrap_angle)
 from host_sdk.planner import GaitConfig, TrotPlanner
 from host_sdk.teleop.control import TeleopController, TeleopSettings
 
-CONTROL_MODES = ("JOINT_PD", "CARTESIAN_IMPEDANCE")
 PHASES = ("inactive", "standing up", "stand", "trot", "fault")
 
 
 class _StopRequested(Exception):
     """Raised from the stand-up's progress callback to end it (quit or deactivate)."""
-
-
-def _wrap(a):
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class VelocityEstimate:
@@ -149,8 +144,8 @@ class Pacer:
 
 
 class TeleopDriver:
-    """One teleop run on a session (``host_sdk.locomotion`` ``LockstepSession`` or
-    ``ClientSession``); ``run()`` until quit. See the module docstring.
+    """One teleop run on a ``host_sdk.locomotion.Session`` (the lockstep emulator or a
+    robot); ``run()`` until quit. See the module docstring.
 
     ``mode``: "joint_pd" or "cartesian" (default: the gait's); ``gait``: ``GaitParams``
     (stand-up, gains, planner); ``settings``: ``TeleopSettings`` (default: from the gait's
@@ -307,14 +302,7 @@ class TeleopDriver:
     def _publish(self, commanded_targets=True):
         if self.view is None or self.ticks % self.view_every:
             return
-        client = getattr(self.session, "client", None)
-        if client is not None:
-            telemetry = client.telemetry()
-        else:      # the lockstep emulator's wire message, typed as the SDK types it
-            msg = self.session.host.telemetry
-            if msg is None:
-                return
-            telemetry = Telemetry(msg, time.monotonic(), time.time_ns())
+        telemetry = self.session.client.telemetry()
         c = self.controller.command
         commanded = None
         if commanded_targets and self.output is not None:
@@ -458,7 +446,7 @@ class TeleopDriver:
         self.output = planner.step(command)
         for i in range(3):
             self.max_command[i] = max(self.max_command[i], abs(c.command[i]))
-        self.session.send(_command_for(self.mode, self.gait, planner, self.output))
+        self.session.send(command_for(self.mode, self.gait, planner, self.output))
 
     def run(self):
         """Drive until quit (or ``max_seconds``); returns ``summary()``."""
@@ -540,7 +528,7 @@ class TeleopDriver:
                                "forward_m": math.cos(yaw0) * dx + math.sin(yaw0) * dy,
                                "lateral_m": -math.sin(yaw0) * dx + math.cos(yaw0) * dy,
                                "path_m": self._path_m,
-                               "heading_change_rad": _wrap(self._pose[2] - yaw0)}
+                               "heading_change_rad": wrap_angle(self._pose[2] - yaw0)}
             out["truth"] = list(self.truth.value)
             out["max_truth_vx"] = self.max_truth_vx
             out["min_truth_vx"] = self.min_truth_vx

@@ -17,12 +17,12 @@ feet, reference step height 0.08 m) and for a blind (proprioceptive) trot:
   second box (passes 0.045 m);
 - the finish line at x = 3.5 m (1.0 m after the second box), timeout 60 s.
 
-Failures as in the Sprint (``host_sdk.bench.sprint``): fall (body height < 0.07 m above the
+Failures as in the Sprint (``host_sdk.paper_benchmarks.sprint``): fall (body height < 0.07 m above the
 floor, or tilt > 45 deg), leaving the lane (|y| > 0.5 m), a firmware fault, or the timeout.
 The obstacles are static boxes in the MuJoCo scene (``sim_hil.plant.Plant(obstacles=...)``).
 """
-from host_sdk.bench.common import BenchmarkError
-from host_sdk.bench.sprint import LANE_HALF_WIDTH_M, run_course
+from host_sdk.paper_benchmarks.common import BenchmarkError
+from host_sdk.paper_benchmarks.sprint import LANE_HALF_WIDTH_M, run_course
 from host_sdk.locomotion import GaitParams, is_sim_port
 
 COURSE_LENGTH_M = 3.5

@@ -1,6 +1,6 @@
 """Parameter search over gaits for the Sprint (or the Scramble), on every core.
 
-    from host_sdk.bench.search import search
+    from host_sdk.paper_benchmarks.search import search
     report = search(trials=40, workers=None)        # None: os.cpu_count()
     report["best"]["gait"]                          # a GaitParams dict (save as JSON)
 
@@ -27,7 +27,7 @@ import os
 import random
 import time
 
-from host_sdk.bench.common import BenchmarkError, machine_info
+from host_sdk.paper_benchmarks.common import BenchmarkError, machine_info
 from host_sdk.locomotion import GaitParams
 
 # name: (low, high); "kp"/"kd" set every joint's JOINT_PD gain.
@@ -70,9 +70,9 @@ def apply_params(base, params):
 
 def _one_run(gait, benchmark, distance_m, seed, firmware, timeout_s):
     if benchmark == "scramble":
-        from host_sdk.bench.scramble import run_scramble as run
+        from host_sdk.paper_benchmarks.scramble import run_scramble as run
     else:
-        from host_sdk.bench.sprint import run_sprint as run
+        from host_sdk.paper_benchmarks.sprint import run_sprint as run
     result, _ = run(gait=gait, distance_m=distance_m, seed=seed, firmware=firmware,
                     timeout_s=timeout_s)
     m = result["metrics"]

@@ -1,7 +1,7 @@
 """Sprint (the paper's benchmark): from rest, cover 5 m as fast as possible; score =
 5 m / time (m/s).
 
-    from host_sdk.bench.sprint import run_sprint
+    from host_sdk.paper_benchmarks.sprint import run_sprint
     result, traj = run_sprint()                 # emulator, reference gait
     result["score_m_s"], result["failed"], result["metrics"]["cost_of_transport"]
 
@@ -27,8 +27,8 @@ import time
 
 import numpy as np
 
-from host_sdk.bench.common import BenchmarkError, machine_info
-from host_sdk.bench.metrics import course_metrics
+from host_sdk.paper_benchmarks.common import BenchmarkError, machine_info
+from host_sdk.paper_benchmarks.metrics import course_metrics
 from host_sdk.locomotion import (GaitParams, PHASE_TROT, fall_monitor, open_session,
                                  run_trot)
 
