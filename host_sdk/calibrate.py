@@ -46,7 +46,6 @@ turn: see docs/flashing.md.
         print(result.zero_offset)
 """
 import math
-import time
 from dataclasses import dataclass, field, fields
 
 from firmware_py import robot as _robot
@@ -213,6 +212,11 @@ class _Homer:
         self.s = settings
         self.zero = list(zero_offset)
         self.progress = progress
+        # the command pacing runs on the transport's clock (simulated time in lockstep)
+        self.now_s = robot.transport.clock.now_s
+        self.target = None
+        self.ramping = None
+        self.last_send = 0.0
 
     def _send(self, target, ramping):
         s = self.s
@@ -233,111 +237,116 @@ class _Homer:
 
     def run(self, groups):
         """Home ``groups`` (lists of joints) in order; returns {joint: JointHoming}."""
-        s = self.s
-        robot = self.robot
         found = {}
-        with robot.stream(timeout=s.telemetry_timeout_s) as frames:
+        with self.robot.stream(timeout=self.s.telemetry_timeout_s) as frames:
             first = next(frames)
-            target = [float(x) for x in first.q]
-            ramping = [False] * NJ
-            self._send(target, ramping)
-            last_send = time.monotonic()
+            self.target = [float(x) for x in first.q]
+            self.ramping = [False] * NJ
+            self._send(self.target, self.ramping)
+            self.last_send = self.now_s()
             for group in groups:
-                names = ", ".join(JOINT_LABELS[j] for j in group)
-                self.progress.message("homing %s" % names)
-                prev_ts = None
-                t_group = 0.0
-                start_q = {}
-                trips = {j: 0 for j in group}
-                stall = {j: 0.0 for j in group}
-                active = set(group)
-                for j in group:
-                    ramping[j] = True
-                max_travel = {j: (_robot.Q_MAX_RAD[j] - _robot.Q_MIN_RAD[j])
-                              + s.travel_margin_rad for j in group}
-                for frame in frames:
-                    ts = frame.timestamp_us
-                    dt = 0.0 if prev_ts is None else ((ts - prev_ts) & _TIME_MASK) * 1e-6
-                    prev_ts = ts
-                    if dt > 0.05:          # a gap in telemetry: do not jump the ramp
-                        dt = 0.05
-                    t_group += dt
-                    q = frame.q
-                    cur = frame.current
-                    dq = frame.dq
-                    for j in list(active):
-                        d = _robot.HOMING_DIRECTIONS[j]
-                        if j not in start_q:
-                            start_q[j] = float(q[j])
-                        push = d * float(cur[j])
-                        how = None
-                        if push >= s.trip_current_a:
-                            trips[j] += 1
-                            if trips[j] >= s.trip_frames:
-                                how = "current"
-                        else:
-                            trips[j] = 0
-                        if how is None:
-                            if push >= s.stall_current_a and abs(dq[j]) < s.stall_speed_rad_s:
-                                stall[j] += dt
-                                if stall[j] >= s.stall_time_s:
-                                    how = "stall"
-                            else:
-                                stall[j] = 0.0
-                        travel = d * (float(q[j]) - start_q[j])
-                        if how is not None:
-                            raw = float(q[j]) + self.zero[j]
-                            stop = _robot.HOMING_STOP_RAD[j]
-                            found[j] = JointHoming(
-                                joint=j, name=JOINT_LABELS[j], direction=d, stop_rad=stop,
-                                raw_at_stop_rad=raw, zero_offset_rad=raw - stop,
-                                trip_current_a=float(cur[j]), travel_rad=travel,
-                                detected_by=how, firmware_time_s=t_group)
-                            active.discard(j)
-                            ramping[j] = False
-                            target[j] = float(q[j]) - d * s.backoff_rad
-                            continue
-                        if travel > max_travel[j]:
-                            raise StopNotFound(
-                                "%s did not reach its hard stop at %+.3f rad: it moved %.2f rad "
-                                "(its whole range %.2f rad plus %.2f) without the current "
-                                "reaching %.1f A; is the joint free, the stop in place, the "
-                                "motor coupled?" % (
-                                    joint_label(j), _robot.HOMING_STOP_RAD[j], travel,
-                                    max_travel[j] - s.travel_margin_rad, s.travel_margin_rad,
-                                    s.trip_current_a), joint=j, phase="homing")
-                        t = target[j] + d * s.speed_rad_s * dt
-                        lead = d * (t - float(q[j]))
-                        if lead > s.max_lead_rad:
-                            t = float(q[j]) + d * s.max_lead_rad
-                        target[j] = t
-                    if not frame.armed:
-                        raise CalibrationError(
-                            "the firmware disarmed while homing %s: mode %s, faults %s" % (
-                                names, frame.mode_name, ", ".join(frame.faults) or "none"),
-                            phase="homing")
-                    now = time.monotonic()
-                    if not active or now - last_send >= s.command_period_s:
-                        self._send(target, ramping)
-                        last_send = now
-                    if not active:
-                        break
-                else:
-                    raise CalibrationError("telemetry ended while homing %s" % names,
-                                           phase="homing")
-                for j in group:
-                    self.progress.message("  %-13s stop %+.3f rad: raw %+.4f rad, %s at %.2f A, "
-                                          "moved %.2f rad" % (
-                                              JOINT_LABELS[j], found[j].stop_rad,
-                                              found[j].raw_at_stop_rad, found[j].detected_by,
-                                              found[j].trip_current_a, found[j].travel_rad))
+                found.update(self._home_group(group, frames))
             # hold the backed-off pose a moment so nothing is left pressing a stop
-            end = time.monotonic() + 0.05
+            end = self.now_s() + 0.05
             for frame in frames:
-                self._send(target, [False] * NJ)
-                if time.monotonic() >= end:
+                self._send(self.target, [False] * NJ)
+                if self.now_s() >= end:
                     break
         return found
+
+    def _home_group(self, group, frames):
+        """Ramp the joints of ``group`` to their stops together; {joint: JointHoming}."""
+        s = self.s
+        names = ", ".join(JOINT_LABELS[j] for j in group)
+        self.progress.message("homing %s" % names)
+        state = {"prev_ts": None, "t_group": 0.0, "start_q": {},
+                 "trips": {j: 0 for j in group}, "stall": {j: 0.0 for j in group},
+                 "max_travel": {j: (_robot.Q_MAX_RAD[j] - _robot.Q_MIN_RAD[j])
+                                + s.travel_margin_rad for j in group}}
+        active = set(group)
+        found = {}
+        for j in group:
+            self.ramping[j] = True
+        for frame in frames:
+            ts = frame.timestamp_us
+            prev_ts = state["prev_ts"]
+            dt = 0.0 if prev_ts is None else ((ts - prev_ts) & _TIME_MASK) * 1e-6
+            state["prev_ts"] = ts
+            state["t_group"] += min(dt, 0.05)   # a gap in telemetry: do not jump the ramp
+            for j in list(active):
+                hit = self._step_joint(j, frame, min(dt, 0.05), state)
+                if hit is not None:
+                    found[j] = hit
+                    active.discard(j)
+            if not frame.armed:
+                raise CalibrationError(
+                    "the firmware disarmed while homing %s: mode %s, faults %s" % (
+                        names, frame.mode_name, ", ".join(frame.faults) or "none"),
+                    phase="homing")
+            now = self.now_s()
+            if not active or now - self.last_send >= s.command_period_s:
+                self._send(self.target, self.ramping)
+                self.last_send = now
+            if not active:
+                break
+        else:
+            raise CalibrationError("telemetry ended while homing %s" % names,
+                                   phase="homing")
+        for j in group:
+            self.progress.message("  %-13s stop %+.3f rad: raw %+.4f rad, %s at %.2f A, "
+                                  "moved %.2f rad" % (
+                                      JOINT_LABELS[j], found[j].stop_rad,
+                                      found[j].raw_at_stop_rad, found[j].detected_by,
+                                      found[j].trip_current_a, found[j].travel_rad))
+        return found
+
+    def _step_joint(self, j, frame, dt, state):
+        """One frame of joint ``j``'s ramp: its ``JointHoming`` when it reached the stop
+        (current trip or stall; the target backs off), else None (the target moves on)."""
+        s = self.s
+        d = _robot.HOMING_DIRECTIONS[j]
+        q, cur = float(frame.q[j]), float(frame.current[j])
+        start_q = state["start_q"].setdefault(j, q)
+        push = d * cur
+        how = None
+        if push >= s.trip_current_a:
+            state["trips"][j] += 1
+            if state["trips"][j] >= s.trip_frames:
+                how = "current"
+        else:
+            state["trips"][j] = 0
+        if how is None:
+            if push >= s.stall_current_a and abs(frame.dq[j]) < s.stall_speed_rad_s:
+                state["stall"][j] += dt
+                if state["stall"][j] >= s.stall_time_s:
+                    how = "stall"
+            else:
+                state["stall"][j] = 0.0
+        travel = d * (q - start_q)
+        if how is not None:
+            raw = q + self.zero[j]
+            stop = _robot.HOMING_STOP_RAD[j]
+            self.ramping[j] = False
+            self.target[j] = q - d * s.backoff_rad
+            return JointHoming(joint=j, name=JOINT_LABELS[j], direction=d, stop_rad=stop,
+                               raw_at_stop_rad=raw, zero_offset_rad=raw - stop,
+                               trip_current_a=cur, travel_rad=travel, detected_by=how,
+                               firmware_time_s=state["t_group"])
+        max_travel = state["max_travel"][j]
+        if travel > max_travel:
+            raise StopNotFound(
+                "%s did not reach its hard stop at %+.3f rad: it moved %.2f rad "
+                "(its whole range %.2f rad plus %.2f) without the current "
+                "reaching %.1f A; is the joint free, the stop in place, the "
+                "motor coupled?" % (
+                    joint_label(j), _robot.HOMING_STOP_RAD[j], travel,
+                    max_travel - s.travel_margin_rad, s.travel_margin_rad,
+                    s.trip_current_a), joint=j, phase="homing")
+        t = self.target[j] + d * s.speed_rad_s * dt
+        if d * (t - q) > s.max_lead_rad:
+            t = q + d * s.max_lead_rad
+        self.target[j] = t
+        return None
 
 
 def _disarm_quietly(robot):
@@ -396,22 +405,7 @@ def calibrate(robot, persist=True, verify_joints=tuple(range(NJ)), settings=None
         errors = {}
         if verify_joints:
             phase = "verify"
-            vgroups = [[j for j in g if j in verify_joints] for g in groups]
-            vgroups = [g for g in vgroups if g]
-            progress.message("verifying with the new offsets: re-homing %s" % ", ".join(
-                JOINT_LABELS[j] for g in vgroups for j in g))
-            again = _home_pass(robot, original, new_offset, vgroups, s, progress)
-            for j in verify_joints:
-                err = again[j].raw_at_stop_rad - new_offset[j] - _robot.HOMING_STOP_RAD[j]
-                errors[j] = err
-                if abs(err) > s.verify_tolerance_rad:
-                    raise VerificationFailed(
-                        "%s reads %+.4f rad at its hard stop %+.3f rad with the new offsets "
-                        "(error %+.4f rad, tolerance %.4f): the stop is not repeatable; "
-                        "check the joint for slip or backlash and calibrate again" % (
-                            joint_label(j), again[j].raw_at_stop_rad - new_offset[j],
-                            _robot.HOMING_STOP_RAD[j], err, s.verify_tolerance_rad),
-                        joint=j, phase="verify")
+            errors = _verify(robot, original, new_offset, groups, verify_joints, s, progress)
 
         phase = "store"
         final = original.replace(zero_offset=list(new_offset))
@@ -441,6 +435,29 @@ def calibrate(robot, persist=True, verify_joints=tuple(range(NJ)), settings=None
         joints=[found[j] for j in range(NJ)], verify_errors_rad=errors, persisted=persist,
         stored_zero_offset=stored, firmware_version=getattr(info, "firmware_version", ""),
         board=getattr(info, "board", ""), port=robot.port)
+
+
+def _verify(robot, original, new_offset, groups, verify_joints, s, progress):
+    """Re-home ``verify_joints`` with ``new_offset``: {joint: error at its stop (rad)};
+    ``VerificationFailed`` beyond ``s.verify_tolerance_rad``."""
+    vgroups = [[j for j in g if j in verify_joints] for g in groups]
+    vgroups = [g for g in vgroups if g]
+    progress.message("verifying with the new offsets: re-homing %s" % ", ".join(
+        JOINT_LABELS[j] for g in vgroups for j in g))
+    again = _home_pass(robot, original, new_offset, vgroups, s, progress)
+    errors = {}
+    for j in verify_joints:
+        err = again[j].raw_at_stop_rad - new_offset[j] - _robot.HOMING_STOP_RAD[j]
+        errors[j] = err
+        if abs(err) > s.verify_tolerance_rad:
+            raise VerificationFailed(
+                "%s reads %+.4f rad at its hard stop %+.3f rad with the new offsets "
+                "(error %+.4f rad, tolerance %.4f): the stop is not repeatable; "
+                "check the joint for slip or backlash and calibrate again" % (
+                    joint_label(j), again[j].raw_at_stop_rad - new_offset[j],
+                    _robot.HOMING_STOP_RAD[j], err, s.verify_tolerance_rad),
+                joint=j, phase="verify")
+    return errors
 
 
 def reindex(robot, q_known, joints=None, persist=False):

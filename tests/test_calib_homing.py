@@ -127,6 +127,20 @@ def test_calibrate_finds_the_mount_offsets_stores_and_verifies():
         emu.close()
 
 
+def test_calibrate_in_lockstep_recovers_the_offsets_and_repeats_exactly():
+    """Through the same client on the lockstep sim transport: homing paced by simulated
+    time finds the mount offsets, and the same seed gives the same offsets bit for bit."""
+    port = "sim:initial=suspended,calibrated=0,clock=lockstep,seed=3"
+    found = []
+    for _ in range(2):
+        with Pupper.connect(port, timeout=5.0) as r:
+            assert r.transport.lockstep
+            mount = np.array(r.transport.emulator.plant.mount_offsets)
+            found.append(calibrate(r, verify_joints=(0,)).zero_offset)
+    assert np.abs(np.array(found[0]) - mount).max() < OFFSET_TOL_RAD
+    assert found[0] == found[1]
+
+
 def test_a_joint_without_a_stop_fails_naming_it_and_nothing_is_persisted():
     emu = _emulator(seed=5, offsets=[0.0] * 12)
     store = emu.store

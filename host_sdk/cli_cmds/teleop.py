@@ -76,12 +76,10 @@ def _make_source(args, settings):
 
 
 def run(args):
-    from host_sdk.paper_benchmarks.common import write_json
     from host_sdk.cli_cmds._sdk_common import DEFAULT_PORT, fail
     from host_sdk.errors import PupperError
-    from host_sdk.locomotion import GaitParams, is_sim_port, open_session
+    from host_sdk.locomotion import GaitParams
     from host_sdk.teleop.control import TeleopSettings
-    from host_sdk.teleop.drive import StatusLine, TeleopDriver
 
     port = args.port or DEFAULT_PORT
     if not (math.isfinite(args.deadman_s) and args.deadman_s > 0):
@@ -116,26 +114,7 @@ def run(args):
         mod = _view_module()
         if mod is not None:
             view = mod.open_view_from_args(args)
-        status = StatusLine(enabled=not args.quiet)
-        lockstep = is_sim_port(port) and not args.realtime
-        with open_session(port, realtime=args.realtime, firmware=args.firmware,
-                          seed=args.seed, timeout_s=args.timeout) as session:
-            driver = TeleopDriver(session, source, mode=args.mode, gait=gait,
-                                  settings=settings, start_active=start_active,
-                                  status=status, view=view, pace=lockstep,
-                                  max_seconds=args.seconds,
-                                  help_line=None if args.input == "keyboard" else GAMEPAD_HELP)
-            interrupted = None
-            try:
-                summary = driver.run()
-            except (KeyboardInterrupt, SystemExit) as e:
-                interrupted = 130 if isinstance(e, KeyboardInterrupt) else e.code
-                driver._event("interrupted (%s)" % ("SIGINT" if interrupted == 130
-                                                    else "SIGTERM"))
-                summary = driver.summary()
-            finally:
-                session.disarm()     # damped, then idle: as the SDK does at exit
-        code = interrupted if interrupted is not None else 1 if summary.get("fault") else 0
+        summary, code = _drive(args, port, gait, settings, source, start_active, view)
     except PupperError as e:
         code = fail(NAME, e)
     except ImportError as e:
@@ -148,13 +127,47 @@ def run(args):
         if previous_term is not None:
             signal.signal(signal.SIGTERM, previous_term)
     if summary is not None:
-        d = summary.get("distance")
-        if d:
-            print("teleop %.1f s: %+.3f m forward, %+.3f m sideways, path %.3f m (%s)" % (
-                summary["seconds"], d["forward_m"], d["lateral_m"], d["path_m"], d["source"]))
-        if summary.get("fault"):
-            print("FAULT: %s" % summary["fault"])
-        if args.summary:
-            write_json(args.summary, summary)
-            print("summary: %s" % args.summary)
+        _report(args, summary)
     return code
+
+
+def _drive(args, port, gait, settings, source, start_active, view):
+    """Open the session and run the teleop loop; (summary, exit code). The robot is
+    disarmed (damped, then idle) at the end, as the SDK does at exit."""
+    from host_sdk.locomotion import open_session
+    from host_sdk.teleop.drive import StatusLine, TeleopDriver
+
+    status = StatusLine(enabled=not args.quiet)
+    with open_session(port, realtime=args.realtime, firmware=args.firmware,
+                      seed=args.seed, timeout_s=args.timeout) as session:
+        driver = TeleopDriver(session, source, mode=args.mode, gait=gait,
+                              settings=settings, start_active=start_active,
+                              status=status, view=view, pace=session.lockstep,
+                              max_seconds=args.seconds,
+                              help_line=None if args.input == "keyboard" else GAMEPAD_HELP)
+        interrupted = None
+        try:
+            summary = driver.run()
+        except (KeyboardInterrupt, SystemExit) as e:
+            interrupted = 130 if isinstance(e, KeyboardInterrupt) else e.code
+            driver._event("interrupted (%s)" % ("SIGINT" if interrupted == 130
+                                                else "SIGTERM"))
+            summary = driver.summary()
+        finally:
+            session.disarm()
+    code = interrupted if interrupted is not None else 1 if summary.get("fault") else 0
+    return summary, code
+
+
+def _report(args, summary):
+    from host_sdk.paper_benchmarks.common import write_json
+
+    d = summary.get("distance")
+    if d:
+        print("teleop %.1f s: %+.3f m forward, %+.3f m sideways, path %.3f m (%s)" % (
+            summary["seconds"], d["forward_m"], d["lateral_m"], d["path_m"], d["source"]))
+    if summary.get("fault"):
+        print("FAULT: %s" % summary["fault"])
+    if args.summary:
+        write_json(args.summary, summary)
+        print("summary: %s" % args.summary)
