@@ -64,3 +64,13 @@ def test_same_seed_same_trace_through_the_client():
     assert link_a["telemetry_dropped"] == 0 and link_a["crc_errors"] == 0
     c, _ = _trace(3)
     assert c != a
+
+
+def test_lockstep_port_options_that_cannot_hold_are_refused_naming_them():
+    from host_sdk.errors import ConnectionFailed
+    with pytest.raises(ConnectionFailed, match="clock=lockstep.*link=pty"):
+        Pupper.connect("sim:clock=lockstep,link=pty", handle_signals=False)
+    with pytest.raises(ConnectionFailed, match="clock=.sometimes.*realtime/lockstep"):
+        Pupper.connect("sim:clock=sometimes", handle_signals=False)
+    with pytest.raises(ConnectionFailed, match="plant= keyword needs clock=lockstep"):
+        Pupper.connect("sim", plant=object(), handle_signals=False)
