@@ -24,7 +24,8 @@ Keys: ``firmware`` (cpython|micropython), ``scene`` (flat|dyno), ``seed`` (int),
 default, or queue: the in-process byte queues instead of a pty, a little faster, same
 behaviour; lockstep always uses the queues), ``clock`` (realtime|lockstep). A lockstep
 transport also takes a ``plant`` keyword (a ``sim_hil.plant.Plant``, e.g. with the Scramble
-course's obstacles): ``Pupper.connect("sim:clock=lockstep", plant=p)``.
+course's obstacles): ``Pupper.connect("sim:clock=lockstep", plant=p)``, and
+``energy_meter=True`` (integrate the plant's electrical power, ``LockstepTransport``).
 """
 import threading
 import weakref
@@ -214,14 +215,16 @@ class LockstepTransport(Transport):
     runs it (``Emulator.run_for``, with the plant's asynchronous step). Same seed, same
     bytes. ``close()`` stops the emulator.
 
-    While it runs, the plant's total electrical power is sampled every
-    ``POWER_SAMPLE_TICKS`` ticks and integrated: ``energy_j`` (the positive part) and
-    ``energy_net_j`` (regeneration counted); ``ground_truth()`` is ``plant.state()``.
+    With ``energy_meter`` the plant's total electrical power is sampled every
+    ``power_sample_ticks`` ticks while it runs and integrated: ``energy_j`` (the positive
+    part) and ``energy_net_j`` (regeneration counted); both None without it.
+    ``ground_truth()`` is ``plant.state()``.
     """
 
     lockstep = True
 
-    def __init__(self, port, emulator, power_sample_ticks=POWER_SAMPLE_TICKS):
+    def __init__(self, port, emulator, energy_meter=False,
+                 power_sample_ticks=POWER_SAMPLE_TICKS):
         self.emulator = emulator
         self.port = port
         self.serial_path = None
@@ -229,9 +232,10 @@ class LockstepTransport(Transport):
         self._q.timeout = 0
         emulator.host = None        # this transport is the host end: run_for polls nothing else
         self.clock = LockstepClock(self)
-        self.energy_j = 0.0
-        self.energy_net_j = 0.0
+        self.energy_j = 0.0 if energy_meter else None
+        self.energy_net_j = 0.0 if energy_meter else None
         self._power_every = max(1, int(power_sample_ticks))
+        self._controller = self._meter if energy_meter else None
         from sim_hil.runner import TICK_S
         self._tick_s = TICK_S
 
@@ -252,7 +256,7 @@ class LockstepTransport(Transport):
         """Run the emulator ``seconds`` of simulated time."""
         if not self._q.is_open:
             raise LinkLost("sim port %r closed" % self.port)
-        self.emulator.run_for(seconds, self._meter)
+        self.emulator.run_for(seconds, self._controller)
 
     @property
     def in_waiting(self):
@@ -262,7 +266,7 @@ class LockstepTransport(Transport):
         if not self._q.is_open:
             raise LinkLost("sim port %r closed" % self.port)
         if not self._q.in_waiting:
-            self.emulator.run_for(self._tick_s, self._meter)
+            self.emulator.run_for(self._tick_s, self._controller)
         return self._q.read(max_bytes)
 
     def write(self, data):
@@ -290,7 +294,8 @@ class LockstepTransport(Transport):
                 _RUNNING.discard(self.emulator)
 
 
-def open_sim(port, baudrate=None, timeout_s=None, plant=None, **options):
+def open_sim(port, baudrate=None, timeout_s=None, plant=None, energy_meter=False,
+             **options):
     """Transport factory of the ``sim`` scheme (see the module docstring)."""
     from host_sdk import transport as tr
     from sim_hil.runner import Emulator
@@ -302,13 +307,15 @@ def open_sim(port, baudrate=None, timeout_s=None, plant=None, **options):
         if not lockstep:
             raise SimPortError("sim port %r: a plant= keyword needs clock=lockstep" % (port,))
         kw["plant"] = plant
+    if energy_meter and not lockstep:
+        raise SimPortError("sim port %r: energy_meter= needs clock=lockstep" % (port,))
     try:
         emu = Emulator(**kw)
     except SimError as e:
         raise SimPortError("sim port %r: emulator did not start: %s" % (port, e)) from e
     try:
         if lockstep:
-            t = LockstepTransport(port, emu)
+            t = LockstepTransport(port, emu, energy_meter=energy_meter)
         elif kw["link"] == "queue":
             emu.start()
             t = SimQueueTransport(port, emu, tr.DEFAULT_READ_TIMEOUT_S if timeout_s is None

@@ -209,4 +209,4 @@ def open_session(port="sim", realtime=False, firmware=None, seed=None, plant=Non
         return Session(Pupper.connect(port, timeout=timeout_s))
     kwargs = {} if plant is None else {"plant": plant}
     return Session(Pupper.connect(port, timeout=timeout_s, session_id=LOCKSTEP_SESSION_ID,
-                                  **kwargs))
+                                  energy_meter=True, **kwargs))
