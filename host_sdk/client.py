@@ -12,11 +12,13 @@
 
 A background thread reads the port, decodes frames (``protocol.wire``) and dispatches them:
 TELEMETRY to ``telemetry()``, streams and callbacks; ACK/NACK/PONG/CONFIG to the request
-waiting for them. On a lockstep transport (the emulator in simulated time, ``"sim:
-clock=lockstep"``) there is no thread: whoever waits reads, each read advancing the
-emulator, and timeouts count the transport's clock; everything else is the same code. Acknowledged requests (``protocol.schema.ACKED``) block until ACK or NACK
+waiting for them. Acknowledged requests (``protocol.schema.ACKED``) block until ACK or NACK
 or the timeout; motion commands are fire-and-forget unless ``send(..., wait=True)``, and a
 NACK to one is raised by the next call (and kept in ``last_rejection``).
+
+On a lockstep transport (the emulator in simulated time, ``"sim:clock=lockstep"``) there is
+no thread: whoever waits reads, each read advancing the emulator, and timeouts count the
+transport's clock; everything else is the same code.
 
 Safety: the client disarms on ``close()``, at context-manager exit, at interpreter exit
 (atexit, which also covers a script dying of an exception) and on SIGINT/SIGTERM (handlers

@@ -26,6 +26,7 @@ Q_LIMIT_RAD = 6.28                 # firmware config bound is +/-2 pi (float32-s
 Q_TRAVEL_RAD = 5.5                 # passes run within +/- this
 REPOSITION_SPEED_RAD_S = 20.0
 SPEED_SETTLE_S = 0.03              # extra settle after the load changes speed
+SESSION_ID = 0x5EED                # a fixed HELLO session id: a seed fixes every byte
 
 class SimDyno:
     """The emulator's dyno with the firmware in the loop, driven through ``host_sdk.Pupper``
@@ -51,7 +52,7 @@ class SimDyno:
         if mp_options and "heapsize" in mp_options:
             port += ",heapsize=%s" % mp_options["heapsize"]
         try:
-            self.client = Pupper.connect(port, timeout=0.5, session_id=0x5EED,
+            self.client = Pupper.connect(port, timeout=0.5, session_id=SESSION_ID,
                                          plant=self._rig)
         except BaseException:
             self.plant.close()
