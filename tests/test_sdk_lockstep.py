@@ -8,6 +8,7 @@ from host_sdk.client import Pupper
 from host_sdk.commands import JointPDCommand
 from host_sdk.errors import Timeout
 from host_sdk.locomotion import open_session, run_trot
+from protocol import schema
 
 PORT = "sim:clock=lockstep,initial=standing"
 
@@ -74,3 +75,29 @@ def test_lockstep_port_options_that_cannot_hold_are_refused_naming_them():
         Pupper.connect("sim:clock=sometimes", handle_signals=False)
     with pytest.raises(ConnectionFailed, match="plant= keyword needs clock=lockstep"):
         Pupper.connect("sim", plant=object(), handle_signals=False)
+
+
+def test_session_keeps_every_nack_and_the_firmware_refuses_unarmed_commands():
+    with open_session("sim:initial=standing") as session:
+        session.connect()
+        q = session.telemetry().q
+        session.send(JointPDCommand(q_ref=q, kp=5.0, kd=0.2))     # not armed yet
+        session.wait(0.01)
+        session.telemetry()
+        assert session.nacks() == [{"code": schema.ERR_WRONG_STATE, "detail": "not armed"}]
+        assert session.link_stats()["nacks"] == 1
+
+
+def test_sim_port_options_are_appended_in_the_port_syntax():
+    from host_sdk.locomotion.session import sim_port_with
+    from sim_hil.sdk_port import parse_port
+    cases = {"sim": "sim:seed=3,clock=lockstep",
+             "sim:": "sim:seed=3,clock=lockstep",
+             "sim:firmware=micropython": "sim:firmware=micropython,seed=3,clock=lockstep",
+             "sim://": "sim://?seed=3,clock=lockstep",
+             "sim://?can=virtual": "sim://?can=virtual,seed=3,clock=lockstep"}
+    for port, want in cases.items():
+        got = sim_port_with(port, firmware=None, seed=3, clock="lockstep")
+        assert got == want
+        assert parse_port(got)["seed"] == 3 and parse_port(got)["clock"] == "lockstep"
+    assert sim_port_with("sim:seed=1") == "sim:seed=1"
