@@ -24,6 +24,7 @@ EMULATOR_PARTS = {
     "StandController": "sim_hil.runner:StandController",
     "lag_report": "sim_hil.runner:lag_report",
     "SimError": "sim_hil.errors:SimError",
+    "make_can": "sim_hil.can_bridge:make_can",
     "parse_sim_port": "sim_hil.sdk_port:parse_port",
     "LockstepSession": "sim_hil.rigs:LockstepSession",
     "SimDyno": "sim_hil.rigs:SimDyno",

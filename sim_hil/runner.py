@@ -31,7 +31,9 @@ long as no serial fault is injected toward the host); False never.
 
 Firmware in the loop two ways: ``firmware="cpython"`` (``firmware_py.core.Core`` in this
 process) or ``firmware="micropython"`` (the same core under the real MicroPython unix port,
-``sim_hil.mp_firmware``). Link: ``"pty"`` (a real serial device for any SDK script) or
+``sim_hil.mp_firmware``); ``firmware="none"``: no firmware and no host link, only the motors
+on their buses, for a firmware outside the emulator (``can`` a transport to an external bus,
+``sim_hil.can_bridge``). Link: ``"pty"`` (a real serial device for any SDK script) or
 ``"queue"`` (in-process, with ``emu.host`` for synchronous lockstep driving).
 
 Faults: ``emu.faults`` (``EmulatorFaults``) covers serial corruption and stopping the
@@ -55,7 +57,7 @@ from sim_hil.link import make_link
 TICK_US = 1000
 TICK_S = 1e-3
 _perf_counter_ns = time.perf_counter_ns
-FIRMWARE_KINDS = ("cpython", "micropython")
+FIRMWARE_KINDS = ("cpython", "micropython", "none")
 LINK_KINDS = ("pty", "queue")
 _SPIN_S = 150e-6
 MODE_LOG_LENGTH = 10000
@@ -383,7 +385,7 @@ class Emulator:
             raise EmulatorError("link must be one of %s, got %r" % ("/".join(LINK_KINDS), link))
         self.scene = scene
         self.seed = int(seed)
-        self.can_kind = can
+        self.can_kind = can if isinstance(can, str) else getattr(can, "kind", "custom")
         self.firmware_kind = firmware
         self.lock = threading.RLock()
         self.clock = board_mod.SimClock()
@@ -428,7 +430,8 @@ class Emulator:
                     from sim_hil.dyno_rig import DynoRig
                     plant = DynoRig(plant)
             self.plant = plant
-            self.link = make_link(link, self.seed)
+            # no link with firmware "none": only the motors (driven by an external firmware)
+            self.link = make_link(link, self.seed) if firmware != "none" else None
             if store is None:
                 store = (board_mod.calibrated_store(plant.mount_offsets) if calibrated
                          else board_mod.MemoryStore())
@@ -436,7 +439,7 @@ class Emulator:
             if firmware == "cpython":
                 self.firmware = board_mod.build_core(plant, board_mod.HostStream(self.link),
                                                      store=store, board=board or "sim-cpython")
-            else:
+            elif firmware == "micropython":
                 from sim_hil.mp_firmware import MicroPythonFirmware
                 opts = dict(mp_options or {})
                 if opts.pop("direct_pty", False):
@@ -452,7 +455,7 @@ class Emulator:
             self.close()
             raise
         self.faults = EmulatorFaults(self)
-        self.host = LockstepHost(self.link.host) if link == "queue" else None
+        self.host = LockstepHost(self.link.host) if link == "queue" and self.link else None
         self._in_process = firmware == "cpython"
         self._set_reporting(report_tick_time is True)
 
@@ -468,8 +471,18 @@ class Emulator:
 
     @property
     def serial_path(self):
-        """The pty slave path (``/dev/pts/N``) for pyserial, or None for a queue link."""
-        return self.link.path
+        """The pty slave path (``/dev/pts/N``) for pyserial, or None for a queue link (or
+        no firmware)."""
+        return self.link.path if self.link is not None else None
+
+    def can_ports(self):
+        """The SLCAN pty paths of each bus (``[[can0 paths], [can1 paths]]``) when the
+        buses are SLCAN ptys (``sim_hil.slcan.SlcanWire``), else None."""
+        paths = getattr(getattr(self.plant, "_transport", None), "paths", None)
+        if paths is None:
+            return None
+        from firmware_py import robot
+        return [paths(b) for b in range(robot.NUM_BUSES)]
 
     @property
     def sim_time_s(self):
@@ -500,6 +513,11 @@ class Emulator:
         with self.lock:
             clock = self.clock
             fw = self.firmware
+            if fw is None:              # firmware "none": the motors only
+                self.plant.step()
+                clock.now_us += TICK_US
+                self.ticks += 1
+                return
             if self._in_process:
                 t0 = _perf_counter_ns()
                 fw.tick(clock.now_us)
@@ -733,7 +751,8 @@ class Emulator:
              "real_time_factor": (self.sim_time_s / self.wall_s) if self.wall_s > 0 else None,
              "firmware": self.firmware_kind, "can": self.can_kind, "scene": self.scene,
              "seed": self.seed, "mode": self.mode_name, "status": status_names(self.status),
-             "link": self.link.stats(), "firmware_tick_us": self._tick_times.summary(),
+             "link": self.link.stats() if self.link is not None else None,
+             "firmware_tick_us": self._tick_times.summary(),
              "tick_time_reported": self._reporting}
         if self.host_link_direct:
             d["link"]["frames_to_host_dropped"] = self.frames_to_host_dropped

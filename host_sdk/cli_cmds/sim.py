@@ -2,6 +2,10 @@
 
 - ``pupper sim serve``: the real-time emulator with the firmware in the loop; prints
   ``serial: /dev/pts/N`` first (flushed), then serves until Ctrl-C or SIGTERM (exit 0).
+  ``--can IFACE:CH0,CH1`` puts the 12 virtual C610s on a python-can bus and ``--can slcan``
+  on SLCAN ptys (``can0: PATH ...`` and ``can1: ...`` follow the serial line), both
+  without the emulator's firmware by default (``serial: none``): the firmware is outside
+  (``sim_hil.can_bridge``). ``--can-log FILE`` writes the bus traffic with python-can.
   On stderr: the scheduling priority it got, a warning whenever ticks were missed
   (simulated time behind wall time), and a summary at the end (``ServeReporter``).
 - ``pupper sim run``: a scripted lockstep run (stand up from lying with JOINT_PD
@@ -27,18 +31,39 @@ _SCENES = ("flat", "dyno")
 _CANS = ("direct", "virtual")
 
 
-def _common(p, scene=True):
-    p.add_argument("--firmware", choices=_FIRMWARES, default="cpython",
-                   help="firmware in the loop: in-process CPython core, or the same core "
-                        "under the MicroPython unix port (default: %(default)s)")
+def _common(p, scene=True, serve=False):
+    if serve:
+        p.add_argument("--firmware", choices=_FIRMWARES + ("none",), default=None,
+                       help="firmware in the loop: in-process CPython core, the same core "
+                            "under the MicroPython unix port, or none (the motors only, "
+                            "for a firmware outside the emulator). Default: cpython; none "
+                            "with --can slcan or IFACE:CHANNEL,CHANNEL")
+    else:
+        p.add_argument("--firmware", choices=_FIRMWARES, default="cpython",
+                       help="firmware in the loop: in-process CPython core, or the same "
+                            "core under the MicroPython unix port (default: %(default)s)")
     if scene:
         p.add_argument("--scene", choices=_SCENES, default="flat",
                        help="flat ground with the robot, or the single-actuator dyno "
                             "(default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
-    p.add_argument("--can", choices=_CANS, default="direct",
-                   help="CAN path: direct in-process, or python-can virtual buses "
-                        "(default: %(default)s)")
+    if serve:
+        p.add_argument("--can", default="direct", metavar="direct|virtual|slcan|IFACE:CH0,CH1",
+                       help="CAN path: direct in-process, python-can virtual buses in the "
+                            "process, slcan (each bus as SLCAN ptys, like CANable "
+                            "adapters), or the motors on a python-can bus, e.g. "
+                            "socketcan:can0,can1 or pcan:PCAN_USBBUS1,PCAN_USBBUS2 "
+                            "(hardware in the loop; default: %(default)s)")
+        p.add_argument("--slcan-ports", type=int, default=2, metavar="K",
+                       help="with --can slcan: ptys per bus, each an adapter on that bus "
+                            "(default: %(default)s)")
+        p.add_argument("--can-log", metavar="FILE", default=None,
+                       help="write the bus traffic with python-can's writers, the format "
+                            "from the extension (.asc, .blf, .csv, .log, .trc, ...)")
+    else:
+        p.add_argument("--can", choices=_CANS, default="direct",
+                       help="CAN path: direct in-process, or python-can virtual buses "
+                            "(default: %(default)s)")
 
 
 def add_arguments(parser):
@@ -50,7 +75,7 @@ def add_arguments(parser):
                     "its host link on a pty. The first line on stdout is 'serial: PATH'; open "
                     "PATH with any SDK script (pupper info --port PATH). Ctrl-C or SIGTERM "
                     "stops it and prints the tick lateness on stderr.")
-    _common(serve)
+    _common(serve, serve=True)
     serve.add_argument("--initial", choices=("lying", "standing", "suspended"), default="lying",
                        help="initial pose of the robot (default: %(default)s)")
     serve.add_argument("--host-link", choices=("relay", "direct"), default="relay",
@@ -146,16 +171,25 @@ def _run_serve(args):
     Emulator = extensions.load("Emulator")
     SimError = extensions.load("SimError")
     emu = None
+    can = None
     try:
+        if args.slcan_ports < 1:
+            raise SimError("--slcan-ports must be >= 1, got %d" % args.slcan_ports)
+        can, firmware = extensions.load("make_can")(args.can, args.firmware, args.slcan_ports,
+                                                    args.can_log)
+        args.firmware = firmware
         mp_options = None
         if args.host_link == "direct":
             if args.firmware != "micropython":
                 sys.stderr.write("pupper sim serve: --host-link direct needs --firmware "
                                  "micropython\n")
+                if not isinstance(can, str):
+                    can.close()
                 return 2
             mp_options = {"direct_pty": True}
-        emu = Emulator(scene=args.scene, seed=args.seed, can=args.can, firmware=args.firmware,
+        emu = Emulator(scene=args.scene, seed=args.seed, can=can, firmware=args.firmware,
                        link="pty", initial=args.initial, mp_options=mp_options)
+        can = None                      # the emulator's plant owns (and closes) it now
         if args.serial_corruption:
             emu.faults.corrupt_serial(args.serial_corruption, seed=args.seed)
         if args.can_drop_rate:
@@ -165,6 +199,8 @@ def _run_serve(args):
         sys.stderr.write("pupper sim serve: %s\n" % e)
         if emu is not None:
             emu.close()
+        elif can is not None and not isinstance(can, str):
+            can.close()
         return 2
     stop = threading.Event()
 
@@ -177,10 +213,13 @@ def _run_serve(args):
     reporter = ServeReporter(sys.stderr)
     try:
         emu.start(priority=args.priority == "auto")
-        sys.stdout.write("serial: %s\n" % emu.serial_path)
+        sys.stdout.write("serial: %s\n" % (emu.serial_path or "none"))
+        for b, paths in enumerate(emu.can_ports() or ()):   # SLCAN: a bus's ptys per line
+            sys.stdout.write("can%d: %s\n" % (b, " ".join(paths)))
         sys.stdout.flush()
-        sys.stderr.write("pupper sim: %s firmware, %s scene, seed %d, CAN %s; Ctrl-C stops\n"
-                         % (args.firmware, args.scene, args.seed, args.can))
+        sys.stderr.write("pupper sim: %s firmware, %s scene, seed %d, CAN %s%s; Ctrl-C stops\n"
+                         % (args.firmware, args.scene, args.seed, args.can,
+                            ", log %s" % args.can_log if args.can_log else ""))
         sys.stderr.flush()
         reporter.started(emu)
         last = time.monotonic()
