@@ -161,11 +161,12 @@ def parse_frame(line, timestamps=False):
 
 def btr_bitrate_bps(btr0, btr1, clock_hz=SJA1000_CLOCK_HZ):
     """Bitrate of SJA1000 bus timing registers (BRP in BTR0 bits 0-5, TSEG1 in BTR1 bits
-    0-3, TSEG2 in bits 4-6): clock / (2 (BRP+1) (3 + TSEG1 + TSEG2))."""
+    0-3, TSEG2 in bits 4-6) at the 8 MHz CAN clock of a 16 MHz SJA1000 (python-can's
+    ``BitTiming`` convention): clock / ((BRP+1) (3 + TSEG1 + TSEG2))."""
     brp = btr0 & 0x3F
     tseg1 = btr1 & 0x0F
     tseg2 = (btr1 >> 4) & 0x07
-    return clock_hz / (2.0 * (brp + 1) * (3 + tseg1 + tseg2))
+    return clock_hz / ((brp + 1.0) * (3 + tseg1 + tseg2))
 
 
 class SlcanDevice:

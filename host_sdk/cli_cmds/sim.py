@@ -158,6 +158,22 @@ class ServeReporter:
                                rt["missed_ticks"], rt.get("behind_ms") or 0.0,
                                rt.get("frames_to_host_dropped") or 0))
 
+    def can_summary(self, can_stats):
+        """Per bus, what went over an outside bus: the SLCAN ports' frames (to the tool,
+        dropped because it read too slowly, from the tool) or a python-can bus's."""
+        for s in can_stats:
+            for p in s.get("slcan_ports") or ():
+                self._say("can%d %s: %d frame(s) to the tool, %d dropped (read too slowly), "
+                          "%d from the tool, %d error repl%s" % (
+                              s["bus"], p["path"], p["frames_to_tool"], p["lines_dropped"],
+                              p["frames_from_tool"], p["error_replies"],
+                              "y" if p["error_replies"] == 1 else "ies"))
+            if "tx_errors" in s and "interface" in s:
+                self._say("can%d %s:%s: %d frame(s) received, %d sent, %d send error(s)%s" % (
+                    s["bus"], s["interface"], s["channel"], s["rx_frames"], s["tx_frames"],
+                    s["tx_errors"], " (last: %s)" % s["last_tx_error"]
+                    if s.get("last_tx_error") else ""))
+
 
 # ---- serve ------------------------------------------------------------------------------
 
@@ -246,10 +262,15 @@ def _run_serve(args):
         if view is not None:
             view.close()
         rt = emu.stop()
+        try:
+            can_stats = emu.plant.can_stats()
+        except Exception:   # a summary must not fail on one missing part
+            can_stats = []
         emu.close()
         for sig, handler in old.items():
             signal.signal(sig, handler)
     reporter.finished(rt)
+    reporter.can_summary(can_stats)
     return 0
 
 
