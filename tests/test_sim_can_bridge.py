@@ -1,0 +1,154 @@
+"""The emulator's motors on a python-can bus (``--can IFACE:CH0,CH1``, here python-can's
+in-process ``virtual`` interface), the ``--can`` values refused, and ``--can-log`` files
+read back with python-can's readers."""
+import struct
+import time
+
+import pytest
+
+can = pytest.importorskip("can")
+
+from host_sdk.cli import main as cli_main  # noqa: E402
+from sim_hil import can_bridge  # noqa: E402
+from sim_hil.can_bridge import CanBridgeError, make_can, parse_can_spec  # noqa: E402
+from sim_hil.runner import Emulator, StandController  # noqa: E402
+
+_channel = [0]
+
+
+def _channels():
+    _channel[0] += 1
+    return ["bridge-test-%d-a" % _channel[0], "bridge-test-%d-b" % _channel[0]]
+
+
+def test_parse_can_spec():
+    assert parse_can_spec("direct") == ("direct", None, None)
+    assert parse_can_spec("slcan") == ("slcan", None, None)
+    assert parse_can_spec("socketcan:can0,can1") == ("python-can", "socketcan", ["can0", "can1"])
+    assert parse_can_spec("slcan:/dev/ttyACM0,/dev/ttyACM1") == (
+        "python-can", "slcan", ["/dev/ttyACM0", "/dev/ttyACM1"])
+    for bad, words in [("", "expected"), ("can0", "expected direct"),
+                       ("nosuchiface:a,b", "unknown python-can interface 'nosuchiface'"),
+                       ("socketcan:can0", "two channels"), ("socketcan:a,b,c", "two channels"),
+                       ("socketcan:can0,", "two channels"),
+                       ("socketcan:can0,can0", "two different channels")]:
+        with pytest.raises(CanBridgeError, match=words):
+            parse_can_spec(bad)
+
+
+def test_make_can_firmware_defaults_and_refusals():
+    assert make_can("direct") == ("direct", "cpython")
+    assert make_can("virtual", "micropython") == ("virtual", "micropython")
+    with pytest.raises(CanBridgeError, match="nothing would drive the motors"):
+        make_can("direct", "none")
+    with pytest.raises(CanBridgeError, match="runs none of its own"):
+        make_can("virtual:x,y", "cpython")
+    with pytest.raises(CanBridgeError, match="--slcan-ports needs --can slcan"):
+        make_can("direct", slcan_ports=3)
+    t, fw = make_can("virtual:%s,%s" % tuple(_channels()))
+    assert fw == "none" and t.kind == "python-can"
+    t.close()
+
+
+def _recv_all(bus):
+    out = []
+    while True:
+        m = bus.recv(0.0)
+        if m is None:
+            return out
+        out.append(m)
+
+
+def test_virtual_c610s_on_python_can_buses_in_real_time():
+    ch = _channels()
+    transport, fw = make_can("virtual:%s,%s" % tuple(ch))
+    emu = Emulator(can=transport, firmware=fw, initial="standing")
+    ends = [can.Bus(interface="virtual", channel=c) for c in ch]
+    try:
+        assert emu.serial_path is None and emu.firmware is None
+        emu.start()
+        time.sleep(0.3)
+        for b, end in enumerate(ends):
+            ids = {m.arbitration_id for m in _recv_all(end)}
+            assert ids == set(range(0x201, 0x207)), (b, ids)
+        # a 0x200 on bus 0 and a 0x1FF on bus 1, as a firmware sends them every ms
+        cmd0 = struct.pack(">hhhh", 800, -300, 0, 200)
+        cmd1 = struct.pack(">hhhh", -600, 400, 0, 0)
+        for _ in range(100):
+            ends[0].send(can.Message(arbitration_id=0x200, is_extended_id=False, data=cmd0))
+            ends[1].send(can.Message(arbitration_id=0x1FF, is_extended_id=False, data=cmd1))
+            ends[0].send(can.Message(arbitration_id=0x123, is_extended_id=True, data=b"x"))
+            time.sleep(0.002)
+        time.sleep(0.05)
+        last = {}
+        for b, end in enumerate(ends):
+            for m in _recv_all(end):
+                last[(b, m.arbitration_id)] = struct.unpack(">Hhhh", bytes(m.data))
+        want = {(0, 0x201): 800, (0, 0x202): -300, (0, 0x203): 0, (0, 0x204): 200,
+                (1, 0x205): -600, (1, 0x206): 400}
+        for key, ma in want.items():
+            assert abs(last[key][2] - ma) <= 60, (key, last[key], ma)
+        rt = emu.stop()
+        stats = emu.plant.can_stats()
+    finally:
+        for end in ends:
+            end.shutdown()
+        emu.close()
+    assert stats[0]["interface"] == "virtual" and stats[0]["channel"] == ch[0]
+    assert stats[0]["rx_frames"] == 100 and stats[1]["rx_frames"] == 100
+    assert stats[0]["rx_ignored"] == 100                  # the extended frames
+    assert stats[0]["tx_errors"] == 0
+    # one feedback frame per motor per tick that ran
+    assert stats[0]["tx_frames"] == 6 * emu.ticks == stats[1]["tx_frames"]
+    assert rt["ticks"] == emu.ticks
+
+
+WRITERS = [".asc", ".blf", ".csv", ".log", ".trc"]
+
+
+@pytest.mark.parametrize("ext", WRITERS)
+def test_can_log_is_read_back_by_python_can(tmp_path, ext):
+    path = str(tmp_path / ("bus" + ext))
+    transport, fw = make_can("direct", can_log=path)
+    assert isinstance(transport, can_bridge.LoggedTransport)
+    with Emulator(can=transport, firmware=fw, link="queue", seed=3) as emu:
+        emu.run_for(0.25, StandController(stand_s=0.1))
+        ticks = emu.ticks
+        last_fb = {(b, fid): data for b in (0, 1) for fid, data in
+                   emu.plant.firmware_buses[b].rx}
+    msgs = list(can.LogReader(path))
+    by_id = {}
+    for m in msgs:
+        assert not m.is_extended_id and m.dlc == 8 and len(m.data) == 8
+        by_id[m.arbitration_id] = by_id.get(m.arbitration_id, 0) + 1
+    # feedback: 6 per bus per tick; commands: the firmware's 0x200 and 0x1FF on both buses
+    for fid in range(0x201, 0x207):
+        assert by_id[fid] == 2 * ticks, (fid, by_id[fid])
+    assert by_id[0x200] == by_id[0x1FF] and by_id[0x200] > 0
+    assert sum(by_id.values()) == len(msgs)
+    ts = [m.timestamp for m in msgs]
+    assert ts == sorted(ts) or ext == ".blf"                # (blf: per-object order too)
+    if ext != ".csv":      # csv carries neither channel nor direction
+        chans = {m.channel for m in msgs}
+        assert len(chans) == 2, chans
+        assert {m.is_rx for m in msgs if m.arbitration_id == 0x201} == {False}
+        assert {m.is_rx for m in msgs if m.arbitration_id == 0x200} == {True}
+    # the last feedback frames logged equal those the firmware was handed
+    tail = {}
+    for m in msgs:
+        tail[(m.channel, m.arbitration_id)] = bytes(m.data)
+    if ext != ".csv":
+        order = sorted({m.channel for m in msgs}, key=str)
+        for (b, fid), data in last_fb.items():
+            assert tail[(order[b], fid)] == data
+
+
+def test_cli_refuses_bad_can_values(capsys):
+    assert cli_main(["sim", "serve", "--can", "socketcan:can0"]) == 2
+    assert "two channels" in capsys.readouterr().err
+    assert cli_main(["sim", "serve", "--can", "virtual:a,b", "--firmware", "cpython"]) == 2
+    assert "runs none of its own" in capsys.readouterr().err
+    assert cli_main(["sim", "serve", "--can", "slcan", "--slcan-ports", "0"]) == 2
+    assert "--slcan-ports must be >= 1" in capsys.readouterr().err
+    assert cli_main(["sim", "serve", "--can-log", "/nonexistent-dir/x.asc"]) == 2
+    assert "--can-log" in capsys.readouterr().err
