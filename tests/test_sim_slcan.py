@@ -287,12 +287,17 @@ def _serve(*extra):
 
 
 def _lines(proc, n, timeout_s=60.0):
-    out = []
-    for _ in range(n):
-        ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
-        assert ready, "pupper sim serve printed %r, then nothing" % out
-        out.append(proc.stdout.readline().decode().strip())
-    return out
+    """The first ``n`` lines on the server's stdout (read unbuffered: select sees them)."""
+    fd = proc.stdout.fileno()
+    buf = b""
+    end = time.monotonic() + timeout_s
+    while buf.count(b"\n") < n:
+        ready, _, _ = select.select([fd], [], [], max(0.0, end - time.monotonic()))
+        assert ready, "pupper sim serve printed %r, then nothing" % buf
+        chunk = os.read(fd, 4096)
+        assert chunk, "pupper sim serve ended after %r: %s" % (buf, proc.stderr.read())
+        buf += chunk
+    return [ln.strip() for ln in buf.decode().split("\n")[:n]]
 
 
 def _stop(proc):
@@ -414,3 +419,16 @@ def test_serve_slcan_with_python_can(tmp_path):
         else:
             err = proc.stderr.read().decode()
     assert "none firmware" in err and "from the tool" in err, err
+
+
+def test_serve_stop_feedback_fault_silences_one_motor():
+    proc = _serve("--stop-feedback", "4@0.3")        # joint 4: bus 0, ESC 5 (0x205)
+    try:
+        _, can0, _ = _lines(proc, 3)
+        path = can0.split()[1]
+        time.sleep(1.0)
+        counts, _ = _raw_rate(path, 0.3)
+    finally:
+        err = _stop(proc)
+    assert sorted(counts) == [0x201, 0x202, 0x203, 0x204, 0x206]
+    assert "fault: joint 4's C610 stopped its feedback" in err

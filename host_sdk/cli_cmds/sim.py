@@ -66,6 +66,20 @@ def _common(p, scene=True, serve=False):
                             "(default: %(default)s)")
 
 
+def _joint_at_seconds(text):
+    """``JOINT@SECONDS`` -> (joint, seconds), for ``--stop-feedback``."""
+    import argparse
+    joint, sep, seconds = text.partition("@")
+    try:
+        j, t = int(joint), float(seconds)
+    except ValueError:
+        j, t = None, None
+    if not sep or j is None or not 0 <= j <= 11 or not (t >= 0 and math.isfinite(t)):
+        raise argparse.ArgumentTypeError("expected JOINT@SECONDS with JOINT 0..11 and "
+                                         "SECONDS >= 0, got %r" % text)
+    return j, t
+
+
 def add_arguments(parser):
     sub = parser.add_subparsers(dest="sim_command", metavar="SIMCOMMAND")
     sub.required = True
@@ -87,6 +101,10 @@ def add_arguments(parser):
                             "mode: one CRC error per hit frame)")
     serve.add_argument("--can-drop-rate", type=float, default=0.0, metavar="P",
                        help="drop CAN frames with probability P")
+    serve.add_argument("--stop-feedback", action="append", default=[], metavar="JOINT@S",
+                       type=_joint_at_seconds,
+                       help="fault: joint JOINT's C610 stops sending feedback S seconds "
+                            "after the start (repeatable; e.g. 4@2.5)")
     serve.add_argument("--status-every", type=float, default=0.0, metavar="S",
                        help="print mode and lateness to stderr every S seconds (0: never)")
     serve.add_argument("--priority", choices=("auto", "normal"), default="auto",
@@ -239,8 +257,22 @@ def _run_serve(args):
         sys.stderr.flush()
         reporter.started(emu)
         last = time.monotonic()
+        started = last
+        pending_faults = sorted(args.stop_feedback, key=lambda f: f[1])
         while not stop.is_set():
-            stop.wait(0.2 if view is None else view.min_period_s)
+            while pending_faults and time.monotonic() - started >= pending_faults[0][1]:
+                joint, _ = pending_faults.pop(0)
+                try:
+                    emu.faults.stop_feedback(joint)
+                    said = "fault: joint %d's C610 stopped its feedback" % joint
+                except SimError as e:       # e.g. joint 4 on the one-actuator dyno
+                    said = "WARNING: --stop-feedback %d: %s" % (joint, e)
+                sys.stderr.write("pupper sim: %s\n" % said)
+                sys.stderr.flush()
+            wait_s = 0.2 if view is None else view.min_period_s
+            if pending_faults:
+                wait_s = min(wait_s, 0.01)
+            stop.wait(wait_s)
             if view is not None:    # the emulator's own state: its telemetry goes to the pty
                 state = EmulatorTelemetry(emu)
                 view.publish_telemetry(state, ground_truth=state.ground_truth)
