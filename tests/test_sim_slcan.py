@@ -432,3 +432,44 @@ def test_serve_stop_feedback_fault_silences_one_motor():
         err = _stop(proc)
     assert sorted(counts) == [0x201, 0x202, 0x203, 0x204, 0x206]
     assert "fault: joint 4's C610 stopped its feedback" in err
+
+
+def _stand(can, before_close=None):
+    from sim_hil.runner import Emulator, StandController
+    with Emulator(can=can, firmware="cpython", link="queue", seed=2) as emu:
+        ctl = StandController(stand_s=0.5)
+        emu.run_for(1.2, ctl)
+        if before_close is not None:
+            before_close()
+        return ctl.phase, emu.plant.state().q.tolist(), emu.can_ports()
+
+
+def test_own_firmware_on_the_wire_is_watched_from_a_port():
+    """``--can slcan --firmware cpython``: the emulator's firmware is one more node; a port
+    sees its commands and the feedback, and the run is bit for bit the one over direct CAN
+    (the wire adds nothing to the modelled bus)."""
+    wire = slcan.SlcanWire(ports_per_bus=1, with_firmware=True)
+    watch = _pyserial(wire.paths(0)[0])
+    try:
+        watch.write(b"O\r")
+        assert _readline(watch) == b"\r"
+        got = []
+
+        def read_port():
+            time.sleep(0.1)
+            while watch.in_waiting:
+                got.append(watch.read(watch.in_waiting))
+                time.sleep(0.02)
+        paths = [wire.paths(0), wire.paths(1)]
+        phase, q, ports = _stand(wire, read_port)
+        assert ports == paths
+        data = b"".join(got)
+    finally:
+        watch.close()
+    assert (phase, q, None) == _stand("direct")
+    seen = {}
+    for ln in data.split(b"\r")[:-1]:
+        f = slcan.parse_frame(ln)
+        seen[f.can_id] = seen.get(f.can_id, 0) + 1
+    assert set(seen) == {0x1FF, 0x200} | set(range(0x201, 0x207)), sorted(map(hex, seen))
+    assert seen[0x200] > 100 and seen[0x201] > 100
