@@ -37,7 +37,6 @@ from sim_hil.errors import SimError
 BITRATE_BPS = canbus.BITRATE_BPS
 N_BUSES = 2
 IN_PROCESS = ("direct", "virtual")
-SEND_TIMEOUT_S = 0.0005     # bus.send may wait this long for room (then it is counted)
 
 
 class CanBridgeError(SimError):
@@ -143,7 +142,11 @@ class PythonCanTransport:
 
     def deliver_many(self, bus, frames):
         """Send the motors' frames on ``bus`` (a refused send is counted, not raised: the
-        1 kHz loop goes on, as a C610 whose mailbox is full drops the frame)."""
+        1 kHz loop goes on, as a C610 whose mailbox is full drops the frame). The send
+        waits as the interface does by default: SocketCAN refuses at once when its queue
+        is full (ENOBUFS); a serial adapter (slcan) that stops reading blocks the loop, which
+        then reports missed ticks. No timeout: pyserial's write timeout raises after a
+        complete write when the thread was merely descheduled that long."""
         b = self.buses[bus]
         m = self._msgs[bus]
         send = b.send
@@ -152,7 +155,7 @@ class PythonCanTransport:
             m.data = data
             m.dlc = len(data)
             try:
-                send(m, timeout=SEND_TIMEOUT_S)
+                send(m)
                 self.tx_frames[bus] += 1
             except self._can_error as e:
                 self.tx_errors[bus] += 1

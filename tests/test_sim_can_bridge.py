@@ -152,3 +152,57 @@ def test_cli_refuses_bad_can_values(capsys):
     assert "--slcan-ports must be >= 1" in capsys.readouterr().err
     assert cli_main(["sim", "serve", "--can-log", "/nonexistent-dir/x.asc"]) == 2
     assert "--can-log" in capsys.readouterr().err
+
+
+def test_motors_over_python_cans_slcan_interface():
+    """``--can slcan:PORT0,PORT1``: the motors reach the bus through python-can's ``slcan``
+    interface (a CANable-style adapter per bus; here the emulator's own SLCAN ptys, with no
+    plant behind them, stand in for the adapters and the wire)."""
+    import serial
+
+    from sim_hil.slcan import SlcanWire, parse_frame
+    wire = SlcanWire(ports_per_bus=2)
+    taps = []
+    try:
+        spec = "slcan:%s,%s" % (wire.paths(0)[0], wire.paths(1)[0])
+        transport, fw = make_can(spec)
+        emu = Emulator(can=transport, firmware=fw, initial="standing")
+        try:
+            for b in (0, 1):
+                tap = serial.Serial(wire.paths(b)[1], timeout=0.2)
+                tap.write(b"O\r")
+                taps.append(tap)
+            emu.start()
+            cmd = b"t200803E8FC1800000000\r"            # ESC 1: 1000 mA, ESC 2: -1000 mA
+            for _ in range(150):
+                taps[0].write(cmd)
+                time.sleep(0.004)
+            end = time.monotonic() + 5.0       # python-can's reader thread may lag
+            while emu.plant.can_stats()[0]["rx_frames"] < 150 and time.monotonic() < end:
+                time.sleep(0.05)
+            time.sleep(0.1)
+            emu.stop()
+            stats = emu.plant.can_stats()
+        finally:
+            emu.close()
+        data = {0: b"", 1: b""}
+        for b, tap in enumerate(taps):
+            while tap.in_waiting:
+                data[b] += tap.read(tap.in_waiting)
+                time.sleep(0.02)
+        lines = {b: data[b].split(b"\r")[:-1] for b in data}
+    finally:
+        for tap in taps:
+            tap.close()
+        wire.close()
+    last = {}
+    for b in (0, 1):
+        for ln in lines[b]:
+            if ln[:1] == b"t":
+                f = parse_frame(ln)
+                last[(b, f.can_id)] = struct.unpack(">Hhhh", f.data)
+    assert {k for k in last} == {(b, i) for b in (0, 1) for i in range(0x201, 0x207)}
+    assert abs(last[(0, 0x201)][2] - 1000) <= 60 and abs(last[(0, 0x202)][2] + 1000) <= 60
+    assert abs(last[(1, 0x201)][2]) <= 60                  # bus 1 got no command
+    assert stats[0]["interface"] == "slcan" and stats[0]["rx_frames"] == 150
+    assert stats[0]["tx_errors"] == 0 and stats[0]["tx_frames"] > 0
