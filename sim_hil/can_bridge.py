@@ -23,7 +23,7 @@ the channel and bitrate come from python-can's own configuration (``~/.canrc``,
 
 ``LoggedTransport`` writes a transport's traffic with python-can's writers
 (``can.Logger(path)``: the format from the extension, ``.asc``, ``.blf``, ``.csv``, ``.log``,
-``.trc``, ...) on a thread of its own: the command frames the motors took (``is_rx=True``, as
+``.trc``, ...) in a process of its own: the command frames the motors took (``is_rx=True``, as
 the C610s' node sees them) and their feedback (``is_rx=False``), channel = bus index, the
 timestamp the wall clock when the plant took or sent the frame (the millisecond's start).
 """
@@ -181,52 +181,110 @@ class PythonCanTransport:
 
 
 class CanLog:
-    """python-can's writer for ``path`` (``can.Logger``: format by extension) fed from a
-    queue by a thread of its own, so formatting never runs in the 1 kHz loop.
-    ``add(timestamp_s, bus, frames, is_rx)`` queues (can_id, data) frames; ``close()``
-    writes what waits and closes the file."""
+    """python-can's writer for ``path`` (``can.Logger``: format by extension) in a child
+    process: formatting thousands of frames a second in this process would take the GIL
+    from the 1 kHz loop. ``add(timestamp_s, bus, frames, is_rx)`` queues (can_id, data)
+    frames; a feeder thread hands them to the child every ``BATCH_S``; ``close()`` waits
+    until everything is written and the file closed (``frames``: frames written, ``error``:
+    what the child reported, if anything)."""
+
+    BATCH_S = 0.02
 
     def __init__(self, path):
-        import can
-        try:
-            self._writer = can.Logger(path)
-        except (ValueError, OSError) as e:
-            raise CanBridgeError("--can-log %r: %s" % (path, e)) from e
+        import multiprocessing
+        ctx = multiprocessing.get_context("spawn")     # no fork of a threaded process
         self.path = path
-        self._message = can.Message
+        self._conn, child_conn = ctx.Pipe()
+        self._proc = ctx.Process(target=_log_child, args=(path, child_conn),
+                                 name="pupper-can-log", daemon=True)
+        self._proc.start()
+        child_conn.close()
+        ready = self._conn.poll(60.0) and self._conn.recv()
+        if ready != "ok":
+            self._proc.join(5.0)
+            raise CanBridgeError("--can-log %r: %s" % (path, ready or "the log process did "
+                                                       "not start"))
         self._queue = queue.SimpleQueue()
         self.frames = 0
         self.error = None
-        self._thread = threading.Thread(target=self._run, name="pupper-can-log", daemon=True)
+        self._thread = threading.Thread(target=self._feed, name="pupper-can-log-feed",
+                                        daemon=True)
         self._thread.start()
 
     def add(self, timestamp_s, bus, frames, is_rx):
         if frames:
             self._queue.put((timestamp_s, bus, frames, is_rx))
 
-    def _run(self):
-        message = self._message
-        get = self._queue.get
-        write = self._writer.on_message_received
+    def _feed(self):
+        import marshal
+        q = self._queue
+        send = self._conn.send_bytes
         while True:
-            item = get()
-            if item is None:
+            batch = [q.get()]
+            end = False
+            while True:
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+                batch.append(item)
+            if batch[-1] is None:
+                batch.pop()
+                end = True
+            if batch:
+                send(marshal.dumps(batch))
+            if end:
+                send(b"")
                 return
-            ts, bus, frames, is_rx = item
-            try:
-                for can_id, data in frames:
-                    write(message(timestamp=ts, arbitration_id=can_id, is_extended_id=False,
-                                  data=data, dlc=len(data), channel=bus, is_rx=is_rx))
-                    self.frames += 1
-            except Exception as e:  # a full disk must not stop the emulator; reported
-                self.error = e
+            time.sleep(self.BATCH_S)
 
     def close(self):
-        if self._thread is not None:
-            self._queue.put(None)
-            self._thread.join(10.0)
-            self._thread = None
-            self._writer.stop()
+        if self._thread is None:
+            return
+        self._queue.put(None)
+        self._thread.join(30.0)
+        self._thread = None
+        try:
+            if self._conn.poll(60.0):
+                self.frames, err = self._conn.recv()
+                self.error = err
+        except (EOFError, OSError) as e:
+            self.error = "the log process ended early: %s" % e
+        self._proc.join(30.0)
+        self._conn.close()
+
+
+def _log_child(path, conn):
+    """The log process: open ``can.Logger(path)``, say "ok" (or why not), then write the
+    batches that come until an empty one; answer with (frames written, error or None)."""
+    import marshal
+
+    import can
+    try:
+        writer = can.Logger(path)
+    except Exception as e:          # (any reason the file cannot be written, said once)
+        conn.send("%s: %s" % (type(e).__name__, e))
+        return
+    conn.send("ok")
+    message = can.Message
+    n = 0
+    error = None
+    try:
+        while True:
+            data = conn.recv_bytes()
+            if not data:
+                break
+            for ts, bus, frames, is_rx in marshal.loads(data):
+                for can_id, payload in frames:
+                    writer.on_message_received(message(
+                        timestamp=ts, arbitration_id=can_id, is_extended_id=False,
+                        data=payload, dlc=len(payload), channel=bus, is_rx=is_rx))
+                    n += 1
+    except Exception as e:           # a full disk: reported by close(), the emulator goes on
+        error = "%s: %s" % (type(e).__name__, e)
+    finally:
+        writer.stop()
+    conn.send((n, error))
 
 
 class LoggedTransport:
