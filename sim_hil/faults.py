@@ -28,6 +28,9 @@ class EmulatorFaults:
         self._emu = emulator
 
     def _link_faults_possible(self, what):
+        if getattr(self._emu, "link", None) is None:
+            raise FaultError("%s: this emulator has no host link (it runs no firmware: "
+                             "firmware 'none')" % what)
         if getattr(self._emu, "host_link_direct", False):
             raise FaultError("%s: not available when the MicroPython firmware owns the pty "
                              "(direct_pty); the bytes do not pass through the emulator" % what)
@@ -53,6 +56,8 @@ class EmulatorFaults:
             self._emu.link.to_firmware.blocked = True
 
     def resume_host_stream(self):
+        if self._emu.link is None:
+            return              # no host link, nothing blocked
         with self._emu.lock:
             self._emu.link.to_firmware.blocked = False
 
@@ -75,7 +80,8 @@ class EmulatorFaults:
         """Remove every injected fault (counters stay)."""
         with self._emu.lock:
             self._emu.plant.faults.clear()
-            for t in (self._emu.link.to_firmware, self._emu.link.to_host):
+            link = self._emu.link
+            for t in (link.to_firmware, link.to_host) if link is not None else ():
                 t.set(0.0)
                 t.blocked = False
 

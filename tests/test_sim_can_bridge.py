@@ -152,6 +152,8 @@ def test_cli_refuses_bad_can_values(capsys):
     assert "--slcan-ports must be >= 1" in capsys.readouterr().err
     assert cli_main(["sim", "serve", "--can-log", "/nonexistent-dir/x.asc"]) == 2
     assert "--can-log" in capsys.readouterr().err
+    assert cli_main(["sim", "serve", "--can", "slcan", "--serial-corruption", "0.1"]) == 2
+    assert "corrupt_serial: this emulator has no host link" in capsys.readouterr().err
 
 
 def test_motors_over_python_cans_slcan_interface():
