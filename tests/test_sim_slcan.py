@@ -473,3 +473,12 @@ def test_own_firmware_on_the_wire_is_watched_from_a_port():
         seen[f.can_id] = seen.get(f.can_id, 0) + 1
     assert set(seen) == {0x1FF, 0x200} | set(range(0x201, 0x207)), sorted(map(hex, seen))
     assert seen[0x200] > 100 and seen[0x201] > 100
+
+
+@given(st.integers(0, 255), st.integers(0, 255))
+def test_btr_bitrate_matches_python_cans_bit_timing(btr0, btr1):
+    try:
+        ref = can.BitTiming.from_registers(f_clock=8000000, btr0=btr0, btr1=btr1)
+    except ValueError:      # a register pair python-can refuses (e.g. tseg out of range)
+        return
+    assert round(slcan.btr_bitrate_bps(btr0, btr1)) == ref.bitrate    # (an int there)
