@@ -162,9 +162,12 @@ class PythonCanTransport:
                 self.last_tx_error[bus] = str(e)
 
     def port_stats(self, bus):
-        return {"interface": self.interface, "channel": self.channels[bus], "rx_frames": self.rx_frames[bus],
-            "rx_ignored": self.rx_ignored[bus], "tx_frames": self.tx_frames[bus],
-            "tx_errors": self.tx_errors[bus], "last_tx_error": self.last_tx_error[bus]}
+        """What went over python-can on ``bus``: frames received (and ignored), sent, send
+        errors and the last error's text."""
+        return {"interface": self.interface, "channel": self.channels[bus],
+                "rx_frames": self.rx_frames[bus], "rx_ignored": self.rx_ignored[bus],
+                "tx_frames": self.tx_frames[bus], "tx_errors": self.tx_errors[bus],
+                "last_tx_error": self.last_tx_error[bus]}
 
     def close(self):
         for n in self._notifiers:

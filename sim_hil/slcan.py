@@ -51,6 +51,7 @@ import threading
 import time
 import tty
 
+from sim_hil import canbus
 from sim_hil.errors import SimError
 
 OK = b"\r"
@@ -409,7 +410,6 @@ class SlcanWire:
 
     def __init__(self, n_buses=2, ports_per_bus=2, with_firmware=False,
                  bitrate_bps=1000000, pending_limit=4096):
-        from sim_hil import canbus
         if not isinstance(ports_per_bus, int) or ports_per_bus < 1:
             raise SlcanError("ports_per_bus must be an int >= 1, got %r" % (ports_per_bus,))
         self.ports = []

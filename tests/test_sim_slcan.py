@@ -345,7 +345,7 @@ def _raw_rate(path, seconds):
 
 
 def test_serve_slcan_with_python_can(tmp_path):
-    cantools = pytest.importorskip("cantools")
+    pytest.importorskip("cantools")
     from host_sdk import candb
     db = candb.load()
     proc = _serve("--slcan-ports", "3", "--seed", "1")
