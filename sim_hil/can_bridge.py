@@ -110,7 +110,10 @@ class PythonCanTransport:
         except BaseException:
             self.close()
             raise
-        self._msgs = [canbus._tx_message(can) for _ in self.buses]
+        # one Message per bus, refilled for each send: every interface copies or
+        # serialises it before send returns (the virtual bus deep-copies it)
+        self._msgs = [can.Message(arbitration_id=0, is_extended_id=False, dlc=0)
+                      for _ in self.buses]
         self._can_error = can.CanError
         self.rx_frames = [0] * n_buses
         self.rx_ignored = [0] * n_buses

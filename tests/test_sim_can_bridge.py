@@ -98,8 +98,10 @@ def test_virtual_c610s_on_python_can_buses_in_real_time():
     assert stats[0]["rx_frames"] == 100 and stats[1]["rx_frames"] == 100
     assert stats[0]["rx_ignored"] == 100                  # the extended frames
     assert stats[0]["tx_errors"] == 0
-    # one feedback frame per motor per tick that ran
-    assert stats[0]["tx_frames"] == 6 * emu.ticks == stats[1]["tx_frames"]
+    # one feedback frame per motor per tick that ran (but those the bus model still held
+    # when it stopped: a frame that did not fit its millisecond goes out in the next)
+    for st in stats:
+        assert 0 <= 6 * emu.ticks - st["tx_frames"] <= st["pending_frames"], st
     assert rt["ticks"] == emu.ticks
 
 
