@@ -318,28 +318,32 @@ def _feedback(bus, seconds):
     return seen
 
 
-def _raw_rate(path, seconds):
+def _raw_rate(path, seconds, settle_s=0.3):
     """Feedback lines per ID and the seconds they took, read fast (os.read, not python-can)
-    from a freshly opened port."""
+    from a freshly opened port; what arrives in the first ``settle_s`` is read and not
+    counted (so nothing queued before the window is counted in it)."""
     fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
     try:
         os.write(fd, b"C\rO\r")
         counts = {}
         buf = b""
+        t_open = time.monotonic()
         t0 = None
         while True:
             r, _, _ = select.select([fd], [], [], 1.0)
             assert r, "no data on %s" % path
             buf += os.read(fd, 65536)
             *lines, buf = buf.split(b"\r")
+            now = time.monotonic()
+            if t0 is None:
+                if now - t_open >= settle_s:
+                    t0 = now
+                continue
             for ln in lines:
                 if ln.startswith(b"t20"):
-                    if t0 is None:
-                        t0 = time.monotonic()
-                        continue
                     counts[int(ln[1:4], 16)] = counts.get(int(ln[1:4], 16), 0) + 1
-            if t0 is not None and time.monotonic() - t0 >= seconds:
-                return counts, time.monotonic() - t0
+            if now - t0 >= seconds:
+                return counts, now - t0
     finally:
         os.close(fd)
 
@@ -387,21 +391,27 @@ def test_serve_slcan_with_python_can(tmp_path):
                                          "setpoint_esc3": 0, "setpoint_esc4": 300})
         cmd1 = db.encode_message(0x1FF, {"setpoint_esc5": -500, "setpoint_esc6": 450,
                                          "setpoint_esc7": 0, "setpoint_esc8": 0})
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
-            b0.send(can.Message(arbitration_id=0x200, is_extended_id=False, data=cmd0))
-            b1.send(can.Message(arbitration_id=0x1FF, is_extended_id=False, data=cmd1))
-            time.sleep(0.01)
-        for bus in (b0, b1):
-            while bus.recv(0.0) is not None:    # what waited from before the commands
-                pass
-        want = {0: {0x201: 600, 0x202: -400, 0x203: 0, 0x204: 300},
-                1: {0x205: -500, 0x206: 450}}
-        for k, bus in enumerate((b0, b1)):
-            fb = _feedback(bus, 0.3)
-            for fid, ma in want[k].items():
-                got = db.decode_message(fid, struct.pack(">Hhhh", *fb[fid][-1], 0))
-                assert abs(got["current"] - ma) <= 60, (k, hex(fid), got, ma)
+        want = {(0, 0x201): 600, (0, 0x202): -400, (0, 0x203): 0, (0, 0x204): 300,
+                (1, 0x205): -500, (1, 0x206): 450}
+        last = {}
+
+        def followed():
+            return all(key in last and abs(last[key] - ma) <= 60 for key, ma in want.items())
+        # commands every 10 ms while reading: python-can's reader lags behind the feedback
+        # stream (by up to what the pty holds), so the currents show after that lag
+        end = time.monotonic() + 10.0
+        next_send = 0.0
+        while time.monotonic() < end and not followed():
+            if time.monotonic() >= next_send:
+                b0.send(can.Message(arbitration_id=0x200, is_extended_id=False, data=cmd0))
+                b1.send(can.Message(arbitration_id=0x1FF, is_extended_id=False, data=cmd1))
+                next_send = time.monotonic() + 0.01
+            for k, bus in enumerate((b0, b1)):
+                m = bus.recv(0.002)
+                if m is not None and (k, m.arbitration_id) in want:
+                    last[(k, m.arbitration_id)] = db.decode_message(
+                        m.arbitration_id, bytes(m.data))["current"]
+        assert followed(), (last, want)
         # a frame on one port reaches the other port of its bus
         b0.send(can.Message(arbitration_id=0x7AB, is_extended_id=False, data=b"\x05\x06"))
         end = time.monotonic() + 3.0
