@@ -492,3 +492,27 @@ def test_btr_bitrate_matches_python_cans_bit_timing(btr0, btr1):
     except ValueError:      # a register pair python-can refuses (e.g. tseg out of range)
         return
     assert round(slcan.btr_bitrate_bps(btr0, btr1)) == ref.bitrate    # (an int there)
+
+
+def test_serve_slcan_with_can_log(tmp_path):
+    path = str(tmp_path / "bus.log")
+    proc = _serve("--can-log", path)
+    try:
+        _, can0, _ = _lines(proc, 3)
+        fd = os.open(can0.split()[1], os.O_RDWR | os.O_NOCTTY)
+        try:
+            os.write(fd, b"O\r")
+            for k in range(3):
+                os.write(fd, b"t20080%d00000000000000\r" % (k + 1))
+                time.sleep(0.05)
+        finally:
+            os.close(fd)
+        time.sleep(0.2)
+    finally:
+        _stop(proc)
+    msgs = list(can.LogReader(path))
+    cmds = [m for m in msgs if m.arbitration_id == 0x200]
+    assert [bytes(m.data)[:2] for m in cmds] == [b"\x01\x00", b"\x02\x00", b"\x03\x00"]
+    assert all(m.is_rx and m.channel == "can0" for m in cmds)
+    fb = {(m.channel, m.arbitration_id) for m in msgs if not m.is_rx}
+    assert fb == {(c, i) for c in ("can0", "can1") for i in range(0x201, 0x207)}
