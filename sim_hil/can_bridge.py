@@ -27,7 +27,9 @@ the channel and bitrate come from python-can's own configuration (``~/.canrc``,
 the C610s' node sees them) and their feedback (``is_rx=False``), channel = bus index, the
 timestamp the wall clock when the plant took or sent the frame (the millisecond's start).
 """
+import os
 import queue
+import struct
 import threading
 import time
 
@@ -188,29 +190,33 @@ class PythonCanTransport:
 
 class CanLog:
     """python-can's writer for ``path`` (``can.Logger``: format by extension) in a child
-    process: formatting thousands of frames a second in this process would take the GIL
-    from the 1 kHz loop. ``add(timestamp_s, bus, frames, is_rx)`` queues (can_id, data)
-    frames; a feeder thread hands them to the child every ``BATCH_S``; ``close()`` waits
-    until everything is written and the file closed (``frames``: frames written, ``error``:
-    what the child reported, if anything)."""
+    process (``python -m sim_hil.can_bridge --log-child PATH``): formatting thousands of
+    frames a second in this process would take the GIL from the 1 kHz loop. A plain child
+    process, not multiprocessing's spawn, which would re-run a user's script that has no
+    ``__main__`` guard. ``add(timestamp_s, bus, frames, is_rx)`` queues (can_id, data)
+    frames; a feeder thread hands them to the child every ``BATCH_S`` (length-prefixed
+    marshal batches on its stdin); ``close()`` waits until everything is written and the
+    file closed (``frames_queued``; after ``close``, ``frames``: frames written, ``error``:
+    what went wrong, if anything)."""
 
     BATCH_S = 0.02
 
     def __init__(self, path):
-        import multiprocessing
-        ctx = multiprocessing.get_context("spawn")     # no fork of a threaded process
+        import subprocess
+        import sys
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p or os.getcwd() for p in sys.path)
         self.path = path
-        self._conn, child_conn = ctx.Pipe()
-        self._proc = ctx.Process(target=_log_child, args=(path, child_conn),
-                                 name="pupper-can-log", daemon=True)
-        self._proc.start()
-        child_conn.close()
-        ready = self._conn.poll(60.0) and self._conn.recv()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "sim_hil.can_bridge", "--log-child", path],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        ready = self._proc.stdout.readline().decode().strip()
         if ready != "ok":
-            self._proc.join(5.0)
-            raise CanBridgeError("--can-log %r: %s" % (path, ready or "the log process did "
-                                                       "not start"))
+            self._proc.wait(10.0)
+            raise CanBridgeError("--can-log %r: %s" % (
+                path, ready or "the log process ended at once"))
         self._queue = queue.SimpleQueue()
+        self.frames_queued = 0
         self.frames = 0
         self.error = None
         self._thread = threading.Thread(target=self._feed, name="pupper-can-log-feed",
@@ -220,27 +226,33 @@ class CanLog:
     def add(self, timestamp_s, bus, frames, is_rx):
         if frames:
             self._queue.put((timestamp_s, bus, frames, is_rx))
+            self.frames_queued += len(frames)
 
     def _feed(self):
         import marshal
         q = self._queue
-        send = self._conn.send_bytes
+        out = self._proc.stdin
         while True:
             batch = [q.get()]
-            end = False
             while True:
                 try:
-                    item = q.get_nowait()
+                    batch.append(q.get_nowait())
                 except queue.Empty:
                     break
-                batch.append(item)
-            if batch[-1] is None:
-                batch.pop()
-                end = True
-            if batch:
-                send(marshal.dumps(batch))
+            end = batch[-1] is None
             if end:
-                send(b"")
+                batch.pop()
+            try:
+                if batch:
+                    data = marshal.dumps(batch)
+                    out.write(struct.pack("<I", len(data)) + data)
+                if end:
+                    out.write(struct.pack("<I", 0))
+                out.flush()
+            except OSError as e:        # the child died: reported by close()
+                self.error = "the log process ended early: %s" % e
+                return
+            if end:
                 return
             time.sleep(self.BATCH_S)
 
@@ -251,46 +263,57 @@ class CanLog:
         self._thread.join(30.0)
         self._thread = None
         try:
-            if self._conn.poll(60.0):
-                self.frames, err = self._conn.recv()
-                self.error = err
-        except (EOFError, OSError) as e:
-            self.error = "the log process ended early: %s" % e
-        self._proc.join(30.0)
-        self._conn.close()
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        done = self._proc.stdout.readline().decode().split(None, 2)
+        self._proc.wait(30.0)
+        if len(done) >= 2 and done[0] == "done":
+            self.frames = int(done[1])
+            if len(done) > 2:
+                self.error = done[2].strip()
+        elif self.error is None:
+            self.error = "the log process ended without its count"
 
 
-def _log_child(path, conn):
+def _log_child(path, inp, out):
     """The log process: open ``can.Logger(path)``, say "ok" (or why not), then write the
-    batches that come until an empty one; answer with (frames written, error or None)."""
+    batches that come until an empty one; answer "done N [error]"."""
     import marshal
 
     import can
     try:
         writer = can.Logger(path)
     except Exception as e:          # (any reason the file cannot be written, said once)
-        conn.send("%s: %s" % (type(e).__name__, e))
-        return
-    conn.send("ok")
+        out.write(("%s: %s\n" % (type(e).__name__, e)).encode())
+        out.flush()
+        return 1
+    out.write(b"ok\n")
+    out.flush()
     message = can.Message
     n = 0
-    error = None
+    error = ""
     try:
         while True:
-            data = conn.recv_bytes()
-            if not data:
+            head = inp.read(4)
+            if len(head) < 4:
                 break
-            for ts, bus, frames, is_rx in marshal.loads(data):
+            size = struct.unpack("<I", head)[0]
+            if not size:
+                break
+            for ts, bus, frames, is_rx in marshal.loads(inp.read(size)):
                 for can_id, payload in frames:
                     writer.on_message_received(message(
                         timestamp=ts, arbitration_id=can_id, is_extended_id=False,
                         data=payload, dlc=len(payload), channel=bus, is_rx=is_rx))
                     n += 1
     except Exception as e:           # a full disk: reported by close(), the emulator goes on
-        error = "%s: %s" % (type(e).__name__, e)
+        error = " %s: %s" % (type(e).__name__, e)
     finally:
         writer.stop()
-    conn.send((n, error))
+    out.write(("done %d%s\n" % (n, error.replace("\n", " "))).encode())
+    out.flush()
+    return 0
 
 
 class LoggedTransport:
@@ -325,7 +348,7 @@ class LoggedTransport:
     def port_stats(self, bus):
         ps = getattr(self.inner, "port_stats", None)
         d = dict(ps(bus)) if ps is not None else {}
-        d["can_log_frames"] = self.log.frames
+        d["can_log_frames"] = self.log.frames_queued
         return d
 
     def __getattr__(self, name):       # paths() of the SLCAN wire, etc.
@@ -374,3 +397,10 @@ def make_can(spec="direct", firmware=None, slcan_ports=2, can_log=None, n_buses=
             raise
         transport = LoggedTransport(transport, log)
     return transport, firmware
+
+
+if __name__ == "__main__":
+    import sys
+    if len(sys.argv) != 3 or sys.argv[1] != "--log-child":
+        sys.exit("usage: python -m sim_hil.can_bridge --log-child PATH (started by CanLog)")
+    sys.exit(_log_child(sys.argv[2], sys.stdin.buffer, sys.stdout.buffer))

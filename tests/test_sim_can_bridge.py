@@ -116,9 +116,12 @@ def test_can_log_is_read_back_by_python_can(tmp_path, ext):
     with Emulator(can=transport, firmware=fw, link="queue", seed=3) as emu:
         emu.run_for(0.25, StandController(stand_s=0.1))
         ticks = emu.ticks
+        queued = emu.plant.can_stats()[0]["can_log_frames"]
         last_fb = {(b, fid): data for b in (0, 1) for fid, data in
                    emu.plant.firmware_buses[b].rx}
+    assert transport.log.error is None
     msgs = list(can.LogReader(path))
+    assert len(msgs) == transport.log.frames == queued
     by_id = {}
     for m in msgs:
         assert not m.is_extended_id and m.dlc == 8 and len(m.data) == 8
