@@ -22,260 +22,32 @@ installed from the main thread, chained to the previous ones). A hard kill canno
 caught; the firmware's command watchdog (50 ms by default) damps the robot then.
 
 All methods are thread-safe.
+
+This module holds the connection, the handshake and the send path; the receive path is
+``host_sdk.client_receive``, the telemetry types ``host_sdk.telemetry``, the peer's
+HELLO_ACK and timeout texts ``host_sdk.peer``, the exit hooks ``host_sdk.exit_safety``.
+Their public names are importable from here as well.
 """
-import atexit
-import os
 import random
-import signal
-import sys
 import threading
 import time
-import traceback
 import warnings
-import weakref
 from collections import deque
-from dataclasses import dataclass
-from enum import IntEnum
-
-import numpy as np
 
 from protocol import schema, wire
+from host_sdk import exit_safety
 from host_sdk import transport as _transport
+from host_sdk.client_receive import ClientReceivePath
 from host_sdk.commands import COMMAND_TYPES, Config, persist_flag
 from host_sdk.errors import (CommandRejected, ConnectionFailed, ConnectTimeout, InvalidCommand,
-                             LinkLost, PupperError, Timeout, VersionMismatch, VersionWarning)
+                             LinkLost, PupperError, Timeout, VersionWarning)
+from host_sdk.peer import (PupperInfo, check_peer, describe_silence,  # noqa: F401
+                           hello_refusal, judge_hello)
+from host_sdk.telemetry import (DEFAULT_STREAM_MAXSIZE, Mode, Telemetry,  # noqa: F401
+                                TelemetryStream, fault_names, seq_distance, status_names)
 
 DEFAULT_TIMEOUT_S = 1.0
 CLOSE_DISARM_TIMEOUT_S = 0.5
-SIGNAL_DISARM_TIMEOUT_S = 0.3
-DEFAULT_STREAM_MAXSIZE = 100_000
-
-
-class Mode(IntEnum):
-    """Control mode reported in TELEMETRY.mode (``Mode(3).name == "JOINT_PD"``)."""
-
-    IDLE = schema.MODE_IDLE
-    DAMPING = schema.MODE_DAMPING
-    TORQUE = schema.MODE_TORQUE
-    JOINT_PD = schema.MODE_JOINT_PD
-    CARTESIAN_IMPEDANCE = schema.MODE_CARTESIAN_IMPEDANCE
-
-
-_MODE_BY_VALUE = {m.value: m for m in Mode}
-_STATE_BITS = schema.STATUS_ARMED | schema.STATUS_ESTOP
-_LINK_FIELDS = ("rx_frames", "rx_crc_errors", "rx_malformed", "rx_oversize", "rx_unknown",
-                "rx_rejected", "rx_seq_gaps")
-_ID = {m.name: m.id for m in schema.MESSAGES}
-_NAME_BY_ID = {m.id: m.name for m in schema.MESSAGES}
-_ACKED = frozenset(schema.ACKED)
-_COMMANDS = frozenset(schema.COMMANDS)
-
-
-def status_names(status):
-    """Names of the bits set in a TELEMETRY.status word, in STATUS_BITS order."""
-    return [name for name, bit in schema.STATUS_BITS if status & bit]
-
-
-def fault_names(status):
-    """Names of the fault bits set (every bit except the ARMED/ESTOP state bits)."""
-    return [name for name, bit in schema.STATUS_BITS if status & bit and not bit & _STATE_BITS]
-
-
-def describe_silence(what, stats, frame_age_s, bytes_age_s, waiting_for="telemetry",
-                     waited_s=None):
-    """``what`` (e.g. "no telemetry for 1 s on '/dev/pts/0'") followed by what the link
-    showed (age of the last frame and of the last byte, frames, CRC errors, sequence gaps)
-    and what that means, for a Timeout. ``stats`` is ``Pupper.stats``; ages in seconds or
-    None (never). ``waiting_for`` "telemetry" or "answer" (a request that got no reply
-    within ``waited_s`` seconds, while frames may still have come)."""
-    frames = stats.get("frames", 0)
-    crc = stats.get("crc_errors", 0)
-    gaps = stats.get("telemetry_dropped", 0)
-    nbytes = stats.get("bytes_rx", 0)
-    seen = "%d frames (%d telemetry), %d CRC errors, %d sequence gaps, %d bytes received" % (
-        frames, stats.get("telemetry_frames", 0), crc, gaps, nbytes)
-    if frame_age_s is None:
-        last = "no frame received yet"
-    else:
-        last = "last frame %.2f s ago" % frame_age_s
-    if bytes_age_s is not None and (frame_age_s is None or bytes_age_s + 0.05 < frame_age_s):
-        last += ", last byte %.2f s ago" % bytes_age_s
-        meaning = ("bytes arrive but do not decode into frames: a corrupting link, another "
-                   "program or baud rate on the port, or a firmware of another protocol "
-                   "version (check `pupper info`)")
-    elif nbytes == 0:
-        meaning = ("nothing has arrived on this port: is the firmware (or `pupper sim serve`) "
-                   "running, and is this its port?")
-    elif (waiting_for == "answer" and frame_age_s is not None and waited_s is not None
-          and frame_age_s < waited_s):
-        meaning = ("the firmware is sending but did not answer this request: it was lost "
-                   "(see its rx counters in TELEMETRY.link) or the firmware is busy")
-    else:
-        meaning = ("the firmware or emulator stopped sending: is it still running, or is "
-                   "its machine overloaded? (an overloaded emulator reports the ticks it "
-                   "missed)")
-    return "%s (%s; link since connect: %s): %s" % (what, last, seen, meaning)
-
-
-def _seq_distance(a, b):
-    """(a - b) modulo 2^16, as a signed value in -32768..32767."""
-    d = (a - b) & 0xFFFF
-    return d - 0x10000 if d >= 0x8000 else d
-
-
-class Telemetry:
-    """One TELEMETRY frame, typed.
-
-    ``mode`` (``Mode``), ``seq`` (frame sequence number), ``tick`` (firmware tick),
-    ``timestamp_us`` (firmware clock), ``status`` (bit word), ``faults`` (fault bit names),
-    ``armed``, ``estop``, ``last_cmd_seq``; per joint numpy arrays ``q`` (rad), ``dq``
-    (rad/s), ``current`` (A, joint side: direction sign applied), ``tau`` (Nm, commanded after safety); ``quat``
-    (w, x, y, z), ``gyro`` (rad/s), ``accel`` (m/s^2); ``link`` (the firmware's rx_*
-    counters), ``tick_us_max``; ``feedback`` (protocol 1.1, zeros from an older firmware:
-    ``turn_ambiguous``, per CAN bus ``can_fb_received`` and ``can_fb_missing``); host side: ``rx_time`` (time.monotonic() at receipt),
-    ``rx_wall_ns`` (time.time_ns()), ``age_s`` (seconds since receipt), ``dropped`` (frames
-    missing, by sequence number, just before this one) and ``nonfinite`` (a NaN field's
-    name, or None).
-    """
-
-    __slots__ = ("seq", "tick", "timestamp_us", "mode", "status", "last_cmd_seq", "q", "dq",
-                 "current", "tau", "quat", "gyro", "accel", "link", "tick_us_max", "feedback",
-                 "rx_time", "rx_wall_ns", "dropped", "nonfinite")
-
-    def __init__(self, msg, rx_time, rx_wall_ns, dropped=0):
-        self.seq = msg.seq
-        self.tick = msg.tick
-        self.timestamp_us = msg.timestamp_us
-        self.mode = _MODE_BY_VALUE.get(msg.mode, msg.mode)
-        self.status = msg.status
-        self.last_cmd_seq = msg.last_cmd_seq
-        self.q = _ro(msg.q)
-        self.dq = _ro(msg.dq)
-        self.current = _ro(msg.current)
-        self.tau = _ro(msg.tau)
-        self.quat = _ro(msg.quat)
-        self.gyro = _ro(msg.gyro)
-        self.accel = _ro(msg.accel)
-        self.link = {k: getattr(msg, k) for k in _LINK_FIELDS}
-        self.tick_us_max = msg.tick_us_max
-        self.feedback = {"turn_ambiguous": msg.turn_ambiguous,
-                         "can_fb_received": tuple(msg.can_fb_received),
-                         "can_fb_missing": tuple(msg.can_fb_missing)}
-        self.rx_time = rx_time
-        self.rx_wall_ns = rx_wall_ns
-        self.dropped = dropped
-        self.nonfinite = msg.nonfinite
-
-    @property
-    def age_s(self):
-        """Seconds since this frame was received (stale data must not look fresh)."""
-        return time.monotonic() - self.rx_time
-
-    @property
-    def faults(self):
-        return fault_names(self.status)
-
-    @property
-    def status_names(self):
-        return status_names(self.status)
-
-    @property
-    def armed(self):
-        return bool(self.status & schema.STATUS_ARMED)
-
-    @property
-    def estop(self):
-        return bool(self.status & schema.STATUS_ESTOP)
-
-    @property
-    def mode_name(self):
-        return self.mode.name if isinstance(self.mode, Mode) else "MODE_%d" % self.mode
-
-    def as_dict(self):
-        """JSON-friendly dict (lists, ints, floats, names) used by the logger."""
-        d = {"seq": self.seq, "tick": self.tick, "timestamp_us": self.timestamp_us,
-             "mode": int(self.mode), "mode_name": self.mode_name, "status": self.status,
-             "faults": self.faults, "last_cmd_seq": self.last_cmd_seq,
-             "q": self.q.tolist(), "dq": self.dq.tolist(), "current": self.current.tolist(),
-             "tau": self.tau.tolist(), "quat": self.quat.tolist(), "gyro": self.gyro.tolist(),
-             "accel": self.accel.tolist(), "tick_us_max": self.tick_us_max,
-             "dropped": self.dropped, "rx_wall_ns": self.rx_wall_ns}
-        d.update(self.link)
-        return d
-
-    def __repr__(self):
-        return "<Telemetry seq=%d tick=%d mode=%s faults=%s age=%.3fs>" % (
-            self.seq, self.tick, self.mode_name, self.faults, self.age_s)
-
-
-def _ro(values):
-    a = np.array(values, dtype=float)
-    a.flags.writeable = False
-    return a
-
-
-@dataclass(frozen=True)
-class PupperInfo:
-    """What HELLO_ACK said, plus the host's side for comparison."""
-
-    port: str
-    firmware_version: str
-    board: str
-    protocol_major: int
-    protocol_minor: int
-    schema_hash: int
-    joint_count: int
-    session_id: int
-    host_protocol_major: int = schema.PROTOCOL_MAJOR
-    host_protocol_minor: int = schema.PROTOCOL_MINOR
-    host_schema_hash: int = 0
-    compatible: bool = True
-    warning: str = ""
-
-    @property
-    def protocol_version(self):
-        return "%d.%d" % (self.protocol_major, self.protocol_minor)
-
-    @property
-    def host_protocol_version(self):
-        return "%d.%d" % (self.host_protocol_major, self.host_protocol_minor)
-
-    def __str__(self):
-        return ("firmware %s on %s, protocol %s (schema 0x%08X), %d joints; host protocol %s "
-                "(schema 0x%08X)%s" % (
-                    self.firmware_version, self.board, self.protocol_version, self.schema_hash,
-                    self.joint_count, self.host_protocol_version, self.host_schema_hash,
-                    "; " + self.warning if self.warning else ""))
-
-
-def check_peer(host_major, host_minor, host_hash, fw_major, fw_minor, fw_hash):
-    """Compatibility of two protocol ends: returns ``(level, message)``, level one of
-    ``"ok"``, ``"warn"`` (different minor: interoperable), ``"error"`` (different major,
-    or same version but different schema). The rule is ``protocol.compat.check_peer``'s
-    (the firmware applies the same one); the message names both versions and hashes."""
-    both = ("host protocol %d.%d (schema 0x%08X), firmware protocol %d.%d (schema 0x%08X)"
-            % (host_major, host_minor, host_hash, fw_major, fw_minor, fw_hash))
-    try:
-        from protocol import compat
-    except ImportError:  # an older protocol package: the same rule, locally
-        compat = None
-    if compat is not None:
-        code, reason = compat.check_peer(fw_major, fw_minor, fw_hash, host_major, host_minor,
-                                         host_hash)
-        failed = code != schema.ERR_OK
-    else:
-        failed = host_major != fw_major or (host_minor == fw_minor and host_hash != fw_hash)
-        reason = ""
-    if failed:
-        if host_major != fw_major:
-            kind = "incompatible protocol major version"
-        else:
-            kind = "same protocol version but different schemas (built from different tables)"
-        return "error", "%s: %s%s" % (kind, both, ("; " + reason) if reason else "")
-    if host_minor != fw_minor:
-        return "warn", ("protocol minor versions differ (compatible; fields added by the "
-                        "newer side are ignored by the older one): " + both)
-    return "ok", both
 
 
 class _Pending:
@@ -302,153 +74,9 @@ class _Pending:
         self.event.set()
 
 
-class TelemetryStream:
-    """Iterator over every TELEMETRY frame received after it was created.
-
-    Ends after ``max_frames`` frames or ``seconds`` seconds, or when the client closes;
-    raises ``Timeout`` if no frame arrives within ``timeout`` seconds and ``LinkLost`` if the
-    link dies. ``dropped`` counts frames missing by sequence number; ``overflow`` frames this
-    consumer lost because it fell ``maxsize`` frames behind. Use as a context manager (or
-    call ``close()``) to unsubscribe early.
-    """
-
-    def __init__(self, client, max_frames=None, seconds=None, timeout=None,
-                 maxsize=DEFAULT_STREAM_MAXSIZE):
-        self._client = client
-        self._buf = deque()
-        self._cond = threading.Condition()
-        self._maxsize = maxsize
-        self._remaining = max_frames
-        self._end = None if seconds is None else time.monotonic() + seconds
-        self._timeout = client.timeout if timeout is None else timeout
-        self._closed = False
-        self.frames = 0
-        self.dropped = 0
-        self.overflow = 0
-
-    def _push(self, frame):
-        with self._cond:
-            if len(self._buf) >= self._maxsize:
-                self.overflow += 1
-                self._client._count("stream_overflow")
-                return
-            self._buf.append(frame)
-            self._cond.notify()
-
-    def _wake(self):
-        with self._cond:
-            self._cond.notify_all()
-
-    def __iter__(self):
-        return self
-
-    def __next__(self):
-        if self._closed or (self._remaining is not None and self._remaining <= 0):
-            self.close()
-            raise StopIteration
-        with self._cond:
-            while not self._buf:
-                now = time.monotonic()
-                if self._end is not None and now >= self._end:
-                    break
-                client = self._client
-                if client._closed:
-                    break
-                if client._link_error is not None:
-                    raise LinkLost("%s; call reconnect()" % client._link_error)
-                wait = self._timeout
-                if self._end is not None:
-                    wait = min(wait, self._end - now)
-                if not self._cond.wait(wait) and not self._buf:
-                    if self._end is not None and time.monotonic() >= self._end:
-                        break
-                    if not client._closed and client._link_error is None:
-                        raise Timeout(client._silence("no telemetry for %.3g s on %r" % (
-                            self._timeout, client.port)), request="TELEMETRY",
-                            timeout_s=self._timeout)
-            if not self._buf:
-                self.close()
-                raise StopIteration
-            frame = self._buf.popleft()
-        self.frames += 1
-        self.dropped += frame.dropped
-        if self._remaining is not None:
-            self._remaining -= 1
-        return frame
-
-    def close(self):
-        if not self._closed:
-            self._closed = True
-            self._client._unsubscribe(self)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
-# ---- process-wide exit safety ---------------------------------------------------------
-
-_LIVE = weakref.WeakSet()
-_HOOK_LOCK = threading.Lock()
-_ATEXIT_INSTALLED = False
-_PREVIOUS_HANDLERS = {}
-
-
-def _close_all_at_exit():
-    for client in list(_LIVE):
-        try:
-            client.close()
-        except Exception:
-            pass
-
-
-def _disarm_all(timeout_s):
-    for client in list(_LIVE):
-        try:
-            client._safe_disarm(timeout_s)
-        except Exception:
-            pass
-
-
-def _signal_handler(signum, frame):
-    _disarm_all(SIGNAL_DISARM_TIMEOUT_S)
-    prev = _PREVIOUS_HANDLERS.get(signum)
-    if callable(prev):
-        prev(signum, frame)
-    elif prev == signal.SIG_IGN:
-        return
-    else:  # SIG_DFL (or None: set from C): do what the default would have done
-        signal.signal(signum, signal.SIG_DFL)
-        os.kill(os.getpid(), signum)
-
-
-def _install_exit_hooks(handle_signals):
-    global _ATEXIT_INSTALLED
-    with _HOOK_LOCK:
-        if not _ATEXIT_INSTALLED:
-            atexit.register(_close_all_at_exit)
-            _ATEXIT_INSTALLED = True
-        if not handle_signals or threading.current_thread() is not threading.main_thread():
-            return
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                current = signal.getsignal(sig)
-            except (ValueError, OSError):
-                continue
-            if current is _signal_handler:
-                continue
-            try:
-                signal.signal(sig, _signal_handler)
-            except (ValueError, OSError):
-                continue
-            _PREVIOUS_HANDLERS[sig] = current
-
-
 # ---- the client -----------------------------------------------------------------------
 
-class Pupper:
+class Pupper(ClientReceivePath):
     """A connection to one Pupper firmware (real board or emulator). Use ``connect``."""
 
     def __init__(self, port, timeout=DEFAULT_TIMEOUT_S, session_id=None,
@@ -510,8 +138,7 @@ class Pupper:
         except BaseException:
             self._shutdown(disarm=False)
             raise
-        _LIVE.add(self)
-        _install_exit_hooks(handle_signals)
+        exit_safety.register(self, handle_signals)
 
     @classmethod
     def connect(cls, port="sim", timeout=DEFAULT_TIMEOUT_S, session_id=None, **kwargs):
@@ -569,7 +196,7 @@ class Pupper:
             self._fail_all(ConnectionFailed("client closed"))
             for s in list(self._streams):
                 s._wake()
-            _LIVE.discard(self)
+            exit_safety.unregister(self)
 
     def _safe_disarm(self, timeout_s):
         """Best-effort DISARM that never raises (exit paths, signal handlers)."""
@@ -645,38 +272,13 @@ class Pupper:
         self.info = self._check_hello(hello.reply)
 
     def _check_hello(self, ack):
-        host_hash = schema.schema_hash()
-        level, message = check_peer(schema.PROTOCOL_MAJOR, schema.PROTOCOL_MINOR, host_hash,
-                                    ack.proto_major, ack.proto_minor, ack.schema_hash)
-        if ack.result != schema.ERR_OK and level == "ok":
-            level = "error"
-            message = "firmware refused the session (%s): %s" % (
-                _code_name(ack.result), message)
-        if ack.joint_count != schema.NUM_JOINTS and level != "error":
-            level, message = "error", "firmware reports %d joints, the host expects %d" % (
-                ack.joint_count, schema.NUM_JOINTS)
-        info = PupperInfo(port=self.port, firmware_version=ack.firmware_version,
-                          board=ack.board, protocol_major=ack.proto_major,
-                          protocol_minor=ack.proto_minor, schema_hash=ack.schema_hash,
-                          joint_count=ack.joint_count, session_id=ack.session_id,
-                          host_schema_hash=host_hash, compatible=(level != "error"),
-                          warning="" if level == "ok" else message)
+        info, level, message = judge_hello(ack, self.port)
         self._emit_event({"type": "HELLO_ACK", "firmware_version": info.firmware_version,
                           "board": info.board, "protocol": info.protocol_version,
                           "schema_hash": info.schema_hash, "result": ack.result,
                           "compatible": info.compatible, "warning": info.warning})
         if level == "error" and self.check_version:
-            if ack.result not in (schema.ERR_OK, schema.ERR_VERSION_MISMATCH) and \
-                    ack.proto_major == schema.PROTOCOL_MAJOR and \
-                    ack.schema_hash == host_hash:
-                raise ConnectionFailed("firmware %s refused the session on %r: %s" % (
-                    info.firmware_version, self.port, _code_name(ack.result)))
-            raise VersionMismatch(
-                "cannot talk to firmware %s on %r: %s" % (info.firmware_version, self.port,
-                                                          message),
-                host_version=(schema.PROTOCOL_MAJOR, schema.PROTOCOL_MINOR),
-                firmware_version=(ack.proto_major, ack.proto_minor), host_hash=host_hash,
-                firmware_hash=ack.schema_hash, firmware_release=info.firmware_version)
+            raise hello_refusal(ack, info, self.port, message)
         if level == "warn" and self.check_version:
             warnings.warn(message, VersionWarning, stacklevel=5)
         return info
@@ -717,169 +319,6 @@ class Pupper:
             self._emit_event({"type": "RECONNECTED", "port": self.port})
             return self.info
 
-    def _read_loop(self, t, gen):
-        decoder = self._decoder
-        while gen == self._gen:
-            try:
-                data = t.read(65536)
-            except Exception as e:  # LinkLost, or anything a backend throws
-                if gen == self._gen:
-                    self._on_link_lost(e)
-                return
-            if not data or gen != self._gen:
-                continue
-            now = time.monotonic()
-            self._rx_bytes_at = now
-            msgs = decoder.feed(data)
-            if not msgs:
-                continue
-            self._rx_frame_at = now
-            wall = time.time_ns()
-            for m in msgs:
-                try:
-                    self._dispatch(m, now, wall)
-                except Exception:  # never let one frame kill the reader
-                    self._count("callback_errors")
-                    traceback.print_exc()
-
-    def _on_link_lost(self, error):
-        with self._lock:
-            self._link_error = error
-            self._cond.notify_all()
-        self._fail_all(LinkLost("link lost on %r: %s; call reconnect()" % (self.port, error)))
-        for s in list(self._streams):
-            s._wake()
-        self._emit_event({"type": "LINK_LOST", "port": self.port, "error": str(error)})
-
-    def _fail_all(self, error):
-        with self._lock:
-            pend = list(self._pending.values()) + list(self._cmd_waiters.values())
-            self._pending.clear()
-            self._cmd_waiters.clear()
-            if self._hello is not None:
-                pend.append(self._hello)
-        for p in pend:
-            p.fail(error)
-
-    # ---- receive path -----------------------------------------------------------------
-
-    def _dispatch(self, m, now, wall):
-        gap = 0
-        last = self._rx_last_seq
-        if last is not None:
-            d = _seq_distance(m.seq, last)
-            if d > 1:
-                gap = d - 1
-            elif d <= 0:
-                self._counts["seq_resets"] += 1
-        self._rx_last_seq = m.seq
-        name = m.name
-        if name == "TELEMETRY":
-            self._on_telemetry(m, now, wall, gap)
-            return
-        if gap:
-            self._counts["telemetry_dropped"] += gap
-        if name == "ACK":
-            self._counts["acks"] += 1
-            self._resolve(m.ack_seq, "ACK", m)
-        elif name == "NACK":
-            self._on_nack(m, wall)
-        elif name in ("PONG", "CONFIG"):
-            if name == "CONFIG":
-                self._config = m
-            self._resolve(m.ack_seq, name, m)
-        elif name == "HELLO_ACK":
-            with self._lock:
-                hello = self._hello
-            if hello is not None and m.session_id == self.session_id:
-                hello.resolve(m)
-        elif name == "FAULT":
-            self._counts["faults"] += 1
-            fname = (schema.STATUS_BITS[m.code][0] if 0 <= m.code < len(schema.STATUS_BITS)
-                     else "CODE_%d" % m.code)
-            ev = {"type": "FAULT", "fault": fname, "code": m.code, "joint": m.joint,
-                  "value": m.value, "tick": m.tick, "rx_wall_ns": wall}
-            self._faults.append(ev)
-            self._emit_event(ev)
-
-    def _resolve(self, ack_seq, kind, m):
-        with self._lock:
-            p = self._pending.get(ack_seq)
-            if p is None or kind not in p.expect:
-                self._counts["unsolicited"] += 1
-                return
-            del self._pending[ack_seq]
-        p.resolve(m)
-
-    def _on_nack(self, m, wall):
-        self._counts["nacks"] += 1
-        req = _NAME_BY_ID.get(m.msg_id, "message 0x%02X" % m.msg_id)
-        code_name = _code_name(m.code)
-        err = CommandRejected("%s (seq %d) rejected by the firmware: %s%s" % (
-            req, m.ack_seq, code_name, (": " + m.detail) if m.detail else ""),
-            code=m.code, code_name=code_name, detail=m.detail, seq=m.ack_seq, request=req)
-        self._emit_event({"type": "NACK", "request": req, "seq": m.ack_seq, "code": m.code,
-                          "code_name": code_name, "detail": m.detail, "rx_wall_ns": wall})
-        with self._lock:
-            p = self._pending.pop(m.ack_seq, None)
-            if p is None:
-                p = self._cmd_waiters.pop(m.ack_seq, None)
-            if p is None:
-                self.last_rejection = err
-                self._rejections.append(err)
-        if p is not None:
-            with self._lock:
-                self.last_rejection = err
-            p.fail(err)
-
-    def _on_telemetry(self, m, now, wall, gap):
-        frame = Telemetry(m, now, wall, gap)
-        counts = self._counts
-        counts["telemetry_frames"] += 1
-        if gap:
-            counts["telemetry_dropped"] += gap
-        with self._lock:
-            self._latest = frame
-            self._frames_seen += 1
-            if self._cmd_waiters:
-                done = []
-                for seq, p in self._cmd_waiters.items():
-                    d = _seq_distance(m.last_cmd_seq, seq)
-                    if d == 0 or (d > 0 and p.behind):
-                        done.append(seq)
-                    elif d < 0:
-                        p.behind = True
-                for seq in done:
-                    self._cmd_waiters.pop(seq).resolve(frame)
-            self._cond.notify_all()
-            streams = list(self._streams)
-            callbacks = list(self._callbacks)
-        for s in streams:
-            s._push(frame)
-        for cb in callbacks:
-            try:
-                cb(frame)
-            except Exception:
-                self._callback_failed()
-
-    def _callback_failed(self):
-        self._count("callback_errors")
-        if not self._callback_error_reported:
-            self._callback_error_reported = True
-            sys.stderr.write("pupper: exception in a callback (reported once):\n")
-            traceback.print_exc()
-
-    def _emit_event(self, event):
-        event.setdefault("rx_wall_ns", time.time_ns())
-        for cb in list(self._event_callbacks):
-            try:
-                cb(event)
-            except Exception:
-                self._callback_failed()
-
-    def _count(self, key, n=1):
-        with self._lock:
-            self._counts[key] += n
 
     # ---- send path --------------------------------------------------------------------
 
@@ -1070,7 +509,7 @@ class Pupper:
                 p.seq = seq
                 with self._lock:
                     latest = self._latest
-                    p.behind = latest is None or _seq_distance(latest.last_cmd_seq, seq) < 0
+                    p.behind = latest is None or seq_distance(latest.last_cmd_seq, seq) < 0
                     self._cmd_waiters[seq] = p
             try:
                 self._write(name, seq, fields)
@@ -1093,124 +532,6 @@ class Pupper:
         if p.error is not None:
             raise p.error
         return seq
-
-    # ---- telemetry --------------------------------------------------------------------
-
-    def telemetry(self, wait=False, timeout=None):
-        """The latest TELEMETRY frame as a ``Telemetry`` (check ``age_s``). Waits up to
-        ``timeout`` seconds for the first frame, or for a newer one with ``wait=True``."""
-        if timeout is None:
-            timeout = self.timeout
-        with self._lock:
-            seen = self._frames_seen
-            if self._latest is not None and not wait:
-                return self._latest
-            end = time.monotonic() + timeout
-            while self._latest is None or (wait and self._frames_seen == seen):
-                self._ensure_usable()
-                left = end - time.monotonic()
-                if left <= 0:
-                    raise Timeout(self._silence("no telemetry from %r within %.3g s" % (
-                        self.port, timeout)), request="TELEMETRY", timeout_s=timeout)
-                self._cond.wait(left)
-            return self._latest
-
-    def wait_for(self, predicate, timeout=None):
-        """Wait for a TELEMETRY frame for which ``predicate(frame)`` is true; returns it."""
-        if timeout is None:
-            timeout = self.timeout
-        end = time.monotonic() + timeout
-        with self.stream(timeout=timeout) as s:
-            latest = self._latest
-            if latest is not None and predicate(latest):
-                return latest
-            for frame in s:
-                if predicate(frame):
-                    return frame
-                if time.monotonic() >= end:
-                    break
-        raise Timeout(self._silence("no telemetry frame satisfying the condition within "
-                                    "%.3g s" % timeout), request="TELEMETRY",
-                      timeout_s=timeout)
-
-    def _silence(self, what, answer_timeout_s=None):
-        """The text of a Timeout: ``what`` plus what the link showed and what it means
-        (``describe_silence``); ``answer_timeout_s``: a request waited that long for its
-        reply (None: telemetry was waited for)."""
-        now = time.monotonic()
-        frame_at, bytes_at = self._rx_frame_at, self._rx_bytes_at
-        return describe_silence(what, self.stats,
-                                None if frame_at is None else now - frame_at,
-                                None if bytes_at is None else now - bytes_at,
-                                "telemetry" if answer_timeout_s is None else "answer",
-                                answer_timeout_s)
-
-    def stream(self, max_frames=None, seconds=None, timeout=None,
-               maxsize=DEFAULT_STREAM_MAXSIZE):
-        """A ``TelemetryStream`` of every frame from now on (see its docstring)."""
-        s = TelemetryStream(self, max_frames=max_frames, seconds=seconds, timeout=timeout,
-                            maxsize=maxsize)
-        with self._lock:
-            self._streams.append(s)
-        return s
-
-    def _unsubscribe(self, s):
-        with self._lock:
-            if s in self._streams:
-                self._streams.remove(s)
-
-    def on_telemetry(self, callback):
-        """Call ``callback(frame)`` for every TELEMETRY frame, from the reader thread (keep
-        it short). Returns a function that removes the callback."""
-        with self._lock:
-            self._callbacks.append(callback)
-        return lambda: self._remove(self._callbacks, callback)
-
-    def on_event(self, callback):
-        """Call ``callback(event_dict)`` for NACK, FAULT, HELLO_ACK, LINK_LOST and
-        RECONNECTED events. Returns a remover."""
-        with self._lock:
-            self._event_callbacks.append(callback)
-        return lambda: self._remove(self._event_callbacks, callback)
-
-    def on_command(self, callback):
-        """Call ``callback(name, seq, fields, wall_ns)`` for every frame this client sends
-        (used by ``host_sdk.log.Recorder``). Returns a remover."""
-        with self._lock:
-            self._command_callbacks.append(callback)
-        return lambda: self._remove(self._command_callbacks, callback)
-
-    def _remove(self, lst, callback):
-        with self._lock:
-            if callback in lst:
-                lst.remove(callback)
-
-    @property
-    def faults(self):
-        """FAULT messages received (latest last), as event dicts."""
-        return list(self._faults)
-
-    @property
-    def stats(self):
-        """Link statistics: decoder counters (``frames``, ``crc_errors``, ``malformed``,
-        ``oversize``, ``unknown``, ``nonfinite``, ``bytes_rx``), ``telemetry_frames``,
-        ``telemetry_dropped`` (missing by sequence number), ``frames_tx``, ``bytes_tx``,
-        ``acks``, ``nacks``, ``faults``, ``timeouts``, ``reconnects``, ``seq_resets``,
-        ``stream_overflow``, ``callback_errors``, ``session_renewals`` (HELLOs redone by
-        ``arm``), ``stale_rejections`` ("not armed" refusals dropped by ``arm``), and ``firmware`` (the firmware's own rx
-        counters from the latest telemetry)."""
-        d = dict(self._decoder.stats)
-        d["bytes_rx"] = d.pop("bytes")
-        d["decoder_dropped"] = self._decoder.dropped()
-        with self._lock:
-            d.update(self._counts)
-            latest = self._latest
-        d["firmware"] = dict(latest.link) if latest is not None else {}
-        return d
-
-
-def _code_name(code):
-    return schema.ERROR_NAMES[code] if 0 <= code < len(schema.ERROR_NAMES) else "ERROR_%d" % code
 
 
 connect = Pupper.connect
