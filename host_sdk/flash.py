@@ -23,9 +23,9 @@ boots, so an interrupted upload cannot leave the board unbootable.
 
 Talks to the board through mpremote's ``SerialTransport`` (raw REPL, raw-paste mode).
 CircuitPython boards expose a USB drive instead: ``flash(drive=...)`` applies the same A/B
-sequence to the mounted filesystem.
+sequence to the mounted filesystem. The two kinds of board are ``host_sdk.flash_boards``
+(its names are importable from here too).
 """
-import ast
 import hashlib
 import json
 import os
@@ -36,6 +36,10 @@ import time
 
 from host_sdk import firmware_image
 from host_sdk.errors import FlashError
+from host_sdk.flash_boards import (DEFAULT_TIMEOUT_S, UPLOAD_CHUNK,  # noqa: F401
+                                   BoardInfo, BoardNotRespondingError, DriveBoard,
+                                   NotMicroPythonError, PortBusyError, PortNotFoundError,
+                                   SerialBoard, open_board)
 
 ROOT = "pupper"
 SLOTS = ("slot_a", "slot_b")
@@ -43,24 +47,6 @@ POINTER = ROOT + "/active"
 POINTER_NEW = ROOT + "/active.new"
 CONFIG_PATH = ROOT + "/config.bin"
 NOBOOT = ROOT + "/noboot"
-DEFAULT_TIMEOUT_S = 5.0
-UPLOAD_CHUNK = 1024
-
-
-class PortNotFoundError(FlashError):
-    """The serial port (or drive) does not exist or cannot be opened."""
-
-
-class PortBusyError(FlashError):
-    """Another program holds the serial port."""
-
-
-class BoardNotRespondingError(FlashError, TimeoutError):
-    """Nothing answered on the port within the timeout (or the board stopped answering)."""
-
-
-class NotMicroPythonError(FlashError):
-    """Something answered, but it is not a MicroPython REPL (or it is CircuitPython)."""
 
 
 class SchemaMismatchError(FlashError):
@@ -76,470 +62,6 @@ UnsafeManifestError = firmware_image.UnsafeManifestError
 
 class VerifyError(FlashError):
     """A file on the board does not hash to the manifest's value; nothing was switched."""
-
-
-def _q(path):
-    return repr(path)
-
-
-# ---- board-side snippets (MicroPython; kept small and allocation-light) ----
-
-_INFO = """import sys, os
-try:
- import hashlib
- _h = hasattr(hashlib, 'sha256')
-except ImportError:
- _h = False
-_i = sys.implementation
-print(repr({'implementation': _i.name, 'version': tuple(_i.version), 'platform': sys.platform,
- 'mpy': getattr(_i, '_mpy', None), 'machine': getattr(_i, '_machine', ''),
- 'cwd': os.getcwd(), 'sha256': _h}))
-"""
-
-_WALK = """import os
-def _pw(d, r, hs):
- try:
-  it = list(os.ilistdir(d))
- except OSError:
-  return
- for e in it:
-  n = e[0]
-  p = d + '/' + n
-  if e[1] & 0x4000:
-   print(repr((r + n + '/', -1, '')), end=',')
-   _pw(p, r + n + '/', hs)
-  else:
-   s = 0
-   x = ''
-   f = open(p, 'rb')
-   if hs:
-    h = hashlib.sha256()
-   while 1:
-    k = f.readinto(_b)
-    if not k:
-     break
-    s += k
-    if hs:
-     h.update(_m[:k])
-   f.close()
-   if hs:
-    x = binascii.hexlify(h.digest()).decode()
-   print(repr((r + n, s, x)), end=',')
-_b = bytearray(512)
-_m = memoryview(_b)
-_hs = %(hash)r
-if _hs:
- import hashlib, binascii
-_pw(%(dir)r, '', _hs)
-"""
-
-_READ = """try:
- f = open(%(path)r, 'rb')
-except OSError:
- print('None')
-else:
- print(repr(f.read()))
- f.close()
-"""
-
-_HASH = """import hashlib, binascii
-try:
- f = open(%(path)r, 'rb')
-except OSError:
- print('None')
-else:
- h = hashlib.sha256()
- while 1:
-  b = f.read(512)
-  if not b:
-   break
-  h.update(b)
- f.close()
- print(repr(binascii.hexlify(h.digest()).decode()))
-"""
-
-_REMOVE = """import os
-for p in %(files)r:
- try:
-  os.remove(p)
- except OSError:
-  pass
-for p in %(dirs)r:
- try:
-  os.rmdir(p)
- except OSError:
-  pass
-"""
-
-_MKDIRS = """import os
-for p in %(dirs)r:
- try:
-  os.mkdir(p)
- except OSError:
-  pass
- if not os.stat(p)[0] & 0x4000:
-  raise OSError('not a directory: ' + p)
-"""
-
-# Write-temp-then-rename. FAT refuses to rename onto an existing file; then the old one is
-# removed first (the loader falls back to the temp pointer for that instant).
-_REPLACE = """import os
-try:
- os.rename(%(src)r, %(dst)r)
-except OSError:
- os.remove(%(dst)r)
- os.rename(%(src)r, %(dst)r)
-try:
- os.sync()
-except (AttributeError, OSError):
- pass
-"""
-
-
-class BoardInfo:
-    """What a board says about itself (``sys.implementation``, ``sys.platform``, ...)."""
-
-    def __init__(self, d):
-        self.implementation = d.get("implementation")
-        self.version = tuple(d.get("version") or ())
-        self.platform = d.get("platform")
-        self.mpy = d.get("mpy")
-        self.machine = d.get("machine", "")
-        self.cwd = d.get("cwd")
-        self.has_sha256 = bool(d.get("sha256"))
-
-    @property
-    def mpy_version(self):
-        return None if self.mpy is None else self.mpy & 0xFF
-
-    @property
-    def mpy_sub_version(self):
-        return None if self.mpy is None else (self.mpy >> 8) & 3
-
-    @property
-    def mpy_arch(self):
-        if self.mpy is None:
-            return None
-        a = self.mpy >> 10
-        return firmware_image.MPY_ARCHS[a] if a < len(firmware_image.MPY_ARCHS) else str(a)
-
-    def describe(self):
-        v = ".".join(str(x) for x in self.version[:3])
-        return "%s %s on %s (%s)" % (self.implementation, v, self.platform, self.machine)
-
-
-class SerialBoard:
-    """A MicroPython board behind a serial port, driven through its raw REPL.
-
-    ``connect()`` interrupts whatever runs (Ctrl-C) and enters the raw REPL *without* a soft
-    reset, as ``mpremote resume`` does (the unix port exits on a soft reset). Every error is
-    a FlashError subclass naming the port and the operation.
-    """
-
-    kind = "serial"
-
-    def __init__(self, port, timeout_s=DEFAULT_TIMEOUT_S, baudrate=115200):
-        self.port = port
-        self.timeout_s = float(timeout_s)
-        self.baudrate = baudrate
-        self.transport = None
-        self.info = None
-
-    # -- connection --
-    def connect(self):
-        try:
-            import serial
-            from mpremote.transport_serial import SerialTransport
-        except ImportError as e:
-            raise FlashError("mpremote/pyserial missing (pip install mpremote): %s" % e) from None
-        if self.port.startswith("/") and not os.path.exists(self.port):
-            raise PortNotFoundError("serial port %s does not exist%s"
-                                    % (self.port, _available_ports_hint()))
-        try:
-            self.transport = SerialTransport(self.port, baudrate=self.baudrate,
-                                             timeout=min(1.0, self.timeout_s))
-        except Exception as e:  # mpremote hides the cause: ask pyserial for it
-            try:
-                serial.Serial(self.port, self.baudrate, exclusive=True).close()
-            except Exception as cause:
-                e = cause
-            if "lock" in str(e).lower() or "busy" in str(e).lower():
-                raise PortBusyError("serial port %s is in use by another program (an SDK "
-                                    "script, `pupper sim`, a terminal?): %s" % (self.port, e)) from None
-            raise PortNotFoundError("cannot open serial port %s: %s%s"
-                                    % (self.port, e, _available_ports_hint())) from None
-        self.transport.use_raw_paste = True
-        self._serial_errors = (serial.SerialException, OSError)
-        self._enter_raw_repl()
-        self.info = BoardInfo(self._eval_repr(_INFO, "identify the board"))
-        if self.info.implementation != "micropython":
-            hint = ""
-            if self.info.implementation == "circuitpython":
-                hint = ("; CircuitPython boards are flashed through their USB drive: "
-                        "pupper flash --drive /media/$USER/CIRCUITPY")
-            raise NotMicroPythonError("board on %s runs %s, not MicroPython%s"
-                                      % (self.port, self.info.describe(), hint))
-        return self.info
-
-    def _enter_raw_repl(self):
-        ser = self.transport.serial
-        banner = b"raw REPL; CTRL-B to exit\r\n"
-        received = b""
-        deadline = time.monotonic() + self.timeout_s
-        try:
-            while time.monotonic() < deadline:
-                ser.write(b"\r\x03")        # interrupt a running program
-                time.sleep(0.05)
-                ser.write(b"\x03")
-                time.sleep(0.05)
-                while ser.in_waiting:
-                    received += ser.read(ser.in_waiting)
-                ser.write(b"\r\x01")        # enter raw REPL (no soft reset)
-                attempt_end = min(deadline, time.monotonic() + 1.0)
-                data = b""
-                while time.monotonic() < attempt_end and not data.endswith(banner):
-                    chunk = ser.read(1)
-                    if chunk:
-                        data += chunk
-                received += data
-                if data.endswith(banner):
-                    self.transport.in_raw_repl = True
-                    return
-        except self._serial_errors as e:
-            raise BoardNotRespondingError("serial port %s failed: %s" % (self.port, e)) from None
-        if not received.strip():
-            raise BoardNotRespondingError(
-                "no board answered on %s within %.1f s (is it running MicroPython? is another "
-                "program holding the port?)" % (self.port, self.timeout_s))
-        if _pupper_frames(received):
-            raise NotMicroPythonError(
-                "the board on %s answers with Pupper protocol frames but no REPL: its firmware "
-                "ignores Ctrl-C. Power-cycle it and retry at once, or see 'Recovery' in "
-                "docs/flashing.md" % self.port)
-        raise NotMicroPythonError(
-            "something answered on %s but it is not a MicroPython REPL (no raw REPL after "
-            "Ctrl-C, Ctrl-A); it sent %r" % (self.port, received[-120:]))
-
-    def close(self):
-        if self.transport is not None:
-            try:
-                if self.transport.in_raw_repl:
-                    self.transport.exit_raw_repl()
-                self.transport.close()
-            except Exception:
-                pass
-            self.transport = None
-
-    # -- primitives --
-    def _exec(self, code, what):
-        from mpremote.transport import TransportError, TransportExecError
-        try:
-            return self.transport.exec(code)
-        except TransportExecError as e:
-            last = (e.error_output.strip().splitlines() or ["?"])[-1]
-            raise FlashError("board error while trying to %s: %s" % (what, last)) from None
-        except TransportError as e:
-            raise BoardNotRespondingError("board on %s stopped answering while trying to %s (%s)"
-                                          % (self.port, what, e)) from None
-        except self._serial_errors as e:
-            raise BoardNotRespondingError("serial port %s failed while trying to %s: %s"
-                                          % (self.port, what, e)) from None
-
-    def _eval_repr(self, code, what):
-        out = self._exec(code, what)
-        try:
-            return ast.literal_eval(out.decode().strip())
-        except (ValueError, SyntaxError, UnicodeError):
-            raise FlashError("unexpected answer from the board while trying to %s: %r"
-                             % (what, out[:200])) from None
-
-    def walk(self, path, hashes=True):
-        """{relative path: (size, sha256 hex or "")} of the files under ``path`` (dirs as
-        "name/": (-1, "")); empty if ``path`` does not exist."""
-        on_board = hashes and self.info.has_sha256
-        out = self._exec(_WALK % {"dir": path, "hash": on_board}, "list %s" % path)
-        try:
-            items = ast.literal_eval("[" + out.decode() + "]")
-        except (ValueError, SyntaxError, UnicodeError):
-            raise FlashError("unexpected listing of %s from the board: %r" % (path, out[:200])) from None
-        result = {r: (s, h) for r, s, h in items}
-        if hashes and not on_board:  # no hashlib.sha256 there: read back, hash here
-            for r, (s, h) in list(result.items()):
-                if s >= 0:
-                    result[r] = (s, hashlib.sha256(self.read(path + "/" + r)).hexdigest())
-        return result
-
-    def read(self, path):
-        """Bytes of a board file, or None if it does not exist."""
-        return self._eval_repr(_READ % {"path": path}, "read %s" % path)
-
-    def hash_file(self, path):
-        """sha256 hex of one board file (hashed on the board), or None if it is absent."""
-        if not self.info.has_sha256:
-            data = self.read(path)
-            return None if data is None else hashlib.sha256(data).hexdigest()
-        return self._eval_repr(_HASH % {"path": path}, "hash %s" % path)
-
-    def write(self, path, data, progress=None):
-        from mpremote.transport import TransportError, TransportExecError
-        try:
-            self.transport.fs_writefile(path, data, chunk_size=UPLOAD_CHUNK,
-                                        progress_callback=progress)
-        except TransportExecError as e:
-            last = (e.error_output.strip().splitlines() or ["?"])[-1]
-            raise FlashError("board refused writing %s: %s" % (path, last)) from None
-        except OSError as e:
-            if isinstance(e, self._serial_errors[0]) or e.errno is None:
-                raise BoardNotRespondingError("serial port %s failed while writing %s: %s"
-                                              % (self.port, path, e)) from None
-            raise FlashError("board refused writing %s: %s" % (path, e)) from None
-        except TransportError as e:
-            raise BoardNotRespondingError("board on %s stopped answering while writing %s (%s)"
-                                          % (self.port, path, e)) from None
-        except self._serial_errors as e:
-            raise BoardNotRespondingError("serial port %s failed while writing %s: %s"
-                                          % (self.port, path, e)) from None
-
-    def remove(self, files, dirs=()):
-        """Remove files, then (empty) dirs, in the order given; missing ones are ignored."""
-        if files or dirs:
-            self._exec(_REMOVE % {"files": list(files), "dirs": list(dirs)}, "remove old files")
-
-    def makedirs(self, dirs):
-        """Create dirs (parents first in the list)."""
-        if dirs:
-            self._exec(_MKDIRS % {"dirs": list(dirs)}, "create directories")
-
-    def replace(self, src, dst):
-        """Atomically rename ``src`` over ``dst``."""
-        self._exec(_REPLACE % {"src": src, "dst": dst}, "rename %s to %s" % (src, dst))
-
-    def reset(self, mode="soft"):
-        """``soft``: friendly REPL + Ctrl-D (runs main.py; the unix port exits, which is its
-        reset); ``hard``: machine.reset(); ``none``: leave the board in its REPL."""
-        if mode == "none":
-            return
-        ser = self.transport.serial
-        try:
-            if mode == "hard":
-                ser.write(b"import machine\r\nmachine.reset()\r\n\x04")
-                self.transport.in_raw_repl = False
-            else:
-                self.transport.exit_raw_repl()
-                time.sleep(0.1)
-                ser.write(b"\x04")
-            ser.flush()
-        except self._serial_errors:
-            pass  # the board went away mid-reset: that is a reset, too
-
-
-class DriveBoard:
-    """A board whose filesystem is mounted on this host (CircuitPython's CIRCUITPY drive).
-
-    Same A/B layout; "on the board" hashing reads the files back through the mount.
-    """
-
-    kind = "drive"
-
-    def __init__(self, root):
-        self.root = os.path.abspath(root)
-        self.port = self.root
-        self.info = None
-
-    def connect(self):
-        if not os.path.isdir(self.root):
-            raise PortNotFoundError("drive %s does not exist (is the board's USB drive mounted?)"
-                                    % self.root)
-        impl = "circuitpython" if os.path.exists(os.path.join(self.root, "boot_out.txt")) else "unknown"
-        self.info = BoardInfo({"implementation": impl, "platform": "drive", "sha256": True,
-                               "cwd": self.root})
-        return self.info
-
-    def close(self):
-        pass
-
-    def _p(self, path):
-        return os.path.join(self.root, *path.split("/"))
-
-    def walk(self, path, hashes=True):
-        base = self._p(path)
-        out = {}
-        for dirpath, dirnames, filenames in os.walk(base):
-            dirnames.sort()
-            rel_dir = os.path.relpath(dirpath, base).replace(os.sep, "/")
-            prefix = "" if rel_dir == "." else rel_dir + "/"
-            for d in dirnames:
-                out[prefix + d + "/"] = (-1, "")
-            for fn in filenames:
-                p = os.path.join(dirpath, fn)
-                out[prefix + fn] = (os.path.getsize(p),
-                                    firmware_image.sha256_file(p) if hashes else "")
-        return out
-
-    def read(self, path):
-        try:
-            with open(self._p(path), "rb") as f:
-                return f.read()
-        except FileNotFoundError:
-            return None
-
-    def hash_file(self, path):
-        p = self._p(path)
-        return firmware_image.sha256_file(p) if os.path.isfile(p) else None
-
-    def write(self, path, data, progress=None):
-        try:
-            with open(self._p(path), "wb") as f:
-                for i in range(0, len(data), 4096):
-                    f.write(data[i:i + 4096])
-                    if progress:
-                        progress(min(i + 4096, len(data)), len(data))
-                f.flush()
-                os.fsync(f.fileno())
-        except OSError as e:
-            raise FlashError("cannot write %s on the drive: %s" % (path, e)) from None
-
-    def remove(self, files, dirs=()):
-        for p in files:
-            try:
-                os.remove(self._p(p))
-            except FileNotFoundError:
-                pass
-        for p in dirs:
-            try:
-                os.rmdir(self._p(p))
-            except OSError:
-                pass
-
-    def makedirs(self, dirs):
-        for d in dirs:
-            os.makedirs(self._p(d), exist_ok=True)
-
-    def replace(self, src, dst):
-        os.replace(self._p(src), self._p(dst))
-        if hasattr(os, "sync"):
-            os.sync()
-
-    def reset(self, mode="soft"):
-        pass  # CircuitPython reloads by itself when files on its drive change
-
-
-def _pupper_frames(data):
-    """Whether ``data`` holds intact Pupper protocol frames (a running firmware)."""
-    try:
-        from protocol import wire
-        return bool(wire.Decoder().feed(bytes(data)))
-    except Exception:
-        return False
-
-
-def _available_ports_hint():
-    try:
-        from serial.tools import list_ports
-        ports = sorted(p.device for p in list_ports.comports())
-    except Exception:
-        ports = []
-    return "; available ports: %s" % ", ".join(ports) if ports else "; no serial ports found"
 
 
 # ---- progress ----
@@ -765,22 +287,58 @@ def flash_image(board, image_dir, force=False, progress=None, reset="soft", back
         backup = backup_config(board, backup_dir)
     config_before = board.hash_file(CONFIG_PATH)
 
+    slot, booting = _choose_slot(board, progress)
+    slot_dir = ROOT + "/" + slot
+    keep = _prepare_slot(board, slot_dir, files)
+    uploaded, nbytes = _upload(board, image_dir, slot_dir, files, manifest_bytes, keep,
+                               progress)
+    _verify_upload(board, slot_dir, files, manifest_bytes, booting, progress)
+    loader_changed = _install_loader(board, image_dir, manifest["loader"], progress)
+
+    progress.stage("switching %s -> %s" % (POINTER, slot))
+    _switch_pointer(board, slot)
+
+    config_after = board.hash_file(CONFIG_PATH)
+    if config_after != config_before:  # cannot happen through this code; a guard all the same
+        raise FlashError("%s changed during flashing (%r -> %r)" % (CONFIG_PATH, config_before,
+                                                                   config_after))
+    if reset != "none":
+        progress.stage("resetting the board (%s)" % reset)
+    board.reset(reset)
+    return FlashResult(slot=slot, previous=booting, files=len(files), uploaded=uploaded,
+                       unchanged=len(files) + 1 - uploaded, bytes_uploaded=nbytes,
+                       loader_changed=loader_changed, config_backup=backup,
+                       schema_warning=warning, firmware_version=manifest["firmware_version"],
+                       schema_hash=manifest["schema_hash"], target=manifest["target"],
+                       seconds=time.monotonic() - t0)
+
+
+def _other_slot(slot):
+    return SLOTS[1] if slot == SLOTS[0] else SLOTS[0]
+
+
+def _choose_slot(board, progress):
+    """(slot to write, slot that boots meanwhile or None): the inactive slot, unless the
+    pointer names a broken slot; the loader then boots the other one, so that one is kept
+    and the broken slot is written over."""
     active = read_pointer(board)
-    slot = SLOTS[1] if active == SLOTS[0] else SLOTS[0]
+    slot = _other_slot(active)
     booting = active
     if active is not None:
         _, problem = verify_slot(board, active)
         if problem:
-            # The pointer names a broken slot, so the loader boots the other one: keep that
-            # one and write over the broken slot instead.
             progress.stage("active slot is broken (%s); keeping %s" % (problem, slot))
             slot, booting = active, (slot if verify_slot(board, slot)[1] is None else None)
-    slot_dir = ROOT + "/" + slot
-    progress.stage("writing %s (active: %s)" % (slot_dir, active or "none"))
+    progress.stage("writing %s/%s (active: %s)" % (ROOT, slot, active or "none"))
+    return slot, booting
 
+
+def _prepare_slot(board, slot_dir, files):
+    """Invalidate the slot (its manifest goes first: without it the loader never boots the
+    slot), remove what the image does not have, create its directories. Returns the set of
+    files already on the board with the right hash (not uploaded again)."""
     board.makedirs([ROOT])
     existing = board.walk(slot_dir, hashes=True)
-    # Invalidate the slot first: without its manifest the loader never boots it.
     board.remove([slot_dir + "/" + firmware_image.MANIFEST_NAME])
     keep = {r for r, (s, h) in existing.items() if s >= 0 and files.get(r) == h}
     stale = [slot_dir + "/" + r for r, (s, h) in sorted(existing.items())
@@ -792,7 +350,11 @@ def flash_image(board, image_dir, force=False, progress=None, reset="soft", back
     board.remove(stale, stale_dirs)
     board.makedirs([slot_dir] + [slot_dir + "/" + d for d in sorted(wanted_dirs,
                                                                      key=lambda d: d.count("/"))])
+    return keep
 
+
+def _upload(board, image_dir, slot_dir, files, manifest_bytes, keep, progress):
+    """Write every file not in ``keep``, the manifest last; (files uploaded, bytes)."""
     order = list(files) + [firmware_image.MANIFEST_NAME]
     total = len(order)
     uploaded = 0
@@ -810,12 +372,17 @@ def flash_image(board, image_dir, force=False, progress=None, reset="soft", back
             uploaded += 1
             nbytes += len(data)
         progress.file_done(i, total, rel)
+    return uploaded, nbytes
 
-    progress.stage("verifying %d files on the board" % total)
-    on_board = board.walk(slot_dir, hashes=True)
+
+def _verify_upload(board, slot_dir, files, manifest_bytes, booting, progress):
+    """Hash every file of the slot on the board; VerifyError for a missing, altered or
+    extra file (the pointer has not moved, so ``booting`` still boots)."""
     expected = dict(files)
     expected[firmware_image.MANIFEST_NAME] = hashlib.sha256(manifest_bytes).hexdigest()
-    for rel in order:
+    progress.stage("verifying %d files on the board" % len(expected))
+    on_board = board.walk(slot_dir, hashes=True)
+    for rel in list(files) + [firmware_image.MANIFEST_NAME]:
         got = on_board.get(rel)
         if got is None:
             raise VerifyError("%s/%s is missing on the board after upload; %s still boots"
@@ -828,52 +395,45 @@ def flash_image(board, image_dir, force=False, progress=None, reset="soft", back
     if extra:
         raise VerifyError("unexpected file %s/%s in the slot after upload" % (slot_dir, extra[0]))
 
-    loader = manifest["loader"]
-    current = board.hash_file(loader["path"])
-    loader_changed = current != loader["sha256"]
-    if loader_changed:
-        progress.stage("installing the loader %s" % loader["path"])
-        if loader["path"] == "code.py" and board.read("code.txt") is not None:
-            raise FlashError("code.txt on the board would run instead of the loader code.py; "
-                             "remove or rename it")
-        if current is not None:
-            old = board.read(loader["path"])
-            if (not old.startswith(firmware_image.LOADER_MARKER.encode())
-                    and board.read(loader["path"] + ".orig") is None):
-                progress.stage("keeping the board's own %s as %s.orig"
-                               % (loader["path"], loader["path"]))
-                board.write(loader["path"] + ".orig", old)
-        with open(os.path.join(image_dir, loader["path"]), "rb") as f:
-            data = f.read()
-        tmp = loader["path"] + ".new"
-        board.write(tmp, data)
-        got = board.hash_file(tmp)
-        if got != loader["sha256"]:
-            raise VerifyError("loader %s on the board has sha256 %s, expected %s"
-                              % (tmp, got, loader["sha256"]))
-        board.replace(tmp, loader["path"])
 
-    progress.stage("switching %s -> %s" % (POINTER, slot))
+def _install_loader(board, image_dir, loader, progress):
+    """Install the image's loader (boot file) through a verified temporary file, if the
+    board's differs; a board's own boot file is kept as ``.orig``. True if it changed."""
+    current = board.hash_file(loader["path"])
+    if current == loader["sha256"]:
+        return False
+    progress.stage("installing the loader %s" % loader["path"])
+    if loader["path"] == "code.py" and board.read("code.txt") is not None:
+        raise FlashError("code.txt on the board would run instead of the loader code.py; "
+                         "remove or rename it")
+    if current is not None:
+        old = board.read(loader["path"])
+        if (not old.startswith(firmware_image.LOADER_MARKER.encode())
+                and board.read(loader["path"] + ".orig") is None):
+            progress.stage("keeping the board's own %s as %s.orig"
+                           % (loader["path"], loader["path"]))
+            board.write(loader["path"] + ".orig", old)
+    with open(os.path.join(image_dir, loader["path"]), "rb") as f:
+        data = f.read()
+    tmp = loader["path"] + ".new"
+    board.write(tmp, data)
+    got = board.hash_file(tmp)
+    if got != loader["sha256"]:
+        raise VerifyError("loader %s on the board has sha256 %s, expected %s"
+                          % (tmp, got, loader["sha256"]))
+    board.replace(tmp, loader["path"])
+    return True
+
+
+def _switch_pointer(board, slot):
+    """Point the loader at ``slot``: write a temporary pointer, read it back, rename it
+    over the pointer, and check what the loader will read."""
     board.write(POINTER_NEW, (slot + "\n").encode())
     if board.read(POINTER_NEW) != (slot + "\n").encode():
         raise VerifyError("pointer %s did not read back as %r" % (POINTER_NEW, slot))
     board.replace(POINTER_NEW, POINTER)
     if read_pointer(board) != slot:
         raise VerifyError("pointer %s does not name %s after the switch" % (POINTER, slot))
-
-    config_after = board.hash_file(CONFIG_PATH)
-    if config_after != config_before:  # cannot happen through this code; a guard all the same
-        raise FlashError("%s changed during flashing (%r -> %r)" % (CONFIG_PATH, config_before,
-                                                                   config_after))
-    if reset != "none":
-        progress.stage("resetting the board (%s)" % reset)
-    board.reset(reset)
-    return FlashResult(slot=slot, previous=booting, files=len(files), uploaded=uploaded,
-                       unchanged=len(files) + 1 - uploaded, bytes_uploaded=nbytes,
-                       loader_changed=loader_changed, config_backup=backup,
-                       schema_warning=warning, firmware_version=manifest["firmware_version"],
-                       schema_hash=manifest["schema_hash"], target=manifest["target"],
-                       seconds=time.monotonic() - t0)
 
 
 def verify_slot(board, slot):
@@ -938,31 +498,13 @@ def board_status(board, verify=True):
 
 def rollback(board, reset="soft"):
     """Switch the pointer to the other slot after verifying it on the board; its slot name."""
-    active = read_pointer(board)
-    other = SLOTS[1] if active == SLOTS[0] else SLOTS[0]
+    other = _other_slot(read_pointer(board))
     _, problem = verify_slot(board, other)
     if problem:
         raise VerifyError("cannot roll back: %s" % problem)
-    board.write(POINTER_NEW, (other + "\n").encode())
-    board.replace(POINTER_NEW, POINTER)
-    if read_pointer(board) != other:
-        raise VerifyError("pointer %s does not name %s after the switch" % (POINTER, other))
+    _switch_pointer(board, other)
     board.reset(reset)
     return other
-
-
-def open_board(port=None, drive=None, timeout_s=DEFAULT_TIMEOUT_S):
-    """A connected SerialBoard (``port``) or DriveBoard (``drive``)."""
-    if (port is None) == (drive is None):
-        raise FlashError("give exactly one of port (MicroPython over serial) or drive "
-                         "(CircuitPython USB drive)")
-    board = SerialBoard(port, timeout_s) if port is not None else DriveBoard(drive)
-    try:
-        board.connect()
-    except BaseException:
-        board.close()
-        raise
-    return board
 
 
 def target_for_board(info):
