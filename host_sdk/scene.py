@@ -34,7 +34,7 @@ import time
 
 from firmware_py import kinematics, robot
 from host_sdk import urdf as urdf_mod
-from host_sdk.client import fault_names
+from host_sdk.telemetry import fault_names
 from host_sdk.locomotion import roll_pitch_yaw
 from protocol import schema
 
@@ -337,34 +337,9 @@ class RobotScene:
                                 "roll_rad": roll, "pitch_rad": pitch, "yaw_rad": yaw,
                                 "gyro_rad_s": _json_floats(gyro),
                                 "accel_m_s2": _json_floats(accel)}))
-        velocity = {"timestamp": stamp}
-        if motion_ok:
-            measured, stance = measured_body_velocity(q, dq, gyro, quat)
-            velocity.update(measured=measured, stance_legs=stance)
-        if commanded is not None:
-            cmd = {k: float(commanded[k]) for k in ("vx", "vy", "yaw_rate")
-                   if commanded.get(k) is not None and math.isfinite(float(commanded[k]))}
-            if cmd:
-                velocity["commanded"] = cmd
-        if ground_truth is not None and ground_truth.get("base_lin_vel") is not None:
-            rot = urdf_mod.rotation_matrix(base_quat)
-            v = [float(c) for c in ground_truth["base_lin_vel"]]
-            body = (rot[0][0] * v[0] + rot[1][0] * v[1] + rot[2][0] * v[2],
-                    rot[0][1] * v[0] + rot[1][1] * v[1] + rot[2][1] * v[2])
-            gt = {"vx": body[0], "vy": body[1]}
-            if ground_truth.get("base_ang_vel") is not None:    # body frame (MuJoCo)
-                gt["yaw_rate"] = _matvec(rot, [float(c) for c in ground_truth["base_ang_vel"]])[2]
-            velocity["ground_truth"] = gt
-        out.append((BODY_VELOCITY_TOPIC, velocity))
-        status = int(telemetry.status)
-        out.append((STATUS_TOPIC, {
-            "timestamp": stamp, "mode": _mode_value(telemetry),
-            "mode_name": _mode_name(telemetry), "status": status,
-            "faults": fault_names(status),
-            "armed": bool(status & schema.STATUS_ARMED),
-            "estop": bool(status & schema.STATUS_ESTOP),
-            "seq": int(getattr(telemetry, "seq", 0) or 0),
-            "tick": int(getattr(telemetry, "tick", 0) or 0)}))
+        out.append((BODY_VELOCITY_TOPIC, _body_velocity(stamp, q, dq, gyro, quat, motion_ok,
+                                                        commanded, ground_truth)))
+        out.append((STATUS_TOPIC, _status(telemetry, stamp)))
         targets = None if commanded is None else commanded.get("foot_targets")
         if targets is not None and _all_finite(float(v) for v in targets):
             if len(targets) != 3 * robot.NUM_LEGS:
@@ -377,6 +352,42 @@ class RobotScene:
                                              "pose": {"position": _xyz(base_pos),
                                                       "orientation": _quat(base_quat)}}))
         return out
+
+
+def _body_velocity(stamp, q, dq, gyro, quat, motion_ok, commanded, ground_truth):
+    """The BODY_VELOCITY message: measured (when the motion fields are finite), commanded
+    and ground-truth body velocities, each present only when known."""
+    velocity = {"timestamp": stamp}
+    if motion_ok:
+        measured, stance = measured_body_velocity(q, dq, gyro, quat)
+        velocity.update(measured=measured, stance_legs=stance)
+    if commanded is not None:
+        cmd = {k: float(commanded[k]) for k in ("vx", "vy", "yaw_rate")
+               if commanded.get(k) is not None and math.isfinite(float(commanded[k]))}
+        if cmd:
+            velocity["commanded"] = cmd
+    if ground_truth is not None and ground_truth.get("base_lin_vel") is not None:
+        rot = urdf_mod.rotation_matrix([float(v) for v in ground_truth["base_quat"]])
+        v = [float(c) for c in ground_truth["base_lin_vel"]]
+        body = (rot[0][0] * v[0] + rot[1][0] * v[1] + rot[2][0] * v[2],
+                rot[0][1] * v[0] + rot[1][1] * v[1] + rot[2][1] * v[2])
+        gt = {"vx": body[0], "vy": body[1]}
+        if ground_truth.get("base_ang_vel") is not None:    # body frame (MuJoCo)
+            gt["yaw_rate"] = _matvec(rot, [float(c) for c in ground_truth["base_ang_vel"]])[2]
+        velocity["ground_truth"] = gt
+    return velocity
+
+
+def _status(telemetry, stamp):
+    """The STATUS message: mode, status word, fault names, armed/e-stop, seq and tick."""
+    status = int(telemetry.status)
+    return {"timestamp": stamp, "mode": _mode_value(telemetry),
+            "mode_name": _mode_name(telemetry), "status": status,
+            "faults": fault_names(status),
+            "armed": bool(status & schema.STATUS_ARMED),
+            "estop": bool(status & schema.STATUS_ESTOP),
+            "seq": int(getattr(telemetry, "seq", 0) or 0),
+            "tick": int(getattr(telemetry, "tick", 0) or 0)}
 
 
 def ground_truth_of(plant_state):
