@@ -8,7 +8,7 @@ import hashlib
 import os
 import time
 
-from host_sdk import firmware_image
+from host_sdk import image_manifest
 from host_sdk.errors import FlashError
 
 DEFAULT_TIMEOUT_S = 5.0
@@ -170,7 +170,7 @@ class BoardInfo:
         if self.mpy is None:
             return None
         a = self.mpy >> 10
-        return firmware_image.MPY_ARCHS[a] if a < len(firmware_image.MPY_ARCHS) else str(a)
+        return image_manifest.MPY_ARCHS[a] if a < len(image_manifest.MPY_ARCHS) else str(a)
 
     def describe(self):
         v = ".".join(str(x) for x in self.version[:3])
@@ -422,7 +422,7 @@ class DriveBoard:
             for fn in filenames:
                 p = os.path.join(dirpath, fn)
                 out[prefix + fn] = (os.path.getsize(p),
-                                    firmware_image.sha256_file(p) if hashes else "")
+                                    image_manifest.sha256_file(p) if hashes else "")
         return out
 
     def read(self, path):
@@ -434,7 +434,7 @@ class DriveBoard:
 
     def hash_file(self, path):
         p = self._p(path)
-        return firmware_image.sha256_file(p) if os.path.isfile(p) else None
+        return image_manifest.sha256_file(p) if os.path.isfile(p) else None
 
     def write(self, path, data, progress=None):
         try:

@@ -1,7 +1,8 @@
 """Host codec of the Pupper protocol, declared with construct (CPython only).
 
 This is the reference definition and the test oracle of the portable codec
-(``protocol.wire``); it is about 20x slower, so the 1 kHz host path uses ``protocol.wire``.
+(``protocol.wire``). construct is far slower than ``struct`` (README, "Protocol", has the
+numbers), so the 1 kHz host path uses ``protocol.wire``.
 Everything is generated from ``protocol.schema.MESSAGES``:
 
 - ``PAYLOADS[name]``: one construct ``Struct`` per message payload (``Int8ul`` ..
