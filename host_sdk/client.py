@@ -385,15 +385,20 @@ class Pupper(ClientReceivePath):
                     self._pending.pop(seq, None)
                 raise
             p.sent_at = time.monotonic()
+        self._await(p, self._pending, timeout, "no answer to %s" % name)
+        return p.reply
+
+    def _await(self, p, waiting, timeout, what):
+        """Wait for ``p`` to be answered (it is registered in ``waiting`` under its seq);
+        raise its error, or Timeout naming ``what`` after ``timeout`` seconds."""
         if not p.event.wait(timeout):
             with self._lock:
-                self._pending.pop(seq, None)
+                waiting.pop(p.seq, None)
             self._count("timeouts")
-            raise Timeout(self._silence("no answer to %s (seq %d) from %r within %.3g s" % (
-                name, seq, self.port, timeout), timeout), request=name, timeout_s=timeout)
+            raise Timeout(self._silence("%s (seq %d) from %r within %.3g s" % (
+                what, p.seq, self.port, timeout), timeout), request=p.name, timeout_s=timeout)
         if p.error is not None:
             raise p.error
-        return p.reply
 
     def arm(self, timeout=None):
         """Allow control modes; waits for ACK. CommandRejected if refused (e.g. e-stop).
@@ -522,15 +527,7 @@ class Pupper(ClientReceivePath):
             return seq
         if timeout is None:
             timeout = self.timeout
-        if not p.event.wait(timeout):
-            with self._lock:
-                self._cmd_waiters.pop(seq, None)
-            self._count("timeouts")
-            raise Timeout(self._silence(
-                "no TELEMETRY confirming %s (seq %d) from %r within %.3g s" % (
-                    name, seq, self.port, timeout), timeout), request=name, timeout_s=timeout)
-        if p.error is not None:
-            raise p.error
+        self._await(p, self._cmd_waiters, timeout, "no TELEMETRY confirming %s" % name)
         return seq
 
 
