@@ -10,11 +10,11 @@
 import os
 import sys
 
+from host_sdk.image_manifest import TARGETS
+from host_sdk.mpbuild import NATIVE_TARGETS
+
 NAME = "firmware"
 HELP = "build a firmware image (.mpy + manifest) or show/verify one"
-
-_TARGETS = ("micropython-teensy4", "circuitpython", "unix")
-_NATIVE_TARGETS = ("micropython-teensy41-image", "qemu-m7-image")   # host_sdk.mpbuild
 
 
 def add_arguments(parser):
@@ -26,7 +26,8 @@ def add_arguments(parser):
                     "runtime and write manifest.json (versions, git revision, schema hash, "
                     "sha256 of every file) and the boot loader main.py. Reproducible: the "
                     "same sources give the same bytes.")
-    b.add_argument("--target", choices=_TARGETS + _NATIVE_TARGETS, default="micropython-teensy4",
+    b.add_argument("--target", choices=tuple(TARGETS) + tuple(NATIVE_TARGETS),
+                   default="micropython-teensy4",
                    help="board runtime (default: %(default)s); the *-image targets build "
                         "MicroPython itself with the firmware frozen in (needs --micropython)")
     b.add_argument("-o", "--output", metavar="DIR",
@@ -67,7 +68,7 @@ def run(args):
 
 
 def _run_build(args):
-    if args.target in _NATIVE_TARGETS:
+    if args.target in NATIVE_TARGETS:
         return _run_build_native(args)
     from host_sdk import firmware_image
     out = args.output or os.path.join("build", "firmware", args.target)

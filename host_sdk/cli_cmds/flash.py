@@ -7,10 +7,10 @@
 """
 import sys
 
+from host_sdk.image_manifest import TARGETS
+
 NAME = "flash"
 HELP = "upload a firmware image to a board (verified A/B slots; calibration kept)"
-
-_TARGETS = ("micropython-teensy4", "circuitpython", "unix")
 
 
 def add_arguments(parser):
@@ -21,7 +21,7 @@ def add_arguments(parser):
                        help="mounted CircuitPython drive (e.g. /media/$USER/CIRCUITPY)")
     what = parser.add_mutually_exclusive_group()
     what.add_argument("--image", metavar="DIR", help="image built by `pupper firmware build`")
-    what.add_argument("--target", choices=_TARGETS,
+    what.add_argument("--target", choices=tuple(TARGETS),
                       help="build an image for this target first (default: the target that "
                            "fits the board)")
     what.add_argument("--status", action="store_true",
