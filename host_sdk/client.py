@@ -385,10 +385,10 @@ class Pupper(ClientReceivePath):
                     self._pending.pop(seq, None)
                 raise
             p.sent_at = time.monotonic()
-        self._await(p, self._pending, timeout, "no answer to %s" % name)
+        self._wait_for_answer(p, self._pending, timeout, "no answer to %s" % name)
         return p.reply
 
-    def _await(self, p, waiting, timeout, what):
+    def _wait_for_answer(self, p, waiting, timeout, what):
         """Wait for ``p`` to be answered (it is registered in ``waiting`` under its seq);
         raise its error, or Timeout naming ``what`` after ``timeout`` seconds."""
         if not p.event.wait(timeout):
@@ -527,7 +527,7 @@ class Pupper(ClientReceivePath):
             return seq
         if timeout is None:
             timeout = self.timeout
-        self._await(p, self._cmd_waiters, timeout, "no TELEMETRY confirming %s" % name)
+        self._wait_for_answer(p, self._cmd_waiters, timeout, "no TELEMETRY confirming %s" % name)
         return seq
 
 
