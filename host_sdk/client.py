@@ -527,7 +527,8 @@ class Pupper(ClientReceivePath):
             return seq
         if timeout is None:
             timeout = self.timeout
-        self._wait_for_answer(p, self._cmd_waiters, timeout, "no TELEMETRY confirming %s" % name)
+        self._wait_for_answer(p, self._cmd_waiters, timeout,
+                              "no TELEMETRY confirming %s" % name)
         return seq
 
 
