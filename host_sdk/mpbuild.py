@@ -5,7 +5,8 @@
 
 ``SRC`` is a MicroPython source tree or a tarball like ``../shared/micropython/
 micropython-src.tar.gz``. Its commit must be ``PINNED_MICROPYTHON_COMMIT`` (the one place
-that names it, in ``host_sdk.micropython_source``) unless ``allow_commit`` names the other commit explicitly. The build:
+that names it, in ``host_sdk.micropython_source``) unless ``allow_commit`` names the other
+commit explicitly. The build:
 
 1. collects the firmware with the same per-target selection as the ``.mpy`` slot images
    (``firmware_image.collect_sources`` for ``micropython-teensy4``: no CPython-only modules,
