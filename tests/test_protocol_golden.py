@@ -1,6 +1,7 @@
 """Golden vectors (tests/vectors/protocol_golden.json, computed from the spec arithmetic by
-tests/vectors/make_protocol_golden.py): both codecs decode them to the stated values and
-encode the stated values to the stated bytes; rejects are dropped and counted."""
+tests/vectors/make_protocol_golden.py): the construct codec decodes them to the stated values,
+encodes the stated values to the stated bytes and refuses the rejects. The portable codec's
+golden tests are tests/portable/test_protocol_portable_golden.py (CPython and MicroPython)."""
 import json
 import math
 import os
@@ -74,28 +75,8 @@ def test_vectors_cover_the_hard_cases():
 
 
 @pytest.mark.parametrize("v", GOLDEN["vectors"], ids=_ids(GOLDEN["vectors"]))
-def test_portable_encodes_golden(v):
-    assert wire.encode(v["name"], v["seq"], **_fields(v)).hex() == v["frame"]
-
-
-@pytest.mark.parametrize("v", GOLDEN["vectors"], ids=_ids(GOLDEN["vectors"]))
 def test_construct_builds_golden(v):
     assert host.build(v["name"], v["seq"], **_fields(v)).hex() == v["frame"]
-
-
-@pytest.mark.parametrize("v", GOLDEN["vectors"] + GOLDEN["decode_only"],
-                         ids=_ids(GOLDEN["vectors"] + GOLDEN["decode_only"]))
-def test_portable_decodes_golden(v):
-    dec = wire.Decoder()
-    out = dec.feed(bytes.fromhex(v["frame"]))
-    assert len(out) == 1
-    m = out[0]
-    assert (m.name, m.seq, m.frame_id) == (v["name"], v["seq"], v["msg_id"])
-    for k, x in _fields(v).items():
-        assert _same(getattr(m, k), x), k
-    assert m.nonfinite == v["nonfinite"]
-    assert dec.stats["frames"] == 1 and dec.dropped() == 0
-    assert dec.stats["nonfinite"] == (1 if v["nonfinite"] else 0)
 
 
 @pytest.mark.parametrize("v", GOLDEN["vectors"] + GOLDEN["decode_only"],
@@ -112,15 +93,9 @@ def test_construct_parses_golden(v):
 
 
 @pytest.mark.parametrize("r", GOLDEN["rejects"], ids=[r["note"] for r in GOLDEN["rejects"]])
-def test_rejects_are_dropped_and_counted(r):
-    frame = bytes.fromhex(r["frame"])
-    dec = wire.Decoder()
-    assert dec.feed(frame) == []
-    expect = {"frames": 0, "crc_errors": 0, "malformed": 0, "oversize": 0, "unknown": 0}
-    expect[r["counter"]] = 1
-    assert {k: dec.stats[k] for k in expect} == expect
+def test_construct_refuses_rejects(r):
     with pytest.raises(host.FrameError):
-        host.parse(frame)
+        host.parse(bytes.fromhex(r["frame"]))
 
 
 def test_unknown_reject_is_reported_when_asked():
@@ -130,17 +105,6 @@ def test_unknown_reject_is_reported_when_asked():
     assert len(out) == 1 and out[0].name == "UNKNOWN"
     assert (out[0].msg_id, out[0].frame_id, out[0].seq) == (0x7F, 0x7F, 6)
     assert dec.stats["unknown"] == 1 and dec.stats["frames"] == 0
-
-
-def test_all_golden_frames_as_one_stream():
-    stream = b"".join(bytes.fromhex(v["frame"]) for v in GOLDEN["vectors"])
-    for chunk in (1, 7, 64, len(stream)):
-        dec = wire.Decoder()
-        out = []
-        for i in range(0, len(stream), chunk):
-            out += dec.feed(stream[i:i + chunk])
-        assert [(m.name, m.seq) for m in out] == [(v["name"], v["seq"]) for v in GOLDEN["vectors"]]
-        assert dec.dropped() == 0
 
 
 def test_micropython_whole_frame_path_matches_segment_path():
