@@ -91,8 +91,7 @@ def check_peer(host_major, host_minor, host_hash, fw_major, fw_minor, fw_hash):
             % (host_major, host_minor, host_hash, fw_major, fw_minor, fw_hash))
     code, reason = compat.check_peer(fw_major, fw_minor, fw_hash, host_major, host_minor,
                                      host_hash)
-    failed = code != schema.ERR_OK
-    if failed:
+    if code != schema.ERR_OK:
         if host_major != fw_major:
             kind = "incompatible protocol major version"
         else:
