@@ -41,6 +41,7 @@ from host_sdk.client_receive import ClientReceivePath
 from host_sdk.commands import COMMAND_TYPES, Config, persist_flag
 from host_sdk.errors import (CommandRejected, ConnectionFailed, ConnectTimeout, InvalidCommand,
                              LinkLost, PupperError, Timeout, VersionWarning)
+from host_sdk.exit_safety import SIGNAL_DISARM_TIMEOUT_S  # noqa: F401
 from host_sdk.peer import (PupperInfo, check_peer, describe_silence,  # noqa: F401
                            hello_refusal, judge_hello)
 from host_sdk.telemetry import (DEFAULT_STREAM_MAXSIZE, Mode, Telemetry,  # noqa: F401
