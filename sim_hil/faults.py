@@ -2,13 +2,13 @@
 
 The plant owns motor and CAN faults (``plant.faults``: a C610 that stops its feedback, a
 stuck encoder, dropped CAN frames); the host link owns serial faults
-(``sim_hil.link.SerialFaults``: seeded byte corruption per direction, a blocked direction).
+(``sim_hil.host_serial.SerialFaults``: seeded byte corruption per direction, a blocked direction).
 ``EmulatorFaults`` puts both behind one object that is safe to use from any thread while
 the real-time runner is going (each call takes the emulator's lock, so a fault starts
 between two ticks).
 """
 from sim_hil.errors import SimError
-from sim_hil.link import SerialFaults  # noqa: F401  (re-exported)
+from sim_hil.host_serial import SerialFaults  # noqa: F401  (re-exported)
 
 
 class FaultError(SimError):
@@ -34,7 +34,7 @@ class EmulatorFaults:
 
     def corrupt_serial(self, rate, direction="both", mode="frame", seed=None):
         """Corrupt serial bytes at ``rate`` (0..1) ``"to_firmware"``, ``"to_host"`` or
-        ``"both"``; see ``sim_hil.link.SerialFaults`` for the modes."""
+        ``"both"``; see ``sim_hil.host_serial.SerialFaults`` for the modes."""
         self._link_faults_possible("corrupt_serial")
         link = self._emu.link
         targets = {"to_firmware": (link.to_firmware,), "to_host": (link.to_host,),

@@ -47,10 +47,10 @@ import time
 
 from protocol import framing, schema, wire
 from sim_hil import accel
-from sim_hil import board as board_mod
+from sim_hil import firmware_backends
 from sim_hil.errors import SimError
 from sim_hil.faults import EmulatorFaults
-from sim_hil.link import make_link
+from sim_hil.host_serial import make_link
 
 TICK_US = 1000
 TICK_S = 1e-3
@@ -386,7 +386,7 @@ class Emulator:
         self.can_kind = can
         self.firmware_kind = firmware
         self.lock = threading.RLock()
-        self.clock = board_mod.SimClock()
+        self.clock = firmware_backends.SimClock()
         self.ticks = 0
         self.record = record
         self.trace = []
@@ -430,12 +430,13 @@ class Emulator:
             self.plant = plant
             self.link = make_link(link, self.seed)
             if store is None:
-                store = (board_mod.calibrated_store(plant.mount_offsets) if calibrated
-                         else board_mod.MemoryStore())
+                store = (firmware_backends.calibrated_store(plant.mount_offsets) if calibrated
+                         else firmware_backends.MemoryStore())
             self.store = store
             if firmware == "cpython":
-                self.firmware = board_mod.build_core(plant, board_mod.HostStream(self.link),
-                                                     store=store, board=board or "sim-cpython")
+                self.firmware = firmware_backends.build_core(
+                    plant, firmware_backends.HostStream(self.link), store=store,
+                    board=board or "sim-cpython")
             else:
                 from sim_hil.mp_firmware import MicroPythonFirmware
                 opts = dict(mp_options or {})

@@ -21,7 +21,7 @@ from host_sdk import cli
 from host_sdk.calibrate import (CalibrationError, HomingSettings, StopNotFound, calibrate,
                                 homing_groups)
 from host_sdk.client import Pupper
-from sim_hil import board as sim_board
+from sim_hil import firmware_backends as sim_board
 from sim_hil import physics
 from sim_hil.plant import Plant
 from sim_hil.runner import Emulator

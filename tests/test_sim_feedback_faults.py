@@ -324,7 +324,7 @@ def test_calibrate_and_reindex_clear_a_lost_turn_count():
     from host_sdk.calibrate import calibrate, reindex
     from host_sdk.client import Pupper
     from host_sdk.errors import CommandRejected
-    from sim_hil import board as sim_board
+    from sim_hil import firmware_backends as sim_board
     from sim_hil.plant import Plant
 
     plant = Plant(initial="suspended", seed=3)

@@ -9,7 +9,7 @@ import serial
 
 from protocol import wire
 from sim_hil.errors import SimError
-from sim_hil.link import LinkError, PtyLink, QueueLink, SerialFaults
+from sim_hil.host_serial import LinkError, PtyLink, QueueLink, SerialFaults
 
 
 def _frames(n, seed=1):

@@ -6,7 +6,7 @@ import shutil
 import pytest
 
 from protocol import schema
-from sim_hil import board
+from sim_hil import firmware_backends as board
 from sim_hil.runner import Emulator, EmulatorError, StandController, hold_then_watchdog, \
     standing_pose
 

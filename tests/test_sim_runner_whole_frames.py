@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from firmware_py.boards._whole_frames import MIN_CAPACITY, WholeFrameWriter, frame_end
 from protocol import wire
-from sim_hil.link import PtyLink, QueueLink
+from sim_hil.host_serial import PtyLink, QueueLink
 from sim_hil.runner import Emulator
 
 HAVE_MP = shutil.which("micropython") is not None

@@ -3,8 +3,8 @@ command, after the previous client closed the port (the emulator reports it as a
 board reports DTR), disarmed, let the watchdog trip or went silent.
 
 Lockstep (deterministic): raw pyserial clients write frames, the test steps the emulator
-and reads the answers. The pty's client tracking (``sim_hil.board.PtyClientWatch``) is
-tested on its own first.
+and reads the answers. The pty's client tracking
+(``sim_hil.firmware_backends.PtyClientWatch``) is tested on its own first.
 """
 import subprocess
 import sys
@@ -14,8 +14,8 @@ import pytest
 import serial
 
 from protocol import schema, wire
-from sim_hil.board import HostStream, PtyClientWatch
-from sim_hil.link import PtyLink, QueueLink
+from sim_hil.firmware_backends import HostStream, PtyClientWatch
+from sim_hil.host_serial import PtyLink, QueueLink
 from sim_hil.runner import Emulator
 
 

@@ -2,7 +2,7 @@
 
 The firmware never imports board code: everything is injected. Here are the host-side
 pieces the emulator injects (the CAN buses and the IMU come from ``sim_hil.plant``, the
-host byte stream from ``sim_hil.link``):
+host byte stream from ``sim_hil.host_serial``):
 
 - ``MemoryStore`` / ``FileStore``: the config store (``load() -> bytes or None``,
   ``save(data) -> bool``), in memory or in a file (written atomically);
@@ -189,7 +189,7 @@ class PtyClientWatch:
 
 
 class HostStream:
-    """The firmware's host byte stream on a ``sim_hil.link`` link (``read`` / ``write``
+    """The firmware's host byte stream on a ``sim_hil.host_serial`` link (``read`` / ``write``
     are the link's own), with ``connected()`` on a pty link where inotify works (see
     ``PtyClientWatch``); elsewhere ``connected`` is None (unknown, the core ignores it)."""
 
