@@ -16,7 +16,11 @@ ratios from one run, not absolute times across machines):
 - real-time mode (1 kHz against the wall clock): tick lateness median/p99/max and missed
   ticks, idle and with the SDK client commanding JOINT_PD at 100 Hz through the pty, next
   to an empty loop on the same schedule (what the machine alone does);
-- the firmware under the MicroPython unix port in lockstep (target >= 1x).
+- the firmware under the MicroPython unix port in lockstep (target >= 1x);
+- the project's MuJoCo model stepped alone (``mj_step`` of the standing robot, no CAN, no
+  firmware): the emulator's physical limit. Each lockstep run is preceded by one of these,
+  and each case reports the median of its runs' ratios to it (the gate: ratios hold on a
+  shared machine where absolute speeds do not).
 
 ``--profile`` adds a cProfile of one direct lockstep run (top functions by own time).
 """
@@ -29,6 +33,9 @@ import time
 TARGETS = {"lockstep_virtual_rtf": 5.0, "lockstep_direct_rtf": 20.0,
            "lockstep_direct_trot_rtf": 20.0,
            "lockstep_micropython_rtf": 1.0}
+# Lowest ratio of each case's real-time factor to MuJoCo's alone (issue 14's gate).
+RATIO_TARGETS = {"lockstep_direct": 0.20, "lockstep_virtual": 0.06,
+                 "lockstep_micropython": 0.05}
 
 
 def _percentile(sorted_vals, p):
@@ -36,6 +43,22 @@ def _percentile(sorted_vals, p):
         return None
     k = min(len(sorted_vals) - 1, max(0, int(round(p / 100.0 * len(sorted_vals) + 0.5)) - 1))
     return sorted_vals[k]
+
+
+def mujoco_alone_rtf(seconds):
+    """Real-time factor of the emulator's MuJoCo model (the standing robot, 1 ms steps)
+    stepped alone by ``mujoco.mj_step``: what no emulator of this model can exceed."""
+    import mujoco
+
+    from sim_hil import physics
+    robot_physics = physics.RobotPhysics("standing")
+    model, data = robot_physics.model, robot_physics.data
+    n = int(round(seconds * 1000))
+    step = mujoco.mj_step
+    t0 = time.perf_counter()
+    for _ in range(n):
+        step(model, data)
+    return n * 1e-3 / (time.perf_counter() - t0)
 
 
 def _stand_emulator(can, firmware, seed=0):
@@ -114,8 +137,9 @@ def lockstep(can, firmware, seconds, repeats, scenario="stand"):
     """``repeats`` runs of ``Emulator.run_for`` (the real-time factor users get), each next
     to one with the plant stepping synchronously (``async_step`` False: what the second
     core adds), then ``repeats`` instrumented runs for the per-tick split."""
-    runs, sync_runs = [], []
+    runs, sync_runs, mujoco_rtfs = [], [], []
     for _ in range(repeats):
+        mujoco_rtfs.append(mujoco_alone_rtf(seconds))
         runs.append(lockstep_once(can, firmware, seconds, breakdown=False, scenario=scenario))
         sync_runs.append(lockstep_once(can, firmware, seconds, breakdown=False,
                                        scenario=scenario, async_step=False))
@@ -126,7 +150,9 @@ def lockstep(can, firmware, seconds, repeats, scenario="stand"):
     res = {"can": can, "firmware": firmware, "scenario": scenario,
            "rtf_median": statistics.median(rtfs), "rtf_runs": rtfs,
            "rtf_sync_median": statistics.median(sync_rtfs), "rtf_sync_runs": sync_rtfs,
-           "median_run": best,
+           "median_run": best, "mujoco_rtf_runs": mujoco_rtfs,
+           "mujoco_rtf_median": statistics.median(mujoco_rtfs),
+           "ratio_to_mujoco": statistics.median(r / m for r, m in zip(rtfs, mujoco_rtfs)),
            "rtf_from_medians": statistics.median(r["rtf_from_medians"] for r in split)}
     return res
 
@@ -218,10 +244,12 @@ def profile_direct(seconds):
 
 def _fmt_lockstep(r):
     m = r["median_run"]
-    return ("  %-5s %-8s %-11s RTF %5.1fx (runs %s; synchronous step %.1fx)   per tick "
-            "(synchronous): host %5.1f us, firmware %6.1f us, plant %6.1f us (medians)" % (
+    return ("  %-5s %-8s %-11s RTF %5.1fx (runs %s; synchronous step %.1fx) = %.3f of MuJoCo "
+            "alone (%.1fx)   per tick (synchronous): host %5.1f us, firmware %6.1f us, plant "
+            "%6.1f us (medians)" % (
                 r.get("scenario", "stand"), r["can"], r["firmware"], r["rtf_median"],
                 ", ".join("%.1f" % x for x in r["rtf_runs"]), r["rtf_sync_median"],
+                r["ratio_to_mujoco"], r["mujoco_rtf_median"],
                 m["host_median_us"], m["firmware_median_us"], m["plant_median_us"]))
 
 
@@ -255,6 +283,8 @@ def main(argv=None):
                     help="wall seconds per real-time run (default: %(default)s)")
     ap.add_argument("--repeats", type=int, default=5, help="runs per case (default: 5)")
     ap.add_argument("--skip-micropython", action="store_true")
+    ap.add_argument("--skip-realtime", action="store_true",
+                    help="only the lockstep cases (the gate)")
     ap.add_argument("--profile", action="store_true",
                     help="print a cProfile of a direct lockstep run")
     args = ap.parse_args(argv)
@@ -273,24 +303,47 @@ def main(argv=None):
         r = lockstep("direct", "micropython", args.seconds, args.repeats)
         results["lockstep_micropython"] = r
         print(_fmt_lockstep(r))
-    print("real time (1 kHz, wall clock):")
-    base = realtime_baseline(args.rt_seconds)
+    for with_client in (() if args.skip_realtime else (None, False, True)):
+        if with_client is None:
+            print("real time (1 kHz, wall clock):")
+            _print_realtime_baseline(results, args.rt_seconds)
+        else:
+            _print_realtime(results, args.rt_seconds, with_client)
+    _print_targets(results)
+    if args.profile:
+        text = profile_direct(args.seconds)
+        results["profile_direct"] = text
+        print(text)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+            f.write("\n")
+    return 0
+
+
+def _print_realtime_baseline(results, seconds):
+    base = realtime_baseline(seconds)
     results["realtime_empty_loop"] = base
     print("  %-12s lateness median %6.1f us  p99 %7.1f us  max %8.1f us  missed %d of %d "
           "ticks" % ("empty loop", base["median_us"], base["p99_us"], base["max_us"],
                      base["missed_ticks"], base["ticks"]))
-    for with_client in (False, True):
-        try:
-            r = realtime(args.rt_seconds, with_client)
-        except Exception as e:  # report, keep going: the other numbers still count
-            r = {"error": repr(e), "with_client": with_client}
-        results["realtime_client" if with_client else "realtime_idle"] = r
-        if "error" in r:
-            print("  %-12s error: %s" % ("client" if with_client else "idle", r["error"]))
-        else:
-            print("  %-12s lateness median %6.1f us  p99 %7.1f us  max %8.1f us  missed %d of "
-                  "%d ticks" % ("client" if with_client else "idle", r["median_us"],
-                                r["p99_us"], r["max_us"], r["missed_ticks"], r["ticks"]))
+
+
+def _print_realtime(results, seconds, with_client):
+    try:
+        r = realtime(seconds, with_client)
+    except Exception as e:  # report, keep going: the other numbers still count
+        r = {"error": repr(e), "with_client": with_client}
+    results["realtime_client" if with_client else "realtime_idle"] = r
+    if "error" in r:
+        print("  %-12s error: %s" % ("client" if with_client else "idle", r["error"]))
+    else:
+        print("  %-12s lateness median %6.1f us  p99 %7.1f us  max %8.1f us  missed %d of "
+              "%d ticks" % ("client" if with_client else "idle", r["median_us"],
+                            r["p99_us"], r["max_us"], r["missed_ticks"], r["ticks"]))
+
+
+def _print_targets(results):
     checks = {}
     for key, target in TARGETS.items():
         r = results.get(key.replace("_rtf", ""))
@@ -303,21 +356,22 @@ def main(argv=None):
     for key, c in checks.items():
         print("  %-26s %6.1fx  (target >= %.0fx)  %s" % (
             key, c["value"], c["target"], "met" if c["met"] else "MISSED"))
+    ratios = {}
+    for key, target in RATIO_TARGETS.items():
+        r = results.get(key)
+        if r is not None:
+            ratios[key] = {"value": r["ratio_to_mujoco"], "target": target,
+                           "met": r["ratio_to_mujoco"] >= target}
+            print("  %-26s %6.3f of MuJoCo alone (target >= %.2f)  %s" % (
+                key + "_ratio", r["ratio_to_mujoco"], target,
+                "met" if ratios[key]["met"] else "MISSED"))
+    results["ratio_targets"] = ratios
     budget = _budget_lines(results)
     if budget:
         print("per-tick budget of the synchronous step (medians; a target of Nx leaves "
               "1000/N us per simulated ms):")
         for line in budget:
             print("  " + line)
-    if args.profile:
-        text = profile_direct(args.seconds)
-        results["profile_direct"] = text
-        print(text)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
-            f.write("\n")
-    return 0
 
 
 if __name__ == "__main__":
