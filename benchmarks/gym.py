@@ -67,11 +67,7 @@ def _run(env, steps, policy, rng):
     plant.step = pstep
     ticks = steps * env.ticks_per_step
     sim_s = steps * env.control_period_s
-    # with the plant's asynchronous step, MuJoCo's step overlaps the firmware's next tick:
-    # the plant's time then excludes it and the firmware's includes waiting for it
-    asy = bool(emu.async_step and getattr(getattr(plant, "_ds", None), "async_capable", False))
     return {"steps": steps, "wall_s": wall, "sim_s": sim_s, "rtf": sim_s / wall,
-            "async_step": asy,
             "steps_per_s": steps / wall, "resets_during_run": resets,
             "firmware_us_per_tick": 1e6 * t_fw[0] / ticks,
             "plant_us_per_tick": 1e6 * t_plant[0] / ticks,
@@ -140,12 +136,10 @@ def measure_vector(n_envs=None, steps=200, period_s=0.02, seed=0):
 def _fmt(r):
     m = r["median_run"]
     return ("  %-11s %-6s RTF %5.1fx (runs %s)  %6.0f steps/s   per tick: firmware %5.1f us, "
-            "plant %5.1f us, env %5.1f us%s" % (
+            "plant %5.1f us, env %5.1f us" % (
                 r["firmware"], r["policy"], r["rtf_median"],
                 ", ".join("%.1f" % x for x in r["rtf_runs"]), r["steps_per_s_median"],
-                m["firmware_us_per_tick"], m["plant_us_per_tick"], m["other_us_per_tick"],
-                "  (asynchronous step: MuJoCo overlaps the firmware, whose time includes the "
-                "wait for it)" if m.get("async_step") else ""))
+                m["firmware_us_per_tick"], m["plant_us_per_tick"], m["other_us_per_tick"]))
 
 
 def main(argv=None):

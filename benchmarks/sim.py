@@ -9,10 +9,8 @@ ratios from one run, not absolute times across machines):
   CPython firmware core, over python-can virtual buses (target >= 5x) and over the direct
   in-process CAN path (target >= 20x), while the robot stands and holds under JOINT_PD,
   and (direct CAN) while it trots forward with the host's trot planner (legs moving, every
-  frame new); each through ``Emulator.run_for`` as users run it (MuJoCo's step overlapping
-  the next tick on the second core: ``Plant.set_async``), next to the same run with the
-  plant stepping synchronously, and a per-tick split (synchronous) into host, firmware
-  tick and plant step;
+  frame new); each through ``Emulator.run_for`` as users run it, and a per-tick split into
+  host, firmware tick and plant step;
 - real-time mode (1 kHz against the wall clock): tick lateness median/p99/max and missed
   ticks, idle and with the SDK client commanding JOINT_PD at 100 Hz through the pty, next
   to an empty loop on the same schedule (what the machine alone does);
@@ -79,14 +77,12 @@ def _controller(scenario):
     raise ValueError("scenario must be stand or trot, got %r" % (scenario,))
 
 
-def lockstep_once(can, firmware, seconds, breakdown=True, scenario="stand", async_step=True):
+def lockstep_once(can, firmware, seconds, breakdown=True, scenario="stand"):
     """One lockstep run of ``scenario`` (see ``_controller``); returns RTF and, with
-    ``breakdown``, the per-tick split (its own instrumented loop: the plant steps
-    synchronously there). Without ``breakdown`` it is ``Emulator.run_for``, what
-    ``pupper sim run`` does: the asynchronous step unless ``async_step`` is False."""
+    ``breakdown``, the per-tick split (its own instrumented loop). Without ``breakdown`` it
+    is ``Emulator.run_for``, what ``pupper sim run`` does."""
     emu = _stand_emulator(can, firmware)
     try:
-        emu.async_step = bool(async_step)
         ctl = _controller(scenario)
         fw = emu.firmware
         plant = emu.plant
@@ -134,22 +130,17 @@ def lockstep_once(can, firmware, seconds, breakdown=True, scenario="stand", asyn
 
 
 def lockstep(can, firmware, seconds, repeats, scenario="stand"):
-    """``repeats`` runs of ``Emulator.run_for`` (the real-time factor users get), each next
-    to one with the plant stepping synchronously (``async_step`` False: what the second
-    core adds), then ``repeats`` instrumented runs for the per-tick split."""
-    runs, sync_runs, mujoco_rtfs = [], [], []
+    """``repeats`` runs of ``Emulator.run_for`` (the real-time factor users get), each after
+    one of MuJoCo alone, then ``repeats`` instrumented runs for the per-tick split."""
+    runs, mujoco_rtfs = [], []
     for _ in range(repeats):
         mujoco_rtfs.append(mujoco_alone_rtf(seconds))
         runs.append(lockstep_once(can, firmware, seconds, breakdown=False, scenario=scenario))
-        sync_runs.append(lockstep_once(can, firmware, seconds, breakdown=False,
-                                       scenario=scenario, async_step=False))
     split = [lockstep_once(can, firmware, seconds, scenario=scenario) for _ in range(repeats)]
     rtfs = [r["rtf"] for r in runs]
-    sync_rtfs = [r["rtf"] for r in sync_runs]
     best = sorted(split, key=lambda r: r["rtf"])[len(split) // 2]
     res = {"can": can, "firmware": firmware, "scenario": scenario,
            "rtf_median": statistics.median(rtfs), "rtf_runs": rtfs,
-           "rtf_sync_median": statistics.median(sync_rtfs), "rtf_sync_runs": sync_rtfs,
            "median_run": best, "mujoco_rtf_runs": mujoco_rtfs,
            "mujoco_rtf_median": statistics.median(mujoco_rtfs),
            "ratio_to_mujoco": statistics.median(r / m for r, m in zip(rtfs, mujoco_rtfs)),
@@ -244,11 +235,10 @@ def profile_direct(seconds):
 
 def _fmt_lockstep(r):
     m = r["median_run"]
-    return ("  %-5s %-8s %-11s RTF %5.1fx (runs %s; synchronous step %.1fx) = %.3f of MuJoCo "
-            "alone (%.1fx)   per tick (synchronous): host %5.1f us, firmware %6.1f us, plant "
-            "%6.1f us (medians)" % (
+    return ("  %-5s %-8s %-11s RTF %5.1fx (runs %s) = %.3f of MuJoCo alone (%.1fx)   per "
+            "tick: host %5.1f us, firmware %6.1f us, plant %6.1f us (medians)" % (
                 r.get("scenario", "stand"), r["can"], r["firmware"], r["rtf_median"],
-                ", ".join("%.1f" % x for x in r["rtf_runs"]), r["rtf_sync_median"],
+                ", ".join("%.1f" % x for x in r["rtf_runs"]),
                 r["ratio_to_mujoco"], r["mujoco_rtf_median"],
                 m["host_median_us"], m["firmware_median_us"], m["plant_median_us"]))
 
@@ -368,7 +358,7 @@ def _print_targets(results):
     results["ratio_targets"] = ratios
     budget = _budget_lines(results)
     if budget:
-        print("per-tick budget of the synchronous step (medians; a target of Nx leaves "
+        print("per-tick budget (medians; a target of Nx leaves "
               "1000/N us per simulated ms):")
         for line in budget:
             print("  " + line)

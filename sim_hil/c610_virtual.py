@@ -13,6 +13,7 @@ current ``round(1000 * i)`` mA in the motor's direction. Faults: ``feedback_stop
 controller stays silent) and ``encoder_stuck`` (the angle freezes at its last value and the
 speed, derived from the encoder, reads 0).
 """
+import array
 import math
 import struct
 
@@ -27,8 +28,8 @@ COUNTS_PER_TURN = robot.ENCODER_COUNTS_PER_ROTOR_TURN
 GEAR_RATIO = robot.GEAR_RATIO
 MAX_SETPOINT_MA = robot.C610_MAX_CURRENT_MA
 _TWO_PI = 2.0 * math.pi
-_COUNTS_PER_OUTPUT_RAD = GEAR_RATIO * COUNTS_PER_TURN / _TWO_PI
-_RPM_PER_OUTPUT_RAD_S = GEAR_RATIO * 60.0 / _TWO_PI
+COUNTS_PER_OUTPUT_RAD = GEAR_RATIO * COUNTS_PER_TURN / _TWO_PI
+RPM_PER_OUTPUT_RAD_S = GEAR_RATIO * 60.0 / _TWO_PI
 _FB = struct.Struct(">HhhH")
 _CMD = struct.Struct(">hhhh")
 # Bumped whenever any controller's fault flags change: the plant re-checks which buses have
@@ -57,12 +58,12 @@ def feedback_frame_id(esc_id):
 
 def rotor_count(theta_true_rad):
     """Encoder count 0..8191 of the rotor for a true output angle (rad, motor direction)."""
-    return math.floor(theta_true_rad * _COUNTS_PER_OUTPUT_RAD) % COUNTS_PER_TURN
+    return math.floor(theta_true_rad * COUNTS_PER_OUTPUT_RAD) % COUNTS_PER_TURN
 
 
 def rotor_rpm(omega_out_rad_s):
     """Quantised rotor speed (int rpm, int16-saturated) for an output speed (rad/s)."""
-    rpm = round(omega_out_rad_s * _RPM_PER_OUTPUT_RAD_S)
+    rpm = round(omega_out_rad_s * RPM_PER_OUTPUT_RAD_S)
     return -32768 if rpm < -32768 else (32767 if rpm > 32767 else rpm)
 
 
@@ -84,15 +85,36 @@ def decode_command(data):
     return _CMD.unpack(data)
 
 
+def _register(offset):
+    """A VirtualC610 attribute kept in its ``registers`` buffer (the plant's kernel writes
+    them there)."""
+    def get(self):
+        return self._registers[self._base + offset]
+
+    def set_(self, value):
+        self._registers[self._base + offset] = value
+    return property(get, set_)
+
+
+REGISTERS = 3      # per controller in ``registers``: set-point mA, commands, last count
+
+
 class VirtualC610:
     """One C610 + M2006 on a bus: ESC ID, joint mapping (``sign``, ``mount_rad``), faults.
 
     ``handle_command(can_id, data)`` returns the new set-point in A (motor direction) if the
     frame addresses this controller, else None. ``feedback(q_phys, dq_phys, current_a)``
     returns ``(can_id, data)`` of the feedback frame, or None while feedback is stopped.
+    ``registers`` (an int64 buffer, ``REGISTERS`` values from ``REGISTERS * index``) holds
+    the set-point, the command count and the last reported count (-1: none yet); by default
+    the controller has its own.
     """
 
-    def __init__(self, esc_id, sign=1, mount_rad=0.0, joint=None):
+    setpoint_ma = _register(0)
+    commands = _register(1)
+    _last_reported = _register(2)
+
+    def __init__(self, esc_id, sign=1, mount_rad=0.0, joint=None, registers=None, index=0):
         self.frame_id, self.slot = command_frame_id(esc_id)
         if sign not in (1, -1):
             raise SimError("sign must be +1 or -1, got %r" % (sign,))
@@ -101,12 +123,26 @@ class VirtualC610:
         self.mount_rad = float(mount_rad)
         self.joint = joint
         self.feedback_id = FEEDBACK_ID_BASE + esc_id
+        if registers is None:
+            registers, index = array.array("q", [0, 0, -1]), 0
+        self._registers = registers
+        self._base = REGISTERS * index
         self.setpoint_ma = 0
         self.commands = 0
+        self._last_count = None
         self._feedback_stopped = False
         self._encoder_stuck = False
         self._stuck_count = None
-        self._last_count = None
+
+    @property
+    def _last_count(self):
+        """The count of the last feedback frame (None before the first)."""
+        v = self._last_reported
+        return None if v < 0 else v
+
+    @_last_count.setter
+    def _last_count(self, count):
+        self._last_reported = -1 if count is None else count
 
     @property
     def feedback_stopped(self):
@@ -165,8 +201,8 @@ class VirtualC610:
 
     def feedback(self, q_phys, dq_phys, current_a):
         theta = self.sign * (q_phys + self.mount_rad)
-        count = math.floor(theta * _COUNTS_PER_OUTPUT_RAD) % COUNTS_PER_TURN
-        rpm = round(self.sign * dq_phys * _RPM_PER_OUTPUT_RAD_S)
+        count = math.floor(theta * COUNTS_PER_OUTPUT_RAD) % COUNTS_PER_TURN
+        rpm = round(self.sign * dq_phys * RPM_PER_OUTPUT_RAD_S)
         if rpm > 32767 or rpm < -32768:
             rpm = 32767 if rpm > 0 else -32768
         ma = round(current_a * 1000.0)

@@ -219,11 +219,8 @@ class PupperEnv(gym.Env):
     def _advance(self):
         emu = self.emu
         step = emu.step
-        # MuJoCo's step overlapping the firmware's next tick on the second core (as in
-        # Emulator.run_for; the same results), joined before the observation is read
-        with emu._async_steps():
-            for _ in range(self.ticks_per_step):
-                step()
+        for _ in range(self.ticks_per_step):
+            step()
         emu.host.poll()
 
     def step(self, action):

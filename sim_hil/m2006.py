@@ -32,16 +32,16 @@ plus what the formula leaves out and a plant needs:
 - **Inertia**: rotor 1.0e-6 kg m^2 (estimate), reflected to the output times 36^2 = 1.3e-3
   kg m^2 (MuJoCo joint armature).
 
-Everything here works on numpy arrays of motors (``M2006Bank``) because the plant advances 12
-of them per millisecond.
+``M2006Bank`` advances the plant's 12 motors together each millisecond.
 """
+import array
 import math
 
 import numpy as np
 
 from firmware_py import robot
 
-from . import accel
+from . import kernels
 from .errors import SimError
 
 GEAR_RATIO = robot.GEAR_RATIO
@@ -113,13 +113,18 @@ class M2006Bank:
     Per step: ``set_command(k, current_a, at_s)`` records a new set-point for motor ``k``
     taking effect ``at_s`` seconds into the coming step (as a CAN frame arriving mid-step
     does); ``advance(omega_out)`` integrates the current loops over the step at the given
-    output speeds (rad/s, motor direction; a sequence of n floats) and returns the per-motor
-    output drive torque ``36 * tau_m`` (Nm, from the step's mean current). After it,
-    ``current_a`` is the actual current, ``mean_current_a`` the step's mean,
-    ``friction_level_nm`` the dry-friction limit for the physics (breakaway when still,
-    sliding otherwise), ``power_w`` the step's electrical power. ``set_enabled(k, False)``
-    models a dead controller (no current). All per-motor values are lists of floats: for a
-    dozen motors plain Python is faster than numpy's per-call overhead.
+    output speeds (rad/s, motor direction; n floats) and returns the per-motor output drive
+    torque ``36 * tau_m`` (Nm, from the step's mean current). After it, ``current_a`` is the
+    actual current, ``mean_current_a`` the step's mean, ``friction_level_nm`` the
+    dry-friction limit for the physics (breakaway when still, sliding otherwise),
+    ``power_w`` the step's electrical power. ``set_enabled(k, False)`` models a dead
+    controller (no current).
+
+    The values live in two float64 buffers, the kernel ``sim_hil.kernels.bank_advance``'s
+    arguments: ``state`` (``setpoint_a`` | ``current_a`` | the new set-point's time and
+    value | a segment-integrated end current and mean) and ``outputs``
+    (``mean_current_a`` | ``drive_torque_nm`` | ``friction_level_nm`` | ``power_w`` |
+    ``joint_torque_nm``); the named attributes are views of them.
     """
 
     def __init__(self, n, dt_s=1e-3, tau_s=CURRENT_LOOP_TAU_S):
@@ -134,35 +139,35 @@ class M2006Bank:
         self.tau_s = float(tau_s)
         self._decay = math.exp(-self.dt_s / self.tau_s)
         self._mean_gain = self.tau_s / self.dt_s * (1.0 - self._decay)
-        self.enabled = [True] * n
-        self._ones = [1.0] * n
-        self._bank_advance = accel.kernels().bank_advance
-        self._params = self.params
+        self.params = array.array("d", (
+            self.dt_s, self.tau_s, self._decay, self._mean_gain, KT_NM_PER_A, GEAR_RATIO,
+            FRICTION_COULOMB_NM, FRICTION_LOAD_DEPENDENT, STICK_SPEED_RAD_S,
+            STICTION_FACTOR, RESISTANCE_OHM, _EMF_PER_OUTPUT_RAD_S,
+            _VOLTAGE_FREE_SPEED_RAD_S, VOLTAGE_LIMIT_V, _INV_R, CURRENT_LIMIT_A))
+        self.state = kernels.doubles(6 * n)
+        self.outputs = kernels.doubles(5 * n)
+        self.enabled = array.array("b", [1]) * n
+        self._ones = kernels.doubles(n, 1.0)
+        state = memoryview(self.state)
+        (self.setpoint_a, self.current_a, self._td, self._u1, self._segment_end,
+         self._segment_mean) = (state[i * n:(i + 1) * n] for i in range(6))
+        outputs = memoryview(self.outputs)
+        (self.mean_current_a, self.drive_torque_nm, self.friction_level_nm, self.power_w,
+         self.joint_torque_nm) = (outputs[i * n:(i + 1) * n] for i in range(5))
+        self._extra = []       # further set-point changes this step: (k, at_s, value)
+        self._kernel = kernels.active().bank_advance
         self.reset()
-
-    @property
-    def params(self):
-        """The constants of ``accel.bank_advance`` for this bank (a tuple of floats)."""
-        return (self.dt_s, self.tau_s, self._decay, self._mean_gain, KT_NM_PER_A, GEAR_RATIO,
-                FRICTION_COULOMB_NM, FRICTION_LOAD_DEPENDENT, STICK_SPEED_RAD_S,
-                STICTION_FACTOR, RESISTANCE_OHM, _EMF_PER_OUTPUT_RAD_S,
-                _VOLTAGE_FREE_SPEED_RAD_S, VOLTAGE_LIMIT_V, _INV_R, CURRENT_LIMIT_A)
 
     def reset(self):
         """All currents and set-points to zero."""
         n = self.n
-        self.setpoint_a = [0.0] * n
-        self.current_a = [0.0] * n
-        self.mean_current_a = [0.0] * n
-        self.drive_torque_nm = [0.0] * n
-        self.friction_level_nm = [float(breakaway_torque_nm(0.0))] * n
-        self.power_w = [0.0] * n
-        # First set-point change per motor this step: offset and value; further ones (rare:
-        # two frames for one motor within a millisecond) in _extra. Plant.step writes these
-        # three directly (set_command inlined, for values it has already bounded).
-        self._td = [0.0] * n
-        self._u1 = [None] * n
-        self._extra = []
+        self.state[:] = kernels.doubles(6 * n)
+        self._u1[:] = kernels.doubles(n, math.nan)
+        self._segment_end[:] = kernels.doubles(n, math.nan)
+        self._segment_mean[:] = kernels.doubles(n, math.nan)
+        self.outputs[:] = kernels.doubles(5 * n)
+        self.friction_level_nm[:] = kernels.doubles(n, float(breakaway_torque_nm(0.0)))
+        del self._extra[:]
 
     def set_state(self, k, current_a, setpoint_a=None):
         """Set motor ``k``'s actual current (and optionally its set-point), e.g. for tests."""
@@ -178,16 +183,9 @@ class M2006Bank:
         value = float(current_a)
         if value != value:
             raise SimError("M2006Bank.set_command: current_a is NaN for motor %d" % k)
-        if value > CURRENT_LIMIT_A:
-            value = CURRENT_LIMIT_A
-        elif value < -CURRENT_LIMIT_A:
-            value = -CURRENT_LIMIT_A
-        at = float(at_s)
-        if at < 0.0:
-            at = 0.0
-        elif at > self.dt_s:
-            at = self.dt_s
-        if self._u1[k] is None:
+        value = max(-CURRENT_LIMIT_A, min(CURRENT_LIMIT_A, value))
+        at = max(0.0, min(self.dt_s, float(at_s)))
+        if self._u1[k] != self._u1[k]:
             self._td[k] = at
             self._u1[k] = value
         else:
@@ -195,43 +193,35 @@ class M2006Bank:
 
     def set_enabled(self, k, on):
         """Enable or disable (no current at all: a dead controller) motor ``k``."""
-        self.enabled[k] = bool(on)
+        self.enabled[k] = 1 if on else 0
 
-    def advance(self, omega_out_rad_s):
-        """Integrate the current loops over one step; returns ``drive_torque_nm`` (list)."""
-        omega = omega_out_rad_s.tolist() if hasattr(omega_out_rad_s, "tolist") else [
-            float(w) for w in omega_out_rad_s]
-        if len(omega) != self.n:
-            raise SimError("M2006Bank.advance: need %d speeds, got %d" % (self.n, len(omega)))
-        self._advance(omega, self._ones)
+    def advance(self, omega_out_rad_s, signs=None):
+        """Integrate the current loops over one step at output speeds ``signs[k] *
+        omega_out_rad_s[k]`` (signs: default all +1); returns ``drive_torque_nm``. With
+        joint-side speeds and the direction signs, ``joint_torque_nm`` is the joint-side
+        torque."""
+        if len(omega_out_rad_s) != self.n:
+            raise SimError("M2006Bank.advance: need %d speeds, got %d"
+                           % (self.n, len(omega_out_rad_s)))
+        if self._extra:
+            self._integrate_segments()
+        speeds = omega_out_rad_s
+        if not _float64_buffer(speeds):
+            speeds = array.array("d", [float(w) for w in speeds])
+        self._kernel(self.params, self.state, self.outputs, self.enabled,
+                     self._ones if signs is None else signs, speeds)
         return self.drive_torque_nm
 
-    def _advance(self, speeds, signs):
-        """``advance`` for exactly n Python floats (the plant's fast path): motor k turns at
-        ``signs[k] * speeds[k]`` (signs +/-1.0: joint-side speeds in); returns the drive
-        torques times the signs (joint-side torques out). The loop is the kernel
-        ``accel.bank_advance`` (C or its Python reference) with this bank's ``params``,
-        taken at construction."""
-        multi = self._advance_segments() if self._extra else None
-        (self.current_a, self.mean_current_a, self.drive_torque_nm, self.friction_level_nm,
-         self.power_w, joint) = self._bank_advance(
-            self.setpoint_a, self.current_a, self._td, self._u1, self.enabled, signs, speeds,
-            multi, self._params)
-        return joint
-
-    def _advance_segments(self):
-        """Exact lag integration for motors with several set-points within this step.
-
-        Returns {motor: (current at the step's end, mean current)} and leaves those motors
-        with their last set-point and no pending change.
-        """
+    def _integrate_segments(self):
+        """Exact lag integration for motors with several set-points within this step: their
+        end current and mean into the state's segment part, their last set-point as the
+        set-point, no pending change."""
         tau = self.tau_s
         h = self.dt_s
         changes = {}
         for k, at, value in self._extra:
             changes.setdefault(k, [(self._td[k], self._u1[k])]).append((at, value))
         del self._extra[:]
-        out = {}
         for k, lst in changes.items():
             lst.sort(key=lambda c: c[0])          # stable: same-time changes keep order
             u = self.setpoint_a[k]
@@ -246,11 +236,20 @@ class M2006Bank:
                     t = at
                 if value is not None:
                     u = value
-            out[k] = (i, acc / h)
+            self._segment_end[k] = i
+            self._segment_mean[k] = acc / h
             self.setpoint_a[k] = u
-            self._u1[k] = None
+            self._u1[k] = math.nan
             self._td[k] = 0.0
-        return out
+
+
+def _float64_buffer(values):
+    """Whether ``values`` is a C-contiguous float64 buffer (what the kernel takes)."""
+    try:
+        view = memoryview(values)
+    except TypeError:
+        return False
+    return view.format in ("d", "<d", "=d") and view.c_contiguous
 
 
 _EMF_PER_OUTPUT_RAD_S = KE_V_S_PER_RAD * GEAR_RATIO

@@ -29,7 +29,7 @@ import numpy as np
 
 from firmware_py import kinematics, robot
 
-from . import accel, m2006
+from . import m2006
 from .errors import SimError
 
 TIMESTEP_S = 0.001
@@ -58,10 +58,10 @@ LYING_SETTLE_STEPS = 600
 SUSPEND_WELD = "suspend"
 INITIAL_POSES = ("lying", "standing", "suspended")
 
-# MuJoCo stages this small model does not need, switched off for speed (~1.2 us of a
-# ~13 us mj_step): constraint-island discovery (one island here; the solver result is the
-# same) and the BVH mid-phase (18 geoms: brute force finds the same contacts). Traces are
-# bit-identical with and without them (tests/test_sim_physics.py checks it).
+# MuJoCo stages this small model does not need, switched off for speed: constraint-island
+# discovery (one island here; the solver result is the same) and the BVH mid-phase (18
+# geoms: brute force finds the same contacts). Traces are bit-identical with and without
+# them (tests/test_sim_physics.py checks it).
 SPEED_DISABLE_FLAGS = tuple(n for n in ("mjDSBL_ISLAND", "mjDSBL_MIDPHASE")
                             if hasattr(mujoco.mjtDisableBit, n))
 
@@ -234,50 +234,18 @@ def _lowest_point_z(model, data):
     return low
 
 
-class _Synced:
-    """A read-only attribute that first calls the owner's ``_sync`` (when set) and then
-    returns the owner's attribute ``name``: ``RobotPhysics``' model, data, q and dq."""
-
-    __slots__ = ("name",)
-
-    def __init__(self, name):
-        self.name = name
-
-    def __get__(self, obj, owner=None):
-        if obj is None:
-            return self
-        s = obj._sync
-        if s is not None:
-            s()
-        return getattr(obj, self.name)
-
-    def __set__(self, obj, value):
-        raise AttributeError("%s is read-only" % self.name.lstrip("_"))
-
-
 class RobotPhysics:
     """The MuJoCo Pupper: model, data and the per-step interface used by the plant.
 
     ``q``/``dq`` are views of the 12 joint positions/velocities (physical convention of
     ``firmware_py.robot``); ``step(joint_torque_nm, friction_level_nm)`` applies the motor
     torques (actuator ctrl) and the dry-friction limits (joint frictionloss) and advances 1 ms.
-
-    ``model``, ``data``, ``q`` and ``dq`` first call ``_sync`` when the plant has set it: the
-    plant's asynchronous step (``Plant.set_async``) may still be running MuJoCo's mj_step on
-    another thread, and ``_sync`` waits for it. Do not keep views of ``data`` across plant
-    steps; take them anew (the methods here do).
     """
 
-    _sync = None        # set by the plant: waits for a step in flight (see the class doc)
-    model = _Synced("_model")
-    data = _Synced("_data")
-    q = _Synced("_q")
-    dq = _Synced("_dq")
-
     def __init__(self, initial="lying", floor_tilt_rad=(0.0, 0.0), obstacles=()):
-        self._model = mujoco.MjModel.from_xml_string(robot_mjcf(floor_tilt_rad, obstacles))
-        _speed_flags(self._model)
-        self._data = mujoco.MjData(self._model)
+        self.model = mujoco.MjModel.from_xml_string(robot_mjcf(floor_tilt_rad, obstacles))
+        _speed_flags(self.model)
+        self.data = mujoco.MjData(self.model)
         m = self.model
         self.qadr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]
                               for n in JOINT_NAMES])
@@ -287,11 +255,10 @@ class RobotPhysics:
         if not (np.array_equal(self.qadr, np.arange(7, 19))
                 and np.array_equal(self.dadr, np.arange(6, 18))):
             raise SimError("unexpected joint layout in the generated MJCF")
-        self._q = self._data.qpos[7:19]
-        self._dq = self._data.qvel[6:18]
+        self.q = self.data.qpos[7:19]
+        self.dq = self.data.qvel[6:18]
         self._frictionloss = self.model.dof_frictionloss[6:18]
         self._ctrl = self.data.ctrl
-        self._put = accel.kernels().put_f64
         self.base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "base")
         self._suspend_eq = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, SUSPEND_WELD)
         self._s_gyro = m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "imu_gyro")]
@@ -346,12 +313,8 @@ class RobotPhysics:
 
     def step(self, joint_torque_nm, friction_level_nm):
         """Apply joint torques (Nm) and dry-friction limits (Nm), advance one timestep."""
-        if type(joint_torque_nm) is list and type(friction_level_nm) is list:
-            self._put(self._ctrl, joint_torque_nm)          # the plant's lists: no numpy
-            self._put(self._frictionloss, friction_level_nm)
-        else:
-            self._ctrl[:] = joint_torque_nm
-            self._frictionloss[:] = friction_level_nm
+        self._ctrl[:] = joint_torque_nm
+        self._frictionloss[:] = friction_level_nm
         mujoco.mj_step(self.model, self.data)
 
     @property
@@ -390,9 +353,6 @@ class RobotPhysics:
 
     def imu_sample_list(self):
         """[gyro x3, specific force x3, quat w,x,y,z] as floats (see ``imu_sample``)."""
-        s = self._sync
-        if s is not None:
-            s()
         return self._imu_view.tolist()
 
     def joint_friction_nm(self):
@@ -560,7 +520,8 @@ class SimImu:
         if self.failed:
             return
         if self.noise:
-            v = np.concatenate([gyro, accel]) + self.bias + self._rng.standard_normal(6) * self._std
+            v = (np.concatenate([gyro, accel]) + self.bias
+                 + self._rng.standard_normal(6) * self._std)
             self.sample = v.tolist()
         else:
             self.sample = [float(gyro[0]), float(gyro[1]), float(gyro[2]),
@@ -584,13 +545,8 @@ class SimImu:
         self.samples += 1
         self._new = True
 
-    _sync = None        # set by the plant: waits for its step in flight (Plant.set_async)
-
     def read(self, out):
         """Fill out[0:6] with the latest sample; True if it is new since the last read."""
-        s = self._sync
-        if s is not None:
-            s()
         if not self._new:
             return False
         s = self.sample

@@ -25,16 +25,11 @@ drawn from the seeded RNG so that at boot theta_true * 36 lies inside one rotor 
 its central 80 %), hence the firmware's turn count starts right; ``mount_offsets`` are those
 values (the firmware's ``zero_offset`` for "calibrated").
 
-Speed: the per-millisecond work of a bus that is idle at t (no frame pending or on the wire)
-with no faulted controller (feedback, its frame lengths, the bus run in arbitration order,
-the commands reaching the C610s), the M2006 step and the MuJoCo buffer writes are kernels of
-``sim_hil.accel``: compiled C when ``sim_hil._accel`` is built, else their Python references,
-bit for bit the same (``plant.accel_backend``). Faults and the general arbitration path of
-``CanBusTiming`` run in Python here (``_bus_general``). With the C kernels, the robot scene on
-direct CAN runs the whole millisecond in one call (``accel.direct_step``: both buses, the rx
-delivery, the bank, the MuJoCo writes, mj_step and the IMU sample) whenever both buses are
-idle at t and no controller is faulted; it declines (changing nothing) otherwise, and the
-Python path above runs.
+Speed: a bus that is idle at t with no faulted controller runs its millisecond in the kernel
+``sim_hil.kernels.bus_millisecond`` (plain buffers: ``CanBusTiming.clock``, the plant's
+layout and motor constants, the C610 registers, ``M2006Bank.state``); it declines (changing
+nothing) whenever its result would differ from the general path here, which queues every
+frame on ``CanBusTiming`` and runs its arbitration loop, ``run_until``.
 
 Dyno scene: one actuator (ESC ID 1 on bus 0, joint 0's direction sign) on the test rig of
 ``sim_hil.physics.DynoPhysics``: ``set_load_speed``, ``set_load_torque``, ``set_load_free``,
@@ -42,6 +37,7 @@ Dyno scene: one actuator (ESC ID 1 on bus 0, joint 0's direction sign) on the te
 the other 11 joints, plus ``shaft_angle_rad``/``shaft_speed_rad_s``/``dyno_torque_nm`` in the
 motor's own direction.
 """
+import array
 import math
 import struct
 
@@ -49,17 +45,13 @@ import numpy as np
 
 from firmware_py import robot
 
-from . import accel, c610_virtual, canbus, m2006, physics
+from . import c610_virtual, canbus, kernels, m2006, physics
 from .errors import SimError
 
 SCENES = ("flat", "dyno")
 STEP_US = 1000
 _CMD_STRUCT = struct.Struct(">hhhh")
-_FB_STRUCT = struct.Struct(">HhhH")
-_CMD = "command"     # sink of command frames in the bus timing model (feedback: its frame)
-_COUNTS = c610_virtual.COUNTS_PER_TURN
-_COUNTS_PER_OUTPUT_RAD = c610_virtual._COUNTS_PER_OUTPUT_RAD
-_RPM_PER_OUTPUT_RAD_S = c610_virtual._RPM_PER_OUTPUT_RAD_S
+_COMMAND = "command"     # sink of command frames on the bus (feedback: the frame itself)
 _MAX_MA = c610_virtual.MAX_SETPOINT_MA
 _NJ = robot.NUM_JOINTS
 _SIGNS_ALL = np.array(robot.DIRECTION_SIGNS, dtype=float)
@@ -188,121 +180,63 @@ class Plant:
         for k, j in enumerate(joints):
             self.mount_offsets[j] = float(mounts[k])
         self._bank = m2006.M2006Bank(n, dt_s=STEP_US * 1e-6)
+        self._registers = array.array("q", [0]) * (c610_virtual.REGISTERS * n)
         self._c610s = []
         self._c610_by_joint = {}
         self._bus_c610s = [[] for _ in range(robot.NUM_BUSES)]   # (motor index k, c610)
         # Motor index k == joint index on the robot (joints 0..11); the dyno has k = joint = 0.
         for k, j in enumerate(joints):
             c = c610_virtual.VirtualC610(robot.joint_esc_id(j), robot.DIRECTION_SIGNS[j],
-                                         mounts[k], joint=j)
+                                         mounts[k], joint=j, registers=self._registers,
+                                         index=k)
             self._c610s.append(c)
             self._c610_by_joint[j] = c
             self._bus_c610s[robot.joint_bus(j)].append((k, c))
-        self._sign_l = [float(x) for x in self._sign]
-        self._bus_range = range(robot.NUM_BUSES)
-        # Per bus, per controller: (motor k, controller, feedback ID, sign, mount, ID << 32
-        # (arbitration key), the ID's frame header state).
-        self._bus_fb = [[(k, c, c.feedback_id, c.sign, c.mount_rad,
-                          c.feedback_id << 32, canbus.frame_header(c.feedback_id, 8))
-                         for k, c in self._bus_c610s[b]] for b in self._bus_range]
-        # Lowest feedback ID per bus if the plan's IDs ascend (then command frames below it
-        # can be streamed in arbitration order), else -1 (always sort).
-        self._fb_min = []
-        for plan in self._bus_fb:
-            ids = [e[2] for e in plan]
-            self._fb_min.append(ids[0] if ids and ids == sorted(set(ids)) else
-                                (0x800 if not ids else -1))
-        canbus.frame_bits_tables()       # the frame-length tables: built now, not in a step
-        # Per motor: the last fault-free feedback frame (count << 32 | rpm << 16 | mA, its
-        # (ID, data), its length in bits).
-        self._fb_memo = [(-1, None, 0)] * n
+        self._signs = array.array("d", self._sign.tolist())
+        # The kernel's constants: step length and set-point limit, then per motor its
+        # direction sign and mount offset; per bus its controllers (motor, feedback ID,
+        # command ID, slot) by ascending feedback ID (their arbitration order), or None when
+        # two share an ID (the bus always takes the general path).
+        self._motors = array.array("d", [self._bank.dt_s, float(_MAX_MA)])
+        for c in self._c610s:
+            self._motors.extend((float(c.sign), c.mount_rad))
+        self._layouts = [self._bus_layout(b) for b in range(robot.NUM_BUSES)]
         # Command frame ID -> [(motor index, controller, slot)] per bus; frames whose ID is a
         # C610 command ID but address nobody here (e.g. 0x1FF on the dyno) are accepted.
         self._routes = []
-        for b in self._bus_range:
+        for b in range(robot.NUM_BUSES):
             r = {c610_virtual.COMMAND_ID_LOW: [], c610_virtual.COMMAND_ID_HIGH: []}
             for k, c in self._bus_c610s[b]:
                 r[c.frame_id].append((k, c, c.slot))
             self._routes.append(r)
         self.faults = PlantFaults(self)
-        # Kernels (sim_hil.accel: C or the Python references), and per bus whether no
-        # controller on it is faulted (then the bus_stream kernel applies), re-checked when
-        # c610_virtual.fault_epoch() changes.
-        self._k = accel.kernels()
-        self.accel_backend = self._k.name
-        for port in self.firmware_buses:     # the firmware's send: its common case in C
-            if type(port) is canbus.DirectPort:
-                port.send = self._k.port_sender(port, port.send)
+        self._bus_millisecond = kernels.active().bus_millisecond
+        self.kernel_backend = kernels.BACKEND
         self._fault_epoch = None
         self._bus_clean = [True] * robot.NUM_BUSES
-        self._all_clean = True
         self._sample_imu()
         self._closed = False
-        self._install_direct_step(self._make_direct_step())
 
-    def _install_direct_step(self, ds):
-        """Use ``ds`` (a ``_make_direct_step`` result, or None) for ``step``; with the
-        asynchronous step possible, its ``join`` becomes the physics' and the IMU's sync."""
-        self._ds = ds
-        self._direct = ds.run if ds is not None else None
-        self._sync = ds.join if ds is not None and ds.async_capable else None
-        if self._robot is not None:
-            self._robot._sync = self._sync
-        self._imu._sync = self._sync
-
-    def _make_direct_step(self):
-        """The fused C millisecond (``accel.direct_step``; its ``run(t0_us)`` does the whole
-        of ``step`` in one call while both buses are idle at t0 and no controller is
-        faulted, False when it does not apply), or None: dyno scene, another transport, or
-        the Python references. With ``accel.async_step_address()`` it can also post mj_step
-        to the physics worker (``set_async``)."""
-        k = self._k
-        r = self._robot
-        t = self._transport
-        if (getattr(k, "direct_step", None) is None or r is None
-                or type(t) is not canbus.DirectTransport
-                or self._bank._bank_advance is not k.bank_advance or r._put is not k.put_f64):
+    def _bus_layout(self, b):
+        """Bus ``b``'s controllers for the kernel (see ``__init__``), or None."""
+        entries = sorted((c.feedback_id, k, c) for k, c in self._bus_c610s[b])
+        if len({e[0] for e in entries}) != len(entries):
             return None
-        args = [self, r.q, r.dq, r._ctrl, r._frictionloss, r._imu_view, physics.mujoco.mj_step,
-                r.model, r.data, self._imu, self._bank, list(t.firmware_buses), self._timing,
-                self._fb_min, self._bus_fb, self._fb_memo, _CMD, self._routes, self._bank.dt_s,
-                _MAX_MA, self._sign_l, STEP_US]
-        addr = accel.async_step_address()
-        if addr is not None:
-            args += [addr, r.model._address, r.data._address]
-        return k.direct_step(*args)
-
-    # ---- the asynchronous step ---------------------------------------------------------
-    def set_async(self, on):
-        """Let ``step`` return while MuJoCo's mj_step of that millisecond still runs on the
-        physics worker thread (the second core), so that what comes next (the host, the
-        firmware's CAN feedback, which was sampled before the step) overlaps it; returns the
-        previous setting. Everything that reads the physics waits for it first: ``state``,
-        ``physics`` (and the ``RobotPhysics`` accessors), ``imu`` and the IMU's ``read``, the
-        next ``step``, ``close``; so results are bit for bit those of the synchronous step.
-        A no-op returning False when the fused C step or ``accel.async_step_address()`` is
-        unavailable. ``Emulator.run_for`` turns it on for its lockstep loop."""
-        ds = self._ds
-        if ds is None or not ds.async_capable:
-            return False
-        return ds.set_async(bool(on))
-
-    def join(self):
-        """Wait for the asynchronous step in flight, if any (see ``set_async``)."""
-        if self._sync is not None:
-            self._sync()
+        layout = array.array("q", [len(entries)])
+        for fid, k, c in entries:
+            layout.extend((k, fid, c.frame_id, c.slot))
+        return layout
 
     @property
     def imu(self):
         """The firmware's IMU interface (``SimImu``: ``read(out) -> bool``)."""
-        self.join()
         return self._imu
 
     def _check_faults(self):
         self._fault_epoch = c610_virtual.fault_epoch()
         self._bus_clean = [not any(c.encoder_stuck or c.feedback_stopped
-                                   for _, c in self._bus_c610s[b]) for b in self._bus_range]
-        self._all_clean = all(self._bus_clean)
+                                   for _, c in self._bus_c610s[b])
+                           for b in range(robot.NUM_BUSES)]
 
     # ---- lockstep ---------------------------------------------------------------------
     @property
@@ -318,149 +252,79 @@ class Plant:
         """Advance the plant by 1 ms (see the module docstring for the order)."""
         if self._closed:
             raise SimError("step on a closed plant")
-        direct = self._direct
-        if direct is not None and self._all_clean and \
-                self._fault_epoch == _FAULT_EPOCH[0] and direct(self._t_us):
-            return          # the fused C millisecond (see _make_direct_step)
-        self.join()         # (run() joined already; a fault or a busy bus skips it)
         t0 = self._t_us
         t1 = t0 + STEP_US
-        timing = self._timing
-        transport = self._transport
         bank = self._bank
         # Feedback sampled from the state at t0, one mailbox per controller.
         if self._robot is not None:
-            q = self._robot.q.tolist()
-            dq = self._robot.dq.tolist()
+            q, dq = self._robot.q, self._robot.dq
         else:
-            d = self._dyno
-            q = [self._sign_l[0] * d.angle_rad]
-            dq = [self._sign_l[0] * d.speed_rad_s]
-        cur = bank.current_a
-        if self._fault_epoch != c610_virtual.fault_epoch():
+            sign = self._signs[0]
+            q = array.array("d", [sign * self._dyno.angle_rad])
+            dq = array.array("d", [sign * self._dyno.speed_rad_s])
+        if self._fault_epoch != _FAULT_EPOCH[0]:
             self._check_faults()
-        clean = self._bus_clean
-        bus_stream = self._k.bus_stream
-        deliver_many = self._deliver_many
-        for b in self._bus_range:
-            tb = timing[b]
-            sent = transport.take_sent(b)
-            if clean[b] and not tb._pending and tb._in_flight is None and tb._free_us <= t0:
-                # The bus is idle at t0 and no controller on it is faulted: the kernel
-                # streams its frames in arbitration order (None: it does not apply).
-                res = bus_stream(tb, t0, t1, sent, self._fb_min[b], self._bus_fb[b], q, dq,
-                                 cur, self._fb_memo, _CMD, self._routes[b], bank._u1,
-                                 bank._td, bank._extra, bank.dt_s, _MAX_MA)
+        for b in range(robot.NUM_BUSES):
+            tb = self._timing[b]
+            sent = self._transport.take_sent(b)
+            layout = self._layouts[b]
+            if self._bus_clean[b] and layout is not None and tb.idle():
+                res = self._bus_millisecond(t0, t1, sent, tb.clock, layout, self._motors, q,
+                                            dq, self._registers, bank.state)
                 if res is not None:
                     to_fw, unknown = res
-                    if unknown:
-                        self.unknown_frames += unknown
-                    if to_fw:
-                        if deliver_many is not None:
-                            deliver_many(b, to_fw)
-                        else:
-                            for can_id, data in to_fw:
-                                transport.deliver(b, can_id, data)
+                    self.unknown_frames += unknown
+                    self._deliver(b, to_fw)
                     continue
-            self._bus_general(b, t0, t1, sent, q, dq, cur)
-        # M2006Bank.advance for joint-side speeds, returning joint-side torques (the same
-        # products as sign * dq in, sign * drive out).
-        joint_torque = bank._advance(dq, self._sign_l)
+            self._bus_general(b, t0, t1, sent, q.tolist(), dq.tolist())
+        # Joint-side speeds in (times the signs: the motors' own), joint-side torques out.
+        bank.advance(dq, self._signs)
         if self._robot is not None:
-            self._robot.step(joint_torque, bank.friction_level_nm)
+            self._robot.step(bank.joint_torque_nm, bank.friction_level_nm)
         else:
-            d.step(bank.drive_torque_nm[0], bank.friction_level_nm[0])
+            self._dyno.step(bank.drive_torque_nm[0], bank.friction_level_nm[0])
         self._t_us = t1
         self.steps += 1
         self._sample_imu()
 
-    def _bus_general(self, b, t0, t1, sent, q, dq, cur):
-        """Bus ``b``'s millisecond in Python when the ``bus_stream`` kernel does not apply
-        (a faulted controller on the bus, or frames still pending or in flight at t0):
-        every frame through ``CanBusTiming.transmit_window``, which arbitrates from any
-        bus state (and gives ``bus_stream``'s result where both apply)."""
+    def _deliver(self, b, frames):
+        if not frames:
+            return
+        if self._deliver_many is not None:
+            self._deliver_many(b, frames)
+        else:
+            for can_id, data in frames:
+                self._transport.deliver(b, can_id, data)
+
+    def _bus_general(self, b, t0, t1, sent, q, dq):
+        """Bus ``b``'s millisecond through ``CanBusTiming``: the firmware's command frames,
+        then each C610's feedback frame (its mailbox: a newer frame replaces an unsent one),
+        all ready at t0, arbitrated up to t1."""
         tb = self._timing[b]
-        transport = self._transport
-        memo = self._fb_memo
-        floor = math.floor
-        pack = _FB_STRUCT.pack
-        routes = self._routes[b]
-        frame_bits = canbus.frame_bits
-        # The firmware's command frames (ready at t0), with their lengths; key = the
-        # arbitration order (ID, then queue position).
-        frames = []
-        pos = 0
         for can_id, data in sent:
-            frames.append(((can_id << 32) | pos, can_id, data, _CMD, None,
-                           frame_bits(can_id, data)))
-            pos += 1
-        for k, c, fid, sign, mount, ka, hdr in self._bus_fb[b]:
-            # VirtualC610.feedback, inlined (same arithmetic)
-            count = floor(sign * (q[k] + mount) * _COUNTS_PER_OUTPUT_RAD) % _COUNTS
-            rpm = round(sign * dq[k] * _RPM_PER_OUTPUT_RAD_S)
-            if rpm > 32767 or rpm < -32768:
-                rpm = 32767 if rpm > 0 else -32768
-            ma = round(cur[k] * 1000.0)
-            if ma > 32767 or ma < -32768:
-                ma = 32767 if ma > 0 else -32768
-            if c.encoder_stuck or c.feedback_stopped:
-                fr = c.feedback_from(count, rpm, ma)
-                if fr is None:
-                    continue
-                nb = frame_bits(fid, fr[1])
-            else:
-                c._last_count = count
-                w1 = rpm & 0xFFFF
-                w2 = ma & 0xFFFF
-                key = (count << 32) | (w1 << 16) | w2
-                m = memo[k]          # the frame is often the same as a millisecond ago
-                if m[0] != key:
-                    m = memo[k] = (key, (fid, pack(count, rpm, ma, 0)),
-                                   canbus.frame_bits_words(fid, count, w1, w2, 0, hdr))
-                _, fr, nb = m
-            frames.append((ka | pos, fid, fr[1], fr, k, nb))
-            pos += 1
+            tb.queue(t0, can_id, data, _COMMAND)
+        current = self._bank.current_a
+        for k, c in self._bus_c610s[b]:
+            frame = c.feedback(q[k], dq[k], current[k])
+            if frame is not None:
+                tb.queue(t0, frame[0], frame[1], frame, mailbox=k)
         to_fw = []
-        for t_done, can_id, data, sink in tb.transmit_window(t0, t1, frames):
-            if sink is _CMD:
-                self._command(routes, can_id, data, (t_done - t0) * 1e-6)
+        for t_done, can_id, data, sink in tb.run_until(t1):
+            if sink is _COMMAND:
+                self._command(b, can_id, data, (t_done - t0) * 1e-6)
             else:
                 to_fw.append(sink)
-        if to_fw:
-            if self._deliver_many is not None:
-                self._deliver_many(b, to_fw)
-            else:
-                for can_id, data in to_fw:
-                    transport.deliver(b, can_id, data)
+        self._deliver(b, to_fw)
 
-    def _command(self, routes, can_id, data, at):
-        """A command frame reaching the C610s ``at`` s into the step (VirtualC610.
-        apply_setpoint_ma and M2006Bank.set_command, inlined: the C610 clamps to +/-10000
-        mA, so the value is within the bank's +/-10 A and finite)."""
-        targets = routes.get(can_id)
+    def _command(self, b, can_id, data, at_s):
+        """A command frame reaching bus ``b``'s C610s ``at_s`` into the step."""
+        targets = self._routes[b].get(can_id)
         if targets is None or len(data) != 8:
             self.unknown_frames += 1
             return
-        vals = _CMD_STRUCT.unpack(data)
-        bank = self._bank
-        if at < 0.0:
-            at = 0.0
-        elif at > bank.dt_s:
-            at = bank.dt_s
-        u1s = bank._u1
+        values = _CMD_STRUCT.unpack(data)
         for k, c, slot in targets:
-            ma = vals[slot]
-            if ma > _MAX_MA:
-                ma = _MAX_MA
-            elif ma < -_MAX_MA:
-                ma = -_MAX_MA
-            c.setpoint_ma = ma
-            c.commands += 1
-            if u1s[k] is None:
-                bank._td[k] = at
-                u1s[k] = ma * 1e-3
-            else:
-                bank._extra.append((k, at, ma * 1e-3))
+            self._bank.set_command(k, c.apply_setpoint_ma(values[slot]), at_s)
 
     def _sample_imu(self):
         if self._robot is not None:
@@ -477,7 +341,6 @@ class Plant:
     # ---- observation ------------------------------------------------------------------
     def state(self):
         """A ``PlantState`` snapshot (see its docstring for frames and conventions)."""
-        self.join()
         bank = self._bank
         cur = [0.0] * _NJ
         setp = [0.0] * _NJ
@@ -497,12 +360,12 @@ class Plant:
             dql = dq.tolist()
             drive = bank.drive_torque_nm
             for j in range(_NJ):
-                tq[j] = self._sign_l[j] * drive[j] - damping * dql[j] + fric[j]
+                tq[j] = self._signs[j] * drive[j] - damping * dql[j] + fric[j]
             kw.update(base_pos=r.base_pos(), base_quat=r.base_quat(),
                       base_lin_vel=r.base_lin_vel(), base_ang_vel=r.base_ang_vel())
         else:
             d = self._dyno
-            s = self._sign_l[0]
+            s = self._signs[0]
             q = np.zeros(_NJ)
             dq = np.zeros(_NJ)
             q[0] = s * d.angle_rad
@@ -569,12 +432,10 @@ class Plant:
     @property
     def physics(self):
         """The ``RobotPhysics`` (flat) or ``DynoPhysics`` (dyno) underneath."""
-        self.join()
         return self._robot if self._robot is not None else self._dyno
 
     def close(self):
         if not self._closed:
-            self.set_async(False)         # (joins a step in flight)
             self._closed = True
             self._transport.close()
 

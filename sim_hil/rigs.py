@@ -88,10 +88,6 @@ class LockstepSession:
                 self.energy_j += p * dt
         return None
 
-    # it reads the plant through plant.state() only: Emulator.run_for may call it while the
-    # plant's asynchronous step is in flight (Plant.set_async)
-    _hook.async_safe = True
-
     def _wait_for(self, predicate, timeout_s, what):
         if not self.emulator.run_until(lambda e: predicate(), timeout_s, self._hook):
             raise LocomotionError("emulator: no %s within %.3g s of simulated time"

@@ -39,14 +39,13 @@ host's command stream (link side) and passes motor/CAN faults to ``plant.faults`
 """
 import array
 import collections
-import contextlib
 import math
 import os
 import threading
 import time
 
 from protocol import framing, schema, wire
-from sim_hil import accel
+from sim_hil import kernels
 from sim_hil import firmware_backends
 from sim_hil.errors import SimError
 from sim_hil.faults import EmulatorFaults
@@ -85,7 +84,7 @@ _TELEMETRY_LEN = _TELEMETRY.size + framing.OVERHEAD     # an unstuffed TELEMETRY
 
 def _telemetry_f32(codec):
     """(start, end): the bytes of a frame body of ``codec`` that hold all its float fields
-    (the NaN/inf test of ``accel.frame_body``); None unless they are one run of float32
+    (the NaN/inf test of ``kernels.frame_body``); None unless they are one run of float32
     (``codec.f32_runs`` covers every float field, and is None with a float64 among them)."""
     runs = codec.f32_runs
     return runs[0] if runs is not None and len(runs) == 1 else None
@@ -125,7 +124,7 @@ class LockstepHost:
         self._codecs = {}
         # QueueSerial.read_available: everything waiting in one call (else in_waiting+read)
         self._take = getattr(port, "read_available", None)
-        self._frame_body = accel.kernels().frame_body
+        self._frame_body = kernels.frame_body
 
     @property
     def telemetry(self):
@@ -228,7 +227,7 @@ class LockstepHost:
         """If ``data`` is exactly one whole TELEMETRY frame, intact and of this version's
         length, account for it as ``Decoder.feed`` would, keep its body for the lazy
         ``telemetry`` and return True; else False (nothing changed: the decoder takes it).
-        The frame test is ``accel.frame_body`` (the C kernel or its Python reference)."""
+        The frame test is ``kernels.frame_body``."""
         dec = self.decoder
         if dec._pending or dec._discarding:
             return False
@@ -407,9 +406,6 @@ class Emulator:
         self.sleep = time.sleep                 # (replaceable, for tests of the loop)
         self._rt_error = None
         self.wall_s = 0.0
-        # run_for lets MuJoCo's step overlap the next tick on the second core when it can
-        # (Plant.set_async; the same results); False: always step synchronously
-        self.async_step = True
         self.started_at = None
         # (tick, mode name, status) at every change; bounded for long real-time sessions
         self.mode_changes = collections.deque(maxlen=MODE_LOG_LENGTH)
@@ -529,60 +525,28 @@ class Emulator:
     def run_for(self, seconds, controller=None):
         """Lockstep for ``seconds`` of simulated time. Before each tick the lockstep host
         (queue link) is polled and ``controller(emu)`` called; it may return True to stop
-        early. Returns the number of ticks run.
-
-        With ``async_step`` (the default) and a plant that can (``Plant.set_async``: the C
-        kernels and two CPUs), MuJoCo's step of each millisecond runs on the second core
-        while the host is polled, the controller called and the firmware's next tick reads
-        its CAN feedback; whatever reads the physics waits for it, so the results are those
-        of the synchronous step bit for bit. The controller is called during the step only
-        if it has ``async_safe = True``: it promises to read the plant only through its
-        accessors (``emu.plant.state()``, ``emu.plant.physics...`` taken anew each tick),
-        never through MuJoCo arrays it kept from an earlier tick; otherwise the step is
-        joined before each call."""
+        early. Returns the number of ticks run."""
         n = int(round(float(seconds) / TICK_S))
         if n < 0:
             raise EmulatorError("run_for: seconds must be >= 0, got %r" % (seconds,))
         if self._thread is not None:
             raise EmulatorError("run_for: the real-time runner is going; stop() it first")
         host = self.host
-        # a controller not marked async_safe may read the physics any way it likes (also
-        # through MuJoCo arrays it kept): the step in flight is joined before it runs
-        join = None if getattr(controller, "async_safe", False) else getattr(
-            self.plant, "join", None)
         t0 = time.perf_counter()
         done = 0
         try:
-            with self._async_steps():
-                for _ in range(n):
-                    if host is not None:
-                        host.poll()
-                    if controller is not None:
-                        if join is not None:
-                            join()
-                        if controller(self):
-                            break
-                    self.step()
-                    done += 1
+            for _ in range(n):
+                if host is not None:
+                    host.poll()
+                if controller is not None and controller(self):
+                    break
+                self.step()
+                done += 1
         finally:
             self.wall_s += time.perf_counter() - t0
         if host is not None:
             host.poll()
         return done
-
-    @contextlib.contextmanager
-    def _async_steps(self):
-        """Within: the plant's asynchronous step as ``async_step`` says (MuJoCo's mj_step of
-        each millisecond on the second core while the host and the firmware's next tick
-        start; Plant.set_async, the same results bit for bit); after: as before (which
-        joins the last step). For the lockstep loops, run_for and the Gym env's step."""
-        set_async = getattr(self.plant, "set_async", None)
-        prev = set_async(self.async_step) if set_async is not None else None
-        try:
-            yield
-        finally:
-            if prev is not None:
-                set_async(prev)
 
     def run_until(self, predicate, timeout_s, controller=None):
         """Lockstep until ``predicate(emu)`` is true (checked before each tick) or
@@ -594,9 +558,6 @@ class Emulator:
                 state["ok"] = True
                 return True
             return controller(emu) if controller is not None else None
-        # (called during the asynchronous step only if both say they may be: see run_for)
-        ctl.async_safe = bool(getattr(predicate, "async_safe", False)) and (
-            controller is None or bool(getattr(controller, "async_safe", False)))
         self.run_for(timeout_s, ctl)
         if not state["ok"] and predicate(self):
             state["ok"] = True
@@ -815,13 +776,6 @@ class StandController:
         self._sent_ms = -10 ** 9
         self._deadline = None
         self.stop_commanding = False
-
-    @property
-    def async_safe(self):
-        """True when ``after`` is None or async_safe itself: this controller reads the
-        emulator only through the host and the tick count, so ``Emulator.run_for`` may call
-        it while the plant's last step is still in flight (see ``Plant.set_async``)."""
-        return True if self.after is None else bool(getattr(self.after, "async_safe", False))
 
     def _event(self, emu, what):
         self.log.append((emu.ticks, what))

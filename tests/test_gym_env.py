@@ -93,28 +93,6 @@ def test_same_seed_same_episode_different_seed_differs():
     assert not np.array_equal(o1[0], o3[0])
 
 
-def test_the_asynchronous_plant_step_gives_the_same_episode():
-    """``_advance`` lets MuJoCo's step overlap the firmware's next tick (Plant.set_async)
-    when it can; the episode must equal the synchronous one bit for bit."""
-    rng = np.random.default_rng(8)
-    actions = rng.uniform(-1, 1, (25, 12)).astype(np.float32)
-
-    def episode(async_step):
-        e = PupperEnv()
-        try:
-            obs, _ = e.reset(seed=2)
-            e.emu.async_step = async_step
-            out = [obs.tobytes()]
-            for a in actions:
-                o, r, term, trunc, info = e.step(a)
-                out.append((o.tobytes(), float(r).hex(), term, trunc))
-            out.append(e.emu.plant.physics.data.qpos.tobytes())
-            return out
-        finally:
-            e.close()
-    assert episode(True) == episode(False)
-
-
 def test_fall_terminates():
     e = PupperEnv(action_scale_rad=1.0)
     try:

@@ -6,51 +6,15 @@ import struct
 import pytest
 from hypothesis import given, strategies as st
 
-from sim_hil import canbus
+from sim_hil import canbus, kernels
 from sim_hil.errors import SimError
 
-# ---- an independent reference, written from the Bosch CAN 2.0 text ---------------------
-# "the polynomial to be divided is defined as the polynomial, the coefficients of which are
-# given by the destuffed bit stream consisting of SOF, arbitration field, control field, data
-# field and, for the 15 lowest coefficients, by 0. This polynomial is divided (modulo-2) by
-# the generator x^15 + x^14 + x^10 + x^8 + x^7 + x^4 + x^3 + 1. The remainder is the CRC."
-GENERATOR = (1 << 15) | (1 << 14) | (1 << 10) | (1 << 8) | (1 << 7) | (1 << 4) | (1 << 3) | 1
-
-
-def bitstring(can_id, data):
-    return ("0" + format(can_id, "011b") + "000" + format(len(data), "04b")
-            + "".join(format(b, "08b") for b in data))
-
-
-def crc_by_division(bits):
-    value = int(bits, 2) << 15 if bits else 0
-    n = len(bits) + 15
-    for k in range(n - 1, 14, -1):
-        if value >> k & 1:
-            value ^= GENERATOR << (k - 15)
-    return value
-
-
-def count_stuff(bits):
-    """Walk the stream; after five equal bits a complementary bit is inserted (and counts)."""
-    out = []
-    for ch in bits:
-        out.append(ch)
-        if len(out) >= 5 and len(set(out[-5:])) == 1:
-            out.append("1" if ch == "0" else "0")
-    return len(out) - len(bits)
-
-
-def reference_length(can_id, data):
-    bits = bitstring(can_id, data)
-    bits += format(crc_by_division(bits), "015b")
-    return len(bits) + count_stuff(bits) + 13      # CRC delim, ACK, ACK delim, EOF 7, IFS 3
-
+from _can_reference import bitstring, count_stuff, crc_by_division, reference_length
 
 def test_crc_register_matches_polynomial_division():
     for can_id, data in [(0x200, bytes(8)), (0x201, b"\xff" * 8), (0x7FF, b""), (0x123, b"\x01")]:
         bits = bitstring(can_id, data)
-        assert canbus.crc15_bits([int(c) for c in bits]) == crc_by_division(bits)
+        assert kernels._crc15_step(0, int(bits, 2), len(bits)) == crc_by_division(bits)
 
 
 def test_hand_computed_all_zero_and_all_ones_frames():
@@ -80,7 +44,6 @@ def test_hand_computed_all_zero_and_all_ones_frames():
 def test_frame_length_matches_reference(can_id, data):
     n = canbus.frame_bits(can_id, data)
     assert n == reference_length(can_id, data)
-    assert n == canbus.frame_bits_reference(can_id, data)
     unstuffed = 19 + 8 * len(data) + 15 + 13
     assert unstuffed <= n <= unstuffed + (19 + 8 * len(data) + 15 - 1) // 4
 
@@ -93,8 +56,10 @@ def test_eight_byte_frames_span_111_to_135_bits():
 
 
 def test_bad_frames_are_refused():
-    with pytest.raises(SimError, match="can_id"):
-        canbus.frame_unstuffed_bits(0x800, b"")
+    with pytest.raises(ValueError, match="can_id"):
+        canbus.frame_bits(0x800, b"")
+    with pytest.raises(ValueError, match="at most 8 bytes"):
+        canbus.frame_bits(0x200, bytes(9))
     port = canbus.DirectPort()
     with pytest.raises(SimError, match="at most 8 bytes"):
         port.send(0x200, bytes(9))

@@ -1,11 +1,12 @@
-"""The plant's per-frame bit accounting (its inlined, table-driven frame lengths for
-feedback and command frames) equals the slow bit-by-bit reference on every frame that
-crossed the buses, with set-points changing every millisecond."""
+"""The plant's per-frame bit accounting (frame lengths of feedback and command frames, in
+the kernel and on the general path) equals the bit-by-bit reference from the CAN 2.0 text
+on every frame that crossed the buses, with set-points changing every millisecond."""
 import random
 import struct
 
-from sim_hil import canbus
 from sim_hil.plant import Plant
+
+from _can_reference import reference_length
 
 
 def test_bus_bits_equal_the_reference_over_every_frame():
@@ -22,7 +23,7 @@ def test_bus_bits_equal_the_reference_over_every_frame():
                           for _ in range(4)]
                     data = struct.pack(">hhhh", *ma)
                     assert bus.send(cmd_id, data)
-                    want_bits[b] += canbus.frame_bits_reference(cmd_id, bytes(data))
+                    want_bits[b] += reference_length(cmd_id, bytes(data))
                     want_frames[b] += 1
             plant.step()
             for b, bus in enumerate(plant.firmware_buses):
@@ -30,7 +31,7 @@ def test_bus_bits_equal_the_reference_over_every_frame():
                     f = bus.recv()
                     if f is None:
                         break
-                    want_bits[b] += canbus.frame_bits_reference(f[0], bytes(f[1]))
+                    want_bits[b] += reference_length(f[0], bytes(f[1]))
                     want_frames[b] += 1
         stats = plant.can_stats()
         for b in range(2):

@@ -6,20 +6,7 @@ import random
 import pytest
 
 from protocol import framing, wire
-from sim_hil import accel
 from sim_hil.runner import Emulator, LockstepHost, StandController
-
-
-@pytest.fixture(params=["c", "python"], autouse=True)
-def backend(request):
-    """Each test with the C frame check (accel.frame_body) and with its Python reference."""
-    if request.param == "c" and accel.native is None:
-        pytest.skip("C kernels not built: %s" % accel.NATIVE_ERROR)
-    prev = accel.set_backend(request.param)
-    try:
-        yield request.param
-    finally:
-        accel.set_backend(prev)
 
 
 class _ScriptPort:

@@ -258,11 +258,6 @@ class TrotAfterStand:
     """Lockstep host behaviour after the stand: the trot planner's JOINT_PD targets at its
     own period (default 10 ms), forward speed ``vx``."""
 
-    #: It reads the emulator only through the tick count, the host and ``plant.state()``
-    #: (which waits for a plant step in flight), so ``Emulator.run_for`` may call it while
-    #: the plant's last step is still running (see ``StandController.async_safe``).
-    async_safe = True
-
     def __init__(self, vx=0.3, kp=14.0, kd=0.5):
         from host_sdk.planner.trot import MotionCommand, TrotPlanner
         self.planner = TrotPlanner()
