@@ -113,25 +113,21 @@ def bench_bank(steps):
 
 
 def bench_frame_bits(n=20000):
-    """us per 8-byte frame length: the 16-bit tables, the bit-by-bit reference."""
-    from sim_hil import canbus
+    """us per 8-byte frame length: the C kernel (when built) and its Python reference."""
+    from sim_hil import kernels
 
     rnd = random.Random(1)
     frames = [(0x201 + rnd.randrange(6), bytes(rnd.randrange(256) for _ in range(8)))
               for _ in range(n)]
-    fb = canbus.frame_bits
-    fb(0x201, bytes(8))
-    t0 = time.perf_counter()
-    for can_id, data in frames:
-        fb(can_id, data)
-    fast = (time.perf_counter() - t0) / n * 1e6
-    ref = canbus.frame_bits_reference
-    m = n // 20
-    t0 = time.perf_counter()
-    for can_id, data in frames[:m]:
-        ref(can_id, data)
-    slow = (time.perf_counter() - t0) / m * 1e6
-    return fast, slow
+    out = {}
+    for ns in (kernels.native, kernels.reference):
+        if ns is None:
+            continue
+        t0 = time.perf_counter()
+        for can_id, data in frames:
+            ns.frame_bits(can_id, data)
+        out[ns.name] = (time.perf_counter() - t0) / n * 1e6
+    return out
 
 
 def _cpu_name():
@@ -165,10 +161,9 @@ def main(argv=None):
     res["m2006_bank_us"] = {"median": bk_med, "p99": bk_p99}
     print("M2006 bank, 12 motors, 12 new set-points: median %.1f us, p99 %.1f us"
           % (bk_med, bk_p99))
-    fast, slow = bench_frame_bits()
-    res["frame_bits_us"] = {"tables": fast, "bit_by_bit": slow}
-    print("CAN frame length (8 bytes, exact stuffing + CRC-15): %.2f us with the 16-bit "
-          "tables, %.1f us bit by bit" % (fast, slow))
+    res["frame_bits_us"] = bench_frame_bits()
+    print("CAN frame length (8 bytes, exact stuffing + CRC-15): %s" % ", ".join(
+        "%.2f us (%s)" % (v, k) for k, v in res["frame_bits_us"].items()))
     for can in ("direct", "virtual"):
         for traffic in ("hold", "moving"):
             (med, p99), (fmed, fp99), stats = bench_plant(can, args.steps, traffic)

@@ -203,14 +203,18 @@ class M2006Bank:
         if len(omega_out_rad_s) != self.n:
             raise SimError("M2006Bank.advance: need %d speeds, got %d"
                            % (self.n, len(omega_out_rad_s)))
-        if self._extra:
-            self._integrate_segments()
         speeds = omega_out_rad_s
         if not _float64_buffer(speeds):
             speeds = array.array("d", [float(w) for w in speeds])
-        self._kernel(self.params, self.state, self.outputs, self.enabled,
-                     self._ones if signs is None else signs, speeds)
+        self.advance_buffers(speeds, self._ones if signs is None else signs)
         return self.drive_torque_nm
+
+    def advance_buffers(self, speeds, signs):
+        """``advance`` for n-value float64 buffers of speeds and signs, unchecked (the
+        plant's per-millisecond call)."""
+        if self._extra:
+            self._integrate_segments()
+        self._kernel(self.params, self.state, self.outputs, self.enabled, signs, speeds)
 
     def _integrate_segments(self):
         """Exact lag integration for motors with several set-points within this step: their

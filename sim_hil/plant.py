@@ -201,6 +201,10 @@ class Plant:
         for c in self._c610s:
             self._motors.extend((float(c.sign), c.mount_rad))
         self._layouts = [self._bus_layout(b) for b in range(robot.NUM_BUSES)]
+        # numpy views of the bank's joint torques and friction levels (MuJoCo's inputs)
+        outputs = np.frombuffer(self._bank.outputs, dtype=np.float64)
+        self._joint_torque = outputs[4 * n:5 * n]
+        self._friction_level = outputs[2 * n:3 * n]
         # Command frame ID -> [(motor index, controller, slot)] per bus; frames whose ID is a
         # C610 command ID but address nobody here (e.g. 0x1FF on the dyno) are accepted.
         self._routes = []
@@ -264,23 +268,23 @@ class Plant:
             dq = array.array("d", [sign * self._dyno.speed_rad_s])
         if self._fault_epoch != _FAULT_EPOCH[0]:
             self._check_faults()
-        for b in range(robot.NUM_BUSES):
-            tb = self._timing[b]
-            sent = self._transport.take_sent(b)
-            layout = self._layouts[b]
-            if self._bus_clean[b] and layout is not None and tb.idle():
+        take_sent = self._transport.take_sent
+        for b, tb, layout, clean in zip(range(robot.NUM_BUSES), self._timing, self._layouts,
+                                        self._bus_clean):
+            sent = take_sent(b)
+            if clean and layout is not None and tb.idle():
                 res = self._bus_millisecond(t0, t1, sent, tb.clock, layout, self._motors, q,
                                             dq, self._registers, bank.state)
                 if res is not None:
-                    to_fw, unknown = res
-                    self.unknown_frames += unknown
-                    self._deliver(b, to_fw)
+                    if res[1]:
+                        self.unknown_frames += res[1]
+                    self._deliver(b, res[0])
                     continue
             self._bus_general(b, t0, t1, sent, q.tolist(), dq.tolist())
         # Joint-side speeds in (times the signs: the motors' own), joint-side torques out.
-        bank.advance(dq, self._signs)
+        bank.advance_buffers(dq, self._signs)
         if self._robot is not None:
-            self._robot.step(bank.joint_torque_nm, bank.friction_level_nm)
+            self._robot.step(self._joint_torque, self._friction_level)
         else:
             self._dyno.step(bank.drive_torque_nm[0], bank.friction_level_nm[0])
         self._t_us = t1
