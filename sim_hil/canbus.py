@@ -423,8 +423,8 @@ def _tx_message(can):
     sender's object is free again at once. Its ``data`` is immutable bytes. It is a
     ``Message`` whose ``__deepcopy__`` (the copy python-can's virtual bus makes) builds the
     same plain ``Message`` as python-can's own (every field, ``data`` as a new bytearray),
-    without the keyword constructor: ~4 us less per frame, the bulk of the virtual bus's
-    cost. The receiver's copy is an ordinary ``can.Message``."""
+    without the keyword constructor (the bulk of the virtual bus's cost). The receiver's
+    copy is an ordinary ``can.Message``."""
     return _message_class(can)(arbitration_id=0, is_extended_id=False, dlc=0)
 
 
