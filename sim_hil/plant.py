@@ -180,7 +180,7 @@ class Plant:
         for k, j in enumerate(joints):
             self.mount_offsets[j] = float(mounts[k])
         self._bank = m2006.M2006Bank(n, dt_s=STEP_US * 1e-6)
-        self._registers = array.array("q", [0]) * (c610_virtual.REGISTERS * n)
+        self._registers = kernels.int64s(c610_virtual.REGISTERS * n)
         self._c610s = []
         self._c610_by_joint = {}
         self._bus_c610s = [[] for _ in range(robot.NUM_BUSES)]   # (motor index k, c610)
