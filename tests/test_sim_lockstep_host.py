@@ -3,8 +3,6 @@ every byte with a plain ``protocol.wire.Decoder``."""
 import math
 import random
 
-import pytest
-
 from protocol import framing, wire
 from sim_hil.runner import Emulator, LockstepHost, StandController
 
