@@ -212,7 +212,7 @@ class LockstepClock:
 class LockstepTransport(Transport):
     """The SDK end of an emulator's queue link, in lockstep: the emulator advances only
     when the client reads and nothing is waiting (one tick) or when ``clock.sleep``
-    runs it (``Emulator.run_for``, with the plant's asynchronous step). Same seed, same
+    runs it (``Emulator.run_for``). Same seed, same
     bytes. ``close()`` stops the emulator.
 
     With ``energy_meter`` the plant's total electrical power is sampled every
@@ -240,8 +240,6 @@ class LockstepTransport(Transport):
         self._tick_s = TICK_S
 
     def _meter(self, emu):
-        # reads the plant through plant.state() only: run_for may call it while the plant's
-        # asynchronous step is in flight (Plant.set_async)
         if emu.ticks % self._power_every == 0:
             p = emu.plant.state().electrical_power_total_w
             dt = self._power_every * 1e-3
@@ -249,8 +247,6 @@ class LockstepTransport(Transport):
             if p > 0.0:
                 self.energy_j += p * dt
         return None
-
-    _meter.async_safe = True
 
     def advance(self, seconds):
         """Run the emulator ``seconds`` of simulated time."""
