@@ -11,17 +11,15 @@ host byte stream from ``sim_hil.link``):
   ``zero_offset``, in ``firmware_py.config``'s own format, so the firmware boots
   "calibrated" and its joint angles equal the physical ones;
 - ``HostStream(link)``: the firmware's host byte stream on a link; on a pty link it also
-  answers ``connected()`` (does a client have the pty open?), so a client that closes the
-  port ends its session at once (``firmware_py.interfaces``);
+  answers ``connected()`` (does a client have the pty open? ``PtyClientWatch``, shared
+  with ``pupper firmware run`` in ``firmware_py.boards._linux``), so a client that closes
+  the port ends its session at once (``firmware_py.interfaces``);
 - ``build_core(plant, host, ...)``: a ``firmware_py.core.Core`` wired to a plant.
 """
-import ctypes
-import ctypes.util
 import os
-import struct
 import tempfile
-import weakref
 
+from firmware_py.boards._linux import PtyClientWatch  # noqa: F401  (re-exported)
 from sim_hil.errors import SimError
 
 
@@ -88,104 +86,6 @@ class SimClock:
     @property
     def now_s(self):
         return self.now_us * 1e-6
-
-
-_IN_OPEN = 0x20
-_IN_CLOSE_WRITE = 0x08
-_IN_CLOSE_NOWRITE = 0x10
-_IN_Q_OVERFLOW = 0x4000
-_IN_IGNORED = 0x8000
-_EVENT = struct.Struct("iIII")       # wd, mask, cookie, name length (then the name)
-
-
-def _inotify():
-    """libc's inotify_init1 / inotify_add_watch through ctypes, or None (not Linux)."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-        init = libc.inotify_init1
-        add = libc.inotify_add_watch
-    except (OSError, AttributeError):
-        return None
-    add.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_uint32)
-    return init, add
-
-
-class PtyClientWatch:
-    """Whether a client has a pty's slave open, from inotify open/close events on its path.
-
-    The emulator keeps its own slave descriptor (opened before the watch, so not counted)
-    and the master never sees the client come and go; inotify reports every open and
-    every last close of an open file description of the path, by any process (also a
-    killed one). ``connected()`` answers True while a client has it open and False when
-    none has, and False at least once after a close even if another client has opened it
-    since; None when the events cannot be followed (queue overflow, watch gone). One
-    non-blocking read per call. ``available`` is False where inotify is missing."""
-
-    def __init__(self, path):
-        self.path = os.fspath(path)
-        self.clients = 0
-        self.opens = 0
-        self.closes = 0
-        self._closed_since = False
-        self._lost = False
-        self._fd = -1
-        calls = _inotify()
-        if calls is None:
-            return
-        init, add = calls
-        fd = init(os.O_NONBLOCK | os.O_CLOEXEC)
-        if fd < 0:
-            return
-        if add(fd, self.path.encode(), _IN_OPEN | _IN_CLOSE_WRITE | _IN_CLOSE_NOWRITE) < 0:
-            os.close(fd)
-            return
-        self._fd = fd
-        self._finalizer = weakref.finalize(self, os.close, fd)
-
-    @property
-    def available(self):
-        return self._fd >= 0
-
-    def _drain(self):
-        while True:
-            try:
-                data = os.read(self._fd, 4096)
-            except BlockingIOError:
-                return
-            except OSError:
-                self._lost = True
-                return
-            if not data:
-                return
-            k = 0
-            while k + _EVENT.size <= len(data):
-                _wd, mask, _cookie, n = _EVENT.unpack_from(data, k)
-                k += _EVENT.size + n
-                if mask & _IN_OPEN:
-                    self.opens += 1
-                    self.clients += 1
-                if mask & (_IN_CLOSE_WRITE | _IN_CLOSE_NOWRITE):
-                    self.closes += 1
-                    self.clients = max(0, self.clients - 1)
-                    self._closed_since = True
-                if mask & (_IN_Q_OVERFLOW | _IN_IGNORED):
-                    self._lost = True
-
-    def connected(self):
-        if self._fd < 0:
-            return None
-        self._drain()
-        if self._lost:
-            return None
-        if self._closed_since:
-            self._closed_since = False
-            return False
-        return self.clients > 0
-
-    def close(self):
-        if self._fd >= 0:
-            self._finalizer()
-            self._fd = -1
 
 
 class HostStream:

@@ -37,14 +37,13 @@ process) or ``firmware="micropython"`` (the same core under the real MicroPython
 Faults: ``emu.faults`` (``EmulatorFaults``) covers serial corruption and stopping the
 host's command stream (link side) and passes motor/CAN faults to ``plant.faults``.
 """
-import array
 import collections
 import contextlib
-import math
-import os
 import threading
 import time
 
+from firmware_py.boards._linux import (  # noqa: F401  (lag_report: re-exported)
+    DurationLog, SlotPacer, lag_report, raise_priority)
 from protocol import framing, schema, wire
 from sim_hil import accel
 from sim_hil import board as board_mod
@@ -57,10 +56,7 @@ TICK_S = 1e-3
 _perf_counter_ns = time.perf_counter_ns
 FIRMWARE_KINDS = ("cpython", "micropython")
 LINK_KINDS = ("pty", "queue")
-_SPIN_S = 150e-6
 MODE_LOG_LENGTH = 10000
-FIFO_PRIORITY = 10          # SCHED_FIFO priority asked for by the real-time thread
-NICE_STEPS = (-10, -5, -1)  # nice values tried, best first, when SCHED_FIFO is refused
 
 
 class EmulatorError(SimError):
@@ -258,103 +254,6 @@ class LockstepHost:
 _LAZY_TELEMETRY = ("TELEMETRY",)
 
 
-class _DurationLog:
-    """Durations (s) of the real-time loop's ticks or the firmware's: a ring of recent
-    values plus count and maximum."""
-
-    def __init__(self, capacity=120000):
-        self.values = array.array("d", bytes(8 * capacity))
-        self.capacity = capacity
-        self.count = 0
-        self.max_s = 0.0
-
-    def add(self, seconds):
-        self.values[self.count % self.capacity] = seconds
-        self.count += 1
-        if seconds > self.max_s:
-            self.max_s = seconds
-
-    def summary(self):
-        """{"ticks", "median_us", "p99_us", "max_us", "window_ticks"} (None before any)."""
-        n = min(self.count, self.capacity)
-        vals = sorted(self.values[:n])
-        if not vals:
-            return {"ticks": 0, "median_us": None, "p99_us": None, "max_us": None,
-                    "window_ticks": 0}
-        return {"ticks": self.count,
-                "median_us": vals[len(vals) // 2] * 1e6,
-                "p99_us": vals[min(len(vals) - 1, int(math.ceil(0.99 * len(vals))) - 1)] * 1e6,
-                "max_us": self.max_s * 1e6, "window_ticks": len(vals)}
-
-
-def raise_priority(pids=(0,), fifo_priority=FIFO_PRIORITY, nice_steps=NICE_STEPS):
-    """Give the threads/processes ``pids`` (0: the calling thread; Linux schedules threads
-    one by one) the best scheduling priority permitted: SCHED_FIFO at ``fifo_priority``,
-    else the lowest of ``nice_steps`` allowed. Never raises.
-
-    Returns {"policy": "SCHED_FIFO" | "nice" | "normal", "priority" (FIFO) or "nice",
-    "ok": bool, "note": text for a user}. Needs CAP_SYS_NICE or an rtprio/nice limit
-    (``ulimit -r`` / ``-e``, /etc/security/limits.conf); without them it says so.
-    """
-    pids = list(pids)
-    refused = []
-    fifo = getattr(os, "SCHED_FIFO", None)
-    if fifo is not None and hasattr(os, "sched_setscheduler"):
-        try:
-            prio = min(int(fifo_priority), os.sched_get_priority_max(fifo))
-            done = []
-            try:
-                for pid in pids:
-                    os.sched_setscheduler(pid, fifo, os.sched_param(prio))
-                    done.append(pid)
-            except OSError:
-                for pid in done:    # all or none: back to the normal policy
-                    try:
-                        os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
-                    except OSError:
-                        pass
-                raise
-            return {"policy": "SCHED_FIFO", "priority": prio, "ok": True,
-                    "note": "real-time priority: SCHED_FIFO %d" % prio}
-        except OSError as e:
-            refused.append("SCHED_FIFO %d: %s" % (fifo_priority, e.strerror or e))
-    else:
-        refused.append("SCHED_FIFO: not available here")
-    if hasattr(os, "setpriority"):
-        err = None
-        for nice in sorted(nice_steps):
-            try:
-                for pid in pids:
-                    if os.getpriority(os.PRIO_PROCESS, pid) > nice:
-                        os.setpriority(os.PRIO_PROCESS, pid, nice)
-                got = os.getpriority(os.PRIO_PROCESS, pids[0]) if pids else nice
-                return {"policy": "nice", "nice": got, "ok": True,
-                        "note": "scheduling priority: nice %d (SCHED_FIFO refused: %s)"
-                                % (got, "; ".join(refused))}
-            except OSError as e:
-                err = e
-        refused.append("nice %d..%d: %s" % (min(nice_steps), max(nice_steps),
-                                             err.strerror or err) if err
-                       else "nice: no value to try")
-    return {"policy": "normal", "ok": False,
-            "note": "could not raise the scheduling priority (%s): ticks will be late or "
-                    "missed when other processes load the CPU; allow it with CAP_SYS_NICE "
-                    "or an rtprio limit (ulimit -r)" % "; ".join(refused)}
-
-
-def lag_report(stats, previous_missed=0):
-    """A line for a user when the real-time runner missed ticks since ``previous_missed``
-    (``realtime_stats()`` as ``stats``), else None."""
-    missed = stats.get("missed_ticks") or 0
-    if missed <= previous_missed:
-        return None
-    ticks = stats.get("ticks") or 0
-    return ("simulated time is %.1f ms behind wall time: %d tick(s) missed (%d of %d since "
-            "the start, %.1f %%), the emulator did not get the CPU in time (machine "
-            "overloaded?)" % (stats.get("behind_ms") or 0.0, missed - previous_missed, missed,
-                              ticks + missed, 100.0 * missed / max(1, ticks + missed)))
-
-
 class Emulator:
     """Plant + firmware + host link on one clock (see the module docstring).
 
@@ -393,13 +292,12 @@ class Emulator:
         self._closed = False
         self._thread = None
         self._stop = threading.Event()
-        self._rt = _DurationLog()            # lateness of real-time ticks
-        self._rt_missed = 0
+        self._pacer = None                   # the real-time loop's SlotPacer (lateness)
         self._rt_start = None                # (wall s, simulated us) at the first slot
         self._rt_last_tick = None            # (wall s, simulated us) as the last tick began
         self._want_priority = False
         self._priority_set = None
-        self._tick_times = _DurationLog()    # the firmware's wall time per tick
+        self._tick_times = DurationLog()    # the firmware's wall time per tick
         self._report_tick_time = report_tick_time
         self._reporting = False              # tick times go to the core now
         self.priority = None                 # what raise_priority obtained (real time)
@@ -625,10 +523,7 @@ class Emulator:
         return [0] if pid is None else [0, pid]
 
     def _rt_loop(self):
-        period = TICK_S
-        log = self._rt
-        perf = self.perf_counter
-        sleep = self.sleep
+        pacer = self._pacer = SlotPacer(TICK_S, self.perf_counter, self.sleep)
         stop = self._stop
         if self._want_priority:
             self.priority = raise_priority(self._priority_targets())
@@ -639,37 +534,19 @@ class Emulator:
             self._priority_set.set()
         if self._report_tick_time is None:
             self._set_reporting(True)
-        t0 = perf()
-        start_wall = t0
-        self._rt_start = (t0, self.clock.now_us)
-        k = 0
+        start_wall = pacer.start()
+        self._rt_start = (start_wall, self.clock.now_us)
         try:
             while not stop.is_set():
-                target = t0 + k * period
-                now = perf()
-                # Sleep to just before the slot (the kernel oversleeps by ~50-100 us), then
-                # yield until it starts; sleep(0) releases the GIL for the SDK's threads.
-                if now < target - _SPIN_S:
-                    sleep(target - now - _SPIN_S)
-                    now = perf()
-                while now < target:
-                    sleep(0)
-                    now = perf()
-                late = now - target
-                log.add(late)
-                if late >= period:
-                    skip = int(late / period)
-                    self._rt_missed += skip
-                    k += skip
+                now = pacer.wait()
                 self._rt_last_tick = (now, self.clock.now_us)
                 self.step()
-                k += 1
         except BaseException as e:  # keep it for stop()/realtime_stats to report
             self._rt_error = e
         finally:
             if self._report_tick_time is None:
                 self._set_reporting(False)
-            self.wall_s += perf() - start_wall
+            self.wall_s += self.perf_counter() - start_wall
 
     @property
     def running(self):
@@ -696,8 +573,9 @@ class Emulator:
         per missed tick plus that tick's lateness),
         ``priority`` (what ``raise_priority`` obtained) and, with the pty link, the frames
         dropped toward a host that reads too slowly."""
-        d = self._rt.summary()
-        d["missed_ticks"] = self._rt_missed
+        pacer = self._pacer
+        d = (pacer.lateness if pacer is not None else DurationLog(1)).summary()
+        d["missed_ticks"] = pacer.missed if pacer is not None else 0
         behind_ms = None
         if self._rt_start is not None and self._rt_last_tick is not None:
             wall0, sim0_us = self._rt_start

@@ -13,7 +13,6 @@ import sys
 import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from sim_hil import runner  # noqa: E402
 from sim_hil.runner import Emulator, EmulatorError, lag_report, raise_priority  # noqa: E402
 
 HAVE_MP = shutil.which("micropython") is not None
@@ -195,9 +194,9 @@ class _FakeSched:
 
 
 def _patch(monkeypatch, fake):
-    monkeypatch.setattr(runner.os, "sched_setscheduler", fake.sched_setscheduler)
-    monkeypatch.setattr(runner.os, "getpriority", fake.getpriority)
-    monkeypatch.setattr(runner.os, "setpriority", fake.setpriority)
+    monkeypatch.setattr(os, "sched_setscheduler", fake.sched_setscheduler)
+    monkeypatch.setattr(os, "getpriority", fake.getpriority)
+    monkeypatch.setattr(os, "setpriority", fake.setpriority)
 
 
 def test_priority_fifo_when_permitted(monkeypatch):
