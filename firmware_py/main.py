@@ -10,7 +10,12 @@ The loop, per period (1000 us): ``core.tick(now)`` -> report its duration to the
 less than ``gc_reserve`` bytes are free (so a collection never lands inside a tick: the
 tick allocates boxed floats; the reserve adapts to at least three times the largest
 allocation of a tick seen) -> busy-wait for the next deadline. A tick that overruns its
-period moves the deadline instead of bursting to catch up (``Loop.overruns``).
+period moves the deadline instead of bursting to catch up (``Loop.overruns``). A board
+with a ``pace()`` method waits for its own slots instead (``linux_python_can``: sleep,
+then yield, lateness recorded), called before each tick.
+
+Boards are found by name in ``BOARDS`` (``open_board(name, **options)``), imported on
+first use.
 
 A KeyboardInterrupt (the Teensy USB host raises it on ``pupper flash``'s escape sequence)
 ends ``run`` after zero current has been sent on every bus.
@@ -42,13 +47,33 @@ def _zero():
     return 0
 
 
+# board name -> module in firmware_py.boards with open_board(**options)
+BOARDS = {
+    "micropython-teensy41": "micropython_teensy41",
+    "circuitpython-teensy41": "circuitpython_teensy41",
+    "linux-python-can": "linux_python_can",
+}
+
+
+def board_module(name):
+    """The backend module of board ``name`` (a key of ``BOARDS``), imported now."""
+    mod = BOARDS.get(name)
+    if mod is None:
+        raise ValueError("board %r: known boards are %s" % (name, ", ".join(sorted(BOARDS))))
+    package = __import__("firmware_py.boards." + mod)
+    return getattr(package.boards, mod)
+
+
+def open_board(name, **options):
+    """Board ``name`` opened with ``options`` (its module's ``open_board``)."""
+    return board_module(name).open_board(**options)
+
+
 def default_board(**options):
     """The board backend of the running interpreter, opened with ``options``."""
     if sys.implementation.name == "circuitpython":
-        from firmware_py.boards import circuitpython_teensy41 as backend
-    else:
-        from firmware_py.boards import micropython_teensy41 as backend
-    return backend.open_board(**options)
+        return open_board("circuitpython-teensy41", **options)
+    return open_board("micropython-teensy41", **options)
 
 
 class Loop:
@@ -80,9 +105,15 @@ class Loop:
         except (AttributeError, ValueError, TypeError):
             pass
         gc.collect()
+        freeze = getattr(gc, "freeze", None)     # CPython: what exists now is never scanned
+        if freeze is not None:
+            freeze()
+        pace = getattr(self.board, "pace", None)
         deadline = now()
         n = 0
         while max_ticks is None or n < max_ticks:
+            if pace is not None:
+                pace()
             a0 = mem_alloc()
             t0 = now()
             core.tick(t0)
@@ -97,6 +128,8 @@ class Loop:
             if mem_free() < self.gc_reserve:
                 gc.collect()
                 self.collections += 1
+            if pace is not None:
+                continue
             deadline = (deadline + period) & _MASK
             if ticks_diff(now(), deadline) > period:
                 deadline = now()

@@ -95,18 +95,24 @@ def run(args):
 
 
 class ServeReporter:
-    """What ``pupper sim serve`` says on ``stream`` (stderr) about the real-time runner:
-    the scheduling priority it got, a warning (at most every ``interval_s``) whenever
-    ticks were missed, i.e. simulated time fell behind wall time, and a final summary."""
+    """What ``pupper sim serve`` (and ``pupper firmware run``) says on ``stream`` (stderr)
+    about a real-time loop: the scheduling priority it got, a warning (at most every
+    ``interval_s``) whenever ticks were missed (for the emulator: simulated time fell
+    behind wall time), and a final summary. The loop is an object with ``priority`` and
+    ``realtime_stats()`` (the emulator, or ``linux_python_can.LinuxBoard``; a cheap
+    ``lag_stats()`` is used for the warnings when it has one). ``name`` starts each line;
+    ``lag_report(stats, previous_missed)`` words the warning (default: the emulator's)."""
 
-    def __init__(self, stream, interval_s=1.0):
+    def __init__(self, stream, interval_s=1.0, name="pupper sim", lag_report=None):
         self.stream = stream
         self.interval_s = interval_s
+        self.name = name
+        self._lag_report = lag_report
         self.reported_missed = 0
         self.last_report_s = None
 
     def _say(self, text):
-        self.stream.write("pupper sim: %s\n" % text)
+        self.stream.write("%s: %s\n" % (self.name, text))
         self.stream.flush()
 
     def started(self, emu):
@@ -117,8 +123,10 @@ class ServeReporter:
         """Warn if ticks were missed since the last warning (rate-limited)."""
         if self.last_report_s is not None and now_s - self.last_report_s < self.interval_s:
             return
-        rt = emu.realtime_stats()
-        line = extensions.load("lag_report")(rt, self.reported_missed)
+        stats = getattr(emu, "lag_stats", None)
+        rt = stats() if stats is not None else emu.realtime_stats()
+        report = self._lag_report or extensions.load("lag_report")
+        line = report(rt, self.reported_missed)
         if line is not None:
             self._say("WARNING: " + line)
             self.reported_missed = rt["missed_ticks"]
@@ -127,11 +135,17 @@ class ServeReporter:
     def finished(self, rt):
         if not rt["ticks"]:
             return
-        self._say("%d ticks, lateness median %.0f us, p99 %.0f us, max %.0f us, missed %d, "
-                  "behind wall time %.1f ms, %d frame(s) to the host dropped (read too "
-                  "slowly)" % (rt["ticks"], rt["median_us"], rt["p99_us"], rt["max_us"],
-                               rt["missed_ticks"], rt.get("behind_ms") or 0.0,
-                               rt.get("frames_to_host_dropped") or 0))
+        behind = rt.get("behind_ms")
+        period = ""
+        if rt.get("period_median_us") is not None:
+            period = "period median %.0f us, p99 %.0f us, max %.0f us, " % (
+                rt["period_median_us"], rt["period_p99_us"], rt["period_max_us"])
+        self._say("%d ticks, lateness median %.0f us, p99 %.0f us, max %.0f us, %smissed %d, "
+                  "%s%d frame(s) to the host dropped (read too slowly)"
+                  % (rt["ticks"], rt["median_us"], rt["p99_us"], rt["max_us"], period,
+                     rt["missed_ticks"],
+                     "" if behind is None else "behind wall time %.1f ms, " % behind,
+                     rt.get("frames_to_host_dropped") or 0))
 
 
 # ---- serve ------------------------------------------------------------------------------

@@ -1,0 +1,408 @@
+# pupper-targets: cpython
+"""Board backend: the firmware core as a Linux process, its CAN buses on python-can.
+
+``pupper firmware run --can IFACE:CHANNEL[,CHANNEL]`` opens this board and runs
+``firmware_py.main.Loop`` on it: the same core as on the Teensy, at 1 kHz under CPython,
+for a Pupper built around a Raspberry Pi with a CAN HAT (SocketCAN ``can0``/``can1``) or a
+USB-CAN adapter (slcan, gs_usb, pcan, kvaser, ...), or against the emulator's buses. This
+is the only firmware module that imports python-can (``can``).
+
+- CAN: one ``can.Bus(interface=IFACE, channel=CHANNEL, bitrate=...)`` per channel; bus 0
+  (front legs, ESC ids 1..6) is the first channel, bus 1 (rear legs) the second. With one
+  channel only bus 0 exists (the rear joints then have no feedback and ARM is refused
+  naming one). Non-standard frames (extended ids, remote, error frames) are counted and
+  skipped. python-can's ``slcan`` interface reads its serial port one byte per system
+  call, about 460 us per frame here, a sixth of what two C610 buses send; the board opens
+  it as ``BulkReadSlcanBus``, python-can's slcan with only that read done in bulk.
+- Host link: a pty (raw, mode 0600; ``host.path``, printed as ``serial: PATH``), frames the
+  reader has no room for dropped whole (``WholeFrameWriter``), ``connected()`` from inotify
+  (``_linux.PtyClientWatch``): the SDK opens it like ``/dev/ttyACM0``.
+- Clock and pacing: ``now_us()`` is ``time.monotonic_ns`` in microseconds wrapping at 2^30
+  (as ``time.ticks_us``); ``pace()`` waits for the next 1 ms slot (``_linux.SlotPacer``:
+  sleep, then yield; lateness, periods and missed ticks recorded), which ``main.Loop``
+  calls instead of its busy-wait.
+- IMU: none (``imu="none"``); the attitude estimate then stays level and TELEMETRY says
+  no IMU sample came.
+- Config store: a file (``_teensy41_common.FileStore``), default
+  ``$XDG_CONFIG_HOME/pupper/firmware-config.bin``.
+- ``can_log``: every frame received and sent, written by python-can's ``can.Logger``
+  (format by extension: .asc, .blf, .csv, .log, .trc, ...) from a background thread, so
+  the tick only appends to a queue.
+"""
+import collections
+import errno
+import os
+import stat
+import threading
+import time
+import tty
+
+import can
+
+from firmware_py import robot
+from firmware_py.boards import _linux
+from firmware_py.boards._teensy41_common import TICKS_MASK, Board, BoardError, FileStore
+from firmware_py.boards._whole_frames import WholeFrameWriter
+
+PERIOD_S = 1e-3
+DEFAULT_BITRATE = 1000000
+IMU_KINDS = ("none",)
+MAX_CAN_LOG_BACKLOG = 1 << 20     # frames waiting for the log writer before new ones drop
+
+
+def default_store_path():
+    """``$XDG_CONFIG_HOME/pupper/firmware-config.bin`` (``~/.config`` by default)."""
+    base = os.environ.get("XDG_CONFIG_HOME") or os.path.join(os.path.expanduser("~"),
+                                                             ".config")
+    return os.path.join(base, "pupper", "firmware-config.bin")
+
+
+def parse_can_spec(spec):
+    """``"IFACE:CHANNEL[,CHANNEL]"`` -> (interface, [channels]); BoardError naming the bad
+    part otherwise. The interface is any python-can interface name."""
+    if not isinstance(spec, str) or ":" not in spec:
+        raise BoardError("--can %r: expected IFACE:CHANNEL[,CHANNEL] (e.g. socketcan:can0,can1 "
+                         "or slcan:/dev/ttyACM0,/dev/ttyACM1)" % (spec,))
+    interface, _, rest = spec.partition(":")
+    channels = [c.strip() for c in rest.split(",")]
+    if not interface:
+        raise BoardError("--can %r: the interface before ':' is empty" % (spec,))
+    if not channels or any(not c for c in channels):
+        raise BoardError("--can %r: empty channel name in %r" % (spec, rest))
+    if len(channels) > robot.NUM_BUSES:
+        raise BoardError("--can %r: %d channels, the robot has %d buses (front legs, rear "
+                         "legs)" % (spec, len(channels), robot.NUM_BUSES))
+    if interface not in can.interfaces.VALID_INTERFACES:
+        raise BoardError("--can %r: unknown python-can interface %r (known: %s)"
+                         % (spec, interface, ", ".join(sorted(can.interfaces.VALID_INTERFACES))))
+    return interface, channels
+
+
+def _slcan_bulk_class():
+    """python-can's slcan bus with its serial read done in bulk (see the module doc)."""
+    from can.interfaces.slcan import slcanBus
+
+    class BulkReadSlcanBus(slcanBus):
+        """``slcanBus`` whose ``_read`` (the next reply or frame, up to its ``\\r`` or
+        BEL) takes everything the port holds in one read instead of one byte per call;
+        parsing, commands and sending stay python-can's."""
+
+        def _read(self, timeout):
+            buf = self._buffer
+            port = self.serialPortOrig
+            deadline = None
+            while True:
+                end = _message_end(buf)
+                if end >= 0:
+                    text = buf[:end + 1].decode()
+                    del buf[:end + 1]
+                    return text
+                waiting = port.in_waiting
+                if waiting:
+                    buf.extend(port.read(waiting))
+                    continue
+                if deadline is None:
+                    deadline = time.monotonic() + (timeout or 0.0)
+                if timeout is not None and time.monotonic() >= deadline:
+                    return None
+                got = port.read(1)          # waits up to the port's own timeout
+                if got:
+                    buf.extend(got)
+    return BulkReadSlcanBus
+
+
+def _message_end(buf):
+    """Index of the first ``\\r`` (OK) or BEL (error) in ``buf``, or -1."""
+    cr = buf.find(b"\r")
+    bel = buf.find(b"\x07")
+    if bel >= 0 and (cr < 0 or bel < cr):
+        return bel
+    return cr
+
+
+def open_can_bus(interface, channel, bitrate=DEFAULT_BITRATE, options=None):
+    """One python-can bus (BoardError naming interface and channel if it will not open)."""
+    kwargs = dict(options or {})
+    if bitrate is not None:
+        kwargs["bitrate"] = bitrate
+    try:
+        if interface == "slcan":
+            kwargs.setdefault("timeout", 0)        # non-blocking reads of the serial port
+            return _slcan_bulk_class()(channel=channel, **kwargs)
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, OSError, ValueError, TypeError, ImportError) as e:
+        raise BoardError("cannot open CAN %s:%s: %s" % (interface, channel, e))
+
+
+class CanLog:
+    """Bus traffic to ``path`` with python-can's ``can.Logger`` (format by extension),
+    written by a background thread: ``add(msg)`` only appends to a queue."""
+
+    def __init__(self, path, flush_period_s=0.05):
+        try:
+            self.writer = can.Logger(path)
+        except (ValueError, OSError) as e:
+            raise BoardError("--can-log %r: %s" % (path, e))
+        self.path = path
+        self.frames = 0
+        self.dropped = 0
+        self._pending = collections.deque()
+        self._stop = threading.Event()
+        self._period = flush_period_s
+        self._thread = threading.Thread(target=self._run, name="pupper-can-log", daemon=True)
+        self._thread.start()
+
+    def add(self, msg):
+        if len(self._pending) >= MAX_CAN_LOG_BACKLOG:
+            self.dropped += 1
+            return
+        self._pending.append(msg)
+
+    def _drain(self):
+        pending = self._pending
+        write = self.writer.on_message_received
+        while pending:
+            write(pending.popleft())
+            self.frames += 1
+
+    def _run(self):
+        while not self._stop.wait(self._period):
+            self._drain()
+
+    def close(self):
+        """Write what is queued and close the file."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self._drain()
+        self.writer.stop()
+
+
+class PythonCanBus:
+    """The core's CAN interface on one python-can bus (``index``: 0 front, 1 rear).
+
+    ``send`` fills one reused ``can.Message`` (python-can's interfaces encode or copy the
+    message before ``send`` returns) and returns False when the interface refuses it
+    (``can.CanError``: transmit buffer full, bus-off, adapter gone; counted in
+    ``tx_errors``). ``recv``/``recv_many`` never block; frames the core cannot use
+    (extended ids, remote and error frames) are counted in ``ignored`` and skipped."""
+
+    def __init__(self, bus, index, log=None):
+        self.bus = bus
+        self.index = index
+        self.log = log
+        self._msg = can.Message(arbitration_id=0, is_extended_id=False, dlc=8,
+                                data=bytes(8), channel=index)
+        self.tx_frames = 0
+        self.tx_errors = 0
+        self.rx_frames = 0
+        self.ignored = 0
+
+    def send(self, can_id, data):
+        m = self._msg
+        m.arbitration_id = can_id
+        m.data = bytes(data)
+        m.dlc = len(m.data)
+        m.timestamp = time.time()
+        try:
+            self.bus.send(m, timeout=0)
+        except can.CanError:
+            self.tx_errors += 1
+            return False
+        self.tx_frames += 1
+        if self.log is not None:
+            self.log.add(can.Message(timestamp=m.timestamp, arbitration_id=can_id,
+                                     is_extended_id=False, is_rx=False, dlc=m.dlc,
+                                     data=m.data, channel=self.index))
+        return True
+
+    def recv(self):
+        recv = self.bus.recv
+        while True:
+            msg = recv(timeout=0)
+            if msg is None:
+                return None
+            if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+                self.ignored += 1
+                continue
+            self.rx_frames += 1
+            if self.log is not None:
+                msg.channel = self.index
+                self.log.add(msg)
+            return (msg.arbitration_id, bytes(msg.data))
+
+    def recv_many(self, limit):
+        out = []
+        recv = self.recv
+        while len(out) < limit:
+            frame = recv()
+            if frame is None:
+                break
+            out.append(frame)
+        return out
+
+    def stats(self):
+        return {"tx_frames": self.tx_frames, "tx_errors": self.tx_errors,
+                "rx_frames": self.rx_frames, "ignored": self.ignored}
+
+    def close(self):
+        try:
+            self.bus.shutdown()
+        except Exception:
+            pass
+
+
+class PtyHost:
+    """The host byte stream on a new pty: the core owns the master, a client (the SDK)
+    opens ``path``. The slave is raw, mode 0600, and stays open here, so clients can come
+    and go; output the pty cannot take is dropped a whole frame at a time
+    (``frames_dropped``); ``connected()`` follows clients through inotify (None where it
+    cannot)."""
+
+    def __init__(self, pending_limit=4096):
+        self._master, self._slave = os.openpty()
+        try:
+            tty.setraw(self._slave)
+            self.path = os.ttyname(self._slave)
+            os.chmod(self.path, stat.S_IRUSR | stat.S_IWUSR)
+            os.set_blocking(self._master, False)
+        except Exception:
+            self.close()
+            raise
+        self._writer = WholeFrameWriter(self._sink, pending_limit)
+        self.watch = _linux.PtyClientWatch(self.path)
+        self.connected = self.watch.connected if self.watch.available else None
+        self.bytes_in = 0
+        self.bytes_out = 0
+
+    def _sink(self, data):
+        try:
+            return os.write(self._master, data)
+        except (BlockingIOError, InterruptedError):
+            return 0
+        except OSError as e:
+            if e.errno in (errno.EAGAIN, errno.EIO):
+                return 0
+            raise
+
+    @property
+    def frames_dropped(self):
+        return self._writer.frames_dropped
+
+    def read(self):
+        if self._master is None:
+            return None
+        self._writer.flush()
+        try:
+            data = os.read(self._master, 4096)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as e:
+            if e.errno in (errno.EAGAIN, errno.EIO):
+                return None
+            raise
+        self.bytes_in += len(data)
+        return data or None
+
+    def write(self, data):
+        if self._master is None or not data:
+            return
+        self.bytes_out += len(data)
+        self._writer.write(data)
+
+    def close(self):
+        if getattr(self, "watch", None) is not None:
+            self.watch.close()
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None
+
+
+def lag_report(stats, previous_missed=0):
+    """``_linux.lag_report`` worded for this loop (the firmware, on the wall clock)."""
+    return _linux.lag_report(stats, previous_missed, who="the firmware")
+
+
+def _now_us():
+    return (time.monotonic_ns() // 1000) & TICKS_MASK
+
+
+class LinuxBoard(Board):
+    """``Board`` (buses, host, imu, store, name, now_us) plus ``pace()`` for
+    ``main.Loop``, ``realtime_stats()`` / ``lag_stats()``, ``priority`` (what
+    ``raise_priority`` got, once asked) and ``close()``."""
+
+    def __init__(self, buses, host, store, name, log=None, pacer=None):
+        Board.__init__(self, buses, host, None, store, name, _now_us)
+        self.log = log
+        self.pacer = pacer if pacer is not None else _linux.SlotPacer(PERIOD_S)
+        self.pace = self.pacer.wait
+        self.priority = None
+
+    def raise_priority(self):
+        """Ask for SCHED_FIFO (else a lower nice value) for the calling thread."""
+        self.priority = _linux.raise_priority([0])
+        return self.priority
+
+    def lag_stats(self):
+        """Ticks and missed ticks only (cheap: for a warning while running)."""
+        return {"ticks": self.pacer.lateness.count, "missed_ticks": self.pacer.missed}
+
+    def realtime_stats(self):
+        """Tick lateness and period (median, p99, max in us), missed ticks, priority, CAN
+        and host link counters."""
+        p = self.pacer
+        d = p.lateness.summary()
+        period = p.periods.summary()
+        d["period_median_us"] = period["median_us"]
+        d["period_p99_us"] = period["p99_us"]
+        d["period_max_us"] = period["max_us"]
+        d["missed_ticks"] = p.missed
+        d["priority"] = self.priority
+        d["frames_to_host_dropped"] = self.host.frames_dropped
+        d["can"] = [b.stats() for b in self.buses]
+        if self.log is not None:
+            d["can_log_frames"] = self.log.frames + len(self.log._pending)
+        return d
+
+    def close(self):
+        for bus in self.buses:
+            bus.close()
+        self.host.close()
+        if self.log is not None:
+            self.log.close()
+
+
+def open_board(can_spec, bitrate=DEFAULT_BITRATE, imu="none", store_path=None, can_log=None,
+               can_options=None):
+    """Open the buses of ``can_spec`` (``"IFACE:CHANNEL[,CHANNEL]"``), a pty host link,
+    the config store file and the optional CAN log; BoardError naming what failed."""
+    interface, channels = parse_can_spec(can_spec)
+    if imu not in IMU_KINDS:
+        raise BoardError("--imu %r: supported here: %s" % (imu, ", ".join(IMU_KINDS)))
+    if bitrate is not None and (not isinstance(bitrate, int) or bitrate <= 0):
+        raise BoardError("--bitrate %r: expected a positive integer (bit/s)" % (bitrate,))
+    path = store_path or default_store_path()
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as e:
+        raise BoardError("config store %r: %s" % (path, e))
+    log = CanLog(can_log) if can_log else None
+    buses = []
+    host = None
+    try:
+        for k, ch in enumerate(channels):
+            buses.append(PythonCanBus(open_can_bus(interface, ch, bitrate, can_options), k, log))
+        host = PtyHost()
+    except BaseException:
+        for b in buses:
+            b.close()
+        if log is not None:
+            log.close()
+        raise
+    name = ("linux-" + interface)[:16]
+    return LinuxBoard(buses, host, FileStore(path), name, log)
