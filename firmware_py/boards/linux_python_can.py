@@ -33,6 +33,7 @@ import collections
 import errno
 import os
 import stat
+import sys
 import threading
 import time
 import tty
@@ -45,6 +46,7 @@ from firmware_py.boards._teensy41_common import TICKS_MASK, Board, BoardError, F
 from firmware_py.boards._whole_frames import WholeFrameWriter
 
 PERIOD_S = 1e-3
+GIL_SWITCH_S = 200e-6          # see LinuxBoard.raise_priority
 DEFAULT_BITRATE = 1000000
 IMU_KINDS = ("none",)
 MAX_CAN_LOG_BACKLOG = 1 << 20     # frames waiting for the log writer before new ones drop
@@ -136,7 +138,8 @@ def open_can_bus(interface, channel, bitrate=DEFAULT_BITRATE, options=None):
 
 class CanLog:
     """Bus traffic to ``path`` with python-can's ``can.Logger`` (format by extension),
-    written by a background thread: ``add(msg)`` only appends to a queue."""
+    written by a background thread: ``add(msg)`` only appends to a queue. The thread
+    yields the GIL every 16 frames (python-can's writers take ~10-20 us per frame)."""
 
     def __init__(self, path, flush_period_s=0.05):
         try:
@@ -161,9 +164,13 @@ class CanLog:
     def _drain(self):
         pending = self._pending
         write = self.writer.on_message_received
+        n = 0
         while pending:
             write(pending.popleft())
             self.frames += 1
+            n += 1
+            if n % 16 == 0:
+                time.sleep(0)    # let the 1 kHz thread have the GIL (formatting is slow)
 
     def _run(self):
         while not self._stop.wait(self._period):
@@ -343,8 +350,12 @@ class LinuxBoard(Board):
         self.priority = None
 
     def raise_priority(self):
-        """Ask for SCHED_FIFO (else a lower nice value) for the calling thread."""
+        """Ask for SCHED_FIFO (else a lower nice value) for the calling thread, and shorten
+        the interpreter's GIL switch interval to ``GIL_SWITCH_S`` (process-wide), so that
+        another thread of this process (the CAN log writer, python-can's receive threads,
+        an SDK client in the same process) holds up a tick by at most that, not 5 ms."""
         self.priority = _linux.raise_priority([0])
+        sys.setswitchinterval(GIL_SWITCH_S)
         return self.priority
 
     def lag_stats(self):
