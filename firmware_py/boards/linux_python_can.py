@@ -86,8 +86,18 @@ def _slcan_bulk_class():
 
     class BulkReadSlcanBus(slcanBus):
         """``slcanBus`` whose ``_read`` (the next reply or frame, up to its ``\\r`` or
-        BEL) takes everything the port holds in one read instead of one byte per call;
-        parsing, commands and sending stay python-can's."""
+        BEL) takes everything the port holds in one read instead of one byte per call,
+        and whose receive goes on past a reply that is not a frame (the adapter's ``z``
+        acknowledging each transmitted frame) while whole lines wait, instead of
+        answering "nothing" with frames still buffered; parsing, commands and sending
+        stay python-can's."""
+
+        def _recv_internal(self, timeout):
+            while True:
+                msg, filtered = slcanBus._recv_internal(self, timeout)
+                if msg is not None or _message_end(self._buffer) < 0:
+                    return msg, filtered
+                timeout = 0
 
         def _read(self, timeout):
             buf = self._buffer

@@ -87,6 +87,11 @@ def add_arguments(parser):
                             "mode: one CRC error per hit frame)")
     serve.add_argument("--can-drop-rate", type=float, default=0.0, metavar="P",
                        help="drop CAN frames with probability P")
+    serve.add_argument("--faults-stdin", action="store_true",
+                       help="read fault commands on stdin while serving, one per line: "
+                            "stop_feedback JOINT, stick_encoder JOINT, can_drop_rate P, "
+                            "clear (each answered on stderr); for a test or a HIL rig to "
+                            "inject faults into a running emulator")
     serve.add_argument("--status-every", type=float, default=0.0, metavar="S",
                        help="print mode and lateness to stderr every S seconds (0: never)")
     serve.add_argument("--priority", choices=("auto", "normal"), default="auto",
@@ -175,6 +180,61 @@ class ServeReporter:
 
 # ---- serve ------------------------------------------------------------------------------
 
+class FaultCommands:
+    """``pupper sim serve --faults-stdin``: fault commands read from ``stream`` (stdin)
+    without blocking, one per line, applied through ``emu.faults``; each is answered on
+    ``out`` (``pupper sim: fault: ...`` or ``pupper sim: fault refused: ...``)."""
+
+    COMMANDS = {"stop_feedback": ("stop_feedback", int), "stick_encoder": ("stick_encoder", int),
+                "can_drop_rate": ("set_can_drop_rate", float), "clear": ("clear", None)}
+
+    def __init__(self, emu, stream, out):
+        import os
+        self.emu = emu
+        self.fd = stream.fileno()
+        os.set_blocking(self.fd, False)
+        self.out = out
+        self._line = b""
+        self.applied = 0
+
+    def poll(self):
+        import os
+        try:
+            chunk = os.read(self.fd, 4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        if not chunk:
+            return
+        self._line += chunk
+        while b"\n" in self._line:
+            raw, self._line = self._line.split(b"\n", 1)
+            self.apply(raw.decode(errors="replace").strip())
+
+    def apply(self, text):
+        words = text.split()
+        if not words:
+            return
+        name = words[0]
+        spec = self.COMMANDS.get(name)
+        try:
+            if spec is None:
+                raise ValueError("unknown command %r (known: %s)" % (
+                    name, ", ".join(sorted(self.COMMANDS))))
+            method, kind = spec
+            args = []
+            if kind is not None:
+                if len(words) != 2:
+                    raise ValueError("%s takes one value, got %r" % (name, text))
+                args.append(kind(words[1]))
+            getattr(self.emu.faults, method)(*args)
+        except Exception as e:   # a bad line is refused, the emulator goes on
+            self.out.write("pupper sim: fault refused: %s: %s\n" % (text, e))
+        else:
+            self.applied += 1
+            self.out.write("pupper sim: fault: %s\n" % text)
+        self.out.flush()
+
+
 def _run_serve(args):
     import signal
     import threading
@@ -225,6 +285,7 @@ def _run_serve(args):
     for sig in (signal.SIGINT, signal.SIGTERM):
         old[sig] = signal.signal(sig, on_signal)
     reporter = ServeReporter(sys.stderr)
+    faults_in = FaultCommands(emu, sys.stdin, sys.stderr) if args.faults_stdin else None
     try:
         emu.start(priority=args.priority == "auto")
         sys.stdout.write("serial: %s\n" % (emu.serial_path or "none"))
@@ -246,6 +307,8 @@ def _run_serve(args):
                 sys.stderr.write("pupper sim: emulator stopped: %r\n" % (emu.error,))
                 return 1
             reporter.poll(emu, time.monotonic())
+            if faults_in is not None:
+                faults_in.poll()
             if args.status_every > 0 and time.monotonic() - last >= args.status_every:
                 last = time.monotonic()
                 rt = emu.realtime_stats()

@@ -1,0 +1,272 @@
+"""End to end over real protocols, three processes and the test: ``pupper sim serve --can
+slcan`` (the 12 emulated C610s, each bus as SLCAN ptys), ``pupper firmware run --can
+slcan:<can0>,<can1>`` (the firmware core as a Linux process, python-can's slcan interface
+on the first port of each bus), python-can's slcan interface and cantools on the second
+port of each bus (``tests/_can_sniffer.py``, decoding every frame with the DBC), and the
+SDK over the firmware's pty.
+
+The emulated robot's joint angles are read off the wire: the sniffer keeps the rotor angle
+of every C610 feedback frame it decodes during the hold, and the test turns the target
+pose into the rotor angle each motor must report there (``theta = sign * (q + mount)``,
+``count = theta * 36 * 8192 / (2 pi) mod 8192``; the mount offsets are the emulator's for
+the seed, which the firmware's config store also gets, as ``pupper calibrate`` would find
+them), so the check does not go through the firmware. Fault injection reaches the running
+emulator through ``--faults-stdin``.
+"""
+import json
+import math
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from firmware_py import robot as desc
+from host_sdk import CommandRejected, JointPDCommand, Pupper
+from protocol import schema
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _sim_runner_util import Commander, wait_until  # noqa: E402
+
+pytest.importorskip("cantools")
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SEED = 3
+COUNTS_PER_OUTPUT_RAD = 36 * 8192 / (2 * math.pi)
+TOLERANCE_RAD = 0.02
+FEEDBACK_LOST_CODE = [n for n, _ in schema.STATUS_BITS].index("FEEDBACK_LOST")
+# the pose held: joints a little off where the suspended legs hang, inside the limits
+TARGET = [0.1, 0.6, -1.2, -0.1, 0.6, -1.2, 0.1, 0.6, -1.2, -0.1, 0.6, -1.2]
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _spawn(argv, stdin=None):
+    return subprocess.Popen(argv, env=_env(), stdin=stdin, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, bufsize=1)
+
+
+def _pupper(*args, stdin=None):
+    return _spawn([sys.executable, "-m", "host_sdk.cli"] + list(args), stdin=stdin)
+
+
+def _lines(proc):
+    """A queue of ``proc``'s stdout lines, filled by a thread (None at EOF)."""
+    q = queue.Queue()
+
+    def pump():
+        for line in proc.stdout:
+            q.put(line)
+        q.put(None)
+    threading.Thread(target=pump, daemon=True).start()
+    return q
+
+
+def _readline(proc, timeout_s=60.0):
+    if not hasattr(proc, "lines"):
+        proc.lines = _lines(proc)
+    try:
+        line = proc.lines.get(timeout=timeout_s)
+    except queue.Empty:
+        raise AssertionError("no line from %r within %.0f s" % (proc.args, timeout_s))
+    if line is None:
+        raise AssertionError("%r ended: %s" % (proc.args, proc.stderr.read()[-3000:]))
+    return line
+
+
+def _stop(proc, sig=signal.SIGTERM, timeout_s=30.0):
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return out, err
+
+
+def mount_offsets(seed):
+    """The emulated plant's mount offsets for ``seed`` (what homing would find)."""
+    from sim_hil.plant import Plant
+    with Plant(scene="flat", seed=seed, initial="suspended") as plant:
+        return list(plant.mount_offsets)
+
+
+class Wire:
+    """The three processes (see the module docstring)."""
+
+    def __init__(self, tmp_path):
+        self.procs = {}
+        self.sim = self.procs["sim"] = _pupper(
+            "sim", "serve", "--can", "slcan", "--initial", "suspended", "--seed", str(SEED),
+            "--faults-stdin", stdin=subprocess.PIPE)
+        first = _readline(self.sim)
+        assert first.strip() == "serial: none", first
+        self.ports = []
+        for b in (0, 1):
+            line = _readline(self.sim).split()
+            assert line[0] == "can%d:" % b and len(line) == 3, line    # two ports per bus
+            self.ports.append(line[1:])
+        self.offsets = mount_offsets(SEED)
+        from sim_hil.board import config_bytes
+        store = os.path.join(str(tmp_path), "firmware-config.bin")
+        with open(store, "wb") as f:
+            f.write(config_bytes(self.offsets))
+        self.sniffer = self.procs["sniffer"] = _spawn(
+            [sys.executable, os.path.join(ROOT, "tests", "_can_sniffer.py"),
+             self.ports[0][1], self.ports[1][1]], stdin=subprocess.PIPE)
+        assert "ready" in json.loads(_readline(self.sniffer))
+        self.firmware = self.procs["firmware"] = _pupper(
+            "firmware", "run", "--can", "slcan:%s,%s" % (self.ports[0][0], self.ports[1][0]),
+            "--can-option", "sleep_after_open=0", "--store", store)
+        line = _readline(self.firmware)
+        assert line.startswith("serial: /dev/pts/"), line
+        self.serial = line.split(": ", 1)[1].strip()
+        self.stderr = {}
+
+    def sniff(self, command):
+        self.sniffer.stdin.write(command + "\n")
+        self.sniffer.stdin.flush()
+
+    def sniffer_report(self):
+        self.sniff("report")
+        report = json.loads(_readline(self.sniffer))
+        self.stderr["sniffer"] = _stop(self.sniffer)[1]
+        return report
+
+    def inject(self, command):
+        self.sim.stdin.write(command + "\n")
+        self.sim.stdin.flush()
+
+    def close(self):
+        for name in ("firmware", "sniffer", "sim"):
+            proc = self.procs[name]
+            if name not in self.stderr:
+                self.stderr[name] = _stop(proc)[1]
+
+
+@pytest.fixture
+def wire(tmp_path):
+    w = Wire(tmp_path)
+    yield w
+    w.close()
+    sys.stderr.write("".join("--- %s stderr ---\n%s" % (k, v[-3000:])
+                             for k, v in w.stderr.items()))
+
+
+def rotor_error_rad(count, joint, q_target, offsets):
+    """Output-side angle between the rotor count a motor reported and the count it reports
+    at ``q_target`` (shortest way round the rotor turn)."""
+    sign = desc.DIRECTION_SIGNS[joint]
+    expected = (sign * (q_target + offsets[joint]) * COUNTS_PER_OUTPUT_RAD) % 8192
+    d = (count - expected + 4096) % 8192 - 4096
+    return d / COUNTS_PER_OUTPUT_RAD
+
+
+def test_rotor_error_golden():
+    offsets = [0.0] * 12
+    # joint 2 (sign +1): q = 0.01 rad -> 0.01 * 36 * 8192 / 2pi = 469.4 counts
+    assert abs(rotor_error_rad(469.4, 2, 0.01, offsets)) < 1e-5
+    assert abs(rotor_error_rad(469.4 + 100, 2, 0.01, offsets) - 100 / 46937.2) < 1e-4
+    # wrapping: q = 0.2 rad is 9387.4 counts, i.e. 1195.4 in the second rotor turn
+    assert abs(rotor_error_rad(1195.4, 2, 0.2, offsets)) < 1e-5
+    # joint 0 (sign -1)
+    assert desc.DIRECTION_SIGNS[0] == -1
+    assert abs(rotor_error_rad((-469.4) % 8192, 0, 0.01, offsets)) < 1e-5
+
+
+def _hold(robot, target, seconds, kp=10.0, kd=0.3, ramp_s=0.5):
+    q0 = list(robot.telemetry(wait=True).q)
+    n = int(ramp_s / 0.01)
+    for k in range(1, n + 1):
+        s = k / n
+        robot.send(JointPDCommand(q_ref=[a + (b - a) * s for a, b in zip(q0, target)],
+                                  kp=kp, kd=kd))
+        time.sleep(0.01)
+    return Commander(robot, JointPDCommand(q_ref=target, kp=kp, kd=kd))
+
+
+def test_sdk_holds_a_pose_through_firmware_run_on_the_slcan_wire(wire):
+    tele_q = []
+    with Pupper.connect(wire.serial, timeout=5.0, handle_signals=False) as robot:
+        assert robot.info.board == "linux-slcan"
+        assert robot.info.schema_hash == schema.schema_hash()
+        robot.arm()
+        cmd = _hold(robot, TARGET, 2.0)
+        try:
+            time.sleep(0.7)                               # settle
+            wire.sniff("mark hold")
+            end = time.monotonic() + 2.0                  # the 2 s hold
+            while time.monotonic() < end:
+                t = robot.telemetry(wait=True)
+                tele_q.append((t.mode_name, t.armed, list(t.q), list(t.faults)))
+                time.sleep(0.05)
+            wire.sniff("end")
+        finally:
+            cmd.stop()
+        assert cmd.error is None
+        robot.disarm()
+        assert wait_until(lambda: not robot.telemetry().armed
+                          and robot.telemetry().mode_name in ("DAMPING", "IDLE"))
+    report = wire.sniffer_report()
+    # the firmware's own view: armed, JOINT_PD, no fault, joints on target
+    assert len(tele_q) >= 20
+    for mode, armed, q, faults in tele_q:
+        assert mode == "JOINT_PD" and armed, (mode, faults)
+        assert not set(faults) - {"LEG_SATURATED"}, faults
+        assert max(abs(a - b) for a, b in zip(q, TARGET)) < TOLERANCE_RAD, q
+    # the wire's view (python-can slcan + cantools in the third process)
+    hold = report["windows"]["hold"]
+    assert report["total"]["undecoded"] == 0
+    for b in (0, 1):
+        for name in ("C610_COMMAND_1_4", "C610_COMMAND_5_8"):
+            assert hold["decoded"].get("%s@%d" % (name, b), 0) > 0, hold["decoded"]
+        for esc in range(1, 7):
+            assert hold["decoded"].get("C610_FEEDBACK_%d@%d" % (esc, b), 0) > 0, hold["decoded"]
+    worst = 0.0
+    for j in range(12):
+        key = "%d,%d" % (desc.joint_bus(j), desc.joint_esc_id(j))
+        counts = hold["rotor_angle"][key]
+        assert counts, key
+        for c in counts:
+            worst = max(worst, abs(rotor_error_rad(c, j, TARGET[j], wire.offsets)))
+    assert worst < TOLERANCE_RAD, worst
+    # the commands on the wire are the firmware's: set-points within the current limit
+    for key, values in hold["setpoints"].items():
+        assert all(abs(v) <= 10000 for v in values.values()), (key, values)
+
+
+def test_stopped_feedback_on_the_wire_latches_feedback_lost_naming_the_joint(wire):
+    with Pupper.connect(wire.serial, timeout=5.0, handle_signals=False) as robot:
+        robot.set_config(damping_timeout_ms=300)
+        robot.arm()
+        cmd = _hold(robot, TARGET, 1.0, ramp_s=0.3)
+        try:
+            assert wait_until(lambda: robot.telemetry().mode_name == "JOINT_PD")
+            wire.inject("stop_feedback 7")
+            assert wait_until(lambda: any(f["fault"] == "FEEDBACK_LOST" for f in robot.faults))
+            lost = [f for f in robot.faults if f["fault"] == "FEEDBACK_LOST"]
+            assert lost[0]["joint"] == 7 and lost[0]["code"] == FEEDBACK_LOST_CODE, lost
+            assert wait_until(lambda: robot.telemetry().mode_name == "IDLE")
+            assert not robot.telemetry().armed
+        finally:
+            cmd.stop()
+        with pytest.raises(CommandRejected, match="7"):
+            robot.arm()
+    wire.sniff("mark after")
+    time.sleep(0.5)
+    wire.sniff("end")
+    report = wire.sniffer_report()
+    after = report["windows"]["after"]["decoded"]
+    # on the wire: joint 7 (bus 1, ESC 2) silent, its neighbours still talking
+    assert desc.joint_bus(7) == 1 and desc.joint_esc_id(7) == 2
+    assert after.get("C610_FEEDBACK_2@1", 0) == 0, after
+    assert after.get("C610_FEEDBACK_1@1", 0) > 0 and after.get("C610_FEEDBACK_2@0", 0) > 0
