@@ -11,7 +11,7 @@ pose into the rotor angle each motor must report there (``theta = sign * (q + mo
 ``count = theta * 36 * 8192 / (2 pi) mod 8192``; the mount offsets are the emulator's for
 the seed, which the firmware's config store also gets, as ``pupper calibrate`` would find
 them), so the check does not go through the firmware. Fault injection reaches the running
-emulator through ``--faults-stdin``.
+emulator as ``sim serve --stop-feedback JOINT@S`` (S seconds after it started).
 """
 import json
 import math
@@ -38,6 +38,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED = 3
 COUNTS_PER_OUTPUT_RAD = 36 * 8192 / (2 * math.pi)
 TOLERANCE_RAD = 0.02
+STOP_FEEDBACK_AT_S = 20.0     # after sim serve started: the hold is on by then
 FEEDBACK_LOST_CODE = [n for n, _ in schema.STATUS_BITS].index("FEEDBACK_LOST")
 # the pose held: joints a little off where the suspended legs hang, inside the limits
 TARGET = [0.1, 0.6, -1.2, -0.1, 0.6, -1.2, 0.1, 0.6, -1.2, -0.1, 0.6, -1.2]
@@ -103,11 +104,12 @@ def mount_offsets(seed):
 class Wire:
     """The three processes (see the module docstring)."""
 
-    def __init__(self, tmp_path):
+    def __init__(self, tmp_path, sim_options=()):
         self.procs = {}
+        self.started = time.monotonic()
         self.sim = self.procs["sim"] = _pupper(
             "sim", "serve", "--can", "slcan", "--initial", "suspended", "--seed", str(SEED),
-            "--faults-stdin", stdin=subprocess.PIPE)
+            *sim_options)
         first = _readline(self.sim)
         assert first.strip() == "serial: none", first
         self.ports = []
@@ -142,10 +144,6 @@ class Wire:
         self.stderr["sniffer"] = _stop(self.sniffer)[1]
         return report
 
-    def inject(self, command):
-        self.sim.stdin.write(command + "\n")
-        self.sim.stdin.flush()
-
     def close(self):
         for name in ("firmware", "sniffer", "sim"):
             proc = self.procs[name]
@@ -154,12 +152,17 @@ class Wire:
 
 
 @pytest.fixture
-def wire(tmp_path):
-    w = Wire(tmp_path)
-    yield w
-    w.close()
-    sys.stderr.write("".join("--- %s stderr ---\n%s" % (k, v[-3000:])
-                             for k, v in w.stderr.items()))
+def make_wire(tmp_path):
+    made = []
+
+    def make(*sim_options):
+        made.append(Wire(tmp_path, sim_options))
+        return made[-1]
+    yield make
+    for w in made:
+        w.close()
+        sys.stderr.write("".join("--- %s stderr ---\n%s" % (k, v[-3000:])
+                                 for k, v in w.stderr.items()))
 
 
 def rotor_error_rad(count, joint, q_target, offsets):
@@ -194,7 +197,8 @@ def _hold(robot, target, seconds, kp=10.0, kd=0.3, ramp_s=0.5):
     return Commander(robot, JointPDCommand(q_ref=target, kp=kp, kd=kd))
 
 
-def test_sdk_holds_a_pose_through_firmware_run_on_the_slcan_wire(wire):
+def test_sdk_holds_a_pose_through_firmware_run_on_the_slcan_wire(make_wire):
+    wire = make_wire()
     tele_q = []
     with Pupper.connect(wire.serial, timeout=5.0, handle_signals=False) as robot:
         assert robot.info.board == "linux-slcan"
@@ -244,15 +248,19 @@ def test_sdk_holds_a_pose_through_firmware_run_on_the_slcan_wire(wire):
         assert all(abs(v) <= 10000 for v in values.values()), (key, values)
 
 
-def test_stopped_feedback_on_the_wire_latches_feedback_lost_naming_the_joint(wire):
+def test_stopped_feedback_on_the_wire_latches_feedback_lost_naming_the_joint(make_wire):
+    wire = make_wire("--stop-feedback", "7@%g" % STOP_FEEDBACK_AT_S)
     with Pupper.connect(wire.serial, timeout=5.0, handle_signals=False) as robot:
         robot.set_config(damping_timeout_ms=300)
         robot.arm()
         cmd = _hold(robot, TARGET, 1.0, ramp_s=0.3)
         try:
             assert wait_until(lambda: robot.telemetry().mode_name == "JOINT_PD")
-            wire.inject("stop_feedback 7")
-            assert wait_until(lambda: any(f["fault"] == "FEEDBACK_LOST" for f in robot.faults))
+            assert time.monotonic() - wire.started < STOP_FEEDBACK_AT_S - 1.0, \
+                "the start took too long: the fault was due before the hold began"
+            assert not [f for f in robot.faults if f["fault"] == "FEEDBACK_LOST"]
+            assert wait_until(lambda: any(f["fault"] == "FEEDBACK_LOST" for f in robot.faults),
+                              STOP_FEEDBACK_AT_S + 20.0)
             lost = [f for f in robot.faults if f["fault"] == "FEEDBACK_LOST"]
             assert lost[0]["joint"] == 7 and lost[0]["code"] == FEEDBACK_LOST_CODE, lost
             assert wait_until(lambda: robot.telemetry().mode_name == "IDLE")

@@ -275,17 +275,20 @@ def test_bulk_read_slcan_parses_what_python_can_parses(tmp_path):
         except BlockingIOError:
             pass
         text = (b"t2018" + b"1FFF0010FC180000" + b"\r"
-                + b"\x07"                           # an error reply in between
+                + b"\r"                            # the adapter's OK for a sent frame
+                + b"\x07"                          # an error reply
                 + b"t1FF4" + b"00010002" + b"\r"
                 + b"T1234567F2" + b"ABCD" + b"\r"  # extended
                 + b"t2068" + b"0000FFFF7FFF8000" + b"\r")
         os.write(master, text)
+        time.sleep(0.1)                              # all of it waits in the pty now
+        # one recv per frame: the replies in between do not read as "nothing there"
         got = []
-        end = time.monotonic() + 5.0
-        while len(got) < 4 and time.monotonic() < end:
+        for _ in range(4):
             m = bus.recv(timeout=0)
-            if m is not None:
-                got.append((m.arbitration_id, bytes(m.data), m.is_extended_id))
+            assert m is not None, got
+            got.append((m.arbitration_id, bytes(m.data), m.is_extended_id))
+        assert bus.recv(timeout=0) is None
         assert got == [(0x201, bytes.fromhex("1FFF0010FC180000"), False),
                        (0x1FF, bytes.fromhex("00010002"), False),
                        (0x1234567F, bytes.fromhex("ABCD"), True),

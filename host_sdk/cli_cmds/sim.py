@@ -66,6 +66,20 @@ def _common(p, scene=True, serve=False):
                             "(default: %(default)s)")
 
 
+def _joint_at_seconds(text):
+    """``JOINT@SECONDS`` -> (joint, seconds), for ``--stop-feedback``."""
+    import argparse
+    joint, sep, seconds = text.partition("@")
+    try:
+        j, t = int(joint), float(seconds)
+    except ValueError:
+        j, t = None, None
+    if not sep or j is None or not 0 <= j <= 11 or not (t >= 0 and math.isfinite(t)):
+        raise argparse.ArgumentTypeError("expected JOINT@SECONDS with JOINT 0..11 and "
+                                         "SECONDS >= 0, got %r" % text)
+    return j, t
+
+
 def add_arguments(parser):
     sub = parser.add_subparsers(dest="sim_command", metavar="SIMCOMMAND")
     sub.required = True
@@ -87,11 +101,10 @@ def add_arguments(parser):
                             "mode: one CRC error per hit frame)")
     serve.add_argument("--can-drop-rate", type=float, default=0.0, metavar="P",
                        help="drop CAN frames with probability P")
-    serve.add_argument("--faults-stdin", action="store_true",
-                       help="read fault commands on stdin while serving, one per line: "
-                            "stop_feedback JOINT, stick_encoder JOINT, can_drop_rate P, "
-                            "clear (each answered on stderr); for a test or a HIL rig to "
-                            "inject faults into a running emulator")
+    serve.add_argument("--stop-feedback", action="append", default=[], metavar="JOINT@S",
+                       type=_joint_at_seconds,
+                       help="fault: joint JOINT's C610 stops sending feedback S seconds "
+                            "after the start (repeatable; e.g. 4@2.5)")
     serve.add_argument("--status-every", type=float, default=0.0, metavar="S",
                        help="print mode and lateness to stderr every S seconds (0: never)")
     serve.add_argument("--priority", choices=("auto", "normal"), default="auto",
@@ -177,63 +190,24 @@ class ServeReporter:
                      "" if behind is None else "behind wall time %.1f ms, " % behind,
                      rt.get("frames_to_host_dropped") or 0))
 
+    def can_summary(self, can_stats):
+        """Per bus, what went over an outside bus: the SLCAN ports' frames (to the tool,
+        dropped because it read too slowly, from the tool) or a python-can bus's."""
+        for s in can_stats:
+            for p in s.get("slcan_ports") or ():
+                self._say("can%d %s: %d frame(s) to the tool, %d dropped (read too slowly), "
+                          "%d from the tool, %d error repl%s" % (
+                              s["bus"], p["path"], p["frames_to_tool"], p["lines_dropped"],
+                              p["frames_from_tool"], p["error_replies"],
+                              "y" if p["error_replies"] == 1 else "ies"))
+            if "tx_errors" in s and "interface" in s:
+                self._say("can%d %s:%s: %d frame(s) received, %d sent, %d send error(s)%s" % (
+                    s["bus"], s["interface"], s["channel"], s["rx_frames"], s["tx_frames"],
+                    s["tx_errors"], " (last: %s)" % s["last_tx_error"]
+                    if s.get("last_tx_error") else ""))
+
 
 # ---- serve ------------------------------------------------------------------------------
-
-class FaultCommands:
-    """``pupper sim serve --faults-stdin``: fault commands read from ``stream`` (stdin)
-    without blocking, one per line, applied through ``emu.faults``; each is answered on
-    ``out`` (``pupper sim: fault: ...`` or ``pupper sim: fault refused: ...``)."""
-
-    COMMANDS = {"stop_feedback": ("stop_feedback", int), "stick_encoder": ("stick_encoder", int),
-                "can_drop_rate": ("set_can_drop_rate", float), "clear": ("clear", None)}
-
-    def __init__(self, emu, stream, out):
-        import os
-        self.emu = emu
-        self.fd = stream.fileno()
-        os.set_blocking(self.fd, False)
-        self.out = out
-        self._line = b""
-        self.applied = 0
-
-    def poll(self):
-        import os
-        try:
-            chunk = os.read(self.fd, 4096)
-        except (BlockingIOError, InterruptedError):
-            return
-        if not chunk:
-            return
-        self._line += chunk
-        while b"\n" in self._line:
-            raw, self._line = self._line.split(b"\n", 1)
-            self.apply(raw.decode(errors="replace").strip())
-
-    def apply(self, text):
-        words = text.split()
-        if not words:
-            return
-        name = words[0]
-        spec = self.COMMANDS.get(name)
-        try:
-            if spec is None:
-                raise ValueError("unknown command %r (known: %s)" % (
-                    name, ", ".join(sorted(self.COMMANDS))))
-            method, kind = spec
-            args = []
-            if kind is not None:
-                if len(words) != 2:
-                    raise ValueError("%s takes one value, got %r" % (name, text))
-                args.append(kind(words[1]))
-            getattr(self.emu.faults, method)(*args)
-        except Exception as e:   # a bad line is refused, the emulator goes on
-            self.out.write("pupper sim: fault refused: %s: %s\n" % (text, e))
-        else:
-            self.applied += 1
-            self.out.write("pupper sim: fault: %s\n" % text)
-        self.out.flush()
-
 
 def _run_serve(args):
     import signal
@@ -285,7 +259,6 @@ def _run_serve(args):
     for sig in (signal.SIGINT, signal.SIGTERM):
         old[sig] = signal.signal(sig, on_signal)
     reporter = ServeReporter(sys.stderr)
-    faults_in = FaultCommands(emu, sys.stdin, sys.stderr) if args.faults_stdin else None
     try:
         emu.start(priority=args.priority == "auto")
         sys.stdout.write("serial: %s\n" % (emu.serial_path or "none"))
@@ -298,8 +271,22 @@ def _run_serve(args):
         sys.stderr.flush()
         reporter.started(emu)
         last = time.monotonic()
+        started = last
+        pending_faults = sorted(args.stop_feedback, key=lambda f: f[1])
         while not stop.is_set():
-            stop.wait(0.2 if view is None else view.min_period_s)
+            while pending_faults and time.monotonic() - started >= pending_faults[0][1]:
+                joint, _ = pending_faults.pop(0)
+                try:
+                    emu.faults.stop_feedback(joint)
+                    said = "fault: joint %d's C610 stopped its feedback" % joint
+                except SimError as e:       # e.g. joint 4 on the one-actuator dyno
+                    said = "WARNING: --stop-feedback %d: %s" % (joint, e)
+                sys.stderr.write("pupper sim: %s\n" % said)
+                sys.stderr.flush()
+            wait_s = 0.2 if view is None else view.min_period_s
+            if pending_faults:
+                wait_s = min(wait_s, 0.01)
+            stop.wait(wait_s)
             if view is not None:    # the emulator's own state: its telemetry goes to the pty
                 state = EmulatorTelemetry(emu)
                 view.publish_telemetry(state, ground_truth=state.ground_truth)
@@ -307,8 +294,6 @@ def _run_serve(args):
                 sys.stderr.write("pupper sim: emulator stopped: %r\n" % (emu.error,))
                 return 1
             reporter.poll(emu, time.monotonic())
-            if faults_in is not None:
-                faults_in.poll()
             if args.status_every > 0 and time.monotonic() - last >= args.status_every:
                 last = time.monotonic()
                 rt = emu.realtime_stats()
@@ -323,10 +308,15 @@ def _run_serve(args):
         if view is not None:
             view.close()
         rt = emu.stop()
+        try:
+            can_stats = emu.plant.can_stats()
+        except Exception:   # a summary must not fail on one missing part
+            can_stats = []
         emu.close()
         for sig, handler in old.items():
             signal.signal(sig, handler)
     reporter.finished(rt)
+    reporter.can_summary(can_stats)
     return 0
 
 
