@@ -140,7 +140,10 @@ def open_can_bus(interface, channel, bitrate=DEFAULT_BITRATE, options=None):
     try:
         if interface == "slcan":
             kwargs.setdefault("timeout", 0)        # non-blocking reads of the serial port
-            return _slcan_bulk_class()(channel=channel, **kwargs)
+            # python-can's configuration (~/.canrc, CAN_* variables) as can.Bus would read it
+            cfg = can.util.load_config(config=dict(kwargs, interface="slcan", channel=channel))
+            cfg.pop("interface", None)
+            return _slcan_bulk_class()(**cfg)
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as e:
         raise BoardError("cannot open CAN %s:%s: %s" % (interface, channel, e))
