@@ -51,3 +51,35 @@ def test_run_entry_with_board():
     b = FakeBoard()
     core = main.run(board=b, max_ticks=3)
     assert core.tick_count == 3
+
+
+def test_a_board_with_pace_waits_for_its_own_slots():
+    """``pace()`` is called once before each tick, and the loop then does not busy-wait
+    itself: a fake clock that only pace() advances gives each tick its own 1 ms."""
+    b = FakeBoard()
+    t = [0]
+    calls = []
+
+    def pace():
+        calls.append(t[0])
+        t[0] += 1000
+    b.pace = pace
+    b.now_us = lambda: t[0]
+    loop = main.Loop(b, period_us=1000)
+    core = loop.run(max_ticks=5)
+    assert core.tick_count == 5 and calls == [0, 1000, 2000, 3000, 4000]
+    assert loop.overruns == 0
+    msgs = wire.Decoder().feed(b.host.take())
+    stamps = [m.timestamp_us for m in msgs if m.name == "TELEMETRY"]
+    assert stamps == [1000, 2000, 3000, 4000, 5000]
+
+
+def test_boards_are_found_by_name():
+    assert main.BOARDS["linux-python-can"] == "linux_python_can"
+    assert main.BOARDS["micropython-teensy41"] == "micropython_teensy41"
+    try:
+        main.board_module("nope")
+    except ValueError as e:
+        assert "board 'nope'" in str(e) and "linux-python-can" in str(e)
+    else:
+        assert False, "no error for an unknown board"
