@@ -151,8 +151,9 @@ def open_can_bus(interface, channel, bitrate=DEFAULT_BITRATE, options=None):
 
 class CanLog:
     """Bus traffic to ``path`` with python-can's ``can.Logger`` (format by extension),
-    written by a background thread: ``add(msg)`` only appends to a queue. The thread
-    yields the GIL every 16 frames (python-can's writers take ~10-20 us per frame)."""
+    written by a background thread: ``add(timestamp_s, bus, frames, is_rx)`` only queues
+    the (can_id, data) frames; the thread builds the messages and writes them, yielding
+    the GIL every 16 frames (python-can's writers take ~10-20 us per frame)."""
 
     def __init__(self, path, flush_period_s=0.05):
         try:
@@ -168,26 +169,34 @@ class CanLog:
         self._thread = threading.Thread(target=self._run, name="pupper-can-log", daemon=True)
         self._thread.start()
 
-    def add(self, msg):
+    def add(self, timestamp_s, bus, frames, is_rx):
         if len(self._pending) >= MAX_CAN_LOG_BACKLOG:
-            self.dropped += 1
+            self.dropped += len(frames)
             return
-        self._pending.append(msg)
+        self._pending.append((timestamp_s, bus, frames, is_rx))
 
     def _drain(self):
         pending = self._pending
         write = self.writer.on_message_received
+        message = can.Message
         n = 0
         while pending:
-            write(pending.popleft())
-            self.frames += 1
-            n += 1
-            if n % 16 == 0:
-                time.sleep(0)    # let the 1 kHz thread have the GIL (formatting is slow)
+            ts, bus, frames, is_rx = pending.popleft()
+            for can_id, data in frames:
+                write(message(timestamp=ts, arbitration_id=can_id, is_extended_id=False,
+                              data=data, dlc=len(data), channel=bus, is_rx=is_rx))
+                self.frames += 1
+                n += 1
+                if n % 16 == 0:
+                    time.sleep(0)
 
     def _run(self):
         while not self._stop.wait(self._period):
             self._drain()
+
+    def waiting(self):
+        """Frames queued and not written yet."""
+        return sum(len(item[2]) for item in list(self._pending))
 
     def close(self):
         """Write what is queued and close the file."""
@@ -230,9 +239,7 @@ class PythonCanBus:
             return False
         self.tx_frames += 1
         if self.log is not None:
-            self.log.add(can.Message(timestamp=m.timestamp, arbitration_id=can_id,
-                                     is_extended_id=False, is_rx=False, dlc=m.dlc,
-                                     data=m.data, channel=self.index))
+            self.log.add(m.timestamp, self.index, ((can_id, m.data),), False)
         return True
 
     def recv(self):
@@ -245,10 +252,10 @@ class PythonCanBus:
                 self.ignored += 1
                 continue
             self.rx_frames += 1
+            frame = (msg.arbitration_id, bytes(msg.data))
             if self.log is not None:
-                msg.channel = self.index
-                self.log.add(msg)
-            return (msg.arbitration_id, bytes(msg.data))
+                self.log.add(msg.timestamp, self.index, (frame,), True)
+            return frame
 
     def recv_many(self, limit):
         out = []
@@ -389,7 +396,7 @@ class LinuxBoard(Board):
         d["frames_to_host_dropped"] = self.host.frames_dropped
         d["can"] = [b.stats() for b in self.buses]
         if self.log is not None:
-            d["can_log_frames"] = self.log.frames + len(self.log._pending)
+            d["can_log_frames"] = self.log.frames + self.log.waiting()
         return d
 
     def close(self):
