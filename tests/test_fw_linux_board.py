@@ -11,6 +11,7 @@ time): a stall of this loaded VM then delays a tick but never looks like a silen
 while the SDK talks to the board's pty in real time. As a subprocess: ``pupper firmware run
 --can virtual:...`` with no motors on its buses.
 """
+import math
 import os
 import signal
 import subprocess
@@ -242,6 +243,15 @@ def test_bad_can_specs_are_refused_naming_the_part():
         "slcan", ["/dev/pts/3", "/dev/pts/5"])
     with pytest.raises(lpc.BoardError, match="--imu 'mpu9250'"):
         lpc.open_board("virtual:x,y", imu="mpu9250")
+    for spec, what in (("mpu6050", "needs the I2C device"),
+                       ("mpu6050:/dev/i2c-1:zz", "address 'zz' is not a number"),
+                       ("mpu6050:/dev/i2c-1:0x80", "outside 0x08..0x77")):
+        with pytest.raises(lpc.BoardError, match=what):
+            lpc.parse_imu_spec(spec)
+    assert lpc.parse_imu_spec("mpu6050:/dev/i2c-1") == ("/dev/i2c-1", 0x68)
+    assert lpc.parse_imu_spec("mpu6050:/dev/i2c-3:0x69") == ("/dev/i2c-3", 0x69)
+    with pytest.raises(lpc.BoardError, match="cannot open /nonexistent/i2c-9"):
+        lpc.open_imu("mpu6050:/nonexistent/i2c-9")
     with pytest.raises(lpc.BoardError, match="--bitrate 0"):
         lpc.open_board("virtual:x,y", bitrate=0)
     assert can_options(["sleep_after_open=0", "tty_baudrate=115200", "fd=false",
@@ -331,3 +341,60 @@ def test_slot_pacer_records_lateness_periods_and_missed_slots():
     assert abs(per["median_us"] - 1000.0) < 25
     assert 3.5e3 - 25 < per["max_us"] < 3.5e3 + 25
     assert abs((starts[-1] - starts[0]) - 21e-3) < 50e-6   # 20 slots run, 2 missed
+
+
+class FakeMpu6050:
+    """An MPU-6050's registers behind a fake ``ioctl(fd, I2C_RDWR, rdwr)``: decodes the
+    i2c_msg array the way the kernel does (a write sets the register pointer and writes
+    what follows; a read returns consecutive registers)."""
+
+    def __init__(self, addr=0x68):
+        self.addr = addr
+        self.regs = bytearray(128)
+        self.writes = []
+        self.reads = 0
+
+    def ioctl(self, fd, request, rdwr):
+        import ctypes
+        assert request == lpc.I2C_RDWR
+        msgs = rdwr.msgs
+        reg = None
+        for k in range(rdwr.nmsgs):
+            m = msgs[k]
+            assert m.addr == self.addr
+            data = ctypes.string_at(m.buf, m.len)
+            if m.flags & lpc.I2C_M_RD:
+                ctypes.memmove(m.buf, bytes(self.regs[reg:reg + m.len]), m.len)
+                self.reads += 1
+            else:
+                reg = data[0]
+                for i, b in enumerate(data[1:]):
+                    self.regs[reg + i] = b
+                    self.writes.append((reg + i, b))
+        return 0
+
+    def set_sample(self, accel, gyro):
+        import struct
+        struct.pack_into(">hhhhhhh", self.regs, 0x3B, accel[0], accel[1], accel[2], 0,
+                         gyro[0], gyro[1], gyro[2])
+
+
+def test_mpu6050_over_linux_i2c_sets_up_calibrates_and_scales(tmp_path):
+    dev = tmp_path / "i2c-1"
+    dev.write_bytes(b"")
+    fake = FakeMpu6050()
+    fake.set_sample((0, 0, 8192), (65, -131, 0))           # 1 g on z; a gyro bias
+    i2c = lpc.LinuxI2c(str(dev), ioctl=fake.ioctl)
+    imu = lpc.LinuxMpu6050(i2c, calibrate_samples=5)
+    # the set-up table, in order, to the sensor's address
+    assert fake.writes == [(reg, val) for reg, val in lpc.Mpu6050Base.SETUP]
+    assert fake.reads == 5
+    # gyro x 2 deg/s above its bias, accel -1 g on y and +1 g on z; a sample every 4th read
+    fake.set_sample((0, -8192, 8192), (65 + 131, -131, 0))
+    out = [0.0] * 6
+    got = [imu.read(out) for _ in range(4)]
+    assert got == [False, False, False, True]
+    assert abs(out[0] - math.radians(131 / 65.5)) < 1e-9
+    assert abs(out[1]) < 1e-12 and abs(out[2]) < 1e-12
+    assert abs(out[3]) < 1e-12 and abs(out[4] + 9.80665) < 1e-9 and abs(out[5] - 9.80665) < 1e-9
+    i2c.close()

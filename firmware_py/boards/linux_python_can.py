@@ -21,8 +21,12 @@ is the only firmware module that imports python-can (``can``).
   (as ``time.ticks_us``); ``pace()`` waits for the next 1 ms slot (``_linux.SlotPacer``:
   sleep, then yield; lateness, periods and missed ticks recorded), which ``main.Loop``
   calls instead of its busy-wait.
-- IMU: none (``imu="none"``); the attitude estimate then stays level and TELEMETRY says
-  no IMU sample came.
+- IMU: none (``imu="none"``: the attitude estimate then stays level and TELEMETRY says
+  no IMU sample came), or an MPU-6050 on a Linux I2C bus (``imu="mpu6050:/dev/i2c-1"``,
+  optionally ``:0x69`` for the address; a Pi's header pins 3/5): ``_teensy41_common.
+  Mpu6050Base`` (set-up, scaling, gyro bias) over ``LinuxI2c``, which does each register
+  read as one I2C_RDWR transaction (write the register, repeated start, read), read every
+  4th tick like the Teensy's.
 - Config store: a file (``_teensy41_common.FileStore``), default
   ``$XDG_CONFIG_HOME/pupper/firmware-config.bin``.
 - ``can_log``: every frame received and sent, written by python-can's ``can.Logger``
@@ -30,6 +34,7 @@ is the only firmware module that imports python-can (``can``).
   the tick only appends to a queue.
 """
 import collections
+import ctypes
 import errno
 import os
 import stat
@@ -42,13 +47,16 @@ import can
 
 from firmware_py import robot
 from firmware_py.boards import _linux
-from firmware_py.boards._teensy41_common import TICKS_MASK, Board, BoardError, FileStore
+from firmware_py.boards._teensy41_common import (
+    TICKS_MASK, Board, BoardError, FileStore, Mpu6050Base)
 from firmware_py.boards._whole_frames import WholeFrameWriter
 
 PERIOD_S = 1e-3
 GIL_SWITCH_S = 200e-6          # see LinuxBoard.raise_priority
 DEFAULT_BITRATE = 1000000
-IMU_KINDS = ("none",)
+IMU_KINDS = ("none", "mpu6050")
+I2C_RDWR = 0x0707                 # linux/i2c-dev.h
+I2C_M_RD = 0x0001                 # linux/i2c.h: i2c_msg.flags, a read
 MAX_CAN_LOG_BACKLOG = 1 << 20     # frames waiting for the log writer before new ones drop
 
 
@@ -353,6 +361,118 @@ def lag_report(stats, previous_missed=0):
     return _linux.lag_report(stats, previous_missed, who="the firmware")
 
 
+class _I2cMsg(ctypes.Structure):
+    _fields_ = [("addr", ctypes.c_uint16), ("flags", ctypes.c_uint16),
+                ("len", ctypes.c_uint16), ("buf", ctypes.c_void_p)]
+
+
+class _I2cRdwr(ctypes.Structure):
+    _fields_ = [("msgs", ctypes.POINTER(_I2cMsg)), ("nmsgs", ctypes.c_uint32)]
+
+
+class LinuxI2c:
+    """A Linux I2C bus (``/dev/i2c-N``, i2c-dev) with the two calls of MicroPython's
+    ``machine.I2C`` that ``Mpu6050Base`` uses. Each call is one I2C_RDWR ioctl (a
+    register write, or a register write, repeated start and read). ``ioctl`` is
+    ``fcntl.ioctl`` (replaceable: tests)."""
+
+    def __init__(self, path, ioctl=None):
+        import fcntl
+        self.path = path
+        self._ioctl = ioctl or fcntl.ioctl
+        try:
+            self.fd = os.open(path, os.O_RDWR)
+        except OSError as e:
+            raise BoardError("--imu: cannot open %s: %s" % (path, e))
+        self._wbuf = ctypes.create_string_buffer(9)
+        self._rbuf = ctypes.create_string_buffer(32)
+        self._msgs = (_I2cMsg * 2)()
+        self._rdwr = _I2cRdwr(self._msgs, 0)
+
+    def _transfer(self, addr, out, n_read):
+        w = self._wbuf
+        ctypes.memmove(w, bytes(out), len(out))
+        m = self._msgs
+        m[0].addr, m[0].flags, m[0].len, m[0].buf = addr, 0, len(out), ctypes.addressof(w)
+        count = 1
+        if n_read:
+            m[1].addr, m[1].flags, m[1].len = addr, I2C_M_RD, n_read
+            m[1].buf = ctypes.addressof(self._rbuf)
+            count = 2
+        self._rdwr.nmsgs = count
+        self._ioctl(self.fd, I2C_RDWR, self._rdwr)
+
+    def writeto_mem(self, addr, reg, data):
+        self._transfer(addr, bytes((reg,)) + bytes(data), 0)
+
+    def readfrom_mem_into(self, addr, reg, buf):
+        n = len(buf)
+        self._transfer(addr, bytes((reg,)), n)
+        buf[:] = self._rbuf.raw[:n]
+
+    def close(self):
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+class LinuxMpu6050(Mpu6050Base):
+    """InvenSense MPU-6050 on a ``LinuxI2c`` bus as the core's IMU (``read(out)``)."""
+
+    def __init__(self, i2c, addr=0x68, every=4, axes=(0, 1, 2), signs=(1, 1, 1),
+                 calibrate_samples=200):
+        self.i2c = i2c
+        self._read_regs = i2c.readfrom_mem_into
+        self._init_state(addr, every, axes, signs)
+        try:
+            for reg, val in self.SETUP:
+                i2c.writeto_mem(addr, reg, bytes((val,)))
+                if reg == 0x6B and val == 0x00:
+                    time.sleep(0.05)          # let it wake before the clock switch
+        except OSError as e:
+            raise BoardError("MPU-6050 not answering at 0x%02x on %s: %s"
+                             % (addr, i2c.path, e))
+        if calibrate_samples:
+            self.calibrate_gyro(calibrate_samples)
+
+    def _pause(self):
+        time.sleep(0.002)
+
+
+def parse_imu_spec(spec):
+    """``"none"`` -> None; ``"mpu6050:/dev/i2c-N[:ADDR]"`` -> (path, addr)."""
+    if spec == "none":
+        return None
+    kind, _, rest = spec.partition(":")
+    if kind not in IMU_KINDS:
+        raise BoardError("--imu %r: expected none or mpu6050:/dev/i2c-N[:ADDR]" % (spec,))
+    path, _, addr = rest.partition(":")
+    if not path:
+        raise BoardError("--imu %r: mpu6050 needs the I2C device, e.g. mpu6050:/dev/i2c-1"
+                         % (spec,))
+    try:
+        address = int(addr, 0) if addr else Mpu6050Base.ADDR
+    except ValueError:
+        raise BoardError("--imu %r: address %r is not a number (e.g. 0x68)" % (spec, addr))
+    if not 0x08 <= address <= 0x77:
+        raise BoardError("--imu %r: I2C address 0x%02x outside 0x08..0x77" % (spec, address))
+    return path, address
+
+
+def open_imu(spec, ioctl=None):
+    """The IMU of ``spec`` (``parse_imu_spec``), set up and gyro-calibrated, or None."""
+    parsed = parse_imu_spec(spec)
+    if parsed is None:
+        return None
+    path, address = parsed
+    i2c = LinuxI2c(path, ioctl)
+    try:
+        return LinuxMpu6050(i2c, address)
+    except BaseException:
+        i2c.close()
+        raise
+
+
 def _now_us():
     return (time.monotonic_ns() // 1000) & TICKS_MASK
 
@@ -362,8 +482,8 @@ class LinuxBoard(Board):
     ``main.Loop``, ``realtime_stats()`` / ``lag_stats()``, ``priority`` (what
     ``raise_priority`` got, once asked) and ``close()``."""
 
-    def __init__(self, buses, host, store, name, log=None, pacer=None):
-        Board.__init__(self, buses, host, None, store, name, _now_us)
+    def __init__(self, buses, host, store, name, log=None, pacer=None, imu=None):
+        Board.__init__(self, buses, host, imu, store, name, _now_us)
         self.log = log
         self.pacer = pacer if pacer is not None else _linux.SlotPacer(PERIOD_S)
         self.pace = self.pacer.wait
@@ -405,6 +525,8 @@ class LinuxBoard(Board):
         self.host.close()
         if self.log is not None:
             self.log.close()
+        if self.imu is not None:
+            self.imu.i2c.close()
 
 
 def open_board(can_spec, bitrate=DEFAULT_BITRATE, imu="none", store_path=None, can_log=None,
@@ -412,8 +534,7 @@ def open_board(can_spec, bitrate=DEFAULT_BITRATE, imu="none", store_path=None, c
     """Open the buses of ``can_spec`` (``"IFACE:CHANNEL[,CHANNEL]"``), a pty host link,
     the config store file and the optional CAN log; BoardError naming what failed."""
     interface, channels = parse_can_spec(can_spec)
-    if imu not in IMU_KINDS:
-        raise BoardError("--imu %r: supported here: %s" % (imu, ", ".join(IMU_KINDS)))
+    parse_imu_spec(imu)
     if bitrate is not None and (not isinstance(bitrate, int) or bitrate <= 0):
         raise BoardError("--bitrate %r: expected a positive integer (bit/s)" % (bitrate,))
     path = store_path or default_store_path()
@@ -422,10 +543,12 @@ def open_board(can_spec, bitrate=DEFAULT_BITRATE, imu="none", store_path=None, c
         os.makedirs(folder, exist_ok=True)
     except OSError as e:
         raise BoardError("config store %r: %s" % (path, e))
-    log = CanLog(can_log) if can_log else None
+    sensor = open_imu(imu)
+    log = None
     buses = []
     host = None
     try:
+        log = CanLog(can_log) if can_log else None
         for k, ch in enumerate(channels):
             buses.append(PythonCanBus(open_can_bus(interface, ch, bitrate, can_options), k, log))
         host = PtyHost()
@@ -434,6 +557,8 @@ def open_board(can_spec, bitrate=DEFAULT_BITRATE, imu="none", store_path=None, c
             b.close()
         if log is not None:
             log.close()
+        if sensor is not None:
+            sensor.i2c.close()
         raise
     name = ("linux-" + interface)[:16]
-    return LinuxBoard(buses, host, FileStore(path), name, log)
+    return LinuxBoard(buses, host, FileStore(path), name, log, imu=sensor)

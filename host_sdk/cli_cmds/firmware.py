@@ -76,8 +76,11 @@ def add_arguments(parser):
     r.add_argument("--can-option", action="append", default=[], metavar="NAME=VALUE",
                    help="extra keyword for python-can's Bus (repeatable; numbers are "
                         "converted), e.g. sleep_after_open=0 for slcan on a pty")
-    r.add_argument("--imu", default="none", choices=("none",),
-                   help="IMU: none (the attitude estimate stays level; default: %(default)s)")
+    r.add_argument("--imu", default="none", metavar="none|mpu6050:/dev/i2c-N[:ADDR]",
+                   help="IMU: none (the attitude estimate stays level) or an MPU-6050 on a "
+                        "Linux I2C bus, e.g. mpu6050:/dev/i2c-1 (address 0x68 unless given; "
+                        "keep the robot still while the gyro bias is measured at start; "
+                        "default: %(default)s)")
     r.add_argument("--can-log", metavar="FILE",
                    help="write every CAN frame received and sent with python-can's writers "
                         "(format by extension: .asc .blf .csv .log .trc ...)")
