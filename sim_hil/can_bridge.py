@@ -27,10 +27,9 @@ the channel and bitrate come from python-can's own configuration (``~/.canrc``,
 the C610s' node sees them) and their feedback (``is_rx=False``), channel = bus index, the
 timestamp the wall clock when the plant took or sent the frame (the millisecond's start).
 """
-import queue
-import threading
 import time
 
+from firmware_py.boards import _linux
 from sim_hil import canbus
 from sim_hil.errors import SimError
 
@@ -180,111 +179,15 @@ class PythonCanTransport:
         self._notifiers = []
 
 
-class CanLog:
-    """python-can's writer for ``path`` (``can.Logger``: format by extension) in a child
-    process: formatting thousands of frames a second in this process would take the GIL
-    from the 1 kHz loop. ``add(timestamp_s, bus, frames, is_rx)`` queues (can_id, data)
-    frames; a feeder thread hands them to the child every ``BATCH_S``; ``close()`` waits
-    until everything is written and the file closed (``frames``: frames written, ``error``:
-    what the child reported, if anything)."""
-
-    BATCH_S = 0.02
+class CanLog(_linux.CanLog):
+    """``firmware_py.boards._linux.CanLog`` (python-can's writers in a child process; the
+    one shared with ``pupper firmware run``), its errors as ``CanBridgeError``."""
 
     def __init__(self, path):
-        import multiprocessing
-        ctx = multiprocessing.get_context("spawn")     # no fork of a threaded process
-        self.path = path
-        self._conn, child_conn = ctx.Pipe()
-        self._proc = ctx.Process(target=_log_child, args=(path, child_conn),
-                                 name="pupper-can-log", daemon=True)
-        self._proc.start()
-        child_conn.close()
-        ready = self._conn.poll(60.0) and self._conn.recv()
-        if ready != "ok":
-            self._proc.join(5.0)
-            raise CanBridgeError("--can-log %r: %s" % (path, ready or "the log process did "
-                                                       "not start"))
-        self._queue = queue.SimpleQueue()
-        self.frames = 0
-        self.error = None
-        self._thread = threading.Thread(target=self._feed, name="pupper-can-log-feed",
-                                        daemon=True)
-        self._thread.start()
-
-    def add(self, timestamp_s, bus, frames, is_rx):
-        if frames:
-            self._queue.put((timestamp_s, bus, frames, is_rx))
-
-    def _feed(self):
-        import marshal
-        q = self._queue
-        send = self._conn.send_bytes
-        while True:
-            batch = [q.get()]
-            end = False
-            while True:
-                try:
-                    item = q.get_nowait()
-                except queue.Empty:
-                    break
-                batch.append(item)
-            if batch[-1] is None:
-                batch.pop()
-                end = True
-            if batch:
-                send(marshal.dumps(batch))
-            if end:
-                send(b"")
-                return
-            time.sleep(self.BATCH_S)
-
-    def close(self):
-        if self._thread is None:
-            return
-        self._queue.put(None)
-        self._thread.join(30.0)
-        self._thread = None
         try:
-            if self._conn.poll(60.0):
-                self.frames, err = self._conn.recv()
-                self.error = err
-        except (EOFError, OSError) as e:
-            self.error = "the log process ended early: %s" % e
-        self._proc.join(30.0)
-        self._conn.close()
-
-
-def _log_child(path, conn):
-    """The log process: open ``can.Logger(path)``, say "ok" (or why not), then write the
-    batches that come until an empty one; answer with (frames written, error or None)."""
-    import marshal
-
-    import can
-    try:
-        writer = can.Logger(path)
-    except Exception as e:          # (any reason the file cannot be written, said once)
-        conn.send("%s: %s" % (type(e).__name__, e))
-        return
-    conn.send("ok")
-    message = can.Message
-    n = 0
-    error = None
-    try:
-        while True:
-            data = conn.recv_bytes()
-            if not data:
-                break
-            for ts, bus, frames, is_rx in marshal.loads(data):
-                for can_id, payload in frames:
-                    writer.on_message_received(message(
-                        timestamp=ts, arbitration_id=can_id, is_extended_id=False,
-                        data=payload, dlc=len(payload), channel=bus, is_rx=is_rx))
-                    n += 1
-    except Exception as e:           # a full disk: reported by close(), the emulator goes on
-        error = "%s: %s" % (type(e).__name__, e)
-    finally:
-        writer.stop()
-    conn.send((n, error))
+            _linux.CanLog.__init__(self, path)
+        except _linux.CanLogError as e:
+            raise CanBridgeError(str(e)) from e
 
 
 class LoggedTransport:

@@ -8,7 +8,10 @@
   recorded (``DurationLog``), slots skipped when the loop was a period or more late
   counted as missed, not run twice; ``lag_report`` words missed slots for a user;
 - ``PtyClientWatch``: whether a client has a pty's slave open (inotify), the host link's
-  ``connected()``.
+  ``connected()``;
+- ``CanLog``: CAN traffic written with python-can's ``can.Logger`` (format by extension)
+  by a child process, so formatting never takes the GIL from the 1 kHz loop (the
+  emulator's ``--can-log`` and ``pupper firmware run --can-log``).
 
 Users: ``sim_hil.runner`` (the real-time emulator), ``sim_hil.board`` (its pty host) and
 ``firmware_py.boards.linux_python_can`` (``pupper firmware run``). Not part of any board
@@ -286,3 +289,117 @@ class PtyClientWatch:
         if self._fd >= 0:
             self._finalizer()
             self._fd = -1
+
+
+class CanLogError(Exception):
+    """``CanLog`` could not open its file (says which and why)."""
+
+
+class CanLog:
+    """python-can's writer for ``path`` (``can.Logger``: format by extension) in a child
+    process: formatting thousands of frames a second in this process would take the GIL
+    from the 1 kHz loop (the emulator's, or ``pupper firmware run``'s). ``add(timestamp_s, bus, frames, is_rx)`` queues (can_id, data)
+    frames; a feeder thread hands them to the child every ``BATCH_S``; ``close()`` waits
+    until everything is written and the file closed (``frames``: frames written, ``error``:
+    what the child reported, if anything)."""
+
+    BATCH_S = 0.02
+
+    def __init__(self, path):
+        import multiprocessing
+        import queue
+        import threading
+        ctx = multiprocessing.get_context("spawn")     # no fork of a threaded process
+        self.path = path
+        self._conn, child_conn = ctx.Pipe()
+        self._proc = ctx.Process(target=_log_child, args=(path, child_conn),
+                                 name="pupper-can-log", daemon=True)
+        self._proc.start()
+        child_conn.close()
+        ready = self._conn.poll(60.0) and self._conn.recv()
+        if ready != "ok":
+            self._proc.join(5.0)
+            raise CanLogError("--can-log %r: %s" % (path, ready or "the log process did "
+                                                    "not start"))
+        self._queue = queue.SimpleQueue()
+        self.frames = 0
+        self.error = None
+        self._thread = threading.Thread(target=self._feed, name="pupper-can-log-feed",
+                                        daemon=True)
+        self._thread.start()
+
+    def add(self, timestamp_s, bus, frames, is_rx):
+        if frames:
+            self._queue.put((timestamp_s, bus, frames, is_rx))
+
+    def _feed(self):
+        import marshal
+        import queue
+        q = self._queue
+        send = self._conn.send_bytes
+        while True:
+            batch = [q.get()]
+            end = False
+            while True:
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+                batch.append(item)
+            if batch[-1] is None:
+                batch.pop()
+                end = True
+            if batch:
+                send(marshal.dumps(batch))
+            if end:
+                send(b"")
+                return
+            time.sleep(self.BATCH_S)
+
+    def close(self):
+        if self._thread is None:
+            return
+        self._queue.put(None)
+        self._thread.join(30.0)
+        self._thread = None
+        try:
+            if self._conn.poll(60.0):
+                self.frames, err = self._conn.recv()
+                self.error = err
+        except (EOFError, OSError) as e:
+            self.error = "the log process ended early: %s" % e
+        self._proc.join(30.0)
+        self._conn.close()
+
+
+def _log_child(path, conn):
+    """The log process: open ``can.Logger(path)``, say "ok" (or why not), then write the
+    batches that come until an empty one; answer with (frames written, error or None)."""
+    import marshal
+
+    import can
+    try:
+        writer = can.Logger(path)
+    except Exception as e:          # (any reason the file cannot be written, said once)
+        conn.send("%s: %s" % (type(e).__name__, e))
+        return
+    conn.send("ok")
+    message = can.Message
+    n = 0
+    error = None
+    try:
+        while True:
+            data = conn.recv_bytes()
+            if not data:
+                break
+            for ts, bus, frames, is_rx in marshal.loads(data):
+                for can_id, payload in frames:
+                    writer.on_message_received(message(
+                        timestamp=ts, arbitration_id=can_id, is_extended_id=False,
+                        data=payload, dlc=len(payload), channel=bus, is_rx=is_rx))
+                    n += 1
+    except Exception as e:           # a full disk: reported by close(), the emulator goes on
+        error = "%s: %s" % (type(e).__name__, e)
+    finally:
+        writer.stop()
+    conn.send((n, error))

@@ -30,16 +30,14 @@ is the only firmware module that imports python-can (``can``).
 - Config store: a file (``_teensy41_common.FileStore``), default
   ``$XDG_CONFIG_HOME/pupper/firmware-config.bin``.
 - ``can_log``: every frame received and sent, written by python-can's ``can.Logger``
-  (format by extension: .asc, .blf, .csv, .log, .trc, ...) from a background thread, so
-  the tick only appends to a queue.
+  (format by extension: .asc, .blf, .csv, .log, .trc, ...) in a child process
+  (``_linux.CanLog``, the emulator's too), so the tick only appends to a queue.
 """
-import collections
 import ctypes
 import errno
 import os
 import stat
 import sys
-import threading
 import time
 import tty
 
@@ -57,7 +55,6 @@ DEFAULT_BITRATE = 1000000
 IMU_KINDS = ("none", "mpu6050")
 I2C_RDWR = 0x0707                 # linux/i2c-dev.h
 I2C_M_RD = 0x0001                 # linux/i2c.h: i2c_msg.flags, a read
-MAX_CAN_LOG_BACKLOG = 1 << 20     # frames waiting for the log writer before new ones drop
 
 
 def default_store_path():
@@ -157,61 +154,17 @@ def open_can_bus(interface, channel, bitrate=DEFAULT_BITRATE, options=None):
         raise BoardError("cannot open CAN %s:%s: %s" % (interface, channel, e))
 
 
-class CanLog:
+class CanLog(_linux.CanLog):
     """Bus traffic to ``path`` with python-can's ``can.Logger`` (format by extension),
-    written by a background thread: ``add(timestamp_s, bus, frames, is_rx)`` only queues
-    the (can_id, data) frames; the thread builds the messages and writes them, yielding
-    the GIL every 16 frames (python-can's writers take ~10-20 us per frame)."""
+    written by a child process (``_linux.CanLog``, shared with the emulator):
+    ``add(timestamp_s, bus, frames, is_rx)`` only queues the (can_id, data) frames.
+    ``frames`` and ``error`` are known after ``close()``."""
 
-    def __init__(self, path, flush_period_s=0.05):
+    def __init__(self, path):
         try:
-            self.writer = can.Logger(path)
-        except (ValueError, OSError) as e:
-            raise BoardError("--can-log %r: %s" % (path, e))
-        self.path = path
-        self.frames = 0
-        self.dropped = 0
-        self._pending = collections.deque()
-        self._stop = threading.Event()
-        self._period = flush_period_s
-        self._thread = threading.Thread(target=self._run, name="pupper-can-log", daemon=True)
-        self._thread.start()
-
-    def add(self, timestamp_s, bus, frames, is_rx):
-        if len(self._pending) >= MAX_CAN_LOG_BACKLOG:
-            self.dropped += len(frames)
-            return
-        self._pending.append((timestamp_s, bus, frames, is_rx))
-
-    def _drain(self):
-        pending = self._pending
-        write = self.writer.on_message_received
-        message = can.Message
-        n = 0
-        while pending:
-            ts, bus, frames, is_rx = pending.popleft()
-            for can_id, data in frames:
-                write(message(timestamp=ts, arbitration_id=can_id, is_extended_id=False,
-                              data=data, dlc=len(data), channel=bus, is_rx=is_rx))
-                self.frames += 1
-                n += 1
-                if n % 16 == 0:
-                    time.sleep(0)
-
-    def _run(self):
-        while not self._stop.wait(self._period):
-            self._drain()
-
-    def waiting(self):
-        """Frames queued and not written yet."""
-        return sum(len(item[2]) for item in list(self._pending))
-
-    def close(self):
-        """Write what is queued and close the file."""
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        self._drain()
-        self.writer.stop()
+            _linux.CanLog.__init__(self, path)
+        except _linux.CanLogError as e:
+            raise BoardError(str(e))
 
 
 class PythonCanBus:
@@ -492,7 +445,7 @@ class LinuxBoard(Board):
     def raise_priority(self):
         """Ask for SCHED_FIFO (else a lower nice value) for the calling thread, and shorten
         the interpreter's GIL switch interval to ``GIL_SWITCH_S`` (process-wide), so that
-        another thread of this process (the CAN log writer, python-can's receive threads,
+        another thread of this process (the CAN log feeder, python-can's receive threads,
         an SDK client in the same process) holds up a tick by at most that, not 5 ms."""
         self.priority = _linux.raise_priority([0])
         sys.setswitchinterval(GIL_SWITCH_S)
@@ -515,8 +468,6 @@ class LinuxBoard(Board):
         d["priority"] = self.priority
         d["frames_to_host_dropped"] = self.host.frames_dropped
         d["can"] = [b.stats() for b in self.buses]
-        if self.log is not None:
-            d["can_log_frames"] = self.log.frames + self.log.waiting()
         return d
 
     def close(self):

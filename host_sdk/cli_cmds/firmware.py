@@ -262,7 +262,10 @@ def _run_firmware(args):
     can_line = "; ".join("bus %d: %d sent, %d send errors, %d received, %d ignored" % (
         k, c["tx_frames"], c["tx_errors"], c["rx_frames"], c["ignored"])
         for k, c in enumerate(rt["can"]))
-    sys.stderr.write("pupper firmware: CAN %s%s\n" % (
-        can_line, "; %d frame(s) logged to %s" % (rt.get("can_log_frames", 0), args.can_log)
-        if args.can_log else ""))
+    log = board.log
+    logged = ""
+    if log is not None:
+        logged = "; %d frame(s) logged to %s%s" % (
+            log.frames, args.can_log, " (log error: %s)" % log.error if log.error else "")
+    sys.stderr.write("pupper firmware: CAN %s%s\n" % (can_line, logged))
     return 0
