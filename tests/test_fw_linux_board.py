@@ -236,6 +236,7 @@ def test_bad_can_specs_are_refused_naming_the_part():
                        (":can0", "interface before ':' is empty"),
                        ("socketcan:can0,", "empty channel name"),
                        ("socketcan:a,b,c", "3 channels, the robot has 2 buses"),
+                       ("socketcan:can0,can0", "two different channels"),
                        ("nosuchiface:a,b", "unknown python-can interface 'nosuchiface'")):
         with pytest.raises(lpc.BoardError, match=what):
             lpc.parse_can_spec(spec)

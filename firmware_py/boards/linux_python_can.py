@@ -79,6 +79,9 @@ def parse_can_spec(spec):
     if len(channels) > robot.NUM_BUSES:
         raise BoardError("--can %r: %d channels, the robot has %d buses (front legs, rear "
                          "legs)" % (spec, len(channels), robot.NUM_BUSES))
+    if len(set(channels)) != len(channels):
+        raise BoardError("--can %r: the two buses need two different channels (ESC ids 1-6 "
+                         "are on each)" % (spec,))
     if interface not in can.interfaces.VALID_INTERFACES:
         raise BoardError("--can %r: unknown python-can interface %r (known: %s)"
                          % (spec, interface, ", ".join(sorted(can.interfaces.VALID_INTERFACES))))
