@@ -109,7 +109,10 @@ class PythonCanTransport:
         except BaseException:
             self.close()
             raise
-        self._msgs = [canbus._tx_message(can) for _ in self.buses]
+        # one Message per bus, refilled for each send: every interface copies or
+        # serialises it before send returns (the virtual bus deep-copies it)
+        self._msgs = [can.Message(arbitration_id=0, is_extended_id=False, dlc=0)
+                      for _ in self.buses]
         self._can_error = can.CanError
         self.rx_frames = [0] * n_buses
         self.rx_ignored = [0] * n_buses
@@ -161,9 +164,12 @@ class PythonCanTransport:
                 self.last_tx_error[bus] = str(e)
 
     def port_stats(self, bus):
-        return {"interface": self.interface, "channel": self.channels[bus], "rx_frames": self.rx_frames[bus],
-            "rx_ignored": self.rx_ignored[bus], "tx_frames": self.tx_frames[bus],
-            "tx_errors": self.tx_errors[bus], "last_tx_error": self.last_tx_error[bus]}
+        """What went over python-can on ``bus``: frames received (and ignored), sent, send
+        errors and the last error's text."""
+        return {"interface": self.interface, "channel": self.channels[bus],
+                "rx_frames": self.rx_frames[bus], "rx_ignored": self.rx_ignored[bus],
+                "tx_frames": self.tx_frames[bus], "tx_errors": self.tx_errors[bus],
+                "last_tx_error": self.last_tx_error[bus]}
 
     def close(self):
         for n in self._notifiers:
