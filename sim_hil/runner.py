@@ -536,9 +536,19 @@ class Emulator:
         self._priority_set.wait(5.0)    # so that self.priority is known when start returns
 
     def _priority_targets(self):
-        """0 (this thread) and the MicroPython child's pid, if there is one."""
+        """0 (this thread), the MicroPython child's pid if there is one, and the threads
+        the CAN transport serves its buses with (``native_thread_ids()``: the SLCAN ptys'
+        thread). Such a thread left at normal priority holds the GIL while the machine's
+        other processes run, and the real-time thread waits for it (priority inversion:
+        7-8 % of ticks missed on a loaded VM, 0.6 % with it raised too)."""
+        targets = [0]
         pid = getattr(self.firmware, "pid", None)
-        return [0] if pid is None else [0, pid]
+        if pid is not None:
+            targets.append(pid)
+        ids = getattr(getattr(self.plant, "_transport", None), "native_thread_ids", None)
+        if ids is not None:
+            targets.extend(ids())
+        return targets
 
     def _rt_loop(self):
         pacer = self._pacer = SlotPacer(TICK_S, self.perf_counter, self.sleep)
@@ -584,6 +594,21 @@ class Emulator:
             self._thread = None
         return self.realtime_stats()
 
+    def lag_stats(self):
+        """``ticks``, ``missed_ticks`` and ``behind_ms`` of ``realtime_stats`` without the
+        percentiles: cheap enough to ask several times a second while running (sorting
+        the lateness ring holds the GIL for milliseconds, which the real-time thread
+        would wait for)."""
+        pacer = self._pacer
+        behind_ms = None
+        if self._rt_start is not None and self._rt_last_tick is not None:
+            wall0, sim0_us = self._rt_start
+            wall, sim_us = self._rt_last_tick
+            behind_ms = max(0.0, (wall - wall0) * 1e3 - (sim_us - sim0_us) * 1e-3)
+        return {"ticks": pacer.lateness.count if pacer is not None else 0,
+                "missed_ticks": pacer.missed if pacer is not None else 0,
+                "behind_ms": behind_ms}
+
     def realtime_stats(self):
         """Lateness of real-time ticks: median/p99/max (us), ticks run, ``missed_ticks``
         (slots skipped because the loop was late by a period or more), ``behind_ms`` (how
@@ -593,13 +618,7 @@ class Emulator:
         dropped toward a host that reads too slowly."""
         pacer = self._pacer
         d = (pacer.lateness if pacer is not None else DurationLog(1)).summary()
-        d["missed_ticks"] = pacer.missed if pacer is not None else 0
-        behind_ms = None
-        if self._rt_start is not None and self._rt_last_tick is not None:
-            wall0, sim0_us = self._rt_start
-            wall, sim_us = self._rt_last_tick
-            behind_ms = max(0.0, (wall - wall0) * 1e3 - (sim_us - sim0_us) * 1e-3)
-        d["behind_ms"] = behind_ms
+        d.update(self.lag_stats())
         d["priority"] = self.priority
         if self.link is not None:
             d["frames_to_host_dropped"] = self.frames_to_host_dropped

@@ -431,6 +431,11 @@ class SlcanWire:
         self._thread = threading.Thread(target=self._serve, name="pupper-slcan", daemon=True)
         self._thread.start()
 
+    def native_thread_ids(self):
+        """The serving thread's id, for the emulator to give it its real-time priority."""
+        t = self._thread
+        return [t.native_id] if t is not None and t.native_id is not None else []
+
     def paths(self, bus):
         """The pty paths of bus ``bus``'s ports."""
         return [p.path for p in self.ports[bus]]

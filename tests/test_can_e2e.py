@@ -186,14 +186,26 @@ def test_rotor_error_golden():
     assert abs(rotor_error_rad((-469.4) % 8192, 0, 0.01, offsets)) < 1e-5
 
 
-def _hold(robot, target, seconds, kp=10.0, kd=0.3, ramp_s=0.5):
-    q0 = list(robot.telemetry(wait=True).q)
-    n = int(ramp_s / 0.01)
-    for k in range(1, n + 1):
-        s = k / n
-        robot.send(JointPDCommand(q_ref=[a + (b - a) * s for a, b in zip(q0, target)],
-                                  kp=kp, kd=kd))
-        time.sleep(0.01)
+def _arm_and_hold(robot, target, kp=10.0, kd=0.3, ramp_s=0.5):
+    """ARM, ramp to ``target`` over ``ramp_s``, then a ``Commander`` holding it. A refusal
+    says which faults the firmware reported (a stall of this machine longer than the
+    firmware's feedback rules allow shows up here as TURN_COUNT_LOST or FEEDBACK_LOST).
+
+    The command watchdog (and the host-silence rule) gets 500 ms instead of 50: the SDK
+    runs in this test process at normal priority on a loaded VM, and the watchdog is not
+    what this test is about (tests/test_sim_runner_e2e.py covers it)."""
+    try:
+        robot.set_config(watchdog_timeout_ms=500)
+        robot.arm()
+        q0 = list(robot.telemetry(wait=True).q)
+        n = int(ramp_s / 0.01)
+        for k in range(1, n + 1):
+            s = k / n
+            robot.send(JointPDCommand(q_ref=[a + (b - a) * s for a, b in zip(q0, target)],
+                                      kp=kp, kd=kd))
+            time.sleep(0.01)
+    except CommandRejected as e:
+        raise AssertionError("%s; faults reported: %s" % (e, robot.faults)) from e
     return Commander(robot, JointPDCommand(q_ref=target, kp=kp, kd=kd))
 
 
@@ -203,8 +215,7 @@ def test_sdk_holds_a_pose_through_firmware_run_on_the_slcan_wire(make_wire):
     with Pupper.connect(wire.serial, timeout=5.0, handle_signals=False) as robot:
         assert robot.info.board == "linux-slcan"
         assert robot.info.schema_hash == schema.schema_hash()
-        robot.arm()
-        cmd = _hold(robot, TARGET, 2.0)
+        cmd = _arm_and_hold(robot, TARGET)
         try:
             time.sleep(0.7)                               # settle
             wire.sniff("mark hold")
@@ -216,7 +227,7 @@ def test_sdk_holds_a_pose_through_firmware_run_on_the_slcan_wire(make_wire):
             wire.sniff("end")
         finally:
             cmd.stop()
-        assert cmd.error is None
+        assert cmd.error is None, "%s; faults reported: %s" % (cmd.error, robot.faults)
         robot.disarm()
         assert wait_until(lambda: not robot.telemetry().armed
                           and robot.telemetry().mode_name in ("DAMPING", "IDLE"))
@@ -252,15 +263,14 @@ def test_stopped_feedback_on_the_wire_latches_feedback_lost_naming_the_joint(mak
     wire = make_wire("--stop-feedback", "7@%g" % STOP_FEEDBACK_AT_S)
     with Pupper.connect(wire.serial, timeout=5.0, handle_signals=False) as robot:
         robot.set_config(damping_timeout_ms=300)
-        robot.arm()
-        cmd = _hold(robot, TARGET, 1.0, ramp_s=0.3)
+        cmd = _arm_and_hold(robot, TARGET, ramp_s=0.3)
         try:
-            assert wait_until(lambda: robot.telemetry().mode_name == "JOINT_PD")
+            assert wait_until(lambda: robot.telemetry().mode_name == "JOINT_PD"), robot.faults
             assert time.monotonic() - wire.started < STOP_FEEDBACK_AT_S - 1.0, \
                 "the start took too long: the fault was due before the hold began"
             assert not [f for f in robot.faults if f["fault"] == "FEEDBACK_LOST"]
             assert wait_until(lambda: any(f["fault"] == "FEEDBACK_LOST" for f in robot.faults),
-                              STOP_FEEDBACK_AT_S + 20.0)
+                              STOP_FEEDBACK_AT_S + 20.0), robot.faults
             lost = [f for f in robot.faults if f["fault"] == "FEEDBACK_LOST"]
             assert lost[0]["joint"] == 7 and lost[0]["code"] == FEEDBACK_LOST_CODE, lost
             assert wait_until(lambda: robot.telemetry().mode_name == "IDLE")

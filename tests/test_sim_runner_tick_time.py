@@ -136,7 +136,9 @@ def test_realtime_loop_counts_missed_ticks_and_how_far_behind():
         # and the loop goes on at slot 55 (0.3 ms late)
         fake, reporting = _fake_rt_run(emu, lambda i: 5.3e-3 if i == 50 else 0.2e-3, 120)
         st = emu.realtime_stats()
+        lag = emu.lag_stats()                # the cheap subset the warnings poll
         tele_seen = emu.host.poll()
+    assert lag == {"ticks": st["ticks"], "missed_ticks": 4, "behind_ms": st["behind_ms"]}
     assert emu.error is None
     assert st["ticks"] == 120 and st["missed_ticks"] == 4
     assert 4.0 <= st["behind_ms"] < 4.1, st["behind_ms"]
@@ -264,3 +266,28 @@ def test_start_records_the_priority_it_got(monkeypatch):
         emu2.stop()
         emu2_note = emu2.priority["note"]
     assert "not asked for" in emu2_note and fake.policy == {}
+
+
+def test_priority_also_for_the_transports_serving_threads(monkeypatch):
+    """A CAN transport with threads of its own (the SLCAN ptys') gets them raised too."""
+    fake = _FakeSched()
+    _patch(monkeypatch, fake)
+    with Emulator(link="queue") as emu:
+        emu.plant._transport.native_thread_ids = lambda: [4321]
+        assert emu._priority_targets() == [0, 4321]
+        got = raise_priority(emu._priority_targets())
+    assert got["policy"] == "SCHED_FIFO"
+    assert fake.policy == {0: (os.SCHED_FIFO, 10), 4321: (os.SCHED_FIFO, 10)}
+
+
+def test_the_slcan_wire_names_its_serving_thread():
+    import threading
+
+    from sim_hil.slcan import SlcanWire
+    wire = SlcanWire(2, 1)
+    try:
+        ids = wire.native_thread_ids()
+        alive = {t.native_id for t in threading.enumerate() if t.name == "pupper-slcan"}
+        assert len(ids) == 1 and ids[0] in alive
+    finally:
+        wire.close()

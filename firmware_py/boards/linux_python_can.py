@@ -445,12 +445,18 @@ class LinuxBoard(Board):
         self.pace = self.pacer.wait
         self.priority = None
 
-    def raise_priority(self):
-        """Ask for SCHED_FIFO (else a lower nice value) for the calling thread, and shorten
+    def raise_priority(self, thread_ids=()):
+        """Ask for SCHED_FIFO (else a lower nice value) for the calling thread, the CAN
+        log's feeder thread and ``thread_ids`` (native ids of other threads of this
+        process: a thread left at normal priority that holds the GIL while other
+        processes run would stall the 1 kHz thread, a priority inversion). Also shorten
         the interpreter's GIL switch interval to ``GIL_SWITCH_S`` (process-wide), so that
-        another thread of this process (the CAN log feeder, python-can's receive threads,
-        an SDK client in the same process) holds up a tick by at most that, not 5 ms."""
-        self.priority = _linux.raise_priority([0])
+        another thread holds up a tick by at most that, not 5 ms."""
+        targets = [0] + list(thread_ids)
+        feeder = getattr(self.log, "_thread", None)
+        if feeder is not None and feeder.native_id is not None:
+            targets.append(feeder.native_id)
+        self.priority = _linux.raise_priority(targets)
         sys.setswitchinterval(GIL_SWITCH_S)
         return self.priority
 

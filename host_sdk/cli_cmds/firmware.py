@@ -240,9 +240,9 @@ def _run_firmware(args):
                              args.bitrate, args.imu, board.store.path,
                              ", CAN log %s" % args.can_log if args.can_log else ""))
         sys.stderr.flush()
-        watcher.start()             # before the priority: the reporter keeps the normal one
-        if args.priority == "auto":
-            board.raise_priority()
+        watcher.start()
+        if args.priority == "auto":       # the reporter too: it takes the GIL now and then
+            board.raise_priority([watcher.native_id])
         else:
             board.priority = {"policy": "normal", "ok": False,
                               "note": "scheduling priority not raised (not asked for)"}
