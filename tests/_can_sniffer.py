@@ -65,7 +65,10 @@ def main(paths):
                     else:
                         w["setpoints"]["%s@%d" % (m.name, b)] = {
                             s: float(v) for s, v in values.items()}
-            ready = select.select([stdin], [], [], 0 if got else 0.0005)[0]
+            # a pause between batches: python-can's stock slcan reads one byte per system
+            # call, so it cannot keep up with the wire anyway (the port drops whole lines
+            # for it); this keeps it from taking a CPU from the processes under test
+            ready = select.select([stdin], [], [], 0.002)[0]
             if not ready:
                 continue
             chunk = os.read(stdin, 4096)
