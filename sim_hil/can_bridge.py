@@ -228,7 +228,7 @@ class LoggedTransport:
     def port_stats(self, bus):
         ps = getattr(self.inner, "port_stats", None)
         d = dict(ps(bus)) if ps is not None else {}
-        d["can_log_frames"] = self.log.frames
+        d["can_log_frames"] = self.log.frames_queued
         return d
 
     def __getattr__(self, name):       # paths() of the SLCAN wire, etc.
