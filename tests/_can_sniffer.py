@@ -1,6 +1,10 @@
-"""A third process on the emulated CAN buses for tests/test_can_e2e.py: python-can's own
-``slcan`` interface (as shipped, listen-only) on one SLCAN port per bus, every frame decoded
-with cantools and the project's DBC (``host_sdk.candb``).
+"""A third process on the emulated CAN buses for tests/test_can_e2e.py: python-can's
+``slcan`` interface (listen-only) on one SLCAN port per bus, every frame decoded with
+cantools and the project's DBC (``host_sdk.candb``). The bus is python-can's ``slcanBus``
+with the bulk serial read of ``firmware_py.boards.linux_python_can.BulkReadSlcanBus``:
+stock, it reads one byte per system call, falls behind the wire's 16,000 lines/s, and the
+port then drops whole lines for it (in practice every command frame, since the
+feedback lines take the room first).
 
     python tests/_can_sniffer.py PORT_BUS0 PORT_BUS1
 
@@ -17,8 +21,7 @@ import os
 import select
 import sys
 
-import can
-
+from firmware_py.boards import linux_python_can
 from host_sdk import candb
 
 MAX_ANGLES = 5000
@@ -28,8 +31,9 @@ def main(paths):
     os.nice(10)                      # a bystander: the firmware and the motors come first
     db = candb.load()
     by_id = {m.frame_id: m for m in db.messages}
-    buses = [can.Bus(interface="slcan", channel=p, bitrate=1000000, sleep_after_open=0,
-                     timeout=0, listen_only=True) for p in paths]
+    buses = [linux_python_can.open_can_bus("slcan", p, 1000000,
+                                           {"sleep_after_open": 0, "listen_only": True})
+             for p in paths]
     total = {"decoded": {}, "undecoded": 0, "frames": 0}
     windows = {}
     current = None
@@ -65,10 +69,7 @@ def main(paths):
                     else:
                         w["setpoints"]["%s@%d" % (m.name, b)] = {
                             s: float(v) for s, v in values.items()}
-            # a pause between batches: python-can's stock slcan reads one byte per system
-            # call, so it cannot keep up with the wire anyway (the port drops whole lines
-            # for it); this keeps it from taking a CPU from the processes under test
-            ready = select.select([stdin], [], [], 0.002)[0]
+            ready = select.select([stdin], [], [], 0 if got else 0.0005)[0]
             if not ready:
                 continue
             chunk = os.read(stdin, 4096)
