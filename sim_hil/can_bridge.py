@@ -27,12 +27,9 @@ the channel and bitrate come from python-can's own configuration (``~/.canrc``,
 the C610s' node sees them) and their feedback (``is_rx=False``), channel = bus index, the
 timestamp the wall clock when the plant took or sent the frame (the millisecond's start).
 """
-import os
-import queue
-import struct
-import threading
 import time
 
+from firmware_py.boards import _linux
 from sim_hil import canbus
 from sim_hil.errors import SimError
 
@@ -188,132 +185,15 @@ class PythonCanTransport:
         self._notifiers = []
 
 
-class CanLog:
-    """python-can's writer for ``path`` (``can.Logger``: format by extension) in a child
-    process (``python -m sim_hil.can_bridge --log-child PATH``): formatting thousands of
-    frames a second in this process would take the GIL from the 1 kHz loop. A plain child
-    process, not multiprocessing's spawn, which would re-run a user's script that has no
-    ``__main__`` guard. ``add(timestamp_s, bus, frames, is_rx)`` queues (can_id, data)
-    frames; a feeder thread hands them to the child every ``BATCH_S`` (length-prefixed
-    marshal batches on its stdin); ``close()`` waits until everything is written and the
-    file closed (``frames_queued``; after ``close``, ``frames``: frames written, ``error``:
-    what went wrong, if anything)."""
-
-    BATCH_S = 0.02
+class CanLog(_linux.CanLog):
+    """``firmware_py.boards._linux.CanLog`` (python-can's writers in a child process; the
+    one shared with ``pupper firmware run``), its errors as ``CanBridgeError``."""
 
     def __init__(self, path):
-        import subprocess
-        import sys
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p or os.getcwd() for p in sys.path)
-        self.path = path
-        self._proc = subprocess.Popen(
-            [sys.executable, "-m", "sim_hil.can_bridge", "--log-child", path],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
-        ready = self._proc.stdout.readline().decode().strip()
-        if ready != "ok":
-            self._proc.wait(10.0)
-            raise CanBridgeError("--can-log %r: %s" % (
-                path, ready or "the log process ended at once"))
-        self._queue = queue.SimpleQueue()
-        self.frames_queued = 0
-        self.frames = 0
-        self.error = None
-        self._thread = threading.Thread(target=self._feed, name="pupper-can-log-feed",
-                                        daemon=True)
-        self._thread.start()
-
-    def add(self, timestamp_s, bus, frames, is_rx):
-        if frames:
-            self._queue.put((timestamp_s, bus, frames, is_rx))
-            self.frames_queued += len(frames)
-
-    def _feed(self):
-        import marshal
-        q = self._queue
-        out = self._proc.stdin
-        while True:
-            batch = [q.get()]
-            while True:
-                try:
-                    batch.append(q.get_nowait())
-                except queue.Empty:
-                    break
-            end = batch[-1] is None
-            if end:
-                batch.pop()
-            try:
-                if batch:
-                    data = marshal.dumps(batch)
-                    out.write(struct.pack("<I", len(data)) + data)
-                if end:
-                    out.write(struct.pack("<I", 0))
-                out.flush()
-            except OSError as e:        # the child died: reported by close()
-                self.error = "the log process ended early: %s" % e
-                return
-            if end:
-                return
-            time.sleep(self.BATCH_S)
-
-    def close(self):
-        if self._thread is None:
-            return
-        self._queue.put(None)
-        self._thread.join(30.0)
-        self._thread = None
         try:
-            self._proc.stdin.close()
-        except OSError:
-            pass
-        done = self._proc.stdout.readline().decode().split(None, 2)
-        self._proc.wait(30.0)
-        if len(done) >= 2 and done[0] == "done":
-            self.frames = int(done[1])
-            if len(done) > 2:
-                self.error = done[2].strip()
-        elif self.error is None:
-            self.error = "the log process ended without its count"
-
-
-def _log_child(path, inp, out):
-    """The log process: open ``can.Logger(path)``, say "ok" (or why not), then write the
-    batches that come until an empty one; answer "done N [error]"."""
-    import marshal
-
-    import can
-    try:
-        writer = can.Logger(path)
-    except Exception as e:          # (any reason the file cannot be written, said once)
-        out.write(("%s: %s\n" % (type(e).__name__, e)).encode())
-        out.flush()
-        return 1
-    out.write(b"ok\n")
-    out.flush()
-    message = can.Message
-    n = 0
-    error = ""
-    try:
-        while True:
-            head = inp.read(4)
-            if len(head) < 4:
-                break
-            size = struct.unpack("<I", head)[0]
-            if not size:
-                break
-            for ts, bus, frames, is_rx in marshal.loads(inp.read(size)):
-                for can_id, payload in frames:
-                    writer.on_message_received(message(
-                        timestamp=ts, arbitration_id=can_id, is_extended_id=False,
-                        data=payload, dlc=len(payload), channel=bus, is_rx=is_rx))
-                    n += 1
-    except Exception as e:           # a full disk: reported by close(), the emulator goes on
-        error = " %s: %s" % (type(e).__name__, e)
-    finally:
-        writer.stop()
-    out.write(("done %d%s\n" % (n, error.replace("\n", " "))).encode())
-    out.flush()
-    return 0
+            _linux.CanLog.__init__(self, path)
+        except _linux.CanLogError as e:
+            raise CanBridgeError(str(e)) from e
 
 
 class LoggedTransport:
@@ -397,10 +277,3 @@ def make_can(spec="direct", firmware=None, slcan_ports=2, can_log=None, n_buses=
             raise
         transport = LoggedTransport(transport, log)
     return transport, firmware
-
-
-if __name__ == "__main__":
-    import sys
-    if len(sys.argv) != 3 or sys.argv[1] != "--log-child":
-        sys.exit("usage: python -m sim_hil.can_bridge --log-child PATH (started by CanLog)")
-    sys.exit(_log_child(sys.argv[2], sys.stdin.buffer, sys.stdout.buffer))
