@@ -30,6 +30,7 @@ from firmware_py import config as config_mod
 from firmware_py.estimator import LIMITS as _ATTITUDE_LIMITS
 from firmware_py.estimator import Mahony
 from firmware_py.link import Link
+from protocol import wire
 
 try:
     import micropython
@@ -50,6 +51,7 @@ _TIME_MASK = const(0x3FFFFFFF)
 _MAX_FRAMES_PER_BUS = const(64)
 _ID_TORQUE = const(0x10)
 _ID_JPD = const(0x11)
+_ID_CART = const(0x12)
 # host.connected() (USB DTR, a pty's client) is asked every this many ticks
 HOST_CHECK_TICKS = const(10)
 _IDX_LEG_SATURATED = const(9)       # safety.bit_index(STATUS_LEG_SATURATED)
@@ -86,34 +88,32 @@ assert (REACH_BOX_HALF_M[0] ** 2 + REACH_BOX_HALF_M[1] ** 2 + REACH_BOX_HALF_M[2
         < 0.99 * FOOT_REACH_MAX_M * FOOT_REACH_MAX_M)
 
 
-# The accept tests of the motion commands: True only if every element of every array lies
-# within its bounds (kernels.outside_band: one C call per array on the images, no float
-# object; a NaN element makes it False and the exact scans then decide).
-_outside_band = kernels.outside_band
-_NEG_TAU = -TAU_CMD_MAX_NM
-_NEG_DQ = -DQ_REF_MAX_RAD_S
-_NEG_V = -V_REF_MAX_M_S
-_NEG_F = -F_FF_MAX_N
+# The accept test of a motion command: every value of the decoded command (its ``values``
+# array, wire order) within the bounds of its field, in one pass (kernels.first_outside:
+# one C call on the images, no float object; a NaN fails it and the exact scans decide).
+_first_value_outside = kernels.first_outside
+_CODEC_TORQUE = wire.codec("TORQUE_COMMAND")
+_CODEC_JPD = wire.codec("JOINT_PD_COMMAND")
+_CODEC_CART = wire.codec("CARTESIAN_IMPEDANCE_COMMAND")
+assert (_CODEC_TORQUE.id, _CODEC_JPD.id, _CODEC_CART.id) == (_ID_TORQUE, _ID_JPD, _ID_CART)
 
 
-def _accept_torque(t):
-    return not _outside_band(t, _NEG_TAU, TAU_CMD_MAX_NM, NJ)
+def command_bounds(codec, bounds):
+    """(lo, hi): array('d') of the accept bounds of every value of motion command ``codec``
+    in wire order, from ``bounds`` {field name: (lo, hi)}, each a number or a sequence
+    (one bound per element)."""
+    lo = array("d", bytearray(8 * codec.nvalues))
+    hi = array("d", bytearray(8 * codec.nvalues))
+    for name, start, stop, kind in codec.layout:
+        a, b = bounds[name]
+        for i in range(start, stop):
+            lo[i] = a if isinstance(a, (int, float)) else a[i - start]
+            hi[i] = b if isinstance(b, (int, float)) else b[i - start]
+    return lo, hi
 
 
-def _accept_jpd(q, dq, kp, kd, ff, q_lo, q_hi, kp_max, kd_max):
-    return not (_outside_band(q, q_lo, q_hi, NJ)
-                or _outside_band(dq, _NEG_DQ, DQ_REF_MAX_RAD_S, NJ)
-                or _outside_band(kp, 0.0, kp_max, NJ)
-                or _outside_band(kd, 0.0, kd_max, NJ)
-                or _outside_band(ff, _NEG_TAU, TAU_CMD_MAX_NM, NJ))
-
-
-def _accept_cart(r, v, f, kp, kd, kp_max, kd_max):
-    return not (_outside_band(r, _REACH_BOX_LO, _REACH_BOX_HI, NJ)
-                or _outside_band(v, _NEG_V, V_REF_MAX_M_S, NJ)
-                or _outside_band(f, _NEG_F, F_FF_MAX_N, NJ)
-                or _outside_band(kp, 0.0, kp_max, NJ)
-                or _outside_band(kd, 0.0, kd_max, NJ))
+_TORQUE_LO, _TORQUE_HI = command_bounds(_CODEC_TORQUE, {"tau": (-TAU_CMD_MAX_NM,
+                                                                TAU_CMD_MAX_NM)})
 
 
 @micropython.native
@@ -225,7 +225,7 @@ class Core:
         self._p_q = self._p_dq = self._p_kp = self._p_kd = self._p_ff = zeros
         self._c_kp = self._c_kd = zeros
         self._c_c0 = array("d", bytearray(8 * NJ))
-        self._q_clamped = [0.0] * NJ      # a JOINT_PD q_ref clamped to the limits
+        self._refresh_command_bounds()
         self._tele_left = 0
         self._tick_us_max = 0
         self._fb_counts = [0] * 5
@@ -546,63 +546,77 @@ class Core:
         self.safety.config = new
         self.safety.refresh_limits()
         self.motors.rehome(new.zero_offset)     # (a changed offset re-homes its joint)
+        self._refresh_command_bounds()
         if self._tele_left > new.telemetry_decimation:
             self._tele_left = new.telemetry_decimation
 
+    def _refresh_command_bounds(self):
+        """The accept bounds of JOINT_PD and CARTESIAN_IMPEDANCE values from the config in
+        force (joint limits, gain caps)."""
+        cfg = self.config
+        self._jpd_lo, self._jpd_hi = command_bounds(_CODEC_JPD, {
+            "q_ref": (cfg.q_min, cfg.q_max), "dq_ref": (-DQ_REF_MAX_RAD_S, DQ_REF_MAX_RAD_S),
+            "kp": (0.0, cfg.kp_max), "kd": (0.0, cfg.kd_max),
+            "tau_ff": (-TAU_CMD_MAX_NM, TAU_CMD_MAX_NM)})
+        # (reach: every foot inside its box, REACH_BOX_HALF_M, is within reach)
+        self._cart_lo, self._cart_hi = command_bounds(_CODEC_CART, {
+            "r_ref": (_REACH_BOX_LO, _REACH_BOX_HI), "v_ref": (-V_REF_MAX_M_S, V_REF_MAX_M_S),
+            "f_ff": (-F_FF_MAX_N, F_FF_MAX_N), "kp": (0.0, cfg.cart_kp_max),
+            "kd": (0.0, cfg.cart_kd_max)})
+
+    @micropython.native
     def on_command(self, msg):
+        """A motion command decoded by the link (``link.DecodedCommand``): checked, then put
+        in force (``msg.accept()``) or refused with (code, detail), the previous command
+        staying in force untouched."""
         s = self.safety
         if s.estop or not s.armed:
             return s.command_allowed()
-        cfg = self.config
         mid = msg.msg_id
-        # The common case, a valid command, is accepted by the quick bounds test
-        # (_accept_*); anything else takes the exact per-element scans, which find
-        # and describe the first violation (or accept: a NaN fails the quick test but is
-        # outside no bound of the scans; NaN/inf never get here, the link refuses them).
-        if mid == _ID_JPD:
-            qr = msg.q_ref
-            dq = msg.dq_ref
+        # The common case, a valid command, is accepted by the one-pass bounds test;
+        # anything else takes the exact per-field scans, which find and describe the first
+        # violation (or accept: a NaN fails the quick test but is outside no bound of the
+        # scans; NaN/inf never get here, the link refuses them).
+        if mid == _ID_CART:
+            if _first_value_outside(msg.values, self._cart_lo, self._cart_hi, msg.nvalues) >= 0:
+                r = self._cart_violation(msg)
+                if r is not None:
+                    return r
             kp = msg.kp
             kd = msg.kd
-            ff = msg.tau_ff
-            if not _accept_jpd(qr, dq, kp, kd, ff, cfg.q_min, cfg.q_max, cfg.kp_max,
-                               cfg.kd_max):
+            kernels.cartesian_prepare(msg.r_ref, msg.v_ref, msg.f_ff, kp, kd, _ORIGINS,
+                                      self._c_c0)
+            msg.accept()
+            self._c_kp = kp
+            self._c_kd = kd
+            s.command_accepted(MODE_CARTESIAN_IMPEDANCE)
+            return _ACCEPTED
+        if mid == _ID_JPD:
+            qr = msg.q_ref
+            if _first_value_outside(msg.values, self._jpd_lo, self._jpd_hi, msg.nvalues) >= 0:
                 r = self._jpd_violation(msg)
                 if r is not None:
                     return r
                 # valid, some q_ref maybe within the tolerance beyond a limit: the limit
                 # (written only now, after every check passed)
-                qr = _clamp_into(qr, cfg.q_min, cfg.q_max, self._q_clamped)
+                cfg = self.config
+                _clamp_into(qr, cfg.q_min, cfg.q_max, qr)
+            msg.accept()
             self._p_q = qr
-            self._p_dq = dq
-            self._p_kp = kp
-            self._p_kd = kd
-            self._p_ff = ff
+            self._p_dq = msg.dq_ref
+            self._p_kp = msg.kp
+            self._p_kd = msg.kd
+            self._p_ff = msg.tau_ff
             s.command_accepted(MODE_JOINT_PD)
             return _ACCEPTED
-        if mid == _ID_TORQUE:
-            t = msg.tau
-            if not _accept_torque(t):
-                r = _range_detail("tau", t, -TAU_CMD_MAX_NM, TAU_CMD_MAX_NM)
-                if r is not None:
-                    return r
-            self._t_tau = t
-            s.command_accepted(MODE_TORQUE)
-            return _ACCEPTED
-        rr = msg.r_ref
-        v = msg.v_ref
-        f = msg.f_ff
-        kp = msg.kp
-        kd = msg.kd
-        # (reach: every foot inside its box, REACH_BOX_HALF_M, is within reach)
-        if not _accept_cart(rr, v, f, kp, kd, cfg.cart_kp_max, cfg.cart_kd_max):
-            r = self._cart_violation(msg)
+        t = msg.tau
+        if _first_value_outside(msg.values, _TORQUE_LO, _TORQUE_HI, msg.nvalues) >= 0:
+            r = _range_detail("tau", t, -TAU_CMD_MAX_NM, TAU_CMD_MAX_NM)
             if r is not None:
                 return r
-        kernels.cartesian_prepare(rr, v, f, kp, kd, _ORIGINS, self._c_c0)
-        self._c_kp = kp
-        self._c_kd = kd
-        s.command_accepted(MODE_CARTESIAN_IMPEDANCE)
+        msg.accept()
+        self._t_tau = t
+        s.command_accepted(MODE_TORQUE)
         return _ACCEPTED
 
     def _jpd_violation(self, msg):

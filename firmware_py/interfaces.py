@@ -126,13 +126,13 @@ class FakeHost:
 
     @micropython.native
     def read(self):
-        if not self.inbox:
+        inbox = self.inbox
+        if not inbox:
             return None
-        if len(self.inbox) == 1:
-            data = self.inbox[0]
-        else:
-            data = b"".join(self.inbox)
-        self.inbox = []
+        if len(inbox) == 1:
+            return inbox.pop()            # (no new list: a read allocates nothing)
+        data = b"".join(inbox)
+        inbox.clear()
         return data
 
     @micropython.native

@@ -18,9 +18,13 @@ place, and return integer bit masks for the Python policy around them.
 - ``attitude_update``: ``firmware_py.estimator``;
 - ``outside_band``, ``thermal_update``: ``firmware_py.safety`` (over-current and I^2t
   monitors; the policy stays in Python);
-- ``pack_f32le_into``, ``crc32_append``: ``firmware_py.packing`` (host frames).
+- ``pack_f32le_into``, ``crc32_append``: ``firmware_py.packing`` (host frames);
+- ``unstuff_frame_into``: ``protocol.framing`` (a whole host frame unstuffed and
+  CRC-checked); ``unpack_f32le_into``, ``first_outside``: ``firmware_py.command_decoding``
+  (a motion command's float32 fields into arrays, its accept bounds in one pass).
 """
-from firmware_py import actuator, c610, control, estimator, packing, safety
+from firmware_py import actuator, c610, command_decoding, control, estimator, packing, safety
+from protocol import framing
 
 try:
     import pupper_kernels as native
@@ -49,4 +53,7 @@ outside_band = _pick("outside_band", safety.outside_band)
 thermal_update = _pick("thermal_update", safety.thermal_update)
 pack_f32le_into = _pick("pack_f32le_into", packing.pack_f32le_into)
 crc32_append = _pick("crc32_append", packing.crc32_append)
+unstuff_frame_into = _pick("unstuff_frame_into", framing.unstuff_frame_into)
+unpack_f32le_into = _pick("unpack_f32le_into", command_decoding.unpack_f32le_into)
+first_outside = _pick("first_outside", command_decoding.first_outside)
 del _pick

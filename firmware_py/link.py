@@ -16,6 +16,10 @@ accepted):
   ``NACK`` (``SET_CONFIG``: ``ACK`` then ``CONFIG`` with the configuration in force).
 - ``GET_CONFIG`` -> ``CONFIG``; ``PING`` -> ``PONG``.
 - motion commands: accepted silently (``TELEMETRY.last_cmd_seq`` echoes the seq) or ``NACK``.
+  They are decoded straight into preallocated float arrays (``CommandSlots``, no float
+  object, no tuple): two slots per message alternate, the frame goes into the spare one
+  and only ``DecodedCommand.accept()`` (the handler, after every check passed) makes it
+  the command in force.
 - a float field holding NaN/inf -> ``NACK`` ERR_NON_FINITE (``detail`` names the field);
   an unknown id, or a firmware->host message sent to the firmware -> ``NACK``
   ERR_UNKNOWN_MESSAGE. Every NACK leaves the previous state and command in force.
@@ -32,6 +36,7 @@ counted (``seq_gaps``; a HELLO restarts the count) and reported in TELEMETRY wit
 decoder's error counters.
 """
 import struct
+from array import array
 
 from firmware_py import kernels
 from protocol import framing, schema, wire
@@ -194,6 +199,74 @@ def nonfinite_detail(msg):
         return name
 
 
+_unpack_f32le_into = kernels.unpack_f32le_into
+
+
+class DecodedCommand(wire.Decoded):
+    """A motion command decoded into preallocated arrays: ``values`` (array('d') of every
+    float32 field in wire order) and one attribute per field, a memoryview of its part of
+    ``values`` (``fields``: all of them in schema order). ``name``, ``msg_id``, ``seq``
+    and ``nonfinite`` (None or ``"kp[3]"``) as in any ``wire.Decoded``. Its contents are
+    valid until the next frame of this message is decoded into the same slot."""
+
+    def __init__(self, codec, slots):
+        wire.Decoded.__init__(self, codec.name, 0, codec.id)
+        self.nonfinite = None
+        self._codec = codec
+        self._slots = slots
+        self.nvalues = codec.nvalues
+        self.values = array("d", bytearray(8 * codec.nvalues))
+        view = memoryview(self.values)
+        fields = []
+        for name, start, stop, kind in codec.layout:
+            if kind != wire.KIND_ARRAY or codec.mdef.fields[len(fields)].wtype != "f":
+                raise ValueError("%s: field %r is not a float32 array" % (codec.name, name))
+            part = view[start:stop]
+            setattr(self, name, part)
+            fields.append(part)
+        self.fields = tuple(fields)
+
+    @micropython.native
+    def accept(self):
+        """Make this command the one in force: the next frame of its message is decoded
+        into the other slot. Returns ``fields`` (the arrays the caller keeps using)."""
+        pair = self._slots.slots
+        self._slots.spare = pair[1] if self is pair[0] else pair[0]
+        return self.fields
+
+    def field_name(self, i):
+        """``"name[k]"`` of value index ``i`` (wire order)."""
+        for name, start, stop, kind in self._codec.layout:
+            if start <= i < stop:
+                return "%s[%d]" % (name, i - start)
+        return "value[%d]" % i
+
+
+class CommandSlots:
+    """The decoder of one motion command message (``protocol.schema.COMMANDS``) for
+    ``wire.Decoder(decoders=...)``: its float32 fields go straight into the arrays of the
+    spare of two ``DecodedCommand`` slots (``pupper_kernels.unpack_f32le_into`` on the
+    images: one call, no allocation), which also finds the first NaN/inf. The other slot
+    holds the command in force, so a refused command (NACK) leaves it untouched."""
+
+    def __init__(self, codec):
+        self.name = codec.name
+        self.id = codec.id
+        self.size = codec.size
+        self.base_size = codec.base_size
+        self.boundaries = codec.boundaries
+        self.slots = (DecodedCommand(codec, self), DecodedCommand(codec, self))
+        self.spare = self.slots[0]
+
+    @micropython.native
+    def decode_body(self, buf, off):
+        m = self.spare
+        m.seq = buf[off + 1] | (buf[off + 2] << 8)
+        i = _unpack_f32le_into(buf, off + framing.HEADER_SIZE, m.values, m.nvalues)
+        m.nonfinite = None if i < 0 else m.field_name(i)
+        return m
+
+
 class Link:
     """Host frames in and out. ``handler`` provides ``on_hello(accepted)``, ``on_arm(msg)``,
     ``on_disarm(msg)``, ``on_estop(msg)``, ``on_clear_estop(msg)``, ``on_set_config(msg)``,
@@ -206,7 +279,14 @@ class Link:
         self.handler = handler
         self.board = _cut(board, 16)
         self.firmware_version = _cut(firmware_version, 16)
-        self.decoder = wire.Decoder(report_unknown=True, report_malformed=True)
+        self.commands = {}
+        for name in schema.COMMANDS:
+            c = wire.codec(name)
+            self.commands[c.id] = CommandSlots(c)
+        self.decoder = wire.Decoder(report_unknown=True, report_malformed=True,
+                                    decoders=self.commands,
+                                    unstuff_frame_into=kernels.unstuff_frame_into)
+        self._handle = self.handle        # (bound once: the decoder calls it per frame)
         self.stats = self.decoder.stats
         self.tx_seq = 0
         self.rejected = 0
@@ -326,10 +406,7 @@ class Link:
         data = self.host.read()
         if not data:
             return 0
-        msgs = self.decoder.feed(data)
-        for m in msgs:
-            self.handle(m)
-        return len(msgs)
+        return self.decoder.deliver(data, self._handle)
 
     def _count_seq(self, seq):
         last = self.last_rx_seq
@@ -339,6 +416,7 @@ class Link:
                 self.seq_gaps += gap
         self.last_rx_seq = seq
 
+    @micropython.native
     def handle(self, m):
         """Answer one decoded host frame (see module doc)."""
         mid = m.msg_id

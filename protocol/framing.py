@@ -59,6 +59,29 @@ def unstuff(segment):
     return segment.replace(_ESC_FLAG, FLAG_BYTES).replace(_ESC_ESC, _ESC)
 
 
+def unstuff_frame_into(src, n, dst):
+    """If ``src[0:n]`` is exactly one frame (a flag, a body with valid stuffing and no flag,
+    a flag) whose unstuffed body fits ``dst``, holds msg_id, seq and CRC and has a good
+    CRC: the body into ``dst[0:m]``, returns ``m``; otherwise -1 (``dst`` then holds
+    anything). The reference of ``pupper_kernels.unstuff_frame_into``, which does the same
+    in one pass without allocating; a decoder drops or counts nothing on -1 (its stream
+    path then classifies the bytes)."""
+    if n < 0 or n > len(src):
+        raise ValueError("n %d: src holds %d bytes" % (n, len(src)))
+    if n < OVERHEAD + 2 or src[0] != FLAG or src[n - 1] != FLAG:
+        return -1
+    segment = bytes(src[1:n - 1])
+    if FLAG_BYTES in segment:
+        return -1
+    body = unstuff(segment)
+    if (body is None or len(body) > len(dst) or len(body) < OVERHEAD
+            or binascii.crc32(body) & 0xFFFFFFFF != CRC_RESIDUE):
+        return -1
+    m = len(body)
+    dst[0:m] = body
+    return m
+
+
 def seal(body):
     """Append the CRC to ``body`` (header + payload), stuff, and add both flags."""
     crc = binascii.crc32(body) & 0xFFFFFFFF

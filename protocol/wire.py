@@ -17,14 +17,14 @@ Speed: each ``Codec`` generates (with ``exec``, where the port has it) one strai
 function that unpacks a frame body and fills a per-message ``Decoded`` subclass, so a
 decode is one ``struct`` call plus attribute stores; the CRC is checked against the CRC-32
 residue of the whole body (no slicing or unpacking of the CRC); a chunk holding exactly one
-frame skips the stream loop, and on MicroPython such a frame without 0x7D in its body is
-decoded in place (no copy: every allocation costs there), and a message of arrays only
-(the motion commands) is unpacked one field at a time there (no whole-message tuple, no
-slices). The NaN/inf test (``Codec.nonfinite_test``) is ``isfinite(sum(values))`` on
-CPython, and on MicroPython (where float additions allocate) an allocation-free viper scan
-of the raw float32 words' exponents, or a big-integer mask test on the raw float bits
-where there is no viper or there are float64 fields; all fall back to a per-value scan
-only when something is non-finite.
+frame skips the stream loop (``framing.unstuff_frame_into``: unstuffed and CRC-checked into
+a reused buffer, one C call on the firmware images). The NaN/inf test
+(``Codec.nonfinite_test``) is ``isfinite(sum(values))`` on CPython, and on MicroPython
+(where float additions allocate) an allocation-free viper scan of the raw float32 words'
+exponents, or a big-integer mask test on the raw float bits where there is no viper or
+there are float64 fields; all fall back to a per-value scan only when something is
+non-finite. (The firmware decodes motion commands into preallocated arrays instead:
+``firmware_py.link.CommandSlots``.)
 """
 import binascii
 import math
@@ -32,6 +32,11 @@ import struct
 import sys
 
 from protocol import framing, schema
+
+try:
+    import micropython
+except ImportError:
+    from protocol import _mpshim as micropython
 
 _FLAG = framing.FLAG_BYTES
 _FLAG_INT = framing.FLAG
@@ -312,42 +317,24 @@ class Codec:
 
     def _generate_decoder(self):
         lines = ["def _dec(b, o=0):\n"]
-        per_field = (_MICROPYTHON and self.layout
-                     and not [x for x in self.layout if x[3] != KIND_ARRAY])
-        if per_field:
-            # MicroPython, arrays only (the motion commands): one unpack per field makes
-            # the field tuples directly (no whole-message tuple, no slices)
-            lines.append("    m = _new(_cls)\n")
-            lines.append("    m.seq = b[o + 1] | (b[o + 2] << 8)\n")
-            off = _HEADER
-            for f in self.mdef.fields:
-                lines.append("    m.%s = _unpack_from(%r, b, o + %d)\n" % (
-                    f.name, "<%d%s" % (f.count, f.wtype), off))
-                off += f.count * struct.calcsize("<" + f.wtype)
-            nf = self._nonfinite_src()
-            if nf is not None:
-                lines.append(nf)
-                lines.append("        m.nonfinite = _first(_c, _unpack_from(_FMT, b, o)[2:])\n")
-            lines.append("    return m\n")
-        elif self._unpack_from is not None:
+        if self._unpack_from is not None:
             lines.append("    t = _unpack_from(b, o)\n")
         else:
             lines.append("    t = _unpack_from(_FMT, b, o)\n")
-        if not per_field:
-            lines.append("    m = _new(_cls)\n")
-            lines.append("    m.seq = t[1]\n")
-            for name, a, b, kind in self.layout:
-                if kind == KIND_SCALAR:
-                    lines.append("    m.%s = t[%d]\n" % (name, a + 2))
-                elif kind == KIND_ARRAY:
-                    lines.append("    m.%s = t[%d:%d]\n" % (name, a + 2, b + 2))
-                else:
-                    lines.append("    m.%s = _str(t[%d])\n" % (name, a + 2))
-            nf = self._nonfinite_src()
-            if nf is not None:
-                lines.append(nf)
-                lines.append("        m.nonfinite = _first(_c, t[2:])\n")
-            lines.append("    return m\n")
+        lines.append("    m = _new(_cls)\n")
+        lines.append("    m.seq = t[1]\n")
+        for name, a, b, kind in self.layout:
+            if kind == KIND_SCALAR:
+                lines.append("    m.%s = t[%d]\n" % (name, a + 2))
+            elif kind == KIND_ARRAY:
+                lines.append("    m.%s = t[%d:%d]\n" % (name, a + 2, b + 2))
+            else:
+                lines.append("    m.%s = _str(t[%d])\n" % (name, a + 2))
+        nf = self._nonfinite_src()
+        if nf is not None:
+            lines.append(nf)
+            lines.append("        m.nonfinite = _first(_c, t[2:])\n")
+        lines.append("    return m\n")
         src = "".join(lines)
         allg = {"_unpack_from": self._unpack_from or struct.unpack_from,
                 "_FMT": self.frame_fmt, "_new": object.__new__, "_cls": self.cls,
@@ -582,13 +569,29 @@ class Decoder:
     (the frame's id), ``payload_len`` and ``expected_len`` (this schema's payload size), so
     a firmware can NACK it; a segment too short for id, seq and CRC, or with bad stuffing
     or a bad CRC, names nothing trustworthy and is only counted.
+
+    ``decoders`` ({msg_id: decoder}) replaces the Codecs of those messages: a decoder has
+    the Codec's ``size``, ``base_size``, ``boundaries`` and ``decode_body(buf, off)``
+    (the firmware decodes motion commands into preallocated arrays, reusing its message
+    objects: it takes them one at a time with ``deliver``). A chunk that holds exactly one
+    frame is unstuffed and CRC-checked into a reused buffer in one call,
+    ``unstuff_frame_into`` (default ``protocol.framing.unstuff_frame_into``; the firmware
+    passes its C kernel where the image has one); anything else takes the stream path.
     """
 
-    def __init__(self, messages=None, report_unknown=False, report_malformed=False):
+    def __init__(self, messages=None, report_unknown=False, report_malformed=False,
+                 decoders=None, unstuff_frame_into=None):
         if messages is None:
-            self._by_id = CODECS_BY_ID
+            by_id = CODECS_BY_ID
         else:
-            self._by_id = build_codecs(messages)[1]
+            by_id = build_codecs(messages)[1]
+        if decoders:
+            by_id = dict(by_id)
+            for k in decoders:
+                by_id[k] = decoders[k]
+        self._by_id = by_id
+        self._unstuff_frame_into = unstuff_frame_into or framing.unstuff_frame_into
+        self._body = bytearray(framing.MAX_BODY)
         self.report_unknown = report_unknown
         self.report_malformed = report_malformed
         self._pending = b""
@@ -608,22 +611,31 @@ class Decoder:
 
     def feed(self, data):
         """Consume ``data`` (bytes-like) and return the messages completed by it, in order."""
-        if type(data) is not bytes:
-            data = bytes(data)
+        out = []
+        self.deliver(data, out.append)
+        return out
+
+    @micropython.native
+    def deliver(self, data, handle):
+        """Consume ``data`` (bytes-like) and call ``handle(msg)`` for each message it
+        completes, in order, each before the next is decoded; returns how many."""
         n = len(data)
         self.stats["bytes"] += n
         pending = self._pending
-        if (not pending and n > 2 and data[0] == _FLAG_INT and not self._discarding
-                and data.find(_FLAG, 1) == n - 1):
-            # Fast path: exactly one whole frame (what a packetised link delivers).
-            if _MICROPYTHON:
-                msg = self._whole_frame(data, n)
-            else:
-                msg = self._segment(data[1:n - 1])
-            if msg is None:
-                return []
-            return [msg]
-        out = []
+        if not pending and n > 2 and data[0] == _FLAG_INT and not self._discarding:
+            # Fast path: exactly one whole, intact frame (what a packetised link delivers)
+            body = self._body
+            m = self._unstuff_frame_into(data, n, body)
+            if m >= 0:
+                msg = self._message(body, m)
+                if msg is None:
+                    return 0
+                handle(msg)
+                return 1
+        if type(data) is not bytes:
+            data = bytes(data)
+        self._pending = b""
+        count = 0
         start = 0
         while True:
             j = data.find(_FLAG, start)
@@ -640,11 +652,11 @@ class Decoder:
                 if seg:
                     msg = self._segment(seg)
                     if msg is not None:
-                        out.append(msg)
+                        count += 1
+                        handle(msg)
             start = j + 1
         if self._discarding:
-            self._pending = b""
-            return out
+            return count
         if start < n:
             rest = data[start:] if start else data
             if pending:
@@ -656,24 +668,7 @@ class Decoder:
             self._pending = rest
         else:
             self._pending = pending
-        return out
-
-    def _whole_frame(self, data, n):
-        """``_segment(data[1:n-1])`` without copying the body (MicroPython, where every
-        allocation costs): CRC over a memoryview, decode at offset 1."""
-        if n - 2 > _MAX_STUFFED or n - 2 < _OVERHEAD or data.find(_ESC, 1, n - 1) >= 0:
-            return self._segment(data[1:n - 1])
-        if _crc32(memoryview(data)[1:n - 1]) != _RESIDUE:
-            self.stats["crc_errors"] += 1
-            return None
-        c = self._by_id.get(data[1])
-        if c is None or n - 2 - _OVERHEAD < c.size:
-            return self._segment(data[1:n - 1])
-        msg = c.decode_body(data, 1)
-        if msg.nonfinite is not None:
-            self.stats["nonfinite"] += 1
-        self.stats["frames"] += 1
-        return msg
+        return count
 
     def _segment(self, seg):
         """Classify and decode one non-empty segment between flags (None if dropped)."""
@@ -693,22 +688,28 @@ class Decoder:
         if _crc32(seg) != _RESIDUE:
             stats["crc_errors"] += 1
             return None
-        c = self._by_id.get(seg[0])
+        return self._message(seg, nb)
+
+    @micropython.native
+    def _message(self, body, nb):
+        """Decode the intact (CRC-checked) body ``body[0:nb]`` (None if dropped)."""
+        stats = self.stats
+        c = self._by_id.get(body[0])
         if c is None:
             stats["unknown"] += 1
             if self.report_unknown:
-                return Decoded("UNKNOWN", seg[1] | (seg[2] << 8), seg[0])
+                return Decoded("UNKNOWN", body[1] | (body[2] << 8), body[0])
             return None
         plen = nb - _OVERHEAD
         if plen >= c.size:
-            msg = c.decode_body(seg)
+            msg = c.decode_body(body, 0)
         elif plen == c.base_size or plen in c.boundaries:
             # An older minor version: appended fields it lacks read as zero.
-            msg = c.decode_body(seg[:_HEADER + plen] + bytes(c.size - plen))
+            msg = c.decode_body(bytes(body[:_HEADER + plen]) + bytes(c.size - plen), 0)
         else:
             stats["malformed"] += 1
             if self.report_malformed:
-                msg = Decoded("MALFORMED", seg[1] | (seg[2] << 8), seg[0])
+                msg = Decoded("MALFORMED", body[1] | (body[2] << 8), body[0])
                 msg.payload_len = plen
                 msg.expected_len = c.size
                 return msg

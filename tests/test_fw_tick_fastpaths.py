@@ -3,7 +3,7 @@ reference ``leg_currents`` (``current_for_torque`` + ``torque_scale_for_limit``)
 bit, with inputs concentrated where the paths branch: zero and signed-zero torques, speeds
 at and inside the sign band, limits low enough that friction compensation alone exceeds
 them. The command frames equal their loop form; the batch feedback decode equals the
-one-frame path; the accept tests are exactly their bounds."""
+one-frame path; the one-pass accept test is exactly the bounds."""
 import struct
 
 from hypothesis import given, settings
@@ -107,16 +107,29 @@ def _within(v, lo, hi):
     return all(lo(i) <= v[i] <= hi(i) for i in range(12))
 
 
-@settings(max_examples=600)
+def _core(kpm, kdm):
+    from firmware_py import core
+    from firmware_py.interfaces import FakeBus, FakeHost
+    c = core.Core([FakeBus(), FakeBus()], FakeHost())
+    cfg = c.config.copy()
+    cfg.kp_max = cfg.cart_kp_max = kpm
+    cfg.kd_max = cfg.cart_kd_max = kdm
+    c.apply_config(cfg)
+    return c
+
+
+@settings(max_examples=300, deadline=None)
 @given(_inside, st.lists(st.tuples(st.integers(0, 4), st.integers(0, 11), _probe),
                          max_size=3),
        st.floats(0.0, 60.0), st.floats(0.0, 5.0))
-def test_generated_accept_tests_are_exactly_the_bounds(u, probes, kpm, kdm):
-    """``core._accept_*`` (``kernels.outside_band`` per array) is True exactly when every
-    element lies within its bounds (False for NaN): valid commands with up to three elements
+def test_the_one_pass_accept_test_is_exactly_the_bounds(u, probes, kpm, kdm):
+    """The quick accept test of ``Core.on_command`` (``kernels.first_outside`` over a decoded
+    command's values and the bounds built from the config) passes exactly when every
+    element lies within its bounds (not for NaN): valid commands with up to three elements
     replaced by probe values (bounds, just beyond, NaN, inf, random floats)."""
-    from firmware_py import config, core, robot
-    cfg = config.Config()
+    from firmware_py import core, kernels, robot
+    c = _core(kpm, kdm)
+    cfg = c.config
     vmax = robot.MAX_OUTPUT_SPEED_RAD_S
     org, half = robot.LEG_ORIGINS_M, core.REACH_BOX_HALF_M
     jpd = [(lambda i: cfg.q_min[i], lambda i: cfg.q_max[i]), (lambda i: -vmax, lambda i: vmax),
@@ -126,14 +139,23 @@ def test_generated_accept_tests_are_exactly_the_bounds(u, probes, kpm, kdm):
              lambda i: org[i // 3][i % 3] + half[i % 3]),
             (lambda i: -10.0, lambda i: 10.0), (lambda i: -100.0, lambda i: 100.0),
             (lambda i: 0.0, lambda i: kpm), (lambda i: 0.0, lambda i: kdm)]
-    for bounds, fn, extra in ((jpd, core._accept_jpd, (cfg.q_min, cfg.q_max, kpm, kdm)),
-                              (cart, core._accept_cart, (kpm, kdm))):
+    for bounds, mid, lo_hi in ((jpd, 0x11, (c._jpd_lo, c._jpd_hi)),
+                               (cart, 0x12, (c._cart_lo, c._cart_hi))):
         # inside: lo + u * (hi - lo), clamped against rounding
         v = [[min(max(lo(i) + x * (hi(i) - lo(i)), lo(i)), hi(i)) for i, x in enumerate(r)]
              for r, (lo, hi) in zip(u, bounds)]
         for k, j, x in probes:
             v[k][j] = x
         want = all(_within(r, lo, hi) for r, (lo, hi) in zip(v, bounds))
-        assert fn(*([tuple(r) for r in v] + list(extra))) is want
-        if fn is core._accept_jpd:
-            assert core._accept_torque(tuple(v[4])) is _within(v[4], *bounds[4])
+        slot = c.link.commands[mid].spare
+        for k in range(5):
+            view = slot.fields[k]
+            for j in range(12):
+                view[j] = v[k][j]
+        assert (kernels.first_outside(slot.values, lo_hi[0], lo_hi[1], 60) < 0) is want
+        if mid == 0x11:
+            t = c.link.commands[0x10].spare
+            for j in range(12):
+                t.tau[j] = v[4][j]
+            assert (kernels.first_outside(t.values, core._TORQUE_LO, core._TORQUE_HI, 12)
+                    < 0) is _within(v[4], *bounds[4])

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from protocol import host, schema, wire
+from protocol import framing, host, schema, wire
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 VECTORS = os.path.join(HERE, "vectors", "protocol_golden.json")
@@ -143,18 +143,27 @@ def test_all_golden_frames_as_one_stream():
         assert dec.dropped() == 0
 
 
-def test_micropython_whole_frame_path_matches_segment_path():
-    """Decoder._whole_frame (the MicroPython fast path: no body copy, CRC over a
-    memoryview, decode at offset 1) classifies and decodes like _segment."""
+def test_whole_frame_path_matches_segment_path():
+    """Decoder's one-whole-frame path (``framing.unstuff_frame_into`` into a reused buffer,
+    then the body decoded from it) classifies and decodes like the stream path
+    (``_segment``); a frame it does not take (-1) goes to the stream path unchanged."""
     frames = [bytes.fromhex(v["frame"]) for v in GOLDEN["vectors"] + GOLDEN["decode_only"]]
     frames += [bytes.fromhex(r["frame"]) for r in GOLDEN["rejects"]]
     a = wire.Decoder(report_unknown=True)
     b = wire.Decoder(report_unknown=True)
+    taken = 0
     for f in frames:
-        ma = a._whole_frame(f, len(f))
+        ma = a.feed(f)
         mb = b._segment(f[1:-1])
-        assert (ma is None) == (mb is None)
-        if ma is not None:
+        assert (not ma) == (mb is None)
+        if mb is not None:
+            (ma,) = ma
             assert (ma.name, ma.seq, ma.nonfinite) == (mb.name, mb.seq, mb.nonfinite)
             assert repr(ma) == repr(mb)
+        body = bytearray(framing.MAX_BODY)
+        if framing.unstuff_frame_into(f, len(f), body) >= 0:
+            taken += 1
+    assert a.stats["bytes"] == sum(len(f) for f in frames)
+    del a.stats["bytes"], b.stats["bytes"]
     assert a.stats == b.stats
+    assert taken >= len(GOLDEN["vectors"])

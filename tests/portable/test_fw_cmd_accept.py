@@ -1,9 +1,10 @@
-"""Motion-command validation: the quick accept tests (``core._accept_*``) only ever let
-through what the exact per-element scans accept, and take every valid command.
+"""Motion-command validation: the quick accept test (all of a command's values against
+their bounds in one pass, ``kernels.first_outside``) only ever lets through what the
+exact per-element scans accept, and takes every valid command.
 
-``Core.on_command`` answers a valid command from one quick bounds test per array
-(``kernels.outside_band``) and falls back to
-the exact scans (which find and describe the first violation) otherwise. Pinned here
+``Core.on_command`` answers a valid command (as the link decodes it: a
+``link.DecodedCommand`` slot) from the one-pass bounds test and falls back to the exact
+scans (which find and describe the first violation) otherwise. Pinned here
 against a reference written from the rules (bounds, field order, NACK texts), on edge
 values (exact bounds, the next float beyond, -0.0, NaN, inf) and random commands, in both
 interpreters.
@@ -13,7 +14,7 @@ import math
 from _fw_fakes import Rig
 from firmware_py import config as config_mod
 from firmware_py import core as core_mod
-from firmware_py import robot
+from firmware_py import kernels, robot
 
 ERR_OUT_OF_RANGE = 3
 INF = float("inf")
@@ -22,14 +23,35 @@ JPD_FIELDS = ("q_ref", "dq_ref", "kp", "kd", "tau_ff")
 CART_FIELDS = ("r_ref", "v_ref", "f_ff", "kp", "kd")
 
 
-class Msg:
-    """What on_command reads of a decoded command (NaN may reach it here, as it cannot
-    through the link)."""
+class Fields:
+    """A command's fields as tuples, for the reference rules."""
 
     def __init__(self, msg_id, **fields):
         self.msg_id = msg_id
         for k in fields:
             setattr(self, k, tuple(fields[k]))
+
+
+def _slot(core, msg_id, **fields):
+    """The link's spare slot of message ``msg_id`` holding ``fields`` (as the decoder
+    leaves a frame for on_command; NaN and values no float32 holds reach it here, as they
+    cannot through the link)."""
+    m = core.link.commands[msg_id].spare
+    for k in fields:
+        view = getattr(m, k)
+        v = fields[k]
+        assert len(v) == len(view), k
+        for i in range(len(v)):
+            view[i] = v[i]
+    return m
+
+
+def _quick_accepts(core, m):
+    """The one-pass bounds test of on_command says "valid"."""
+    lo, hi = {0x10: (core_mod._TORQUE_LO, core_mod._TORQUE_HI),
+              0x11: (core._jpd_lo, core._jpd_hi),
+              0x12: (core._cart_lo, core._cart_hi)}[m.msg_id]
+    return kernels.first_outside(m.values, lo, hi, m.nvalues) < 0
 
 
 class Lcg:
@@ -155,28 +177,38 @@ def _valid_cart(cfg, rng):
 
 
 def _check(core, mid, fields, ref, names, expect_mode):
-    m = Msg(mid, **fields)
+    f = Fields(mid, **fields)
+    m = _slot(core, mid, **fields)
     before = core.mode
-    want = _cut(ref(core.config, m))
+    want = _cut(ref(core.config, f))
     got = core.on_command(m)
     if want is None:
         assert got == (0, ""), (names, fields, got)
         assert core.mode == expect_mode
         assert core.safety.cmd_age_us == 0
-        if mid == 0x11 and not any(x != x for x in m.q_ref):   # (NaN: never from a link)
+        if mid == 0x11 and not any(x != x for x in f.q_ref):   # (NaN: never from a link)
             applied = list(core._p_q)
-            assert applied == ref_q_applied(core.config, m), (fields, applied)
+            assert applied == ref_q_applied(core.config, f), (fields, applied)
     else:
         assert (got[0], got[1][:32]) == want, (fields, got, want)
         assert core.mode == before
     return want is None
 
 
-def test_the_accept_tests_exist():
-    # (the quick bounds tests, kernels.outside_band per array: what is measured)
-    assert core_mod._accept_jpd is not None
-    assert core_mod._accept_cart is not None
-    assert core_mod._accept_torque is not None
+def test_the_bounds_follow_the_schema_layout_and_the_config():
+    core = _armed()
+    cfg = core.config
+    jpd = core.link.commands[0x11].spare
+    assert jpd.nvalues == 60 and len(core._jpd_lo) == 60
+    for j in range(12):
+        assert core._jpd_lo[j] == cfg.q_min[j] and core._jpd_hi[j] == cfg.q_max[j]
+        assert core._jpd_lo[24 + j] == 0.0 and core._jpd_hi[24 + j] == cfg.kp_max
+        assert core._cart_hi[48 + j] == cfg.cart_kd_max
+        o = robot.LEG_ORIGINS_M[j // 3]
+        assert core._cart_lo[j] == o[j % 3] - core_mod.REACH_BOX_HALF_M[j % 3]
+    # every field view is its part of ``values``, in schema order
+    jpd.kd[4] = 1.25
+    assert jpd.values[36 + 4] == 1.25
 
 
 def test_valid_random_commands_take_the_quick_path_and_are_accepted():
@@ -185,15 +217,13 @@ def test_valid_random_commands_take_the_quick_path_and_are_accepted():
     rng = Lcg(7)
     for _ in range(150):
         f = _valid_jpd(cfg, rng)
-        assert core_mod._accept_jpd(f["q_ref"], f["dq_ref"], f["kp"], f["kd"], f["tau_ff"],
-                                    cfg.q_min, cfg.q_max, cfg.kp_max, cfg.kd_max)
+        assert _quick_accepts(core, _slot(core, 0x11, **f))
         assert _check(core, 0x11, f, ref_jpd, JPD_FIELDS, 3)
         c = _valid_cart(cfg, rng)
-        assert core_mod._accept_cart(c["r_ref"], c["v_ref"], c["f_ff"], c["kp"], c["kd"],
-                                     cfg.cart_kp_max, cfg.cart_kd_max)
+        assert _quick_accepts(core, _slot(core, 0x12, **c))
         assert _check(core, 0x12, c, ref_cart, CART_FIELDS, 4)
         t = [8.0 * (rng.u() - 0.5) for _ in range(12)]
-        assert core_mod._accept_torque(t)
+        assert _quick_accepts(core, _slot(core, 0x10, tau=t))
         assert _check(core, 0x10, {"tau": t}, lambda cfg, m: _scan("tau", m.tau, -4.0, 4.0),
                       ("tau",), 2)
 
@@ -281,7 +311,7 @@ def test_a_lowered_gain_cap_is_enforced_by_the_quick_path_too():
     cfg.kp_max = 4.0
     core.apply_config(cfg)
     assert not _check(core, 0x11, f, ref_jpd, JPD_FIELDS, 3)
-    got = core.on_command(Msg(0x11, **f))
+    got = core.on_command(_slot(core, 0x11, **f))
     assert got == (ERR_OUT_OF_RANGE, "kp[0]=5 > 4"), got
     c = _valid_cart(core.config, rng)
     c["kd"] = [50.0] * 12
@@ -290,7 +320,7 @@ def test_a_lowered_gain_cap_is_enforced_by_the_quick_path_too():
     cfg = core.config.copy()
     cfg.cart_kd_max = 99.5
     core.apply_config(cfg)
-    assert core.on_command(Msg(0x12, **c)) == (ERR_OUT_OF_RANGE, "kd[7]=100 > 99.5")
+    assert core.on_command(_slot(core, 0x12, **c)) == (ERR_OUT_OF_RANGE, "kd[7]=100 > 99.5")
 
 
 def test_q_ref_at_the_hard_stop_is_clamped_and_beyond_the_tolerance_refused():
@@ -306,7 +336,7 @@ def test_q_ref_at_the_hard_stop_is_clamped_and_beyond_the_tolerance_refused():
         q[3 * leg + 2] = -2.88000750541687
     q[1] = cfg.q_max[1] + 0.9 * Q_TOL
     f["q_ref"] = q
-    assert core.on_command(Msg(0x11, **f)) == (0, "")
+    assert core.on_command(_slot(core, 0x11, **f)) == (0, "")
     applied = list(core._p_q)
     want = list(q)
     for leg in range(4):
@@ -318,7 +348,7 @@ def test_q_ref_at_the_hard_stop_is_clamped_and_beyond_the_tolerance_refused():
     g = dict(f)
     g["q_ref"] = list(q)
     g["q_ref"][5] = cfg.q_min[5] - 1.01 * Q_TOL
-    got = core.on_command(Msg(0x11, **g))
+    got = core.on_command(_slot(core, 0x11, **g))
     assert got == (ERR_OUT_OF_RANGE, "q_ref[5]=-2.88009 < q_min -2.88"), got
     assert list(core._p_q) == want
     # a clamped command refused for another field writes nothing (the buffer in force
@@ -326,7 +356,7 @@ def test_q_ref_at_the_hard_stop_is_clamped_and_beyond_the_tolerance_refused():
     h = dict(f)
     h["q_ref"] = [cfg.q_min[j] - 0.5 * Q_TOL for j in range(12)]
     h["kd"] = [cfg.kd_max * 2] * 12
-    assert core.on_command(Msg(0x11, **h))[0] == ERR_OUT_OF_RANGE
+    assert core.on_command(_slot(core, 0x11, **h))[0] == ERR_OUT_OF_RANGE
     assert list(core._p_q) == want
     # a lowered limit is the one clamped to
     cfg2 = core.config.copy()
@@ -335,7 +365,7 @@ def test_q_ref_at_the_hard_stop_is_clamped_and_beyond_the_tolerance_refused():
     k = dict(f)
     k["q_ref"] = list(f["q_ref"])
     k["q_ref"][2] = -2.0 - 0.5 * Q_TOL
-    assert core.on_command(Msg(0x11, **k)) == (0, "")
+    assert core.on_command(_slot(core, 0x11, **k)) == (0, "")
     assert core._p_q[2] == -2.0 and core._p_q[5] == cfg.q_min[5]
 
 
@@ -347,7 +377,7 @@ def test_a_refused_command_keeps_the_previous_one():
     kept = core._p_q
     g = _valid_jpd(core.config, rng)
     g["tau_ff"][11] = 4.5
-    assert core.on_command(Msg(0x11, **g)) == (ERR_OUT_OF_RANGE, "tau_ff[11]=4.5 > 4")
+    assert core.on_command(_slot(core, 0x11, **g)) == (ERR_OUT_OF_RANGE, "tau_ff[11]=4.5 > 4")
     assert core._p_q is kept and core.mode == 3
     core.safety.disarm()
-    assert core.on_command(Msg(0x11, **f)) == (2, "not armed")
+    assert core.on_command(_slot(core, 0x11, **f)) == (2, "not armed")

@@ -8,7 +8,7 @@ import math
 import struct
 from array import array
 
-from firmware_py import actuator, c610, control, estimator, kernels, packing, safety
+from firmware_py import actuator, c610, command_decoding, control, estimator, kernels, packing, safety
 
 N = 400                     # random cases per kernel
 NATIVE = kernels.native
@@ -261,7 +261,8 @@ def test_kernels_module_uses_the_c_module():
         return
     assert kernels.NATIVE
     for name in ("damping", "torque", "joint_pd", "cartesian_prepare", "cartesian_impedance",
-                 "limit_positions", "all_currents", "command_frames_into", "attitude_update"):
+                 "limit_positions", "all_currents", "command_frames_into", "attitude_update",
+                 "unstuff_frame_into", "unpack_f32le_into", "first_outside"):
         assert getattr(kernels, name) is getattr(NATIVE, name), name
 
 
@@ -510,3 +511,118 @@ def test_decode_feedback_turn_prediction_edges_equal_the_reference():
             arr.now_us = (t0 + dt) & 0x3FFFFFFF
             arr.apply_frames(0, frames1)
         _same_motors(nat, ref, "case %d" % case)
+
+
+# ---- command decoding ----
+
+def test_unstuff_frame_into_equals_its_reference():
+    """Whole frames (bodies full of 0x7E / 0x7D), and the same corrupted: a flipped bit,
+    cut short, an inner flag, a bad or trailing escape, a destination too small, garbage;
+    the C kernel and protocol.framing's reference agree on the length and the body."""
+    if NATIVE is None:
+        return
+    from protocol import framing
+    c_fn = NATIVE.unstuff_frame_into
+    rng = Rng(29)
+    n_ok = 0
+    for case in range(N):
+        size = int(rng.u() * 300)
+        body = bytes(rng.pick((0x7E, 0x7D, 0x5E, 0x5D, 0x20, int(rng.u() * 256)))
+                     for _ in range(size))
+        frame = bytearray(framing.seal(body))
+        kind = case % 8
+        if kind == 1:
+            k = 1 + int(rng.u() * (len(frame) - 2))
+            frame[k] ^= 1 << int(rng.u() * 8)
+        elif kind == 2:
+            frame = frame[:int(rng.u() * len(frame))] + b"\x7e"
+        elif kind == 3:
+            frame[1 + int(rng.u() * (len(frame) - 2))] = 0x7E
+        elif kind == 4:
+            k = 1 + int(rng.u() * (len(frame) - 2))
+            frame[k:k] = rng.pick((b"\x7d\x00", b"\x7d\x7d", b"\x7d"))
+        elif kind == 5:
+            frame = frame[:-1] + b"\x7d\x7e"
+        elif kind == 6:
+            frame = bytearray(int(rng.u() * 256) for _ in range(size + 2))
+            frame[0] = 0x7E
+        n = len(frame) if rng.u() < 0.8 else int(rng.u() * (len(frame) + 1))
+        cap = framing.MAX_BODY if kind != 7 else size + 4 - int(rng.u() * 3)
+        got = bytearray(b"\xa5" * cap)
+        want = bytearray(b"\xa5" * cap)
+        src = bytes(frame) if case % 2 else frame
+        m = c_fn(src, n, got)
+        assert m == framing.unstuff_frame_into(src, n, want), "case %d: %r" % (case, frame)
+        if m >= 0:
+            assert got[:m] == want[:m], "case %d" % case
+            if kind in (0, 7) and n == len(frame):
+                assert bytes(got[:m]) == body + struct.pack("<I", framing.crc32(body))
+            n_ok += 1
+        elif kind == 0 and n == len(frame):
+            raise AssertionError("case %d: an intact frame refused" % case)
+    assert n_ok > N // 10, n_ok
+    for fn in (c_fn, framing.unstuff_frame_into):
+        assert _run(fn, (b"\x7e\x7e", 3, bytearray(8)))[1] == "ValueError"
+        assert fn(b"", 0, bytearray(8)) == -1
+
+
+def test_unpack_f32le_into_equals_its_reference():
+    """Random float32 words (NaN, inf, subnormals, signed zeros) into array('d'),
+    array('f') and lists; the same values, bit for bit, and the same first non-finite."""
+    if NATIVE is None:
+        return
+    c_fn = NATIVE.unpack_f32le_into
+    words = (0x7F800000, 0xFF800000, 0x7FC00000, 0x7F800001, 0xFFFFFFFF, 0x00000001,
+             0x80000000, 0x00000000, 0x7F7FFFFF, 0x3F800000)
+    rng = Rng(31)
+    for case in range(N):
+        n = int(rng.u() * 61)
+        offset = int(rng.u() * 5)
+        raw = bytearray(int(rng.u() * 256) for _ in range(offset))
+        for i in range(n + 1):
+            if rng.u() < 0.1:
+                w = rng.pick(words)
+            else:
+                w = (int(rng.u() * 2) << 31) | (int(100 + rng.u() * 55) << 23) | int(
+                    rng.u() * (1 << 23))
+            raw += struct.pack("<I", w)
+        kind = case % 3
+        if kind == 0:
+            a, b = _d([0.5] * n), _d([0.5] * n)
+        elif kind == 1:
+            a, b = array("f", [0.5] * n), array("f", [0.5] * n)
+        else:
+            a, b = [0.5] * n, [0.5] * n
+        src = bytes(raw) if case % 2 else raw
+        r_c = c_fn(src, offset, a, n)
+        r_ref = command_decoding.unpack_f32le_into(src, offset, b, n)
+        assert r_c == r_ref, "case %d: C %r, reference %r" % (case, r_c, r_ref)
+        _same(a, b, "case %d" % case)
+    for fn in (c_fn, command_decoding.unpack_f32le_into):
+        assert _run(fn, (bytes(47), 0, _d([0.0] * 12), 12))[1] == "ValueError"
+
+
+def test_first_outside_equals_its_reference():
+    if NATIVE is None:
+        return
+    c_fn = NATIVE.first_outside
+    rng = Rng(37)
+    for case in range(N):
+        n = int(rng.u() * 61)
+        lo = rng.vec(n, -9.0, 0.0, (-7.5, 0.0, -0.0, -INF))
+        hi = rng.vec(n, 0.0, 9.0, (7.5, 0.0, INF))
+        x = []
+        for i in range(n):
+            r = rng.u()
+            if r < 0.9:
+                x.append(lo[i] + (hi[i] - lo[i]) * rng.u())
+            else:
+                x.append(rng.pick((lo[i], hi[i], NAN, INF, -INF, hi[i] + 1e-9,
+                                   lo[i] - 1e-9, -0.0)))
+        if case % 2:
+            x, lo = _d(x), _d(lo)
+        want = command_decoding.first_outside(x, lo, hi, n)
+        assert c_fn(x, lo, hi, n) == want, "case %d: %r" % (case, x)
+    assert c_fn([NAN] * 3, [0.0] * 3, [1.0] * 3, 3) == 0
+    assert c_fn([0.5, 1.0, 2.0], [0.0] * 3, [1.0] * 3, 3) == 2
+    assert c_fn([0.5, 1.0, 2.0], [0.0] * 3, [1.0] * 3, 2) == -1

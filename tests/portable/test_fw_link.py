@@ -1,5 +1,7 @@
 """Host link of the firmware core: handshake, requests, NACK rules, counters, telemetry."""
-from _fw_fakes import ZEROS, Rig
+import struct
+
+from _fw_fakes import ZEROS, Rig, stance_r
 from firmware_py import FIRMWARE_VERSION
 from firmware_py import config as C
 from firmware_py.interfaces import MemoryStore
@@ -94,7 +96,7 @@ def test_non_finite_command_nacked_previous_stays():
     assert len(n) == 1 and n[0].ack_seq == seq and n[0].code == schema.ERR_NON_FINITE
     assert n[0].detail == "kp[3]=nan", n[0].detail
     assert r.core.mode == schema.MODE_JOINT_PD
-    assert r.core._p_q == tuple([0.0] * 12)          # the q_ref of the refused one is unused
+    assert tuple(r.core._p_q) == tuple([0.0] * 12)   # the q_ref of the refused one is unused
     tau_inf = [0.0] * 12
     tau_inf[11] = float("-inf")
     seq = r.torque(tau_inf)
@@ -136,7 +138,7 @@ def test_short_payload_nacked_malformed_previous_stays():
         assert n[0].detail == "payload %d B, expected %d" % (short, sizes[name]), n[0].detail
         t = r.telemetry(msgs)
         assert t.rx_malformed == k and t.rx_rejected == k
-        assert r.core.mode == schema.MODE_TORQUE and r.core._t_tau == tuple([0.125] * 12)
+        assert r.core.mode == schema.MODE_TORQUE and tuple(r.core._t_tau) == tuple([0.125] * 12)
         assert t.last_cmd_seq != seq
     # too short to carry id + seq + CRC, bad stuffing, bad CRC: counted, never answered
     r.send_raw(b"\x7e\x10\x01\x7e")
@@ -372,3 +374,69 @@ def test_set_config_persist_flag_validated():
     r.run(1)
     assert [m.name for m in r.out() if m.name in ("ACK", "CONFIG", "NACK")] == ["ACK", "CONFIG"]
     assert store.saves == 1 and r.core.config.telemetry_decimation == 4
+
+
+def _jpd_fields(q, kd=0.05):
+    return {"q_ref": q, "dq_ref": ZEROS, "kp": [2.0] * 12, "kd": [kd] * 12, "tau_ff": ZEROS}
+
+
+def _f32(values):
+    return [struct.unpack("<f", struct.pack("<f", v))[0] for v in values]
+
+
+def test_refused_commands_in_one_read_leave_the_accepted_one_in_force():
+    """Commands decoded into the link's two slots per message: valid and refused ones
+    (out of range, NaN) interleaved in one read, in every order; each is answered on its
+    own values, and the command in force is always the last accepted, value for value."""
+    r = Rig()
+    r.start()
+    r.run(1)
+    r.out()
+    qa = [0.1 * (j % 3) for j in range(12)]
+    qb = [-0.05 * (j % 3) for j in range(12)]
+    qc = [0.02 * j - 0.1 for j in range(12)]
+    nan_kd = _jpd_fields(qb)
+    nan_kd["kd"] = [0.05] * 11 + [float("nan")]
+    steps = (
+        # (frames sent in one read as (fields, accepted?), the q_ref then in force)
+        ([(_jpd_fields(qa), True), (_jpd_fields(qb, kd=50.0), False)], qa),
+        ([(_jpd_fields(qb, kd=50.0), False), (_jpd_fields(qc), True)], qc),
+        ([(nan_kd, False)], qc),
+        ([(_jpd_fields(qa), True), (nan_kd, False), (_jpd_fields(qb, kd=50.0), False)], qa),
+        ([(_jpd_fields(qb), True), (_jpd_fields(qc), True), (_jpd_fields(qa, kd=9.0), False)],
+         qc),
+    )
+    for frames, in_force in steps:
+        seqs = [r.send("JOINT_PD_COMMAND", **f) for f, ok in frames]
+        r.run(1)
+        msgs = r.out()
+        nacks = r.named(msgs, "NACK")
+        refused = [seqs[k] for k in range(len(frames)) if not frames[k][1]]
+        assert [n.ack_seq for n in nacks] == refused, (nacks, refused)
+        for n in nacks:
+            assert n.code in (schema.ERR_OUT_OF_RANGE, schema.ERR_NON_FINITE), n
+            assert n.detail.startswith("kd["), n.detail
+        assert r.core.mode == schema.MODE_JOINT_PD
+        assert list(r.core._p_q) == _f32(in_force), (list(r.core._p_q), in_force)
+        assert list(r.core._p_kd) == _f32([0.05] * 12)
+        accepted = [seqs[k] for k in range(len(frames)) if frames[k][1]]
+        if accepted:
+            assert r.telemetry(msgs).last_cmd_seq == accepted[-1]
+
+
+def test_a_refused_command_changes_no_array_the_control_law_reads():
+    r = Rig()
+    r.start()
+    r.cart(stance_r())
+    r.run(2)
+    r.out()
+    kept = [list(r.core._c_c0), list(r.core._c_kp), list(r.core._c_kd)]
+    bad_kd = [10.0] * 12
+    bad_kd[7] = 1e6
+    seq = r.send("CARTESIAN_IMPEDANCE_COMMAND", r_ref=stance_r(), v_ref=ZEROS,
+                 f_ff=[1.0] * 12, kp=[300.0] * 12, kd=bad_kd)
+    r.run(1)
+    n = r.named(r.out(), "NACK")
+    assert len(n) == 1 and n[0].ack_seq == seq and n[0].detail == "kd[7]=1e+06 > 250", n
+    assert [list(r.core._c_c0), list(r.core._c_kp), list(r.core._c_kd)] == kept
+    assert r.core.mode == schema.MODE_CARTESIAN_IMPEDANCE

@@ -302,7 +302,7 @@ def test_out_of_range_commands_nacked_previous_stays():
         n = nack_for(msgs, seq)
         assert n is not None and n.code == schema.ERR_OUT_OF_RANGE, (seq, text)
         assert n.detail.startswith(text), (n.detail, text)
-    assert r.core.mode == JPD and r.core._p_kp == tuple([1.0] * 12)
+    assert r.core.mode == JPD and tuple(r.core._p_kp) == tuple([1.0] * 12)
     assert r.telemetry(msgs).rx_rejected == len(checks)
 
 
@@ -332,8 +332,8 @@ def test_mode_switch_needs_valid_command_no_stale_targets():
     r.run(1)
     r.hello()
     r.arm()
-    assert r.core.mode == DAMPING and r.core._t_tau == tuple([0.0] * 12)
-    assert r.core._p_q == tuple([0.0] * 12)
+    assert r.core.mode == DAMPING and tuple(r.core._t_tau) == tuple([0.0] * 12)
+    assert tuple(r.core._p_q) == tuple([0.0] * 12)
 
 
 def _refused_arm(r):
