@@ -277,42 +277,24 @@ class Codec:
 
     def _generate_decoder(self):
         lines = ["def _dec(b, o=0):\n"]
-        per_field = (_MICROPYTHON and self.layout
-                     and not [x for x in self.layout if x[3] != KIND_ARRAY])
-        if per_field:
-            # MicroPython, arrays only (the motion commands): one unpack per field makes
-            # the field tuples directly (no whole-message tuple, no slices)
-            lines.append("    m = _new(_cls)\n")
-            lines.append("    m.seq = b[o + 1] | (b[o + 2] << 8)\n")
-            off = _HEADER
-            for f in self.mdef.fields:
-                lines.append("    m.%s = _unpack_from(%r, b, o + %d)\n" % (
-                    f.name, "<%d%s" % (f.count, f.wtype), off))
-                off += f.count * struct.calcsize("<" + f.wtype)
-            nf = self._nonfinite_src()
-            if nf is not None:
-                lines.append(nf)
-                lines.append("        m.nonfinite = _first(_c, _unpack_from(_FMT, b, o)[2:])\n")
-            lines.append("    return m\n")
-        elif self._unpack_from is not None:
+        if self._unpack_from is not None:
             lines.append("    t = _unpack_from(b, o)\n")
         else:
             lines.append("    t = _unpack_from(_FMT, b, o)\n")
-        if not per_field:
-            lines.append("    m = _new(_cls)\n")
-            lines.append("    m.seq = t[1]\n")
-            for name, a, b, kind in self.layout:
-                if kind == KIND_SCALAR:
-                    lines.append("    m.%s = t[%d]\n" % (name, a + 2))
-                elif kind == KIND_ARRAY:
-                    lines.append("    m.%s = t[%d:%d]\n" % (name, a + 2, b + 2))
-                else:
-                    lines.append("    m.%s = _str(t[%d])\n" % (name, a + 2))
-            nf = self._nonfinite_src()
-            if nf is not None:
-                lines.append(nf)
-                lines.append("        m.nonfinite = _first(_c, t[2:])\n")
-            lines.append("    return m\n")
+        lines.append("    m = _new(_cls)\n")
+        lines.append("    m.seq = t[1]\n")
+        for name, a, b, kind in self.layout:
+            if kind == KIND_SCALAR:
+                lines.append("    m.%s = t[%d]\n" % (name, a + 2))
+            elif kind == KIND_ARRAY:
+                lines.append("    m.%s = t[%d:%d]\n" % (name, a + 2, b + 2))
+            else:
+                lines.append("    m.%s = _str(t[%d])\n" % (name, a + 2))
+        nf = self._nonfinite_src()
+        if nf is not None:
+            lines.append(nf)
+            lines.append("        m.nonfinite = _first(_c, t[2:])\n")
+        lines.append("    return m\n")
         src = "".join(lines)
         allg = {"_unpack_from": self._unpack_from or struct.unpack_from,
                 "_FMT": self.frame_fmt, "_new": object.__new__, "_cls": self.cls,

@@ -16,8 +16,9 @@ so a receiver can refuse it before it reaches control.
 The per-message layouts and generated functions are ``protocol.message_codec``. The CRC is
 checked against the CRC-32 residue of the whole body, so the CRC is never sliced off or
 unpacked. A chunk holding exactly one frame (what a packetised link delivers) skips the
-stream loop; on MicroPython, where every allocation costs, such a frame is decoded in place
-when its body holds no escape byte.
+stream loop: ``framing.unstuff_frame_into`` unstuffs and CRC-checks it into a reused
+buffer (one C call on the firmware images). The firmware decodes motion commands into
+preallocated arrays instead of message objects (``firmware_py.link.CommandSlots``).
 """
 import binascii
 import struct
@@ -26,6 +27,11 @@ from protocol import framing, schema
 from protocol.message_codec import (FLOAT_TYPES, INT_RANGES, KIND_ARRAY,  # noqa: F401
                                     KIND_SCALAR, KIND_STRING, PACK_ERRORS, RESERVED_NAMES,
                                     Codec, Decoded, build_codecs, _MICROPYTHON, _nf32)
+
+try:
+    import micropython
+except ImportError:
+    from protocol import _mpshim as micropython
 
 _FLAG = framing.FLAG_BYTES
 _FLAG_INT = framing.FLAG
@@ -175,13 +181,29 @@ class Decoder:
     (the frame's id), ``payload_len`` and ``expected_len`` (this schema's payload size), so
     a firmware can NACK it; a segment too short for id, seq and CRC, or with bad stuffing
     or a bad CRC, names nothing trustworthy and is only counted.
+
+    ``decoders`` ({msg_id: decoder}) replaces the Codecs of those messages: a decoder has
+    the Codec's ``size``, ``base_size``, ``boundaries`` and ``decode_body(buf, off)``
+    (the firmware decodes motion commands into preallocated arrays, reusing its message
+    objects: it takes them one at a time with ``deliver``). A chunk that holds exactly one
+    frame is unstuffed and CRC-checked into a reused buffer in one call,
+    ``unstuff_frame_into`` (default ``protocol.framing.unstuff_frame_into``; the firmware
+    passes its C kernel where the image has one); anything else takes the stream path.
     """
 
-    def __init__(self, messages=None, report_unknown=False, report_malformed=False):
+    def __init__(self, messages=None, report_unknown=False, report_malformed=False,
+                 decoders=None, unstuff_frame_into=None):
         if messages is None:
-            self._by_id = CODECS_BY_ID
+            by_id = CODECS_BY_ID
         else:
-            self._by_id = build_codecs(messages)[1]
+            by_id = build_codecs(messages)[1]
+        if decoders:
+            by_id = dict(by_id)
+            for k in decoders:
+                by_id[k] = decoders[k]
+        self._by_id = by_id
+        self._unstuff_frame_into = unstuff_frame_into or framing.unstuff_frame_into
+        self._body = bytearray(framing.MAX_BODY)
         self.report_unknown = report_unknown
         self.report_malformed = report_malformed
         self._pending = b""
@@ -201,22 +223,31 @@ class Decoder:
 
     def feed(self, data):
         """Consume ``data`` (bytes-like) and return the messages completed by it, in order."""
-        if type(data) is not bytes:
-            data = bytes(data)
+        out = []
+        self.deliver(data, out.append)
+        return out
+
+    @micropython.native
+    def deliver(self, data, handle):
+        """Consume ``data`` (bytes-like) and call ``handle(msg)`` for each message it
+        completes, in order, each before the next is decoded; returns how many."""
         n = len(data)
         self.stats["bytes"] += n
         pending = self._pending
-        if (not pending and n > 2 and data[0] == _FLAG_INT and not self._discarding
-                and data.find(_FLAG, 1) == n - 1):
-            # Fast path: exactly one whole frame (what a packetised link delivers).
-            if _MICROPYTHON:
-                msg = self._whole_frame(data, n)
-            else:
-                msg = self._segment(data[1:n - 1])
-            if msg is None:
-                return []
-            return [msg]
-        out = []
+        if not pending and n > 2 and data[0] == _FLAG_INT and not self._discarding:
+            # Fast path: exactly one whole, intact frame (what a packetised link delivers)
+            body = self._body
+            m = self._unstuff_frame_into(data, n, body)
+            if m >= 0:
+                msg = self._message(body, m)
+                if msg is None:
+                    return 0
+                handle(msg)
+                return 1
+        if type(data) is not bytes:
+            data = bytes(data)
+        self._pending = b""
+        count = 0
         start = 0
         while True:
             j = data.find(_FLAG, start)
@@ -233,11 +264,11 @@ class Decoder:
                 if seg:
                     msg = self._segment(seg)
                     if msg is not None:
-                        out.append(msg)
+                        count += 1
+                        handle(msg)
             start = j + 1
         if self._discarding:
-            self._pending = b""
-            return out
+            return count
         if start < n:
             rest = data[start:] if start else data
             if pending:
@@ -249,24 +280,7 @@ class Decoder:
             self._pending = rest
         else:
             self._pending = pending
-        return out
-
-    def _whole_frame(self, data, n):
-        """``_segment(data[1:n-1])`` without copying the body (MicroPython, where every
-        allocation costs): CRC over a memoryview, decode at offset 1."""
-        if n - 2 > _MAX_STUFFED or n - 2 < _OVERHEAD or data.find(_ESC, 1, n - 1) >= 0:
-            return self._segment(data[1:n - 1])
-        if _crc32(memoryview(data)[1:n - 1]) != _RESIDUE:
-            self.stats["crc_errors"] += 1
-            return None
-        c = self._by_id.get(data[1])
-        if c is None or n - 2 - _OVERHEAD < c.size:
-            return self._segment(data[1:n - 1])
-        msg = c.decode_body(data, 1)
-        if msg.nonfinite is not None:
-            self.stats["nonfinite"] += 1
-        self.stats["frames"] += 1
-        return msg
+        return count
 
     def _segment(self, seg):
         """Classify and decode one non-empty segment between flags (None if dropped)."""
@@ -286,22 +300,28 @@ class Decoder:
         if _crc32(seg) != _RESIDUE:
             stats["crc_errors"] += 1
             return None
-        c = self._by_id.get(seg[0])
+        return self._message(seg, nb)
+
+    @micropython.native
+    def _message(self, body, nb):
+        """Decode the intact (CRC-checked) body ``body[0:nb]`` (None if dropped)."""
+        stats = self.stats
+        c = self._by_id.get(body[0])
         if c is None:
             stats["unknown"] += 1
             if self.report_unknown:
-                return Decoded("UNKNOWN", seg[1] | (seg[2] << 8), seg[0])
+                return Decoded("UNKNOWN", body[1] | (body[2] << 8), body[0])
             return None
         plen = nb - _OVERHEAD
         if plen >= c.size:
-            msg = c.decode_body(seg)
+            msg = c.decode_body(body, 0)
         elif plen == c.base_size or plen in c.boundaries:
             # An older minor version: appended fields it lacks read as zero.
-            msg = c.decode_body(seg[:_HEADER + plen] + bytes(c.size - plen))
+            msg = c.decode_body(bytes(body[:_HEADER + plen]) + bytes(c.size - plen), 0)
         else:
             stats["malformed"] += 1
             if self.report_malformed:
-                msg = Decoded("MALFORMED", seg[1] | (seg[2] << 8), seg[0])
+                msg = Decoded("MALFORMED", body[1] | (body[2] << 8), body[0])
                 msg.payload_len = plen
                 msg.expected_len = c.size
                 return msg
