@@ -31,9 +31,7 @@ counts lost frames from gaps across everything it receives. Incoming sequence ga
 counted (``seq_gaps``; a HELLO restarts the count) and reported in TELEMETRY with the
 decoder's error counters.
 """
-import struct
-
-from firmware_py import kernels
+from firmware_py import kernels, packing
 from protocol import framing, schema, wire
 
 try:
@@ -41,17 +39,6 @@ try:
 except ImportError:
     from protocol import _mpshim as micropython
 const = micropython.const
-
-# byte stuffing into a reused buffer: the C kernel where the image has it, else the viper
-# loop where the port has viper, else (CPython) protocol.framing.stuff
-_stuff_into = getattr(kernels.native, "stuff_into", None)
-if _stuff_into is None:
-    try:
-        from firmware_py._fast import stuff_into as _stuff_into
-        if _stuff_into(b"\x7e\x01", 2, bytearray(6)) != 5:
-            _stuff_into = None
-    except Exception:        # CPython, or a runtime without viper: portable fallback
-        _stuff_into = None
 
 ERR_OK = const(0)
 ERR_UNKNOWN_MESSAGE = const(1)
@@ -73,7 +60,6 @@ _C_PONG = wire.codec("PONG")
 _C_CONFIG = wire.codec("CONFIG")
 _C_TELEMETRY = wire.codec("TELEMETRY")
 
-TELEMETRY_NVALUES = _C_TELEMETRY.nvalues
 _REQUESTS = {}
 for _n in schema.ACKED:
     _REQUESTS[schema.BY_NAME[_n].id] = _n
@@ -84,95 +70,88 @@ for _m in schema.MESSAGES:
 del _n, _m
 
 
-class FrameWriter:
-    """Preallocated encoder of one message for the 1 kHz path: the same bytes as
-    ``protocol.wire.encode_values`` (payload packed into a reused buffer, CRC-32 over a
-    reused memoryview, byte stuffing by a viper loop where available), without its
-    integer range checks - the caller keeps integer fields in range. ``encode`` returns
-    a new ``bytes`` (the stream may keep it)."""
-
-    def __init__(self, codec):
-        self.codec = codec
-        self.fmt = codec.frame_fmt
-        self.id = codec.id
-        n = framing.HEADER_SIZE + codec.size
-        self.n = n
-        self.raw = bytearray(n + framing.CRC_SIZE)
-        self.body = memoryview(self.raw)[0:n]
-        self.out = bytearray(2 * (n + framing.CRC_SIZE) + 2)
-        self.out_mv = memoryview(self.out)
-
-    def encode(self, seq, values):
-        raw = self.raw
-        struct.pack_into(self.fmt, raw, 0, self.id, seq & 0xFFFF, *values)
-        _crc32_append(raw, self.n)
-        if _stuff_into is not None:
-            m = _stuff_into(raw, self.n + 4, self.out)
-            return bytes(self.out_mv[0:m])
-        return framing.FLAG_BYTES + framing.stuff(bytes(raw)) + framing.FLAG_BYTES
-
-
-_TELEMETRY_FMT = "<IIBIH12f12f12f12f4f3f3fIIIIIIIHI2I2I"
-_pack_into = struct.pack_into
-_pack_f32 = kernels.pack_f32le_into
+_pack_fields_into = kernels.pack_fields_into
 _crc32_append = kernels.crc32_append
-_SMALL_INT_MAX = const(0x3FFFFFFF)      # the largest small int of a 32-bit MicroPython
+_stuff_into = kernels.stuff_into
 
 
-class TelemetryWriter:
-    """TELEMETRY for the 1 kHz path without large heap allocations.
+class FrameWriter:
+    """One message of the schema, encoded for the 1 kHz path: its fields packed by a plan
+    (``packing.field_plan``: the schema's offsets and wire types, the values from the
+    caller's ``sources`` as ``bind`` names them) into a reused buffer, the CRC-32 trailer
+    and byte stuffing into a second one; ``encode`` returns a memoryview of the frame (the
+    same bytes as ``protocol.wire.encode_values``), valid until the next call and reused
+    while the frame length repeats (host streams copy what they are given). Integer
+    fields are written modulo 2^bits (no range check: the caller keeps them in range, or
+    lets a u32 counter wrap)."""
 
-    A MicroPython heap full of boxed-float garbage makes every multi-block allocation
-    (a ``*args`` array, a 300-byte ``bytes``) scan far for a free run, so this writer
-    packs the fields with explicit arguments into a reused buffer, stuffs it into a
-    second reused buffer and returns a memoryview of the frame (valid until the next
-    call, reused while the frame length repeats; host streams copy what they are
-    given). Same bytes as ``wire.encode_values``. ``FAST`` is False if the schema's
-    TELEMETRY layout is not the one this writer knows (then ``Link`` uses
-    ``FrameWriter``)."""
-
-    FAST = _C_TELEMETRY.fmt == _TELEMETRY_FMT
-
-    def __init__(self):
-        c = _C_TELEMETRY
+    def __init__(self, name, bind):
+        c = wire.codec(name)
+        self.codec = c
+        self.plan = packing.field_plan(c, bind)
         n = framing.HEADER_SIZE + c.size
         self.n = n
         self.raw = bytearray(n + framing.CRC_SIZE)
-        self.body = memoryview(self.raw)[0:n]
         self.out = bytearray(2 * (n + framing.CRC_SIZE) + 2)
-        self.out_mv = memoryview(self.out)
-        self._view = self.out_mv[0:0]
-        self._view_len = 0
-        self.id = c.id
-        # offsets in the frame body (after msg_id u8 + seq u16)
-        self.o_q = 3 + 15
-        self.o_misc = self.o_q + 4 * 48
-        self.o_cnt = self.o_misc + 4 * 10
+        self._out_view = memoryview(self.out)
+        self._frame = self._out_view[0:0]
+        self._frame_len = 0
 
     @micropython.native
-    def encode(self, seq, tick, ts, mode, status, last_seq, q, dq, cur, tau, quat, imu, cnt):
-        """``imu`` = gyro xyz, accel xyz; ``cnt`` = the 7 rx counters, tick_us_max and the
-        5 feedback counters (turn_ambiguous, can_fb_received[2], can_fb_missing[2])."""
+    def encode(self, sources):
         raw = self.raw
-        _pack_into("<BHIIBIH", raw, 0, self.id, seq, tick, ts, mode, status, last_seq)
-        o = self.o_q
-        _pack_f32(raw, o, q, 12)
-        _pack_f32(raw, o + 48, dq, 12)
-        _pack_f32(raw, o + 96, cur, 12)
-        _pack_f32(raw, o + 144, tau, 12)
-        _pack_f32(raw, o + 192, quat, 4)
-        _pack_f32(raw, o + 208, imu, 6)
-        _pack_into("<IIIIIIIHIIIII", raw, self.o_cnt, cnt[0], cnt[1], cnt[2], cnt[3], cnt[4],
-                   cnt[5], cnt[6], cnt[7], cnt[8], cnt[9], cnt[10], cnt[11], cnt[12])
         n = self.n
+        _pack_fields_into(raw, self.plan, sources)
         _crc32_append(raw, n)
-        if _stuff_into is not None:
-            m = _stuff_into(raw, n + 4, self.out)
-            if m != self._view_len:              # (a frame of the same length: same view)
-                self._view_len = m
-                self._view = self.out_mv[0:m]
-            return self._view
-        return framing.FLAG_BYTES + framing.stuff(bytes(raw)) + framing.FLAG_BYTES
+        m = _stuff_into(raw, n + framing.CRC_SIZE, self.out)
+        if m != self._frame_len:
+            self._frame_len = m
+            self._frame = self._out_view[0:m]
+        return self._frame
+
+
+# TELEMETRY's sources (Link._telemetry_sources): 0 the link's integer slots
+# (Link._telemetry_ints, below), then the tick's arrays
+_T_MSG_ID = const(0)
+_T_SEQ = const(1)
+_T_TICK = const(2)
+_T_TIMESTAMP = const(3)
+_T_MODE = const(4)
+_T_STATUS = const(5)
+_T_LAST_CMD_SEQ = const(6)
+_T_RX_FRAMES = const(7)
+_T_RX_CRC_ERRORS = const(8)
+_T_RX_MALFORMED = const(9)
+_T_RX_OVERSIZE = const(10)
+_T_RX_UNKNOWN = const(11)
+_T_RX_REJECTED = const(12)
+_T_RX_SEQ_GAPS = const(13)
+_T_TICK_US_MAX = const(14)
+_T_COUNT = const(15)
+_S_INTS = const(0)
+_S_Q = const(1)
+_S_DQ = const(2)
+_S_CURRENT = const(3)
+_S_TAU = const(4)
+_S_QUAT = const(5)
+_S_IMU = const(6)           # gyro xyz, accel xyz
+_S_FEEDBACK = const(7)      # turn_ambiguous, can_fb_received[2], can_fb_missing[2]
+_S_COUNT = const(8)
+# every TELEMETRY field (and the header) by name: (source, first element); the offsets,
+# types and order are the schema's (packing.field_plan refuses a field missing here)
+TELEMETRY_SOURCES = {
+    "msg_id": (_S_INTS, _T_MSG_ID), "seq": (_S_INTS, _T_SEQ), "tick": (_S_INTS, _T_TICK),
+    "timestamp_us": (_S_INTS, _T_TIMESTAMP), "mode": (_S_INTS, _T_MODE),
+    "status": (_S_INTS, _T_STATUS), "last_cmd_seq": (_S_INTS, _T_LAST_CMD_SEQ),
+    "q": (_S_Q, 0), "dq": (_S_DQ, 0), "current": (_S_CURRENT, 0), "tau": (_S_TAU, 0),
+    "quat": (_S_QUAT, 0), "gyro": (_S_IMU, 0), "accel": (_S_IMU, 3),
+    "rx_frames": (_S_INTS, _T_RX_FRAMES), "rx_crc_errors": (_S_INTS, _T_RX_CRC_ERRORS),
+    "rx_malformed": (_S_INTS, _T_RX_MALFORMED), "rx_oversize": (_S_INTS, _T_RX_OVERSIZE),
+    "rx_unknown": (_S_INTS, _T_RX_UNKNOWN), "rx_rejected": (_S_INTS, _T_RX_REJECTED),
+    "rx_seq_gaps": (_S_INTS, _T_RX_SEQ_GAPS), "tick_us_max": (_S_INTS, _T_TICK_US_MAX),
+    "turn_ambiguous": (_S_FEEDBACK, 0), "can_fb_received": (_S_FEEDBACK, 1),
+    "can_fb_missing": (_S_FEEDBACK, 3),
+}
 
 
 def _cut(s, n):
@@ -220,9 +199,12 @@ class Link:
         self._nack = [0, 0, 0, b""]
         self._fault = [0, 0, 0.0, 0]
         self._pong = [0, 0, 0, 0]
-        self._telemetry = FrameWriter(_C_TELEMETRY)
-        self._tw = TelemetryWriter() if TelemetryWriter.FAST else None
-        self._cnt = [0] * 13
+        self._telemetry = FrameWriter("TELEMETRY", TELEMETRY_SOURCES)
+        ints = [0] * _T_COUNT
+        ints[_T_MSG_ID] = _C_TELEMETRY.id
+        self._telemetry_ints = ints
+        self._telemetry_sources = [None] * _S_COUNT
+        self._telemetry_sources[_S_INTS] = ints
 
     @property
     def session(self):
@@ -270,54 +252,43 @@ class Link:
     def send_config(self, seq, config):
         self.send_values(_C_CONFIG, [seq] + config.values())
 
-    def send_telemetry(self, values):
-        """TELEMETRY from a flat value list in wire order (integers already in range)."""
-        self._write(self._telemetry.encode(self._next_seq(), values))
-
+    @micropython.native
     def send_telemetry_state(self, tick, ts, mode, status, q, dq, cur, tau, quat, imu,
                              tick_us_max, feedback):
-        """TELEMETRY of the given state and this link's counters (the 1 kHz path);
-        ``feedback``: turn_ambiguous, can_fb_received[0..1], can_fb_missing[0..1]."""
-        st = self.stats
-        c = self._cnt
-        c[0] = st["frames"]
-        c[1] = st["crc_errors"]
-        c[2] = st["malformed"]
-        c[3] = st["oversize"]
-        c[4] = st["unknown"]
-        c[5] = self.rejected
-        c[6] = self.seq_gaps
-        c[7] = tick_us_max
-        c[8] = feedback[0]
-        c[9] = feedback[1]
-        c[10] = feedback[2]
-        c[11] = feedback[3]
-        c[12] = feedback[4]
-        # u32 fields wrap; masking only counters past the small ints keeps the common case
-        # free of big-int objects (x & 0xFFFFFFFF is one on a 32-bit MicroPython)
-        for i in range(13):
-            v = c[i]
-            if v > _SMALL_INT_MAX or v < 0:
-                c[i] = v & 0xFFFFFFFF
-        if tick > _SMALL_INT_MAX or tick < 0:
-            tick &= 0xFFFFFFFF
-        if ts > _SMALL_INT_MAX or ts < 0:
-            ts &= 0xFFFFFFFF
-        seq = self.tx_seq                     # (_next_seq and _write, inlined)
+        """TELEMETRY of the given state and this link's counters (the 1 kHz path):
+        ``imu`` gyro xyz, accel xyz; ``feedback`` turn_ambiguous, can_fb_received[0..1],
+        can_fb_missing[0..1]. The u32 fields wrap; nothing is allocated."""
+        seq = self.tx_seq
         self.tx_seq = (seq + 1) & 0xFFFF
-        w = self._tw
-        if w is not None:
-            frame = w.encode(seq, tick, ts, mode, status,
-                             self.last_accepted_seq, q, dq, cur, tau, quat, imu, c)
-            try:
-                self.host.write(frame)
-            except Exception:
-                self.write_errors += 1
-            return
-        v = [tick, ts, mode, status, self.last_accepted_seq]
-        for arr in (q, dq, cur, tau, quat, imu, c):
-            v.extend(arr)
-        self._write(self._telemetry.encode(seq, v))
+        t = self._telemetry_ints
+        st = self.stats
+        t[_T_SEQ] = seq
+        t[_T_TICK] = tick
+        t[_T_TIMESTAMP] = ts
+        t[_T_MODE] = mode
+        t[_T_STATUS] = status
+        t[_T_LAST_CMD_SEQ] = self.last_accepted_seq
+        t[_T_RX_FRAMES] = st["frames"]
+        t[_T_RX_CRC_ERRORS] = st["crc_errors"]
+        t[_T_RX_MALFORMED] = st["malformed"]
+        t[_T_RX_OVERSIZE] = st["oversize"]
+        t[_T_RX_UNKNOWN] = st["unknown"]
+        t[_T_RX_REJECTED] = self.rejected
+        t[_T_RX_SEQ_GAPS] = self.seq_gaps
+        t[_T_TICK_US_MAX] = tick_us_max
+        s = self._telemetry_sources
+        s[_S_Q] = q
+        s[_S_DQ] = dq
+        s[_S_CURRENT] = cur
+        s[_S_TAU] = tau
+        s[_S_QUAT] = quat
+        s[_S_IMU] = imu
+        s[_S_FEEDBACK] = feedback
+        frame = self._telemetry.encode(s)
+        try:
+            self.host.write(frame)
+        except Exception:
+            self.write_errors += 1
 
     # ---- input --------------------------------------------------------------------
     def poll(self):

@@ -1,16 +1,108 @@
-"""Host-frame packing kernels: the Python references of ``pupper_kernels.pack_f32le_into``,
-``pupper_kernels.crc32_append`` and ``pupper_kernels.stuff_into`` (``firmware_py.kernels``
-picks the C form where the image has it; ``tests/portable/test_fw_kernels.py`` pins the
-two to each other)."""
+"""Host-frame packing for the tick: a field plan built from the protocol's schema, and the
+Python references of ``pupper_kernels.pack_fields_into``, ``pupper_kernels.crc32_append``
+and ``pupper_kernels.stuff_into`` (``firmware_py.kernels`` picks the C form where the
+image has it; ``tests/portable/test_fw_kernels.py`` pins the two to each other).
+
+A plan says, for every field of one message (the frame header ``msg_id`` and ``seq``
+first), where its bytes go and where its values come from: the byte offsets and wire
+types are the schema's (``protocol.wire.codec(name).mdef``), the sources the caller's
+(``bind``), so a frame is packed from the firmware's own state in one call, without a
+format string or argument tuple per frame.
+"""
 import binascii
 import struct
+from array import array
+
+try:
+    import micropython
+except ImportError:
+    from protocol import _mpshim as micropython
+
+PLAN_STRIDE = 5      # offset, type (struct character code), count, source, start
+HEADER_FIELDS = (("msg_id", "B"), ("seq", "H"))
+
+_F32 = 0x66          # ord("f")
+_F64 = 0x64          # ord("d")
+_SMALL = 0x3FFFFFFF  # the largest small int of a 32-bit MicroPython
+# struct character code -> (format, width, value mask, largest value packed unmasked,
+# sign bias of a signed type or 0)
+_INT_TYPES = {}
+for _ch, _w, _signed in (("B", 1, 0), ("b", 1, 1), ("H", 2, 0), ("h", 2, 1), ("I", 4, 0),
+                         ("i", 4, 1)):
+    _mask = (1 << (8 * _w)) - 1
+    _half = (_mask + 1) >> 1 if _signed else 0
+    _top = (_half - 1) if _signed else _mask
+    _INT_TYPES[ord(_ch)] = ("<" + _ch, _w, _mask, _top if _top < _SMALL else _SMALL, _half)
+_FLOAT_TYPES = {_F32: ("<f", 4), _F64: ("<d", 8)}
+del _ch, _w, _signed, _mask, _half, _top
 
 
-def pack_f32le_into(buf, offset, src, n):
-    """The first ``n`` floats of ``src`` (list, tuple or array) as little-endian float32
-    into ``buf[offset:offset + 4 n]``."""
-    for i in range(n):
-        struct.pack_into("<f", buf, offset + 4 * i, src[i])
+def field_plan(codec, bind):
+    """The plan (``array('H')``, ``PLAN_STRIDE`` entries per field) of ``codec`` (a
+    ``protocol.wire`` Codec) with every field's values taken from
+    ``sources[bind[name][0]][bind[name][1]:][:count]``; ``bind`` names every field of the
+    message and ``msg_id`` and ``seq`` (the header), nothing else. Raises ValueError naming
+    an unbound, unknown or string field."""
+    fields = list(HEADER_FIELDS)
+    for f in codec.mdef.fields:
+        fields.append((f.name, f.wtype, f.count))
+    plan = array("H")
+    offset = 0
+    for entry in fields:
+        name = entry[0]
+        code = ord(entry[1])
+        count = entry[2] if len(entry) > 2 else 1
+        if code in _INT_TYPES:
+            width = _INT_TYPES[code][1]
+        elif code in _FLOAT_TYPES:
+            width = _FLOAT_TYPES[code][1]
+        else:
+            raise ValueError("%s: field %r of wire type %r is not packed by a plan"
+                             % (codec.name, name, entry[1]))
+        if name not in bind:
+            raise ValueError("%s: field %r has no source" % (codec.name, name))
+        src, start = bind[name]
+        for v in (offset, code, count, src, start):
+            plan.append(v)
+        offset += width * count
+    if offset != 3 + codec.size:
+        raise ValueError("%s: plan of %d bytes, the codec's frame body is %d"
+                         % (codec.name, offset, 3 + codec.size))
+    if len(bind) != len(fields):
+        names = [e[0] for e in fields]
+        for k in bind:
+            if k not in names:
+                raise ValueError("%s: no field %r" % (codec.name, k))
+    return plan
+
+
+@micropython.native
+def pack_fields_into(buf, plan, sources):
+    """Every field of ``plan`` (``field_plan``) into ``buf``: ``count`` values from
+    ``sources[source][start:]``, little-endian in the field's wire type from byte
+    ``offset``. Integers are written modulo 2^bits (the u32 counters wrap), floats as
+    struct packs them (float32: rounded to nearest)."""
+    k = 0
+    n_plan = len(plan)
+    while k < n_plan:
+        off = plan[k]
+        code = plan[k + 1]
+        count = plan[k + 2]
+        src = sources[plan[k + 3]]
+        a = plan[k + 4]
+        if code == _F32 or code == _F64:
+            fmt, width = _FLOAT_TYPES[code]
+            for i in range(count):
+                struct.pack_into(fmt, buf, off + width * i, src[a + i])
+        else:
+            fmt, width, mask, top, half = _INT_TYPES[code]
+            for i in range(count):
+                v = src[a + i]
+                if v < -half or v > top:
+                    v = ((v + half) & mask) - half
+                struct.pack_into(fmt, buf, off + width * i, v)
+        k += 5
+    return None
 
 
 def crc32_append(buf, n):
@@ -19,6 +111,7 @@ def crc32_append(buf, n):
     struct.pack_into("<I", buf, n, binascii.crc32(memoryview(buf)[0:n]) & 0xFFFFFFFF)
 
 
+@micropython.native
 def stuff_into(src, n, dst):
     """RFC 1662 byte stuffing (``protocol.framing``) of ``src[0:n]`` into ``dst[1:]``, with
     a 0x7E flag at ``dst[0]`` and after the data; returns the frame length. ``dst`` must

@@ -56,8 +56,6 @@ def test_board_modules_declare_their_targets():
                          ("circuitpython_teensy41", "circuitpython")):
         first = _read(os.path.join(FW, "boards", name + ".py")).splitlines()[0]
         assert first.strip() == "# pupper-targets: " + target
-    first = _read(os.path.join(FW, "_fast.py")).splitlines()[0]
-    assert first.strip() == "# pupper-targets: micropython-teensy4, unix"
 
 
 # ---- MicroPython backend with a fake ``machine`` ----------------------------------------

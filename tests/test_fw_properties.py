@@ -11,7 +11,6 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "por
 from _fw_fakes import Rig, stance_r  # noqa: E402
 from firmware_py import actuator, c610  # noqa: E402
 from firmware_py import config as C  # noqa: E402
-from firmware_py.link import FrameWriter  # noqa: E402
 from protocol import schema, wire  # noqa: E402
 
 speeds = st.floats(min_value=actuator.SIGN_BAND_RAD_S, max_value=60.0)
@@ -141,19 +140,6 @@ def test_config_errors_name_the_field(name, v):
             assert "q_max" in str(e)
         else:
             assert e.field.startswith(name) and where.split("[")[0] in str(e)
-
-
-@settings(max_examples=60)
-@given(st.lists(st.floats(-1e6, 1e6, width=32), min_size=58, max_size=58),
-       st.integers(0, 0xFFFF))
-def test_frame_writer_equals_wire_encode(floats, seq):
-    c = wire.codec("TELEMETRY")
-    vals = [0] * c.nvalues
-    vals[0] = seq * 65537
-    vals[2] = seq & 0xFF
-    vals[4] = seq
-    vals[5:63] = floats
-    assert FrameWriter(c).encode(seq, vals) == wire.encode_values(c, seq, vals)
 
 
 @settings(max_examples=40)

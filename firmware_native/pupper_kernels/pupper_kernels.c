@@ -883,43 +883,6 @@ static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_thermal_update_obj, 5, 5, pk_therm
 
 // ---- host frames (firmware_py.packing) ---------------------------------------------
 
-// pack_f32le_into(buf, offset, src, n): the first n floats of src as little-endian float32
-// at buf[offset:offset + 4 n] (packing.pack_f32le_into: struct "<f" per element, which in
-// MicroPython rounds the double to the nearest float like this cast)
-#define PACK_F32_MAX 64
-static mp_obj_t pk_pack_f32le_into(size_t n_args, const mp_obj_t *args) {
-    mp_buffer_info_t buf;
-    mp_get_buffer_raise(args[0], &buf, MP_BUFFER_WRITE);
-    mp_int_t offset = mp_obj_get_int(args[1]);
-    mp_int_t n = mp_obj_get_int(args[3]);
-    if (n < 0 || n > PACK_F32_MAX) {
-        mp_raise_msg_varg(&mp_type_ValueError, MP_ERROR_TEXT("n %d not in 0..%d"), (int)n,
-            PACK_F32_MAX);
-    }
-    if (offset < 0 || (size_t)offset + 4 * (size_t)n > buf.len) {
-        mp_raise_msg_varg(&mp_type_ValueError,
-            MP_ERROR_TEXT("offset %d: %d float32 do not fit in %d bytes"), (int)offset, (int)n,
-            (int)buf.len);
-    }
-    double v[PACK_F32_MAX];
-    load(args[2], (size_t)n, v, "src");
-    uint8_t *p = (uint8_t *)buf.buf + offset;
-    for (mp_int_t i = 0; i < n; i++) {
-        union {
-            float f;
-            uint32_t u;
-        } bits;
-        bits.f = (float)v[i];
-        p[0] = (uint8_t)(bits.u & 0xFF);
-        p[1] = (uint8_t)((bits.u >> 8) & 0xFF);
-        p[2] = (uint8_t)((bits.u >> 16) & 0xFF);
-        p[3] = (uint8_t)(bits.u >> 24);
-        p += 4;
-    }
-    return mp_const_none;
-}
-static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_pack_f32le_into_obj, 4, 4, pk_pack_f32le_into);
-
 // CRC-32 (IEEE 802.3, reflected 0xEDB88320) a nibble at a time, as binascii.crc32 (uzlib)
 static const uint32_t crc32_nibble[16] = {
     0x00000000, 0x1db71064, 0x3b6e20c8, 0x26d930ac, 0x76dc4190, 0x6b6b51f4,
@@ -984,6 +947,140 @@ static mp_obj_t pk_stuff_into(mp_obj_t src_in, mp_obj_t n_in, mp_obj_t dst_in) {
 }
 static MP_DEFINE_CONST_FUN_OBJ_3(pk_stuff_into_obj, pk_stuff_into);
 
+// ---- telemetry ---------------------------------------------------------------------
+
+// pack_fields_into(buf, plan, sources): packing.pack_fields_into. plan: an array('H') of
+// (offset, type, count, source, start) per field (packing.field_plan); the values of a
+// field are sources[source][start:start + count]: floats from a list, tuple, array('d')
+// or array('f') (written as float32 or float64), integers from a list or tuple (written
+// modulo 2^bits, little-endian: the low bytes of the two's complement, as the reference's
+// mask). The plan is checked before any byte is written; a source that is not one of
+// these raises TypeError (the caller then sends nothing).
+#define PLAN_STRIDE 5
+#define FIELD_MAX 64
+
+static int field_width(unsigned code) {
+    switch (code) {
+        case 'B': case 'b': return 1;
+        case 'H': case 'h': return 2;
+        case 'I': case 'i': case 'f': return 4;
+        case 'd': return 8;
+        default: return 0;
+    }
+}
+
+static uint32_t low_bits(mp_obj_t o) {
+    if (mp_obj_is_small_int(o)) {
+        return (uint32_t)MP_OBJ_SMALL_INT_VALUE(o);
+    }
+    if (mp_obj_is_exact_type(o, &mp_type_int)) {
+        return (uint32_t)mp_obj_int_get_truncated(o);
+    }
+    return (uint32_t)mp_obj_get_int(o);          // a bool, or TypeError
+}
+
+// o[start:start + n] as doubles: a list or tuple of numbers, an array('d') or array('f')
+static void float_slice(mp_obj_t o, size_t start, size_t n, double *dst) {
+    if (mp_obj_is_type(o, &mp_type_list) || mp_obj_is_type(o, &mp_type_tuple)) {
+        size_t len;
+        mp_obj_t *items;
+        mp_obj_get_array(o, &len, &items);
+        if (len >= start + n) {
+            for (size_t i = 0; i < n; i++) {
+                mp_obj_t x = items[start + i];
+                dst[i] = mp_obj_is_float(x) ? mp_obj_float_get(x) : mp_obj_get_float(x);
+            }
+            return;
+        }
+    } else {
+        mp_buffer_info_t buf;
+        if (mp_get_buffer(o, &buf, MP_BUFFER_READ)) {
+            if (buf.typecode == 'd' && buf.len >= (start + n) * sizeof(double)) {
+                memcpy(dst, (const double *)buf.buf + start, n * sizeof(double));
+                return;
+            }
+            if (buf.typecode == 'f' && buf.len >= (start + n) * sizeof(float)) {
+                const float *f = (const float *)buf.buf + start;
+                for (size_t i = 0; i < n; i++) {
+                    dst[i] = f[i];
+                }
+                return;
+            }
+        }
+    }
+    mp_raise_msg_varg(&mp_type_TypeError,
+        MP_ERROR_TEXT("sources: expected %d floats (list, tuple, array('d') or array('f'))"),
+        (int)(start + n));
+}
+
+static mp_obj_t pk_pack_fields_into(mp_obj_t buf_in, mp_obj_t plan_in, mp_obj_t sources_in) {
+    mp_buffer_info_t buf, plan;
+    mp_get_buffer_raise(buf_in, &buf, MP_BUFFER_WRITE);
+    mp_get_buffer_raise(plan_in, &plan, MP_BUFFER_READ);
+    if (plan.typecode != 'H' || plan.len % (PLAN_STRIDE * 2) != 0) {
+        mp_raise_TypeError(MP_ERROR_TEXT("plan: expected an array('H') of 5 entries per field"));
+    }
+    size_t n_src;
+    mp_obj_t *src;
+    mp_obj_get_array(sources_in, &n_src, &src);
+    const uint16_t *p = plan.buf;
+    size_t n_fields = plan.len / (PLAN_STRIDE * 2);
+    for (size_t k = 0; k < n_fields; k++, p += PLAN_STRIDE) {
+        int w = field_width(p[1]);
+        if (w == 0 || p[2] > FIELD_MAX || (size_t)p[0] + (size_t)w * p[2] > buf.len
+            || p[3] >= n_src) {
+            mp_raise_msg_varg(&mp_type_ValueError,
+                MP_ERROR_TEXT("plan field %d: offset %d type %d count %d source %d do not fit"),
+                (int)k, (int)p[0], (int)p[1], (int)p[2], (int)p[3]);
+        }
+    }
+    uint8_t *out = buf.buf;
+    p = plan.buf;
+    for (size_t k = 0; k < n_fields; k++, p += PLAN_STRIDE) {
+        unsigned code = p[1];
+        size_t count = p[2], start = p[4];
+        mp_obj_t o = src[p[3]];
+        uint8_t *d = out + p[0];
+        if (code == 'f' || code == 'd') {
+            double v[FIELD_MAX];
+            float_slice(o, start, count, v);
+            for (size_t i = 0; i < count; i++) {
+                if (code == 'f') {
+                    union { float f; uint32_t u; } bits;
+                    bits.f = (float)v[i];
+                    for (int b = 0; b < 4; b++) {
+                        *d++ = (uint8_t)(bits.u >> (8 * b));
+                    }
+                } else {
+                    union { double f; uint64_t u; } bits;
+                    bits.f = v[i];
+                    for (int b = 0; b < 8; b++) {
+                        *d++ = (uint8_t)(bits.u >> (8 * b));
+                    }
+                }
+            }
+        } else {
+            size_t len;
+            mp_obj_t *items;
+            mp_obj_get_array(o, &len, &items);
+            if (len < start + count) {
+                mp_raise_msg_varg(&mp_type_ValueError,
+                    MP_ERROR_TEXT("plan field %d: source of %d values, needs %d"), (int)k,
+                    (int)len, (int)(start + count));
+            }
+            int w = field_width(code);
+            for (size_t i = 0; i < count; i++) {
+                uint32_t u = low_bits(items[start + i]);
+                for (int b = 0; b < w; b++) {
+                    *d++ = (uint8_t)(u >> (8 * b));
+                }
+            }
+        }
+    }
+    return mp_const_none;
+}
+static MP_DEFINE_CONST_FUN_OBJ_3(pk_pack_fields_into_obj, pk_pack_fields_into);
+
 // ---- the module --------------------------------------------------------------------
 
 static const mp_rom_map_elem_t pk_globals_table[] = {
@@ -1001,9 +1098,9 @@ static const mp_rom_map_elem_t pk_globals_table[] = {
     { MP_ROM_QSTR(MP_QSTR_decode_feedback), MP_ROM_PTR(&pk_decode_feedback_obj) },
     { MP_ROM_QSTR(MP_QSTR_outside_band), MP_ROM_PTR(&pk_outside_band_obj) },
     { MP_ROM_QSTR(MP_QSTR_thermal_update), MP_ROM_PTR(&pk_thermal_update_obj) },
-    { MP_ROM_QSTR(MP_QSTR_pack_f32le_into), MP_ROM_PTR(&pk_pack_f32le_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_crc32_append), MP_ROM_PTR(&pk_crc32_append_obj) },
     { MP_ROM_QSTR(MP_QSTR_stuff_into), MP_ROM_PTR(&pk_stuff_into_obj) },
+    { MP_ROM_QSTR(MP_QSTR_pack_fields_into), MP_ROM_PTR(&pk_pack_fields_into_obj) },
 };
 static MP_DEFINE_CONST_DICT(pk_globals, pk_globals_table);
 

@@ -44,8 +44,8 @@ modules:
 The MPU-6050 decoding, ``FileStore`` and ``Board`` are shared with the MicroPython backend
 (``firmware_py.boards._teensy41_common``).
 
-CircuitPython has no native emitter: the image builder strips ``@micropython.native`` and
-leaves ``firmware_py/_fast.py`` (viper) out; the core then uses its portable fallbacks.
+CircuitPython has no native emitter: the image builder strips ``@micropython.native``;
+the same code then runs as bytecode.
 """
 import time
 

@@ -265,7 +265,9 @@ def test_kernels_module_uses_the_c_module():
         assert getattr(kernels, name) is getattr(NATIVE, name), name
 
 
-def test_pack_f32le_into_equals_its_reference():
+def test_pack_fields_into_equals_its_reference():
+    """Random plans (every wire type, counts, offsets, list / tuple / array sources, start
+    offsets) over float32 edges and integers past their width, both signs."""
     if NATIVE is None:
         return
     # float32 edges (from strings, like HUGE): the largest float32, just past it (rounds
@@ -273,27 +275,41 @@ def test_pack_f32le_into_equals_its_reference():
     specials = (0.0, -0.0, INF, -INF, NAN, HUGE, -HUGE, TINY, float("3.4028235e38"),
                 float("3.4028236e38"), float("1.0000000596046448"), float("1e-45"),
                 float("7e-46"))
-    c_fn = NATIVE.pack_f32le_into
+    widths = {"B": 1, "b": 1, "H": 2, "h": 2, "I": 4, "i": 4, "f": 4, "d": 8}
+    codes = "BbHhIifd"
+    int_specials = (0, -1, 1 << 31, (1 << 32) - 1, 1 << 32, (1 << 40) + 0x7E, -(1 << 31) - 1,
+                    0x3FFFFFFF, 0x40000000, 255, 256, -128, -129, 32767, 65535, 65536)
+    c_fn = NATIVE.pack_fields_into
     rng = Rng(11)
     for case in range(N):
-        n = int(rng.u() * 13)
-        src = rng.vec(n + 2, -1e6, 1e6, specials, 0.3)
+        ints = [rng.pick(int_specials) if rng.u() < 0.4 else int(rng.uniform(-3e9, 3e9))
+                for _ in range(20)]
+        floats = rng.vec(20, -1e6, 1e6, specials, 0.3)
         kind = case % 3
-        if kind == 1:
-            src = _d(src)
-        elif kind == 2:
-            src = tuple(src)
-        offset = int(rng.u() * 8)
-        want = bytearray(b"\xa5" * (offset + 4 * n + 3))
+        fsrc = _d(floats) if kind == 1 else (tuple(floats) if kind == 2 else floats)
+        sources = [ints, fsrc, tuple(ints)]
+        plan = array("H")
+        off = int(rng.u() * 4)
+        for _ in range(1 + int(rng.u() * 8)):
+            code = rng.pick(codes)
+            count = 1 + int(rng.u() * 12)
+            start = int(rng.u() * (20 - count))
+            src = 1 if code in "fd" else rng.pick((0, 2))
+            for v in (off, ord(code), count, src, start):
+                plan.append(v)
+            off += widths[code] * count
+        want = bytearray(b"\xa5" * (off + 3))
         got = bytearray(want)
-        packing.pack_f32le_into(want, offset, src, n)
-        c_fn(got, offset, src, n)
-        assert got == want, "case %d: %r != %r for %r" % (case, got, want, src)
-    # a destination too small: both refuse (the C form before writing anything)
-    buf = bytearray(47)
-    assert _run(c_fn, (buf, 0, [1.0] * 12, 12))[1] == "ValueError"
-    assert buf == bytearray(47)
-    assert _run(packing.pack_f32le_into, (bytearray(47), 0, [1.0] * 12, 12))[1] == "ValueError"
+        packing.pack_fields_into(want, plan, sources)
+        c_fn(got, plan, sources)
+        assert got == want, "case %d: %r != %r for %r" % (case, got, want, list(plan))
+    # a plan past the buffer, an unknown type, a source index out of range: refused
+    # before anything is written
+    for entry in ((0, ord("f"), 12, 1, 0), (0, ord("s"), 1, 0, 0), (0, ord("B"), 1, 5, 0)):
+        buf = bytearray(47)
+        plan = array("H", (0, ord("B"), 1, 0, 0) + entry)
+        assert _run(c_fn, (buf, plan, [[1], [1.0] * 12]))[1] == "ValueError"
+        assert buf == bytearray(47)
 
 
 def test_crc32_append_equals_its_reference():
@@ -371,17 +387,12 @@ def test_thermal_update_equals_its_reference():
 
 
 def test_stuff_into_equals_its_references():
-    """The C kernel, the portable reference and (where the port has viper) the viper loop
-    give the frame of protocol.framing (flag, stuffed bytes, flag)."""
+    """The C kernel and the portable reference give the frame of protocol.framing (flag,
+    stuffed bytes, flag)."""
     if NATIVE is None:
         return
     from protocol import framing
     impls = [NATIVE.stuff_into, packing.stuff_into]
-    try:
-        from firmware_py._fast import stuff_into as viper_stuff_into
-        impls.append(viper_stuff_into)
-    except Exception:
-        pass
     rng = Rng(23)
     for case in range(N // 4):
         n = int(rng.u() * 300)

@@ -3,7 +3,6 @@ from _fw_fakes import ZEROS, Rig
 from firmware_py import FIRMWARE_VERSION
 from firmware_py import config as C
 from firmware_py.interfaces import MemoryStore
-from firmware_py.link import FrameWriter
 from protocol import framing, schema, wire
 
 
@@ -201,29 +200,6 @@ def test_telemetry_decimation_and_fields():
     assert last.tau == tuple([0.0] * 12)
 
 
-def test_frame_writer_matches_wire_codec():
-    c = wire.codec("TELEMETRY")
-    w = FrameWriter(c)
-    seed = 12345
-    for k in range(60):
-        vals = []
-        for f in schema.BY_NAME["TELEMETRY"].fields:
-            for i in range(f.count):
-                seed = (seed * 1103515245 + 12345) & 0x7FFFFFFF
-                if f.wtype == "f":
-                    # includes values whose float32 bytes are 0x7E / 0x7D
-                    vals.append(((seed % 20001) - 10000) * 0.0137)
-                elif f.wtype == "B":
-                    vals.append(seed % 256)
-                elif f.wtype == "H":
-                    vals.append(seed % 65536)
-                else:
-                    vals.append(seed)
-        if k == 0:
-            vals[1] = 0x7E7D7E7D          # escapes guaranteed
-        assert w.encode(k, vals) == wire.encode_values(c, k, vals), k
-
-
 def test_set_config_ack_config_nack_and_persist():
     store = MemoryStore()
     r = Rig(store=store)
@@ -322,25 +298,100 @@ def test_garbage_never_raises():
     assert t.rx_crc_errors + t.rx_malformed + t.rx_oversize + t.rx_unknown >= 1
 
 
-def test_telemetry_writer_matches_wire_codec():
-    from firmware_py.link import TelemetryWriter
-    assert TelemetryWriter.FAST
-    c = wire.codec("TELEMETRY")
-    w = TelemetryWriter()
+def _golden_telemetry(seq, ints, floats, counters):
+    """A TELEMETRY frame from the wire layout written out (docs/protocol.md), not from the
+    schema: id 0x82, seq u16, tick u32, timestamp u32, mode u8, status u32, last_cmd_seq
+    u16, 58 float32 (q, dq, current, tau, quat, gyro, accel), 7 u32 rx counters,
+    tick_us_max u16, 5 u32 feedback counters; CRC-32 LE; RFC 1662 stuffing between flags."""
+    import binascii
+    import struct
+    body = (struct.pack("<BHIIBIH", 0x82, seq, ints[0], ints[1], ints[2], ints[3], ints[4])
+            + struct.pack("<58f", *floats) + struct.pack("<7I", *counters[:7])
+            + struct.pack("<H", counters[7]) + struct.pack("<5I", *counters[8:13]))
+    body += struct.pack("<I", binascii.crc32(body) & 0xFFFFFFFF)
+    out = bytearray(b"\x7e")
+    for c in body:
+        if c == 0x7E or c == 0x7D:
+            out.append(0x7D)
+            out.append(c ^ 0x20)
+        else:
+            out.append(c)
+    out.append(0x7E)
+    return bytes(out)
+
+
+class _Sink:
+    def __init__(self):
+        self.out = []
+
+    def write(self, data):
+        self.out.append(bytes(data))
+
+
+class _NoHandler:
+    pass
+
+
+def test_telemetry_frame_is_the_documented_layout():
+    """Link.send_telemetry_state writes the golden bytes: header, every field, counters
+    from the link and the core, u32 values wrapped, escapes, and the shared sequence."""
+    from firmware_py.link import Link
     seed = 777
     for k in range(40):
-        fl = []
+        floats = []
         for i in range(58):
             seed = (seed * 1103515245 + 12345) & 0x7FFFFFFF
-            fl.append(((seed % 40001) - 20000) * 0.00731)
-        cnt = ([(seed >> i) & 0xFFFF for i in range(7)] + [k * 100]
-               + [(seed >> i) & 0xFFFFF for i in range(5)])
-        q, dq, cur, tau = fl[0:12], fl[12:24], fl[24:36], fl[36:48]
-        quat, imu = fl[48:52], fl[52:58]
-        tick, ts, mode, status, last = 0x7E7D0000 + k, 0xFFFFFFFF - k, k % 5, 0x7E7D >> (k % 8), k
-        got = bytes(w.encode(k, tick, ts, mode, status, last, q, dq, cur, tau, quat, imu, cnt))
-        vals = [tick, ts, mode, status, last] + fl + cnt
-        assert got == wire.encode_values(c, k, vals), k
+            floats.append(((seed % 40001) - 20000) * 0.00731)
+        if k % 4 == 0:               # floats whose bytes are all flag / escape bytes
+            floats[k % 58] = struct_f32(b"\x7e\x7d\x7e\x7d")
+        sink = _Sink()
+        lk = Link(sink, _NoHandler())
+        seq = (0x7E7D + 97 * k) & 0xFFFF
+        lk.tx_seq = seq
+        lk.last_accepted_seq = (0x7D7E + k) & 0xFFFF
+        rx = [(seed >> i) & 0xFFFF for i in range(5)]
+        for name, v in zip(("frames", "crc_errors", "malformed", "oversize", "unknown"), rx):
+            lk.stats[name] = v
+        lk.rejected = k * 3
+        lk.seq_gaps = (1 << 32) + k if k % 5 == 0 else k     # a u32 counter wraps
+        feedback = [(seed >> i) & 0xFFFFF for i in range(5)]
+        tick = (1 << 32) + 0x7E7D0000 + k if k % 3 == 0 else 0x7E7D0000 + k
+        ts = 0xFFFFFFFF - k
+        mode = k % 5
+        status = 0x7E7D >> (k % 8)
+        q, dq, cur, tau = floats[0:12], floats[12:24], floats[24:36], floats[36:48]
+        quat, imu = floats[48:52], floats[52:58]
+        lk.send_telemetry_state(tick, ts, mode, status, q, dq, cur, tau, quat, imu, k * 100,
+                                feedback)
+        counters = rx + [k * 3, lk.seq_gaps & 0xFFFFFFFF, k * 100] + feedback
+        want = _golden_telemetry(seq, [tick & 0xFFFFFFFF, ts, mode, status,
+                                       lk.last_accepted_seq], floats, counters)
+        assert sink.out == [want], k
+        assert lk.tx_seq == (seq + 1) & 0xFFFF
+
+
+def struct_f32(b):
+    import struct
+    return struct.unpack("<f", b)[0]
+
+
+def test_telemetry_of_the_core_decodes_to_its_state():
+    """The core's TELEMETRY through the protocol's decoder: the fields are the core's
+    state (float32-rounded), array('d') state arrays included."""
+    import struct
+    r = Rig()
+    r.run(3)
+    t = r.telemetry()
+    core = r.core
+    for name, src in (("q", core.motors.q), ("dq", core.motors.dq),
+                      ("current", core.motors.current), ("tau", core.tau),
+                      ("quat", core.estimator.q)):
+        got = getattr(t, name)
+        for j in range(len(got)):
+            assert got[j] == struct.unpack("<f", struct.pack("<f", src[j]))[0], (name, j)
+    assert t.tick == core.tick_count and t.timestamp_us == core.now_us
+    assert list(t.can_fb_received) == list(core.motors.fb_received)
+    assert t.rx_frames == core.link.stats["frames"]
 
 
 def test_set_config_persist_flag_validated():

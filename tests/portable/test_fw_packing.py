@@ -1,9 +1,11 @@
-"""The host-frame packing kernels (``firmware_py.kernels.pack_f32le_into`` and
-``crc32_append``: the C form on the images, else ``firmware_py.packing``) against values
-computed independently: ``struct`` packing of the whole vector, and the CRC-32 check value
-and binascii.crc32 of the frame bytes. Runs everywhere (CPython, unix port, the images)."""
+"""The host-frame packing kernels (``firmware_py.kernels.pack_fields_into``,
+``crc32_append`` and ``stuff_into``: the C form on the images, else
+``firmware_py.packing``) and the schema-driven ``field_plan`` against values computed
+independently: ``struct`` packing of the written-out layout, the CRC-32 check value and
+binascii.crc32 of the frame bytes. Runs everywhere (CPython, unix port, the images)."""
 import binascii
 import struct
+from array import array
 
 from firmware_py import kernels, packing
 
@@ -12,20 +14,71 @@ if kernels.NATIVE:
     IMPLS.append(kernels.native)
 
 
-def test_pack_f32le_into_writes_float32_little_endian():
-    values = [0.0, -0.0, 1.0, -2.5, 3.14159, 1e-40, 123456.789, -1e30, 0.1, 7.0, 8.0, 9.5]
+def _plan(entries):
+    plan = array("H")
+    for e in entries:
+        for v in e:
+            plan.append(v)
+    return plan
+
+
+def test_pack_fields_into_writes_each_field_little_endian():
+    floats = [0.0, -0.0, 1.0, -2.5, 3.14159, 1e-40, 123456.789, -1e30, 0.1, 7.0, 8.0, 9.5]
+    ints = [0x82, 0xBEEF, 0x12345678, 200, -3, 0x7E7D, -129]
+    # (offset, type, count, source, start): u8, u16, u32 from the int list, 12 float32 from
+    # an array('d'), 2 float32 from a list's middle, a float64, i8/i16 wrapped, i32
+    plan = _plan([(0, ord("B"), 1, 0, 0), (1, ord("H"), 1, 0, 1), (3, ord("I"), 1, 0, 2),
+                  (7, ord("f"), 12, 1, 0), (55, ord("f"), 2, 2, 3), (63, ord("d"), 1, 2, 0),
+                  (71, ord("b"), 1, 0, 4), (72, ord("h"), 1, 0, 6), (74, ord("i"), 1, 0, 4),
+                  (78, ord("B"), 1, 0, 3)])
+    want = (struct.pack("<BHI", 0x82, 0xBEEF, 0x12345678) + struct.pack("<12f", *floats)
+            + struct.pack("<ff", floats[3], floats[4]) + struct.pack("<d", floats[0])
+            + struct.pack("<bhiB", -3, -129, -3, 200))
     for impl in IMPLS:
-        for src in (values, tuple(values)):
-            buf = bytearray(b"\xee" * 53)
-            impl.pack_f32le_into(buf, 3, src, 12)
-            assert buf[:3] == b"\xee" * 3
-            assert bytes(buf[3:51]) == struct.pack("<12f", *values), impl
-            assert buf[51:] == b"\xee\xee"
-        buf = bytearray(b"\xee" * 8)
-        impl.pack_f32le_into(buf, 0, values, 0)            # n = 0 writes nothing
-        assert buf == bytearray(b"\xee" * 8)
-        impl.pack_f32le_into(buf, 4, values, 1)
-        assert bytes(buf) == b"\xee" * 4 + b"\x00\x00\x00\x00"
+        for arr in (array("d", floats), floats, tuple(floats)):
+            buf = bytearray(b"\xee" * 81)
+            impl.pack_fields_into(buf, plan, [ints, arr, floats])
+            assert bytes(buf[:79]) == want, impl
+            assert buf[79:] == b"\xee\xee"
+
+
+def test_pack_fields_into_wraps_integers_modulo_their_width():
+    big = [(1 << 32) + 5, -1, 0x1FFFF, 256 + 7, (1 << 40) + 0x7E7D, 0x3FFFFFFF, 0x40000000]
+    plan = _plan([(0, ord("I"), 1, 0, 0), (4, ord("I"), 1, 0, 1), (8, ord("H"), 1, 0, 2),
+                  (10, ord("B"), 1, 0, 3), (11, ord("I"), 1, 0, 4), (15, ord("I"), 2, 0, 5)])
+    want = struct.pack("<IIHBIII", 5, 0xFFFFFFFF, 0xFFFF, 7, 0x7E7D, 0x3FFFFFFF, 0x40000000)
+    for impl in IMPLS:
+        buf = bytearray(23)
+        impl.pack_fields_into(buf, plan, [big])
+        assert bytes(buf) == want, impl
+
+
+def test_field_plan_follows_the_schema_and_names_what_is_missing():
+    from protocol import wire
+    c = wire.codec("FAULT")          # code u8, joint i8, value f32, tick u32
+    bind = {"msg_id": (0, 0), "seq": (0, 1), "code": (0, 2), "joint": (0, 3),
+            "value": (1, 0), "tick": (0, 4)}
+    plan = packing.field_plan(c, bind)
+    assert list(plan) == [0, ord("B"), 1, 0, 0, 1, ord("H"), 1, 0, 1, 3, ord("B"), 1, 0, 2,
+                          4, ord("b"), 1, 0, 3, 5, ord("f"), 1, 1, 0, 9, ord("I"), 1, 0, 4]
+    buf = bytearray(3 + c.size)
+    for impl in IMPLS:
+        impl.pack_fields_into(buf, plan, [[c.id, 9, 13, -1, 12345], [2.5]])
+        assert bytes(buf) == struct.pack("<BHBbfI", c.id, 9, 13, -1, 2.5, 12345)
+    for broken, word in ((dict(bind, extra=(0, 5)), "extra"), ({"msg_id": (0, 0)}, "seq")):
+        try:
+            packing.field_plan(c, broken)
+        except ValueError as e:
+            assert word in str(e) and "FAULT" in str(e), str(e)
+        else:
+            raise AssertionError("field_plan accepted %r" % broken)
+    nack = wire.codec("NACK")        # has a string field: not a plan's
+    try:
+        packing.field_plan(nack, {})
+    except ValueError as e:
+        assert "detail" in str(e) or "msg_id" in str(e), str(e)
+    else:
+        raise AssertionError("field_plan accepted NACK")
 
 
 def test_crc32_append_writes_the_crc_of_the_body():
