@@ -238,10 +238,9 @@ class MotorArray:
             self._decode_feedback(self, bus, rx, n)
         return n
 
-    def apply_frames(self, bus, frames):
-        """Apply a sequence of received frames of CAN bus ``bus`` (oldest first, as a bus's
-        optional ``recv_many(limit)`` returns them); returns their number."""
-        n = len(frames)
+    def apply_frames(self, bus, frames, n):
+        """Apply the received frames ``frames[0:n]`` of CAN bus ``bus`` (oldest first, as a
+        bus's optional ``recv_into(frames, limit)`` leaves them); returns n."""
         if n:
             self._decode_feedback(self, bus, frames, n)
         return n

@@ -5,7 +5,8 @@
         core.tick(now_us)          # time only from the caller; never raises
 
 ``buses``: CAN bus objects (``send(can_id, data) -> bool``, ``recv() -> (id, data) | None``,
-optionally ``recv_many(limit)`` -> a sequence of at most ``limit`` frames, oldest first),
+optionally ``recv_into(frames, limit) -> n``: at most ``limit`` frames into the core's list,
+oldest first),
 bus b carrying joints 6b..6b+5 (ESC ids 1..6); ``host``: byte stream (``read() -> bytes |
 None``, ``write(data)``, optionally ``connected() -> bool | None``, asked every
 ``HOST_CHECK_TICKS`` ticks: a True -> False change ends the session); ``imu``:
@@ -174,9 +175,10 @@ class Core:
 
     def __init__(self, buses, host, imu=None, store=None, board="unknown"):
         self.buses = list(buses)
-        # optional batch read: bus.recv_many(limit) -> sequence of at most ``limit``
-        # (can_id, data) frames, oldest first, removed from its receive queue (empty: none)
-        self._recv_many = [getattr(bus, "recv_many", None) for bus in self.buses]
+        # optional batch read: bus.recv_into(frames, limit) -> n, frames[0:n] the oldest
+        # (can_id, data) frames, removed from its receive queue (interfaces)
+        self._recv_into = [getattr(bus, "recv_into", None) for bus in self.buses]
+        self._rx_frames = [None] * _MAX_FRAMES_PER_BUS
         self.host = host
         # optional: host.connected() -> True / False / None (unknown); see interfaces
         self._host_connected = getattr(host, "connected", None)
@@ -303,17 +305,18 @@ class Core:
         sfty.tick = n
         motors = self.motors
 
-        # 1. CAN feedback (a bus with recv_many hands over its frames in one call); the
+        # 1. CAN feedback (a bus with recv_into hands over its frames in one call); the
         # decoder times each joint's frames by this tick's clock (turn prediction)
         motors.now_us = now_us
         b = 0
-        many = self._recv_many
+        into = self._recv_into
+        rx = self._rx_frames
         for bus in self.buses:
-            rm = many[b]
-            if rm is None:
+            ri = into[b]
+            if ri is None:
                 motors.drain(b, bus, _MAX_FRAMES_PER_BUS)
             else:
-                motors.apply_frames(b, rm(_MAX_FRAMES_PER_BUS))
+                motors.apply_frames(b, rx, ri(rx, _MAX_FRAMES_PER_BUS))
             b += 1
         fresh = motors.fresh              # (motors.take_fresh(), inlined)
         motors.fresh = 0

@@ -7,10 +7,15 @@ CAN bus (one object per physical bus; bus 0 = FR, FL with ESC ids 1..6, bus 1 = 
     send(can_id, data) -> bool      queue one standard frame (8 data bytes); False when the
                                     transmit queue is full (the core latches CAN_TX_ERROR)
     recv() -> (can_id, data) | None the next received frame, non-blocking
-    recv_many(limit) -> sequence    optional batch read: at most ``limit`` frames, oldest
-                                    first, removed from the queue (what ``limit`` recv()
-                                    calls would return; empty if none). Looked up once when
-                                    the core is built; the emulator's ports have it
+    recv_into(frames, limit) -> n   optional batch read: at most ``limit`` frames, oldest
+                                    first, removed from the queue, into ``frames[0:n]`` (a
+                                    list of at least ``limit`` entries the core owns; what
+                                    ``limit`` recv() calls would return). A frame may be
+                                    the bus's own reused object (a receive slot), valid
+                                    until the next recv/recv_into call: nothing is
+                                    allocated per frame. Looked up once when the core is
+                                    built; the boards, the emulator's ports and FakeBus
+                                    have it
 
 Host byte stream (USB CDC serial on the robot, a pty or an in-process pipe in the emulator):
     read() -> bytes | None          whatever arrived, non-blocking (None or b"" if nothing)
@@ -89,6 +94,23 @@ class FakeBus:
             self.rx = []
             self._next = 0
         return None
+
+    @micropython.native
+    def recv_into(self, frames, limit):
+        rx = self.rx
+        k = self._next
+        n = len(rx) - k
+        if n > limit:
+            n = limit
+        for i in range(n):
+            frames[i] = rx[k + i]
+        k += n
+        if k >= len(rx):
+            if k:
+                self.rx = []
+            k = 0
+        self._next = k
+        return n
 
     def pending(self):
         """Frames not received yet."""

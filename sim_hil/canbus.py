@@ -579,18 +579,17 @@ class DirectPort:
         rx = self.rx
         return rx.popleft() if rx else None
 
-    def recv_many(self, limit):
-        """Up to ``limit`` frames, oldest first, removed from the queue (what ``limit``
-        ``recv()`` calls would return; ``()`` if none): the firmware's batch read."""
+    def recv_into(self, frames, limit):
+        """Up to ``limit`` frames, oldest first, removed from the queue, into
+        ``frames[0:n]`` (what ``limit`` ``recv()`` calls would return); returns n: the
+        firmware's batch read."""
         rx = self.rx
-        if not rx:
-            return ()
-        if len(rx) <= limit:
-            out = list(rx)
-            rx.clear()
-            return out
+        n = 0
         pop = rx.popleft
-        return [pop() for _ in range(max(0, limit))]
+        while rx and n < limit:
+            frames[n] = pop()
+            n += 1
+        return n
 
 
 class DirectTransport:
@@ -682,20 +681,19 @@ class VirtualPort:
             return None
         return (msg.arbitration_id, bytes(msg.data))
 
-    def recv_many(self, limit):
-        """Up to ``limit`` frames, oldest first (what ``limit`` ``recv()`` calls would
-        return; ``()`` if none): the firmware's batch read."""
+    def recv_into(self, frames, limit):
+        """Up to ``limit`` frames, oldest first, into ``frames[0:n]`` (what ``limit``
+        ``recv()`` calls would return); returns n: the firmware's batch read."""
         rx = self._rx
-        if not rx:
-            return ()
-        out = []
+        n = 0
         recv = self.bus.recv
-        while rx and len(out) < limit:
+        while rx and n < limit:
             msg = recv(timeout=0.0)
             if msg is None:
                 break
-            out.append((msg.arbitration_id, bytes(msg.data)))
-        return out
+            frames[n] = (msg.arbitration_id, bytes(msg.data))
+            n += 1
+        return n
 
     def close(self):
         self.bus.shutdown()

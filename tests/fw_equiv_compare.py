@@ -113,7 +113,7 @@ def _record_gym(steps, seeds, out_path):
 
 
 # ---- replay and scenarios (run in a subprocess on each tree) ----------------------------
-def _replay(rec_path, out_path, recv_many=False):
+def _replay(rec_path, out_path, recv_into=False):
     import struct
     import time
 
@@ -144,11 +144,13 @@ def _replay(rec_path, out_path, recv_many=False):
             return self.ok.pop(0) if self.ok else True
 
     class BusMany(Bus):
-        def recv_many(self, limit):
+        def recv_into(self, frames, limit):
             k = self.k
-            out = self.rx[k:k + limit]
-            self.k = k + len(out)
-            return out
+            n = min(limit, len(self.rx) - k)
+            for i in range(n):
+                frames[i] = self.rx[k + i]
+            self.k = k + n
+            return n
 
     class Host:
         def __init__(self):
@@ -174,7 +176,7 @@ def _replay(rec_path, out_path, recv_many=False):
 
     perf = time.perf_counter_ns
     for rec in cores:
-        buses = [BusMany(0), BusMany(1)] if recv_many else [Bus(0), Bus(1)]
+        buses = [BusMany(0), BusMany(1)] if recv_into else [Bus(0), Bus(1)]
         host = Host()
         imu = Imu() if rec["imu"] else None
         store = MemoryStore(rec["store"]) if rec["has_store"] else None
@@ -204,12 +206,12 @@ def _replay(rec_path, out_path, recv_many=False):
         n, times[n // 2] / 1000.0, times[(9 * n) // 10] / 1000.0, times[(99 * n) // 100] / 1000.0))
 
 
-def _scenarios(seeds, ticks, out_path, recv_many=False):
+def _scenarios(seeds, ticks, out_path, recv_into=False):
     sys.path.insert(1, os.path.join(HERE, "portable"))
     import _fw_equiv
     with open(out_path, "wb") as f:
         for seed in range(seeds):
-            _fw_equiv.run(seed, ticks, f.write, recv_many)
+            _fw_equiv.run(seed, ticks, f.write, recv_into)
 
 
 # ---- driver -------------------------------------------------------------------------------
@@ -250,7 +252,7 @@ def main(argv=None):
     ap.add_argument("--gym-seeds", type=int, default=2)
     ap.add_argument("--recording", help="reuse (or write) this Gym recording")
     ap.add_argument("--recv-many", action="store_true",
-                    help="the new tree's buses offer the batch read recv_many(limit)")
+                    help="the new tree's buses offer the batch read recv_into(frames, limit)")
     ap.add_argument("--tree", help=argparse.SUPPRESS)
     ap.add_argument("--do", help=argparse.SUPPRESS)
     ap.add_argument("--args", nargs="*", default=[], help=argparse.SUPPRESS)
@@ -275,7 +277,7 @@ def main(argv=None):
         pb = os.path.join(tmp, "scen_new.bin")
         _sub(base, "--do", "scenarios", "--args", str(a.seeds), str(a.ticks), pa)
         _sub(new, "--do", "scenarios", "--args", str(a.seeds), str(a.ticks), pb,
-             *(["many"] if a.recv_many else []))
+             *(["many"] if a.recv_into else []))
         ok &= _compare("scenarios %dx%d ticks" % (a.seeds, a.ticks), pa, pb)
     if a.gym_steps > 0:
         rec = a.recording or os.path.join(tmp, "gym.pkl")
@@ -285,18 +287,18 @@ def main(argv=None):
         pb = os.path.join(tmp, "gym_new.bin")
         print("  base replay: " + _sub(base, "--do", "replay", "--args", rec, pa))
         print("  new replay:  " + _sub(new, "--do", "replay", "--args", rec, pb,
-                                       *(["many"] if a.recv_many else [])))
+                                       *(["many"] if a.recv_into else [])))
         ok &= _compare("gym replay", pa, pb)
     print("EQUIVALENT" if ok else "NOT EQUIVALENT")
     return 0 if ok else 1
 
 
-def _replay_wrapper(rec, out, recv_many=False):
+def _replay_wrapper(rec, out, recv_into=False):
     import io
     import contextlib
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        _replay(rec, out, recv_many)
+        _replay(rec, out, recv_into)
     return buf.getvalue().strip()
 
 

@@ -74,7 +74,7 @@ _payload = st.one_of(st.binary(min_size=0, max_size=8),
        batches=st.lists(st.lists(st.tuples(_can_ids, _payload), max_size=10), max_size=6),
        offsets=st.lists(st.floats(-1.0, 1.0), min_size=12, max_size=12))
 def test_apply_frames_equals_drain(bus, batches, offsets):
-    """The batch path (a bus's ``recv_many``) decodes exactly as ``drain`` (one recv at a
+    """The batch path (a bus's ``recv_into``) decodes exactly as ``drain`` (one recv at a
     time): one decoder behind both, frames timed by ``now_us``."""
     from firmware_py import c610
 
@@ -89,7 +89,7 @@ def test_apply_frames_equals_drain(bus, batches, offsets):
     for k, frames in enumerate(batches):
         for m in ms:
             m.now_us = 3000 * k
-        n = [ms[0].drain(bus, Frames(frames), 64), ms[1].apply_frames(bus, frames)]
+        n = [ms[0].drain(bus, Frames(frames), 64), ms[1].apply_frames(bus, frames, len(frames))]
         assert n == [len(frames)] * 2
         st0 = [(m.q, m.dq, m.current, m.total, m.last, m.seen, m.frames, m.fresh,
                 m.unknown_frames, m.turn_lost, m.stuck, m.turn_ambiguous, m.fb_received,

@@ -385,7 +385,7 @@ def _needs_files(module):
 # fail here (so the list stays current), every other one must pass.
 LIBM_DEPENDENT = {
     "test_fw_equiv.py": {"test_scripted_scenarios_produce_the_pinned_outputs",
-                         "test_buses_with_recv_many_give_the_same_outputs"},
+                         "test_buses_with_recv_into_give_the_same_outputs"},
 }
 
 

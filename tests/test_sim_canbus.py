@@ -237,27 +237,28 @@ def test_unknown_transport_name_is_refused():
 
 
 @pytest.mark.parametrize("kind", ["direct", "virtual"])
-def test_recv_many_returns_what_recv_would_in_order_and_at_most_limit(kind):
+def test_recv_into_returns_what_recv_would_in_order_and_at_most_limit(kind):
     t = canbus.make_transport(kind, 1)
     try:
         port = t.firmware_buses[0]
-        assert tuple(port.recv_many(8)) == ()
+        got = [None] * 8
+        assert port.recv_into(got, 8) == 0 and got == [None] * 8
         frames = [(0x201 + k, bytes([k, 255 - k]) * 4) for k in range(6)]
         for f in frames:
             t.deliver(0, *f)
-        assert list(port.recv_many(4)) == frames[:4]
-        assert list(port.recv_many(4)) == frames[4:]
-        assert tuple(port.recv_many(4)) == () and port.recv() is None
+        assert port.recv_into(got, 4) == 4 and got[:4] == frames[:4]
+        assert port.recv_into(got, 4) == 2 and got[:2] == frames[4:]
+        assert port.recv_into(got, 4) == 0 and port.recv() is None
         t.deliver_many(0, frames[:3])
-        assert list(port.recv_many(0)) == []
-        assert list(port.recv_many(3)) == frames[:3]
+        assert port.recv_into(got, 0) == 0
+        assert port.recv_into(got, 3) == 3 and got[:3] == frames[:3]
     finally:
         t.close()
 
 
 @pytest.mark.parametrize("kind", ["direct", "virtual"])
 def test_firmware_takes_the_batch_read_with_the_same_result(kind):
-    """Same emulator run, ports with and without recv_many: identical telemetry bytes."""
+    """Same emulator run, ports with and without recv_into: identical telemetry bytes."""
     from sim_hil.runner import Emulator, StandController
     out = []
     for batch in (True, False):
@@ -265,9 +266,9 @@ def test_firmware_takes_the_batch_read_with_the_same_result(kind):
                        initial="lying")
         try:
             core = emu.firmware
-            assert core._recv_many[0] is not None      # the port offers it
+            assert core._recv_into[0] is not None      # the port offers it
             if not batch:
-                core._recv_many = [None] * len(core._recv_many)
+                core._recv_into = [None] * len(core._recv_into)
             got = []
             emu.host.on_message = lambda m: got.append((m.name, m.seq, repr(m)))
             emu.run_for(0.4, StandController(stand_s=0.2))

@@ -43,11 +43,13 @@ class FrameRing:
     ``on_interrupt(can)`` is a hard interrupt handler that moves one frame per interrupt
     (an interrupt without a frame is counted in ``empty_interrupts``: for machine.CAN it
     was a state change); ``fill()`` moves all there are (a consumer without interrupts).
-    ``take()`` (the consumer) returns the oldest frame or None. Each side writes only its
-    own index, so the producer may run between any two bytecodes of the consumer. The
-    slot ``take`` returned stays the consumer's until its next call (the core decodes a
-    frame before asking for the next), so an interrupt never overwrites it. With the ring
-    full (``slots - 1`` frames waiting, the held one included) the driver's frame goes to
+    ``take()`` (the consumer) returns the oldest frame or None; ``take_into(frames,
+    limit)`` puts up to ``limit`` of the oldest into the caller's list in one call (the
+    core's batch read, ``recv_into``). Each side writes only its own index, so the
+    producer may run between any two bytecodes of the consumer. The slots ``take`` /
+    ``take_into`` handed out stay the consumer's until its next call (the core decodes
+    them before asking again), so an interrupt never overwrites them. With the ring
+    full (``slots - 1`` frames waiting, the held ones included) the driver's frame goes to
     a spare slot and is counted in ``dropped``; frames the driver flags with
     ``overrun_flag`` in their errors word (``machine.CAN.RECV_ERR_OVERRUN``: its hardware
     FIFO lost frames before this one) are counted in ``overruns``. Other error bits
@@ -62,7 +64,7 @@ class FrameRing:
         self._n = slots
         self._head = 0            # next slot the producer writes (written by it only)
         self._tail = 0            # next slot take() returns (written by the consumer only)
-        self._held = False        # take() handed out slot _tail and still owns it
+        self._held = 0            # slots from _tail on that take/take_into handed out
         self._overrun_flag = overrun_flag
         self.dropped = 0
         self.overruns = 0
@@ -104,27 +106,48 @@ class FrameRing:
 
     @micropython.native
     def take(self):
-        """The oldest waiting frame (a slot list) or None; releases the one returned last."""
-        t = self._tail
-        if self._held:
-            t += 1
-            if t == self._n:
-                t = 0
-            self._tail = t
-            self._held = False
+        """The oldest waiting frame (a slot list) or None; releases the ones handed out
+        last."""
+        t = self._tail + self._held
+        if t >= self._n:
+            t -= self._n
+        self._tail = t
+        self._held = 0
         if t == self._head:
             return None
-        self._held = True
+        self._held = 1
         return self._slots[t]
 
+    @micropython.native
+    def take_into(self, frames, limit):
+        """Up to ``limit`` of the oldest waiting frames (slot lists) into ``frames[0:k]``;
+        returns k. Releases the slots handed out last; these stay held until the next
+        call. Allocates nothing."""
+        n = self._n
+        t = self._tail + self._held
+        if t >= n:
+            t -= n
+        self._tail = t
+        d = self._head - t
+        if d < 0:
+            d += n
+        if d > limit:
+            d = limit
+        slots = self._slots
+        for i in range(d):
+            frames[i] = slots[t]
+            t += 1
+            if t == n:
+                t = 0
+        self._held = d
+        return d
+
     def waiting(self):
-        """Frames moved in and not taken yet (the one held by the consumer not counted)."""
+        """Frames moved in and not taken yet (those held by the consumer not counted)."""
         d = self._head - self._tail
         if d < 0:
             d += self._n
-        if self._held and d:
-            d -= 1
-        return d
+        return d - self._held
 
 
 class EscapeSequence:

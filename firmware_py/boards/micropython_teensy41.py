@@ -121,7 +121,8 @@ class CanBus:
                     trigger=getattr(can, "IRQ_RX", _IRQ_RX) | getattr(can, "IRQ_STATE",
                                                                       _IRQ_STATE))
             self.irq = True
-            self.recv = self.ring.take    # the core's recv() is the ring's take()
+            self.recv = self.ring.take    # the core's recv() is the ring's take(),
+            self.recv_into = self.ring.take_into      # its batch read take_into()
 
     @property
     def rx_dropped(self):
@@ -170,6 +171,14 @@ class CanBus:
         if fr is None and ring.fill():
             fr = ring.take()
         return fr
+
+    def recv_into(self, frames, limit):
+        """The core's batch read (``interfaces``): the frames waiting in the driver's FIFO,
+        moved through the ring, into ``frames``; returns their number. With the interrupt,
+        an instance attribute replaces this with the ring's take_into()."""
+        ring = self.ring
+        ring.fill()
+        return ring.take_into(frames, limit)
 
 
 def _ready(poller):

@@ -73,13 +73,15 @@ class ScriptBus:
 
 
 class ScriptBusMany(ScriptBus):
-    """The same bus with the optional batch read ``recv_many(limit)``."""
+    """The same bus with the optional batch read ``recv_into(frames, limit)``."""
 
-    def recv_many(self, limit):
+    def recv_into(self, frames, limit):
         k = self.k
-        out = self.rx[k:k + limit]
-        self.k = k + len(out)
-        return out
+        n = min(limit, len(self.rx) - k)
+        for i in range(n):
+            frames[i] = self.rx[k + i]
+        self.k = k + n
+        return n
 
 
 class ScriptHost:
@@ -290,16 +292,16 @@ class _Motors:
             out[a], out[b] = out[b], out[a]
 
 
-def run(seed, ticks, sink, recv_many=False):
+def run(seed, ticks, sink, recv_into=False):
     """Run scenario ``seed`` for ``ticks`` ticks, feeding ``sink(bytes)`` every output;
-    ``recv_many``: the buses offer the batch read (the outputs must not change)."""
+    ``recv_into``: the buses offer the batch read (the outputs must not change)."""
     rng = Rng(seed)
     cfg = config_mod.Config()
     q0 = _stance_q()
     cfg.zero_offset = [rng.uniform(-0.5, 0.5) for _ in range(12)]
     cfg.validate()
     store = MemoryStore(cfg.pack())
-    cls = ScriptBusMany if recv_many else ScriptBus
+    cls = ScriptBusMany if recv_into else ScriptBus
     buses = [cls(0, sink), cls(1, sink)]
     host = ScriptHost(sink)
     imu = ScriptImu()
@@ -351,10 +353,10 @@ def run(seed, ticks, sink, recv_many=False):
     return core
 
 
-def digest(seed, ticks, recv_many=False):
+def digest(seed, ticks, recv_into=False):
     """SHA-256 hex digest of scenario ``seed``'s output stream."""
     import hashlib
     import binascii
     h = hashlib.sha256()
-    run(seed, ticks, h.update, recv_many)
+    run(seed, ticks, h.update, recv_into)
     return binascii.hexlify(h.digest()).decode()

@@ -228,6 +228,55 @@ def test_ring_hands_frames_over_in_order_without_allocating():
     assert total == 140 and ring.dropped == 0
 
 
+def _take_into_locked(ring, frames, limit):
+    if _heap_lock is None:
+        return ring.take_into(frames, limit)
+    _heap_lock()
+    try:
+        k = ring.take_into(frames, limit)
+    finally:
+        _heap_unlock()
+    return k
+
+
+def test_ring_take_into_hands_over_batches_and_holds_them_until_the_next_call():
+    fifo = DriverFifo()
+    ring = common.FrameRing(fifo.recv, 8)
+    got = [None] * 8
+    assert _take_into_locked(ring, got, 8) == 0
+    fifo.frames = _frames(7)
+    assert ring.fill() == 7 and ring.waiting() == 7
+    assert _take_into_locked(ring, got, 4) == 4
+    assert [(f[0], f[1][0]) for f in got[:4]] == [(0x201 + i % 6, i) for i in range(4)]
+    assert ring.waiting() == 3
+    # the held slots are the consumer's: a full driver FIFO cannot overwrite them
+    fifo.frames = _frames(10, first=50)
+    fifo.k = 0
+    assert ring.fill() == 10 and ring.dropped == 10
+    assert [f[1][0] for f in got[:4]] == [0, 1, 2, 3]
+    assert _take_into_locked(ring, got, 8) == 3              # releases the four
+    assert [f[1][0] for f in got[:3]] == [4, 5, 6]
+    fifo.frames = _frames(6, first=100)
+    fifo.k = 0
+    assert ring.fill() == 6 and ring.dropped == 12           # 7 usable slots, 3 held
+    assert _take_into_locked(ring, got, 8) == 4 and ring.waiting() == 0
+    assert [f[1][0] for f in got[:4]] == [100, 101, 102, 103]
+    assert ring.take() is None and _take_into_locked(ring, got, 8) == 0
+    # take and take_into mixed, many times around the ring: order and data kept
+    seen = []
+    for rnd in range(30):
+        fifo.frames = _frames(5, first=10 * rnd)
+        fifo.k = 0
+        ring.fill()
+        fr = ring.take()
+        seen.append(fr[1][0])
+        k = _take_into_locked(ring, got, 3)
+        seen.extend(f[1][0] for f in got[:k])
+        k = _take_into_locked(ring, got, 8)
+        seen.extend(f[1][0] for f in got[:k])
+    assert seen == [(10 * r + i) & 0xFF for r in range(30) for i in range(5)]
+
+
 def test_ring_full_drops_new_frames_and_never_touches_the_held_slot():
     fifo = DriverFifo()
     ring = common.FrameRing(fifo.recv, 4)       # 3 frames fit, the held one included

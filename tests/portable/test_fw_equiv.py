@@ -25,8 +25,8 @@ def test_scripted_scenarios_produce_the_pinned_outputs():
         assert _fw_equiv.digest(seed, 1500) == PINNED[seed], seed
 
 
-def test_buses_with_recv_many_give_the_same_outputs():
-    assert _fw_equiv.digest(2, 1500, recv_many=True) == PINNED[2]
+def test_buses_with_recv_into_give_the_same_outputs():
+    assert _fw_equiv.digest(2, 1500, recv_into=True) == PINNED[2]
 
 
 def test_the_scenarios_exercise_saturation_faults_and_every_mode():
