@@ -12,6 +12,13 @@ the stance every 20 ticks with kp 6, kd 0.3 (the Gym env's random actions), so t
 saturate and the per-leg current scaling runs (``saturated_tick_fraction`` in the output).
 Only ``core.tick`` is timed; the fake plant runs outside.
 
+The CAN buses are ``DriverBus``: the MicroPython board's CAN path
+(``firmware_py.boards.micropython_teensy41.CanBus``) on a fake of the mimxrt
+``machine.CAN`` driver (``DriverCan``): received frames go through the board's
+``FrameRing`` (its receive interrupt modelled by the plant's delivery between ticks) and
+reach the core by its batch read ``recv_into``; ``send`` copies the data into a transmit
+mailbox and keeps nothing, so neither side allocates, as on the board.
+
 Output: per-tick median / p99 / max in microseconds (time.ticks_us under MicroPython,
 perf_counter_ns under CPython) and, under MicroPython, heap bytes allocated per tick
 (gc.mem_alloc deltas over ticks run with the collector disabled).
@@ -21,6 +28,11 @@ import sys
 import time
 
 try:
+    import micropython
+except ImportError:
+    from protocol import _mpshim as micropython
+
+try:
     _ticks = time.ticks_us
     _diff = time.ticks_diff
     _MP = True
@@ -28,10 +40,112 @@ except AttributeError:
     _MP = False
 
 
+class DriverCan:
+    """``machine.CAN`` as the mimxrt driver behaves, in memory: ``recv(slot)`` fills the
+    caller's ``[id, memoryview, flags, errors]`` in place from a 6-frame receive FIFO (None
+    when empty); ``send(id, data, flags)`` puts the frame into a free one of ``MAILBOXES``
+    transmit mailboxes and returns its index (None when all are busy). ``deliver`` (the
+    bus side) queues a frame, ``transmitted`` hands the plant the mailboxes' frames."""
+
+    FIFO = 6
+    MAILBOXES = 4
+
+    def __init__(self):
+        self._fifo = [[0, bytearray(8), 0] for _ in range(self.FIFO)]
+        self._head = 0
+        self._count = 0
+        self.overruns = 0
+        self._mailboxes = [[0, None, False] for _ in range(self.MAILBOXES)]
+
+    def deliver(self, can_id, data):
+        if self._count == self.FIFO:
+            self.overruns += 1
+            return
+        k = self._head + self._count
+        if k >= self.FIFO:
+            k -= self.FIFO
+        e = self._fifo[k]
+        e[0] = can_id
+        buf = e[1]
+        for i in range(8):
+            buf[i] = data[i] if i < len(data) else 0
+        e[2] = len(data)
+        self._count += 1
+
+    @micropython.native
+    def recv(self, slot):
+        if not self._count:
+            return None
+        e = self._fifo[self._head]
+        slot[0] = e[0]
+        mv = slot[1]
+        src = e[1]
+        for i in range(8):
+            mv[i] = src[i]
+        slot[2] = 0
+        slot[3] = 0
+        self._head = self._head + 1 if self._head + 1 < self.FIFO else 0
+        self._count -= 1
+        return slot
+
+    @micropython.native
+    def send(self, can_id, data, flags):
+        mbs = self._mailboxes
+        for k in range(self.MAILBOXES):
+            mb = mbs[k]
+            if not mb[2]:
+                mb[0] = can_id
+                mb[1] = data
+                mb[2] = True
+                return k
+        return None
+
+    def transmitted(self):
+        """The frames in the mailboxes, which are free again. (The driver copies the data
+        at ``send``, a few C instructions; this fake keeps the caller's buffer and copies
+        here, between ticks, before the core fills it again.)"""
+        out = []
+        for mb in self._mailboxes:
+            if mb[2]:
+                out.append((mb[0], bytes(mb[1])))
+                mb[2] = False
+        return out
+
+
+class DriverBus:
+    """The board's CAN bus interface over ``DriverCan``: the interrupt-fed ``FrameRing``
+    for receive (``recv`` / ``recv_into`` are the ring's ``take`` / ``take_into``, as
+    ``CanBus`` with ``rx_irq``), ``send`` with the board's bus-off check; ``inject`` and
+    ``take_sent`` are the plant's side (``FakePlant``), ``inject`` running the interrupt
+    handler for the delivered frame."""
+
+    def __init__(self):
+        from firmware_py.boards._teensy41_common import FrameRing
+        self.can = DriverCan()
+        self.ring = FrameRing(self.can.recv, 64)
+        self.recv = self.ring.take
+        self.recv_into = self.ring.take_into
+        self._state_alarm = False
+        self._empty_seen = 0
+
+    @micropython.native
+    def send(self, can_id, data):
+        if self._state_alarm or self.ring.empty_interrupts != self._empty_seen:
+            self._empty_seen = self.ring.empty_interrupts
+        return self.can.send(can_id, data, 0) is not None
+
+    def inject(self, can_id, data):
+        self.can.deliver(can_id, data)
+        self.ring.on_interrupt(self.can)
+
+    def take_sent(self):
+        return self.can.transmitted()
+
+
 def build(scenario):
     from firmware_py import kinematics, robot
     from firmware_py.core import Core
-    from firmware_py.interfaces import FakeBus, FakeHost, FakeImu, FakePlant, MemoryStore
+    from firmware_py.interfaces import FakeHost, FakeImu, FakePlant, MemoryStore
     from protocol import schema, wire
 
     stance = robot.default_stance()
@@ -39,9 +153,7 @@ def build(scenario):
     for leg in range(4):
         x, y, z = stance[leg]
         q0.extend(kinematics.leg_ik(leg, x, y, z))
-    buses = [FakeBus(), FakeBus()]
-    for b in buses:
-        b.keep_sent = True
+    buses = [DriverBus(), DriverBus()]
     host = FakeHost(keep=False)
     imu = FakeImu(gyro=(0.01, -0.02, 0.005), accel=(0.1, -0.05, 9.8))
     plant = FakePlant(buses, q0=q0)

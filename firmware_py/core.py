@@ -213,11 +213,14 @@ class Core:
         self.link = Link(host, self, board, FIRMWARE_VERSION)
         # float state the kernels write in place (``kernels``: no float objects per tick)
         self.tau = array("d", bytearray(8 * NJ))
+        self._imu = [0.0] * 6
         self._zero_frame = c610.pack_command(0, 0, 0, 0)
         self.current_cmd = array("d", bytearray(8 * NJ))
         self._scale = array("d", (1.0, 1.0, 1.0, 1.0))
         self._frames = [(bytearray(8), bytearray(8)) for _ in self.buses]
-        self._imu = [0.0] * 6
+        m = self.motors
+        self.link.bind_telemetry(m.q, m.dq, m.current, self.tau, self.estimator.q, self._imu,
+                                 m.fb_received, m.fb_missing)
         self._imu_dt_us = 0
         self._imu_step_us = 0             # the step that _imu_step_s holds
         self._imu_step_s = 0.0
@@ -228,9 +231,8 @@ class Core:
         self._c_kp = self._c_kd = zeros
         self._c_c0 = array("d", bytearray(8 * NJ))
         self._q_clamped = [0.0] * NJ      # a JOINT_PD q_ref clamped to the limits
-        self._tele_left = 0
+        self._telemetry_left = 0
         self._tick_us_max = 0
-        self._fb_counts = [0] * 5
 
     # ---- public state -------------------------------------------------------------
     @property
@@ -450,11 +452,13 @@ class Core:
         # 7. reports
         if sfty.fq_n:
             self._emit_faults()
-        left = self._tele_left - 1
+        left = self._telemetry_left - 1
         if left <= 0:
-            self._send_telemetry()
+            self.link.send_telemetry(n, now_us, sfty.mode, sfty.status, self._tick_us_max,
+                                     motors.turn_ambiguous)
+            self._tick_us_max = 0
             left = self.config.telemetry_decimation
-        self._tele_left = left
+        self._telemetry_left = left
 
     def _emit_faults(self):
         s = self.safety
@@ -462,20 +466,6 @@ class Core:
         link = self.link
         for k in range(n):
             link.send_fault(s.fq_code[k], s.fq_joint[k], s.fq_value[k], s.fq_tick[k])
-
-    def _send_telemetry(self):
-        s = self.safety
-        m = self.motors
-        f = self._fb_counts
-        f[0] = m.turn_ambiguous
-        f[1] = m.fb_received[0]
-        f[2] = m.fb_received[1]
-        f[3] = m.fb_missing[0]
-        f[4] = m.fb_missing[1]
-        self.link.send_telemetry_state(self.tick_count, self.now_us, s.mode, s.status, m.q, m.dq,
-                                       m.current, self.tau, self.estimator.q, self._imu,
-                                       self._tick_us_max, f)
-        self._tick_us_max = 0
 
     # ---- link handler ---------------------------------------------------------------
     def on_hello(self, accepted):
@@ -549,8 +539,8 @@ class Core:
         self.safety.config = new
         self.safety.refresh_limits()
         self.motors.rehome(new.zero_offset)     # (a changed offset re-homes its joint)
-        if self._tele_left > new.telemetry_decimation:
-            self._tele_left = new.telemetry_decimation
+        if self._telemetry_left > new.telemetry_decimation:
+            self._telemetry_left = new.telemetry_decimation
 
     def on_command(self, msg):
         s = self.safety

@@ -127,7 +127,8 @@ _T_RX_UNKNOWN = const(11)
 _T_RX_REJECTED = const(12)
 _T_RX_SEQ_GAPS = const(13)
 _T_TICK_US_MAX = const(14)
-_T_COUNT = const(15)
+_T_TURN_AMBIGUOUS = const(15)
+_T_COUNT = const(16)
 _S_INTS = const(0)
 _S_Q = const(1)
 _S_DQ = const(2)
@@ -135,8 +136,9 @@ _S_CURRENT = const(3)
 _S_TAU = const(4)
 _S_QUAT = const(5)
 _S_IMU = const(6)           # gyro xyz, accel xyz
-_S_FEEDBACK = const(7)      # turn_ambiguous, can_fb_received[2], can_fb_missing[2]
-_S_COUNT = const(8)
+_S_FB_RECEIVED = const(7)   # per CAN bus
+_S_FB_MISSING = const(8)
+_S_COUNT = const(9)
 # every TELEMETRY field (and the header) by name: (source, first element); the offsets,
 # types and order are the schema's (packing.field_plan refuses a field missing here)
 TELEMETRY_SOURCES = {
@@ -149,8 +151,8 @@ TELEMETRY_SOURCES = {
     "rx_malformed": (_S_INTS, _T_RX_MALFORMED), "rx_oversize": (_S_INTS, _T_RX_OVERSIZE),
     "rx_unknown": (_S_INTS, _T_RX_UNKNOWN), "rx_rejected": (_S_INTS, _T_RX_REJECTED),
     "rx_seq_gaps": (_S_INTS, _T_RX_SEQ_GAPS), "tick_us_max": (_S_INTS, _T_TICK_US_MAX),
-    "turn_ambiguous": (_S_FEEDBACK, 0), "can_fb_received": (_S_FEEDBACK, 1),
-    "can_fb_missing": (_S_FEEDBACK, 3),
+    "turn_ambiguous": (_S_INTS, _T_TURN_AMBIGUOUS), "can_fb_received": (_S_FB_RECEIVED, 0),
+    "can_fb_missing": (_S_FB_MISSING, 0),
 }
 
 
@@ -205,6 +207,7 @@ class Link:
         self._telemetry_ints = ints
         self._telemetry_sources = [None] * _S_COUNT
         self._telemetry_sources[_S_INTS] = ints
+        self._telemetry_bound = False
 
     @property
     def session(self):
@@ -252,12 +255,27 @@ class Link:
     def send_config(self, seq, config):
         self.send_values(_C_CONFIG, [seq] + config.values())
 
+    def bind_telemetry(self, q, dq, current, tau, quat, imu, fb_received, fb_missing):
+        """The state TELEMETRY reports, as the objects the core updates in place (read at
+        every ``send_telemetry``): 12 q, dq, current, tau; quat (4); imu (gyro xyz, accel
+        xyz); fb_received, fb_missing (per CAN bus)."""
+        s = self._telemetry_sources
+        s[_S_Q] = q
+        s[_S_DQ] = dq
+        s[_S_CURRENT] = current
+        s[_S_TAU] = tau
+        s[_S_QUAT] = quat
+        s[_S_IMU] = imu
+        s[_S_FB_RECEIVED] = fb_received
+        s[_S_FB_MISSING] = fb_missing
+        self._telemetry_bound = True
+
     @micropython.native
-    def send_telemetry_state(self, tick, ts, mode, status, q, dq, cur, tau, quat, imu,
-                             tick_us_max, feedback):
-        """TELEMETRY of the given state and this link's counters (the 1 kHz path):
-        ``imu`` gyro xyz, accel xyz; ``feedback`` turn_ambiguous, can_fb_received[0..1],
-        can_fb_missing[0..1]. The u32 fields wrap; nothing is allocated."""
+    def send_telemetry(self, tick, ts, mode, status, tick_us_max, turn_ambiguous):
+        """TELEMETRY of the bound state (``bind_telemetry``), these values and this link's
+        counters (the 1 kHz path). The u32 fields wrap; nothing is allocated."""
+        if not self._telemetry_bound:
+            raise ValueError("send_telemetry before bind_telemetry")
         seq = self.tx_seq
         self.tx_seq = (seq + 1) & 0xFFFF
         t = self._telemetry_ints
@@ -276,15 +294,8 @@ class Link:
         t[_T_RX_REJECTED] = self.rejected
         t[_T_RX_SEQ_GAPS] = self.seq_gaps
         t[_T_TICK_US_MAX] = tick_us_max
-        s = self._telemetry_sources
-        s[_S_Q] = q
-        s[_S_DQ] = dq
-        s[_S_CURRENT] = cur
-        s[_S_TAU] = tau
-        s[_S_QUAT] = quat
-        s[_S_IMU] = imu
-        s[_S_FEEDBACK] = feedback
-        frame = self._telemetry.encode(s)
+        t[_T_TURN_AMBIGUOUS] = turn_ambiguous
+        frame = self._telemetry.encode(self._telemetry_sources)
         try:
             self.host.write(frame)
         except Exception:

@@ -1,5 +1,5 @@
-"""TELEMETRY as the firmware sends it (``Link.send_telemetry_state``, the 1 kHz path),
-decoded by the protocol: every field is the value given (float32-rounded; u32 values
+"""TELEMETRY as the firmware sends it (``Link.send_telemetry`` of the state bound by
+``bind_telemetry``, the 1 kHz path), decoded by the protocol: every field is the value given (float32-rounded; u32 values
 wrapped modulo 2^32), the sequence counter advances, and flag/escape bytes are stuffed."""
 import math
 import struct
@@ -54,8 +54,9 @@ def test_telemetry_decodes_to_the_values_sent(tick, ts, mode, status, arrays, qu
         lk.stats[name] = counters[k]
     lk.rejected = counters[5]
     lk.seq_gaps = counters[6]
-    lk.send_telemetry_state(tick, ts, mode, status, arrays[0], arrays[1], arrays[2],
-                            arrays[3], quat, imu, tick_us, feedback)
+    lk.bind_telemetry(arrays[0], arrays[1], arrays[2], arrays[3], quat, imu, feedback[1:3],
+                      feedback[3:5])
+    lk.send_telemetry(tick, ts, mode, status, tick_us, feedback[0])
     assert len(sink.out) == 1 and lk.tx_seq == (seq + 1) & 0xFFFF
     frame = sink.out[0]
     assert frame[0] == 0x7E and frame[-1] == 0x7E and 0x7E not in frame[1:-1]
@@ -89,8 +90,9 @@ def test_telemetry_buffer_is_reused_and_copied_by_the_stream():
 
     lk = link.Link(Keeper(), _Handler())
     z = [0.0] * 12
-    lk.send_telemetry_state(1, 2, 0, 0, z, z, z, z, [1.0, 0, 0, 0], [0.0] * 6, 0, [0] * 5)
+    lk.bind_telemetry(z, z, z, z, [1.0, 0, 0, 0], [0.0] * 6, [0, 0], [0, 0])
+    lk.send_telemetry(1, 2, 0, 0, 0, 0)
     first = bytes(kept[0])
-    lk.send_telemetry_state(2, 3, 0, 0, z, z, z, z, [1.0, 0, 0, 0], [0.0] * 6, 0, [0] * 5)
+    lk.send_telemetry(2, 3, 0, 0, 0, 0)
     assert kept[0] is kept[1] and bytes(kept[1]) != first
     assert wire.Decoder().feed(first)[0].tick == 1

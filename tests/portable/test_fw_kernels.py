@@ -478,7 +478,7 @@ def test_decode_feedback_equals_its_reference():
             if rng.u() < 0.03:
                 frames.append((0x203, b"\x01\x02\x03"))   # too short
             for arr in (ref, nat):
-                arr.apply_frames(bus, list(frames))
+                arr.apply_frames(bus, list(frames), len(frames))
             _same_motors(nat, ref, "step %d bus %d" % (step, bus))
         if step % 50 == 49:
             for arr in (ref, nat):
@@ -517,7 +517,7 @@ def test_decode_feedback_turn_prediction_edges_equal_the_reference():
             frames1.append((0x201 + k, c610.pack_feedback((c0 + p + d) % 8192, rpm, 0)))
         for arr in (ref, nat):
             arr.now_us = t0
-            arr.apply_frames(0, frames0)
+            arr.apply_frames(0, frames0, len(frames0))
             arr.now_us = (t0 + dt) & 0x3FFFFFFF
-            arr.apply_frames(0, frames1)
+            arr.apply_frames(0, frames1, len(frames1))
         _same_motors(nat, ref, "case %d" % case)

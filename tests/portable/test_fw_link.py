@@ -333,7 +333,7 @@ class _NoHandler:
 
 
 def test_telemetry_frame_is_the_documented_layout():
-    """Link.send_telemetry_state writes the golden bytes: header, every field, counters
+    """Link.send_telemetry writes the golden bytes: header, every field, counters
     from the link and the core, u32 values wrapped, escapes, and the shared sequence."""
     from firmware_py.link import Link
     seed = 777
@@ -361,8 +361,8 @@ def test_telemetry_frame_is_the_documented_layout():
         status = 0x7E7D >> (k % 8)
         q, dq, cur, tau = floats[0:12], floats[12:24], floats[24:36], floats[36:48]
         quat, imu = floats[48:52], floats[52:58]
-        lk.send_telemetry_state(tick, ts, mode, status, q, dq, cur, tau, quat, imu, k * 100,
-                                feedback)
+        lk.bind_telemetry(q, dq, cur, tau, quat, imu, feedback[1:3], feedback[3:5])
+        lk.send_telemetry(tick, ts, mode, status, k * 100, feedback[0])
         counters = rx + [k * 3, lk.seq_gaps & 0xFFFFFFFF, k * 100] + feedback
         want = _golden_telemetry(seq, [tick & 0xFFFFFFFF, ts, mode, status,
                                        lk.last_accepted_seq], floats, counters)

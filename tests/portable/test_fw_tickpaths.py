@@ -75,7 +75,7 @@ def test_apply_frames_equals_drain():
             batch = frames[lo:lo + 7]
             a.now_us = b.now_us = 1000 * lo
             na = a.drain(bus, _Frames(batch), 64)
-            nb = b.apply_frames(bus, batch)
+            nb = b.apply_frames(bus, batch, len(batch))
             assert na == nb == len(batch)
             assert _state(a) == _state(b)
         assert a.unknown_frames > 0 and a.fresh == 0x3F << (6 * bus)
