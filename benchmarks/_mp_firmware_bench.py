@@ -55,7 +55,7 @@ class DriverCan:
         self._head = 0
         self._count = 0
         self.overruns = 0
-        self._mailboxes = [[0, None, False] for _ in range(self.MAILBOXES)]
+        self.mailboxes = [[0, None, False] for _ in range(self.MAILBOXES)]
 
     def deliver(self, can_id, data):
         if self._count == self.FIFO:
@@ -90,7 +90,7 @@ class DriverCan:
 
     @micropython.native
     def send(self, can_id, data, flags):
-        mbs = self._mailboxes
+        mbs = self.mailboxes
         for k in range(self.MAILBOXES):
             mb = mbs[k]
             if not mb[2]:
@@ -105,7 +105,7 @@ class DriverCan:
         at ``send``, a few C instructions; this fake keeps the caller's buffer and copies
         here, between ticks, before the core fills it again.)"""
         out = []
-        for mb in self._mailboxes:
+        for mb in self.mailboxes:
             if mb[2]:
                 out.append((mb[0], bytes(mb[1])))
                 mb[2] = False
@@ -117,7 +117,9 @@ class DriverBus:
     for receive (``recv`` / ``recv_into`` are the ring's ``take`` / ``take_into``, as
     ``CanBus`` with ``rx_irq``), ``send`` with the board's bus-off check; ``inject`` and
     ``take_sent`` are the plant's side (``FakePlant``), ``inject`` running the interrupt
-    handler for the delivered frame."""
+    handler for the delivered frame. ``send`` does the driver's part itself (a frame into
+    a free mailbox), so a send costs one Python call as on the board, where
+    ``machine.CAN.send`` is C."""
 
     def __init__(self):
         from firmware_py.boards._teensy41_common import FrameRing
@@ -127,12 +129,22 @@ class DriverBus:
         self.recv_into = self.ring.take_into
         self._state_alarm = False
         self._empty_seen = 0
+        self._mailboxes = self.can.mailboxes
 
     @micropython.native
     def send(self, can_id, data):
         if self._state_alarm or self.ring.empty_interrupts != self._empty_seen:
             self._empty_seen = self.ring.empty_interrupts
-        return self.can.send(can_id, data, 0) is not None
+        # (what the driver's C send does: the frame into a free mailbox, or None)
+        mbs = self._mailboxes
+        for k in range(4):
+            mb = mbs[k]
+            if not mb[2]:
+                mb[0] = can_id
+                mb[1] = data
+                mb[2] = True
+                return True
+        return False
 
     def inject(self, can_id, data):
         self.can.deliver(can_id, data)

@@ -80,8 +80,10 @@ class FrameWriter:
     (``packing.field_plan``: the schema's offsets and wire types, the values from the
     caller's ``sources`` as ``bind`` names them) into a reused buffer, the CRC-32 trailer
     and byte stuffing into a second one; ``encode`` returns a memoryview of the frame (the
-    same bytes as ``protocol.wire.encode_values``), valid until the next call and reused
-    while the frame length repeats (host streams copy what they are given). Integer
+    same bytes as ``protocol.wire.encode_values``), valid until the next call (host
+    streams copy what they are given). The stuffed length varies with the data: one view
+    per length is made the first time that length occurs and kept, so a steady stream of
+    frames allocates nothing. Integer
     fields are written modulo 2^bits (no range check: the caller keeps them in range, or
     lets a u32 counter wrap)."""
 
@@ -94,8 +96,7 @@ class FrameWriter:
         self.raw = bytearray(n + framing.CRC_SIZE)
         self.out = bytearray(2 * (n + framing.CRC_SIZE) + 2)
         self._out_view = memoryview(self.out)
-        self._frame = self._out_view[0:0]
-        self._frame_len = 0
+        self._frames = [None] * (len(self.out) + 1)     # the view of each frame length
 
     @micropython.native
     def encode(self, sources):
@@ -104,10 +105,11 @@ class FrameWriter:
         _pack_fields_into(raw, self.plan, sources)
         _crc32_append(raw, n)
         m = _stuff_into(raw, n + framing.CRC_SIZE, self.out)
-        if m != self._frame_len:
-            self._frame_len = m
-            self._frame = self._out_view[0:m]
-        return self._frame
+        frame = self._frames[m]
+        if frame is None:
+            frame = self._out_view[0:m]
+            self._frames[m] = frame
+        return frame
 
 
 # TELEMETRY's sources (Link._telemetry_sources): 0 the link's integer slots

@@ -6,11 +6,20 @@ micropython_teensy41`` or ``circuitpython_teensy41``, the only modules that impo
 ``machine`` / ``canio`` / ``usb_cdc``) and never returns.
 
 The loop, per period (1000 us): ``core.tick(now)`` -> report its duration to the core
-(TELEMETRY.tick_us_max) -> in the idle rest of the period, run the garbage collector if
-less than ``gc_reserve`` bytes are free (so a collection never lands inside a tick: the
-tick allocates boxed floats; the reserve adapts to at least three times the largest
-allocation of a tick seen) -> busy-wait for the next deadline. A tick that overruns its
-period moves the deadline instead of bursting to catch up (``Loop.overruns``).
+(TELEMETRY.tick_us_max) -> in the idle rest of the period, the garbage collector by the
+armed state -> busy-wait for the next deadline. A tick that overruns its period moves the
+deadline instead of bursting to catch up (``Loop.overruns``).
+
+Garbage collection (a ``gc.collect()`` takes about 1.1-1.2 M instructions on the
+Cortex-M7, some 3 ms: three ticks): never inside a tick (``gc.threshold(-1)``, and the
+heap is kept from running out), and while the robot is armed only as a last resort.
+Disarmed, the loop collects whenever more than ``disarmed_slack`` bytes were allocated
+since the last collection, so a session arms with a nearly empty heap. Armed, it
+collects only when less than ``gc_reserve`` bytes are free (three times the largest
+allocation of a tick seen, at least 16 KiB; counted in ``armed_collections``). With the C
+kernels the armed tick allocates nothing on its normal path (a decoded host command
+aside), so the heap lasts far longer than a session; on a stock build (the Python
+references, several KB per tick) the reserve rule collects every few dozen ticks.
 
 A KeyboardInterrupt (the Teensy USB host raises it on ``pupper flash``'s escape sequence)
 ends ``run`` after zero current has been sent on every bus.
@@ -55,31 +64,37 @@ class Loop:
     """The fixed-rate loop around one core (``board``: buses, host, imu, store, name,
     now_us())."""
 
-    def __init__(self, board, period_us=PERIOD_US, gc_reserve=16384):
+    def __init__(self, board, period_us=PERIOD_US, gc_reserve=16384, disarmed_slack=16384):
         self.board = board
         self.period_us = period_us
         self.core = Core(board.buses, board.host, imu=board.imu, store=board.store,
                          board=board.name)
         self.gc_reserve = gc_reserve
+        self.disarmed_slack = disarmed_slack
         self.ticks = 0
         self.overruns = 0
         self.collections = 0
+        self.armed_collections = 0
         self.max_tick_alloc = 0
+        self.gc = gc                  # (the heap interface: tests give a fake)
 
     def run(self, max_ticks=None):
         now = self.board.now_us
         core = self.core
         period = self.period_us
-        mem_free = getattr(gc, "mem_free", None)     # CPython: no heap accounting
-        mem_alloc = getattr(gc, "mem_alloc", None)
+        heap = self.gc
+        mem_free = getattr(heap, "mem_free", None)     # CPython: no heap accounting
+        mem_alloc = getattr(heap, "mem_alloc", None)
         if mem_free is None or mem_alloc is None:
             mem_free = _large
             mem_alloc = _zero
         try:
-            gc.threshold(-1)          # no collection triggered by allocation volume
+            heap.threshold(-1)        # no collection triggered by allocation volume
         except (AttributeError, ValueError, TypeError):
             pass
-        gc.collect()
+        heap.collect()
+        live = mem_alloc()
+        armed = self.armed
         deadline = now()
         n = 0
         while max_ticks is None or n < max_ticks:
@@ -94,8 +109,15 @@ class Loop:
                     self.gc_reserve = 3 * used
             n += 1
             self.ticks = n
-            if mem_free() < self.gc_reserve:
-                gc.collect()
+            if armed():
+                collect = mem_free() < self.gc_reserve
+                if collect:
+                    self.armed_collections += 1
+            else:
+                collect = mem_alloc() - live > self.disarmed_slack
+            if collect:
+                heap.collect()
+                live = mem_alloc()
                 self.collections += 1
             deadline = (deadline + period) & _MASK
             if ticks_diff(now(), deadline) > period:
@@ -105,6 +127,10 @@ class Loop:
                 while ticks_diff(deadline, now()) > 0:
                     pass
         return core
+
+    def armed(self):
+        """Is the robot armed (the collection rule's question)?"""
+        return self.core.safety.armed
 
     def stop_motors(self):
         """Send zero current to every ESC (what the core sends when disarmed)."""

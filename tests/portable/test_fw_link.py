@@ -423,3 +423,28 @@ def test_set_config_persist_flag_validated():
     r.run(1)
     assert [m.name for m in r.out() if m.name in ("ACK", "CONFIG", "NACK")] == ["ACK", "CONFIG"]
     assert store.saves == 1 and r.core.config.telemetry_decimation == 4
+
+
+def test_telemetry_allocates_nothing_in_steady_state_with_the_kernels():
+    """With the C kernels (the images), a stream of TELEMETRY frames of varying stuffed
+    length allocates nothing once each length has occurred (one view per length)."""
+    import gc
+    from firmware_py import kernels
+    from firmware_py.link import Link
+    if not kernels.NATIVE or not hasattr(gc, "mem_alloc"):
+        return
+    lk = Link(_Sink(), _NoHandler())
+    q = [0.0] * 12
+    quat = [1.0, 0.0, 0.0, 0.0]
+    imu = [0.0] * 6
+    fb = [0, 0]
+    lk.bind_telemetry(q, q, q, q, quat, imu, fb, fb)
+    lk.host = type("Null", (), {"write": lambda self, d: None})()
+    for rnd in range(2):
+        gc.collect()
+        a = gc.mem_alloc()
+        for k in range(40):          # 0..39 bytes 0x7E in the status field: 40 lengths
+            lk.send_telemetry(k, k, 0, (0x7E7E7E7E >> (8 * (k % 4))) if k % 2 else 0, 0, 0)
+        used = gc.mem_alloc() - a
+        if rnd == 1:
+            assert used == 0, used

@@ -47,6 +47,69 @@ def test_loop_runs_ticks_and_reports():
     assert loop.max_tick_alloc >= 0 and loop.gc_reserve >= 16384
 
 
+class FakeHeap:
+    """gc as the loop uses it: every IMU read (one per tick) allocates ``per_tick`` bytes;
+    ``collect`` frees all but ``live``."""
+
+    def __init__(self, per_tick, size=200000, live=10000):
+        self.allocated = live
+        self.live = live
+        self.size = size
+        self.per_tick = per_tick
+        self.collections = 0
+
+    def mem_alloc(self):
+        return self.allocated
+
+    def mem_free(self):
+        return self.size - self.allocated
+
+    def threshold(self, n):
+        pass
+
+    def collect(self):
+        self.allocated = self.live
+        self.collections += 1
+
+
+def _loop_with_heap(per_tick, armed):
+    b = FakeBoard()
+    loop = main.Loop(b, period_us=200, gc_reserve=16384, disarmed_slack=16384)
+    heap = FakeHeap(per_tick)
+    loop.gc = heap
+    read = b.imu.read
+
+    def read_and_allocate(out):
+        heap.allocated += heap.per_tick
+        return read(out)
+    b.imu.read = read_and_allocate
+    loop.armed = lambda: armed
+    return loop, heap
+
+
+def test_disarmed_loop_collects_after_the_slack():
+    loop, heap = _loop_with_heap(5000, armed=False)
+    loop.run(max_ticks=20)
+    # 16384 B of slack at 5000 B per tick: a collection every 4th tick (after the first)
+    assert heap.collections == 1 + 5 and loop.collections == 5
+    assert loop.armed_collections == 0
+
+
+def test_armed_loop_collects_only_at_the_reserve():
+    loop, heap = _loop_with_heap(5000, armed=True)
+    loop.run(max_ticks=20)
+    # 190000 B free at the start, 5000 B per tick: below the 16384 B reserve after 35 ticks
+    assert heap.collections == 1 and loop.armed_collections == 0
+    loop.run(max_ticks=20)                    # (run() collects once at its start)
+    assert heap.collections == 2
+    loop, heap = _loop_with_heap(5000, armed=True)
+    loop.run(max_ticks=40)
+    assert loop.armed_collections == 1 and heap.collections == 2
+    loop, heap = _loop_with_heap(0, armed=True)
+    loop.run(max_ticks=40)
+    assert heap.collections == 1 and loop.collections == 0
+
+
 def test_run_entry_with_board():
     b = FakeBoard()
     core = main.run(board=b, max_ticks=3)
