@@ -17,7 +17,9 @@ The CAN buses are ``DriverBus``: the MicroPython board's CAN path
 ``machine.CAN`` driver (``DriverCan``): received frames go through the board's
 ``FrameRing`` (its receive interrupt modelled by the plant's delivery between ticks) and
 reach the core by its batch read ``recv_into``; ``send`` copies the data into a transmit
-mailbox and keeps nothing, so neither side allocates, as on the board.
+mailbox and keeps nothing, so neither side allocates, as on the board. The IMU delivers
+a sample every 4th tick (``BoardRateImu``: the board's MPU-6050 default, 250 Hz), so the
+attitude estimate runs at 250 Hz as on the robot.
 
 Output: per-tick median / p99 / max in microseconds (time.ticks_us under MicroPython,
 perf_counter_ns under CPython) and, under MicroPython, heap bytes allocated per tick
@@ -154,6 +156,27 @@ class DriverBus:
         return self.can.transmitted()
 
 
+class BoardRateImu:
+    """The IMU at the board's rate: the Teensy backends' ``Mpu6050`` (default
+    ``every=4``) reads a new sample on every 4th call, 250 Hz, and returns False in between;
+    the samples are ``FakeImu``'s."""
+
+    EVERY = 4
+
+    def __init__(self, imu):
+        self.imu = imu
+        self._left = 1
+
+    @micropython.native
+    def read(self, out):
+        k = self._left - 1
+        if k > 0:
+            self._left = k
+            return False
+        self._left = self.EVERY
+        return self.imu.read(out)
+
+
 def build(scenario):
     from firmware_py import kinematics, robot
     from firmware_py.core import Core
@@ -167,7 +190,7 @@ def build(scenario):
         q0.extend(kinematics.leg_ik(leg, x, y, z))
     buses = [DriverBus(), DriverBus()]
     host = FakeHost(keep=False)
-    imu = FakeImu(gyro=(0.01, -0.02, 0.005), accel=(0.1, -0.05, 9.8))
+    imu = BoardRateImu(FakeImu(gyro=(0.01, -0.02, 0.005), accel=(0.1, -0.05, 9.8)))
     plant = FakePlant(buses, q0=q0)
     core = Core(buses, host, imu=imu, store=MemoryStore(), board="bench")
     cfg = core.config.copy()

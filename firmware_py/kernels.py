@@ -18,8 +18,7 @@ place, and return integer bit masks for the Python policy around them.
 - ``attitude_update``: ``firmware_py.estimator``;
 - ``outside_band``, ``thermal_update``: ``firmware_py.safety`` (over-current and I^2t
   monitors; the policy stays in Python);
-- ``pack_fields_into``, ``crc32_append``, ``stuff_into``: ``firmware_py.packing`` (host
-  frames).
+- ``pack_fields_into``, ``frame_into``: ``firmware_py.packing`` (host frames).
 """
 from firmware_py import actuator, c610, control, estimator, packing, safety
 
@@ -49,6 +48,5 @@ attitude_update = _pick("attitude_update", estimator.attitude_update)
 outside_band = _pick("outside_band", safety.outside_band)
 thermal_update = _pick("thermal_update", safety.thermal_update)
 pack_fields_into = _pick("pack_fields_into", packing.pack_fields_into)
-crc32_append = _pick("crc32_append", packing.crc32_append)
-stuff_into = _pick("stuff_into", packing.stuff_into)
+frame_into = _pick("frame_into", packing.frame_into)
 del _pick

@@ -70,16 +70,15 @@ for _m in schema.MESSAGES:
 del _n, _m
 
 
-_pack_fields_into = kernels.pack_fields_into
-_crc32_append = kernels.crc32_append
-_stuff_into = kernels.stuff_into
+_frame_into = kernels.frame_into
 
 
 class FrameWriter:
-    """One message of the schema, encoded for the 1 kHz path: its fields packed by a plan
-    (``packing.field_plan``: the schema's offsets and wire types, the values from the
-    caller's ``sources`` as ``bind`` names them) into a reused buffer, the CRC-32 trailer
-    and byte stuffing into a second one; ``encode`` returns a memoryview of the frame (the
+    """One message of the schema, encoded for the 1 kHz path in one kernel call
+    (``kernels.frame_into``): its fields packed by a plan (``packing.field_plan``: the
+    schema's offsets and wire types, the values from the caller's ``sources`` as ``bind``
+    names them) into a reused buffer with the CRC-32 trailer, byte-stuffed into a second
+    one; ``encode`` returns a memoryview of the frame (the
     same bytes as ``protocol.wire.encode_values``), valid until the next call (host
     streams copy what they are given). The stuffed length varies with the data: one view
     per length is made the first time that length occurs and kept, so a steady stream of
@@ -92,7 +91,6 @@ class FrameWriter:
         self.codec = c
         self.plan = packing.field_plan(c, bind)
         n = framing.HEADER_SIZE + c.size
-        self.n = n
         self.raw = bytearray(n + framing.CRC_SIZE)
         self.out = bytearray(2 * (n + framing.CRC_SIZE) + 2)
         self._out_view = memoryview(self.out)
@@ -100,11 +98,7 @@ class FrameWriter:
 
     @micropython.native
     def encode(self, sources):
-        raw = self.raw
-        n = self.n
-        _pack_fields_into(raw, self.plan, sources)
-        _crc32_append(raw, n)
-        m = _stuff_into(raw, n + framing.CRC_SIZE, self.out)
+        m = _frame_into(self.raw, self.plan, sources, self.out)
         frame = self._frames[m]
         if frame is None:
             frame = self._out_view[0:m]

@@ -1,7 +1,8 @@
 """Host-frame packing for the tick: a field plan built from the protocol's schema, and the
-Python references of ``pupper_kernels.pack_fields_into``, ``pupper_kernels.crc32_append``
-and ``pupper_kernels.stuff_into`` (``firmware_py.kernels`` picks the C form where the
-image has it; ``tests/portable/test_fw_kernels.py`` pins the two to each other).
+Python references of ``pupper_kernels.pack_fields_into`` and ``pupper_kernels.frame_into``
+(a whole frame: fields, CRC-32 trailer, byte stuffing; ``firmware_py.kernels`` picks the C
+form where the image has it; ``tests/portable/test_fw_kernels.py`` pins the two to each
+other).
 
 A plan says, for every field of one message (the frame header ``msg_id`` and ``seq``
 first), where its bytes go and where its values come from: the byte offsets and wire
@@ -81,7 +82,8 @@ def pack_fields_into(buf, plan, sources):
     """Every field of ``plan`` (``field_plan``) into ``buf``: ``count`` values from
     ``sources[source][start:]``, little-endian in the field's wire type from byte
     ``offset``. Integers are written modulo 2^bits (the u32 counters wrap), floats as
-    struct packs them (float32: rounded to nearest)."""
+    struct packs them (float32: rounded to nearest). Returns the end of the last field
+    (the C kernel returns None)."""
     k = 0
     n_plan = len(plan)
     while k < n_plan:
@@ -102,7 +104,29 @@ def pack_fields_into(buf, plan, sources):
                     v = ((v + half) & mask) - half
                 struct.pack_into(fmt, buf, off + width * i, v)
         k += 5
-    return None
+    end = 0
+    k = 0
+    while k < n_plan:
+        code = plan[k + 1]
+        width = _FLOAT_TYPES[code][1] if code == _F32 or code == _F64 else _INT_TYPES[code][1]
+        e = plan[k] + width * plan[k + 2]
+        if e > end:
+            end = e
+        k += 5
+    return end
+
+
+def frame_into(raw, plan, sources, out):
+    """One frame of ``plan``: the fields into ``raw`` (``pack_fields_into``), the CRC-32 of
+    the packed body ``raw[0:n]`` (n: the end of the plan's last field) at ``raw[n:n + 4]``,
+    and ``raw[0:n + 4]`` byte-stuffed between two flags into ``out`` (at least
+    ``2 len(raw) + 2`` bytes); returns the frame length."""
+    if len(out) < 2 * len(raw) + 2:
+        raise ValueError("out holds %d bytes, needs %d (2 len(raw) + 2)"
+                         % (len(out), 2 * len(raw) + 2))
+    n = pack_fields_into(raw, plan, sources)
+    crc32_append(raw, n)
+    return stuff_into(raw, n + 4, out)
 
 
 def crc32_append(buf, n):

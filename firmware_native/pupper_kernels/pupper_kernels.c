@@ -881,72 +881,6 @@ static mp_obj_t pk_thermal_update(size_t n_args, const mp_obj_t *args) {
 }
 static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_thermal_update_obj, 5, 5, pk_thermal_update);
 
-// ---- host frames (firmware_py.packing) ---------------------------------------------
-
-// CRC-32 (IEEE 802.3, reflected 0xEDB88320) a nibble at a time, as binascii.crc32 (uzlib)
-static const uint32_t crc32_nibble[16] = {
-    0x00000000, 0x1db71064, 0x3b6e20c8, 0x26d930ac, 0x76dc4190, 0x6b6b51f4,
-    0x4db26158, 0x5005713c, 0xedb88320, 0xf00f9344, 0xd6d6a3e8, 0xcb61b38c,
-    0x9b64c2b0, 0x86d3d2d4, 0xa00ae278, 0xbdbdf21c,
-};
-
-// crc32_append(buf, n): the CRC-32 of buf[0:n] as little-endian u32 at buf[n:n + 4]
-// (packing.crc32_append: binascii.crc32 and struct "<I"), without an integer object
-static mp_obj_t pk_crc32_append(mp_obj_t buf_in, mp_obj_t n_in) {
-    mp_buffer_info_t buf;
-    mp_get_buffer_raise(buf_in, &buf, MP_BUFFER_WRITE);
-    mp_int_t n = mp_obj_get_int(n_in);
-    if (n < 0 || (size_t)n + 4 > buf.len) {
-        mp_raise_msg_varg(&mp_type_ValueError,
-            MP_ERROR_TEXT("n %d: the CRC does not fit in %d bytes"), (int)n, (int)buf.len);
-    }
-    uint8_t *p = buf.buf;
-    uint32_t crc = 0xffffffff;
-    for (mp_int_t i = 0; i < n; i++) {
-        crc ^= p[i];
-        crc = crc32_nibble[crc & 0x0f] ^ (crc >> 4);
-        crc = crc32_nibble[crc & 0x0f] ^ (crc >> 4);
-    }
-    crc ^= 0xffffffff;
-    p[n] = (uint8_t)(crc & 0xFF);
-    p[n + 1] = (uint8_t)((crc >> 8) & 0xFF);
-    p[n + 2] = (uint8_t)((crc >> 16) & 0xFF);
-    p[n + 3] = (uint8_t)(crc >> 24);
-    return mp_const_none;
-}
-static MP_DEFINE_CONST_FUN_OBJ_2(pk_crc32_append_obj, pk_crc32_append);
-
-// stuff_into(src, n, dst): RFC 1662 byte stuffing of src[0:n] into dst[1:], with a 0x7E
-// flag at dst[0] and after the data; returns the frame length (packing.stuff_into)
-static mp_obj_t pk_stuff_into(mp_obj_t src_in, mp_obj_t n_in, mp_obj_t dst_in) {
-    mp_buffer_info_t src, dst;
-    mp_get_buffer_raise(src_in, &src, MP_BUFFER_READ);
-    mp_get_buffer_raise(dst_in, &dst, MP_BUFFER_WRITE);
-    mp_int_t n = mp_obj_get_int(n_in);
-    if (n < 0 || (size_t)n > src.len || dst.len < 2 * (size_t)n + 2) {
-        mp_raise_msg_varg(&mp_type_ValueError,
-            MP_ERROR_TEXT("n %d: src holds %d bytes, dst %d (needs 2 n + 2)"), (int)n,
-            (int)src.len, (int)dst.len);
-    }
-    const uint8_t *s = src.buf;
-    uint8_t *d = dst.buf;
-    size_t j = 1;
-    d[0] = 0x7E;
-    for (mp_int_t i = 0; i < n; i++) {
-        uint8_t c = s[i];
-        if (c == 0x7E || c == 0x7D) {
-            d[j] = 0x7D;
-            d[j + 1] = c ^ 0x20;
-            j += 2;
-        } else {
-            d[j++] = c;
-        }
-    }
-    d[j] = 0x7E;
-    return MP_OBJ_NEW_SMALL_INT(j + 1);
-}
-static MP_DEFINE_CONST_FUN_OBJ_3(pk_stuff_into_obj, pk_stuff_into);
-
 // ---- telemetry ---------------------------------------------------------------------
 
 // pack_fields_into(buf, plan, sources): packing.pack_fields_into. plan: an array('H') of
@@ -1013,9 +947,9 @@ static void float_slice(mp_obj_t o, size_t start, size_t n, double *dst) {
         (int)(start + n));
 }
 
-static mp_obj_t pk_pack_fields_into(mp_obj_t buf_in, mp_obj_t plan_in, mp_obj_t sources_in) {
-    mp_buffer_info_t buf, plan;
-    mp_get_buffer_raise(buf_in, &buf, MP_BUFFER_WRITE);
+// packs the fields into buf; returns the end of the plan's last field (the body length)
+static size_t pack_fields(const mp_buffer_info_t *bufp, mp_obj_t plan_in, mp_obj_t sources_in) {
+    mp_buffer_info_t buf = *bufp, plan;
     mp_get_buffer_raise(plan_in, &plan, MP_BUFFER_READ);
     if (plan.typecode != 'H' || plan.len % (PLAN_STRIDE * 2) != 0) {
         mp_raise_TypeError(MP_ERROR_TEXT("plan: expected an array('H') of 5 entries per field"));
@@ -1025,6 +959,7 @@ static mp_obj_t pk_pack_fields_into(mp_obj_t buf_in, mp_obj_t plan_in, mp_obj_t 
     mp_obj_get_array(sources_in, &n_src, &src);
     const uint16_t *p = plan.buf;
     size_t n_fields = plan.len / (PLAN_STRIDE * 2);
+    size_t end = 0;
     for (size_t k = 0; k < n_fields; k++, p += PLAN_STRIDE) {
         int w = field_width(p[1]);
         if (w == 0 || p[2] > FIELD_MAX || (size_t)p[0] + (size_t)w * p[2] > buf.len
@@ -1032,6 +967,9 @@ static mp_obj_t pk_pack_fields_into(mp_obj_t buf_in, mp_obj_t plan_in, mp_obj_t 
             mp_raise_msg_varg(&mp_type_ValueError,
                 MP_ERROR_TEXT("plan field %d: offset %d type %d count %d source %d do not fit"),
                 (int)k, (int)p[0], (int)p[1], (int)p[2], (int)p[3]);
+        }
+        if ((size_t)p[0] + (size_t)w * p[2] > end) {
+            end = (size_t)p[0] + (size_t)w * p[2];
         }
     }
     uint8_t *out = buf.buf;
@@ -1077,9 +1015,79 @@ static mp_obj_t pk_pack_fields_into(mp_obj_t buf_in, mp_obj_t plan_in, mp_obj_t 
             }
         }
     }
+    return end;
+}
+
+static mp_obj_t pk_pack_fields_into(mp_obj_t buf_in, mp_obj_t plan_in, mp_obj_t sources_in) {
+    mp_buffer_info_t buf;
+    mp_get_buffer_raise(buf_in, &buf, MP_BUFFER_WRITE);
+    pack_fields(&buf, plan_in, sources_in);
     return mp_const_none;
 }
 static MP_DEFINE_CONST_FUN_OBJ_3(pk_pack_fields_into_obj, pk_pack_fields_into);
+
+// CRC-32 (IEEE 802.3, reflected 0xEDB88320) a byte at a time, as binascii.crc32
+static uint32_t crc32_table[256];
+
+static void crc32_init(void) {
+    for (uint32_t i = 0; i < 256; i++) {
+        uint32_t c = i;
+        for (int k = 0; k < 8; k++) {
+            c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+        }
+        crc32_table[i] = c;
+    }
+}
+
+// frame_into(raw, plan, sources, out): packing.frame_into. The fields into raw (as
+// pack_fields_into), the CRC-32 of raw[0:n] (n: the end of the plan) as little-endian
+// u32 at raw[n:n + 4], and the frame into out: 0x7E, raw[0:n + 4] byte-stuffed (RFC 1662),
+// 0x7E. Returns the frame length. Sizes are checked before anything is written.
+static mp_obj_t pk_frame_into(size_t n_args, const mp_obj_t *args) {
+    mp_buffer_info_t raw, out;
+    mp_get_buffer_raise(args[0], &raw, MP_BUFFER_WRITE);
+    mp_get_buffer_raise(args[3], &out, MP_BUFFER_WRITE);
+    if (raw.len < 4) {
+        mp_raise_ValueError(MP_ERROR_TEXT("raw: too small for a frame"));
+    }
+    mp_buffer_info_t body = raw;
+    body.len -= 4;                                  // (room for the CRC after the fields)
+    if (out.len < 2 * raw.len + 2) {
+        mp_raise_msg_varg(&mp_type_ValueError,
+            MP_ERROR_TEXT("out holds %d bytes, needs %d (2 len(raw) + 2)"), (int)out.len,
+            (int)(2 * raw.len + 2));
+    }
+    size_t n = pack_fields(&body, args[1], args[2]);
+    if (crc32_table[1] == 0) {
+        crc32_init();
+    }
+    uint8_t *r = raw.buf;
+    uint32_t crc = 0xffffffff;
+    for (size_t i = 0; i < n; i++) {
+        crc = crc32_table[(crc ^ r[i]) & 0xff] ^ (crc >> 8);
+    }
+    crc ^= 0xffffffff;
+    r[n] = (uint8_t)(crc & 0xFF);
+    r[n + 1] = (uint8_t)((crc >> 8) & 0xFF);
+    r[n + 2] = (uint8_t)((crc >> 16) & 0xFF);
+    r[n + 3] = (uint8_t)(crc >> 24);
+    uint8_t *d = out.buf;
+    size_t j = 1;
+    d[0] = 0x7E;
+    for (size_t i = 0; i < n + 4; i++) {
+        uint8_t c = r[i];
+        if (c == 0x7E || c == 0x7D) {
+            d[j] = 0x7D;
+            d[j + 1] = c ^ 0x20;
+            j += 2;
+        } else {
+            d[j++] = c;
+        }
+    }
+    d[j] = 0x7E;
+    return MP_OBJ_NEW_SMALL_INT(j + 1);
+}
+static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_frame_into_obj, 4, 4, pk_frame_into);
 
 // ---- the module --------------------------------------------------------------------
 
@@ -1098,9 +1106,8 @@ static const mp_rom_map_elem_t pk_globals_table[] = {
     { MP_ROM_QSTR(MP_QSTR_decode_feedback), MP_ROM_PTR(&pk_decode_feedback_obj) },
     { MP_ROM_QSTR(MP_QSTR_outside_band), MP_ROM_PTR(&pk_outside_band_obj) },
     { MP_ROM_QSTR(MP_QSTR_thermal_update), MP_ROM_PTR(&pk_thermal_update_obj) },
-    { MP_ROM_QSTR(MP_QSTR_crc32_append), MP_ROM_PTR(&pk_crc32_append_obj) },
-    { MP_ROM_QSTR(MP_QSTR_stuff_into), MP_ROM_PTR(&pk_stuff_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_pack_fields_into), MP_ROM_PTR(&pk_pack_fields_into_obj) },
+    { MP_ROM_QSTR(MP_QSTR_frame_into), MP_ROM_PTR(&pk_frame_into_obj) },
 };
 static MP_DEFINE_CONST_DICT(pk_globals, pk_globals_table);
 

@@ -312,23 +312,6 @@ def test_pack_fields_into_equals_its_reference():
         assert buf == bytearray(47)
 
 
-def test_crc32_append_equals_its_reference():
-    if NATIVE is None:
-        return
-    c_fn = NATIVE.crc32_append
-    rng = Rng(13)
-    for case in range(N):
-        n = int(rng.u() * 300)
-        data = bytearray(int(rng.u() * 256) for _ in range(n + 4))
-        want = bytearray(data)
-        got = bytearray(data)
-        packing.crc32_append(want, n)
-        c_fn(got, n)
-        assert got == want, "case %d (n %d): %r != %r" % (case, n, got[n:], want[n:])
-    assert _run(c_fn, (bytearray(7), 4))[1] == "ValueError"
-    assert _run(c_fn, (bytearray(7), -1))[1] == "ValueError"
-
-
 def test_joint_state_equals_its_reference():
     if NATIVE is None:
         return
@@ -386,26 +369,37 @@ def test_thermal_update_equals_its_reference():
     _compare("thermal_update", safety.thermal_update, args, (1,))
 
 
-def test_stuff_into_equals_its_references():
-    """The C kernel and the portable reference give the frame of protocol.framing (flag,
-    stuffed bytes, flag)."""
+def test_frame_into_equals_its_reference():
+    """Whole frames (fields, CRC-32, stuffing) on random plans whose bytes are often flag
+    and escape bytes; a too small ``out`` is refused by both."""
     if NATIVE is None:
         return
     from protocol import framing
-    impls = [NATIVE.stuff_into, packing.stuff_into]
     rng = Rng(23)
     for case in range(N // 4):
-        n = int(rng.u() * 300)
-        src = bytearray(rng.pick((0x7E, 0x7D, 0x5E, 0x5D, int(rng.u() * 256)))
-                        for _ in range(n + 3))
-        want = framing.FLAG_BYTES + framing.stuff(bytes(src[:n])) + framing.FLAG_BYTES
-        for fn in impls:
-            dst = bytearray(2 * n + 2)
-            m = fn(src, n, dst)
-            assert bytes(dst[:m]) == want, "case %d %r" % (case, fn)
-    for fn in (NATIVE.stuff_into, packing.stuff_into):
-        assert _run(fn, (bytearray(4), 4, bytearray(9)))[1] == "ValueError"
-        assert _run(fn, (bytearray(4), 5, bytearray(12)))[1] == "ValueError"
+        nf = 1 + int(rng.u() * 60)
+        ints = [rng.pick((0x7E, 0x7D, 0x7E7D, 0x7D7E7D7E, int(rng.u() * 2 ** 31)))
+                for _ in range(nf)]
+        plan = array("H")
+        off = 0
+        for k in range(nf):
+            code = rng.pick("BHI")
+            for v in (off, ord(code), 1, 0, k):
+                plan.append(v)
+            off += {"B": 1, "H": 2, "I": 4}[code]
+        outs = []
+        for fn in (NATIVE.frame_into, packing.frame_into):
+            raw = bytearray(off + 4)
+            out = bytearray(2 * len(raw) + 2)
+            m = fn(raw, plan, [ints], out)
+            outs.append(bytes(out[:m]))
+        assert outs[0] == outs[1], "case %d" % case
+        body = bytearray(off)
+        packing.pack_fields_into(body, plan, [ints])
+        assert outs[0] == framing.seal(bytes(body)), "case %d" % case
+    plan = array("H", (0, ord("I"), 1, 0, 0))
+    for fn in (NATIVE.frame_into, packing.frame_into):
+        assert _run(fn, (bytearray(8), plan, [[1]], bytearray(17)))[1] == "ValueError"
 
 
 _MOTOR_LISTS = ("seen", "last", "total", "last_us", "last_rpm", "still_us", "band_lo",
