@@ -661,10 +661,11 @@ def test_internal_error_latched_zero_current_never_raises():
     r.run(1)
     assert not zero_frames(r)
 
-    def broken():
+    def broken(*args):
         raise RuntimeError("bus exploded")
 
     r.buses[0].recv = broken
+    r.core._recv_into[0] = broken           # (the batch read the core looked up)
     r.core.tick(r.now_us)                   # must not raise
     r.now_us += 1000
     assert r.core.errors == 1 and "bus exploded" in r.core.last_error
@@ -673,6 +674,7 @@ def test_internal_error_latched_zero_current_never_raises():
     f = faults(r.out(), 7)
     assert len(f) == 1
     del r.buses[0].recv
+    r.core._recv_into[0] = r.buses[0].recv_into
     r.run(2)
     assert r.core.errors == 1 and r.core.mode == IDLE
     r.arm()                                  # the host may re-arm after seeing it
