@@ -178,6 +178,11 @@ def qemu_scenario(image_dir, ticks, scenario):
            "tick_insns_max": int(r["max_us"] * 1000),
            "alloc_bytes_per_tick": r["heap_bytes_per_tick"],
            "collections_per_1000_ticks": 1000.0 * r["idle_collections"] / ticks,
+           # the firmware's own share: one collection per free heap's worth of what the
+           # ticks allocate (the measured count above includes the fake plant's garbage,
+           # which the plant makes between ticks, ~4 KB per tick)
+           "firmware_collections_per_1000_ticks": round(
+               1000.0 * r["heap_bytes_per_tick"] / r["heap_free_after_collect"], 3),
            "gc_collect_insns": int(r["gc_collect_us"] * 1000),
            "heap_live_bytes": r["heap_live_bytes"],
            "heap_free_after_collect": r["heap_free_after_collect"],
@@ -242,9 +247,10 @@ def run_qemu(args):
               "p99 %.0f us)" % (r["tick_insns_median"], r["tick_insns_p99"],
                                 r["est_teensy41_us_median"], r["est_teensy41_us_median_range"][0],
                                 r["est_teensy41_us_median_range"][1], r["est_teensy41_us_p99"]))
-        print("  heap: %.0f B allocated/tick, %.1f collections/1000 ticks, gc.collect() %d "
-              "insns (est. %.0f us) with %d B live%s"
+        print("  heap: %.0f B allocated/tick, %.1f collections/1000 ticks (the firmware's "
+              "share %.2f), gc.collect() %d insns (est. %.0f us) with %d B live%s"
               % (r["alloc_bytes_per_tick"], r["collections_per_1000_ticks"],
+                 r["firmware_collections_per_1000_ticks"],
                  r["gc_collect_insns"], r["est_teensy41_gc_collect_us"], r["heap_live_bytes"],
                  ", saturated %.0f%%" % (100 * r["saturated_tick_fraction"])
                  if r["saturated_tick_fraction"] else ""))
