@@ -925,3 +925,28 @@ def test_escape_ends_the_loop_with_zero_current():
         # two whole ticks (0x200 + 0x1FF each), then the stop frames
         assert [i for i, _ in bus.sent] == [0x200, 0x1FF] * 3
         assert bus.sent[-2:] == [(0x200, zero), (0x1FF, zero)]
+
+
+@pytest.mark.parametrize("irq", [True, False])
+def test_mp_batch_read_hands_over_the_ring_slots_in_order(mp_board, irq):
+    """recv_into (the core's batch read) gives what recv would, oldest first, into the
+    core's list; frames arriving while the batch is decoded leave it intact; the core
+    decodes through it (MotorArray.apply_frames)."""
+    bus = mp_board.CanBus(1, rx_irq=irq)
+    can = FakeCAN.instances[-1]
+    frames = [None] * 64
+    assert bus.recv_into(frames, 64) == 0
+    for k in range(5):
+        can.arrive(*_feedback(1 + k, 40 + k))
+    n = bus.recv_into(frames, 64)
+    assert n == 5 and [(f[0], (f[1][0] << 8) | f[1][1]) for f in frames[:5]] == [
+        (0x201 + k, 40 + k) for k in range(5)]
+    for k in range(5):                      # arrivals after the batch was handed over
+        can.arrive(*_feedback(6, 90 + k))
+    assert [(f[1][0] << 8) | f[1][1] for f in frames[:5]] == [40 + k for k in range(5)]
+    assert bus.recv_into(frames, 3) == 3 and bus.recv_into(frames, 64) == 2
+    assert [(f[1][0] << 8) | f[1][1] for f in frames[:2]] == [93, 94]
+    from firmware_py import c610
+    m = c610.MotorArray()
+    can.arrive(0x203, b"\x1f\xff\xff\x9c\x01\xf4\x00\x00")
+    assert m.apply_frames(1, frames, bus.recv_into(frames, 64)) == 1 and m.total[8] == 8191

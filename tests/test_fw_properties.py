@@ -11,7 +11,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "por
 from _fw_fakes import Rig, stance_r  # noqa: E402
 from firmware_py import actuator, c610  # noqa: E402
 from firmware_py import config as C  # noqa: E402
-from protocol import schema, wire  # noqa: E402
+from protocol import schema  # noqa: E402
 
 speeds = st.floats(min_value=actuator.SIGN_BAND_RAD_S, max_value=60.0)
 torques = st.floats(min_value=-3.2, max_value=3.2).filter(lambda t: abs(t) > 1e-3)
