@@ -303,8 +303,8 @@ class Core:
         self.now_us = now_us
         n = self.tick_count + 1
         self.tick_count = n
-        sfty = self.safety
-        sfty.tick = n
+        guard = self.safety                # the safety state machine
+        guard.tick = n
         motors = self.motors
 
         # 1. CAN feedback (a bus with recv_into hands over its frames in one call); the
@@ -352,9 +352,9 @@ class Core:
                         est.init_from_accel(buf[3], buf[4], buf[5])
                     self._imu_dt_us = 0
             if ok and finite:
-                sfty.imu_age_us = 0           # (sfty.imu_sample's common case, inlined)
+                guard.imu_age_us = 0           # (guard.imu_sample's common case, inlined)
             else:
-                sfty.imu_sample(dt, ok, finite)
+                guard.imu_sample(dt, ok, finite)
 
         # 3. host frames; the session ends when the board reports the host gone (checked
         # every HOST_CHECK_TICKS ticks) or no intact frame came for watchdog_timeout_ms
@@ -365,23 +365,23 @@ class Core:
                 k = HOST_CHECK_TICKS
                 c = hc()
                 if c is not None:
-                    if self._host_was_connected and not c and sfty.session:
-                        sfty.end_session(safety.SESSION_DISCONNECTED)
+                    if self._host_was_connected and not c and guard.session:
+                        guard.end_session(safety.SESSION_DISCONNECTED)
                     self._host_was_connected = c
             self._host_check_left = k
         if self.link.poll():
-            sfty.host_quiet_us = 0
-        elif sfty.session:
-            a = sfty.host_quiet_us + dt
-            sfty.host_quiet_us = a
+            guard.host_quiet_us = 0
+        elif guard.session:
+            a = guard.host_quiet_us + dt
+            guard.host_quiet_us = a
             if a > self.config.watchdog_timeout_ms * 1000:
-                sfty.end_session(safety.SESSION_SILENT)
+                guard.end_session(safety.SESSION_SILENT)
 
         # 4. timers and monitors
-        sfty.update(dt, motors, fresh)
+        guard.update(dt, motors, fresh)
 
         # 5. control
-        mode = sfty.mode
+        mode = guard.mode
         tau = self.tau
         cur = self.current_cmd
         if mode == MODE_IDLE:
@@ -408,21 +408,21 @@ class Core:
                 if beyond:
                     for j in range(NJ):
                         if (beyond >> j) & 1:
-                            sfty.latch(safety.STATUS_POSITION_LIMIT, j, q[j])
-            bad = sfty.missing | self._unseen
+                            guard.latch(safety.STATUS_POSITION_LIMIT, j, q[j])
+            bad = guard.missing | self._unseen
             if bad:
                 for j in range(NJ):
                     if (bad >> j) & 1:
                         tau[j] = 0.0
-            sat = kernels.all_currents(tau, dq, sfty.i_lim, _MODEL, cur, self._scale)
+            sat = kernels.all_currents(tau, dq, guard.i_lim, _MODEL, cur, self._scale)
             if sat:
                 # latch() is a no-op for a leg already reported while the bit is set
                 # (the common case of a leg that stays saturated): skip the call then.
-                reported = sfty.joint_masks[_IDX_LEG_SATURATED] if (
-                    sfty.status & safety.STATUS_LEG_SATURATED) else 0
+                reported = guard.joint_masks[_IDX_LEG_SATURATED] if (
+                    guard.status & safety.STATUS_LEG_SATURATED) else 0
                 for leg in range(4):
                     if (sat >> leg) & 1 and not (reported >> (3 * leg)) & 1:
-                        sfty.latch(safety.STATUS_LEG_SATURATED, 3 * leg, self._scale[leg])
+                        guard.latch(safety.STATUS_LEG_SATURATED, 3 * leg, self._scale[leg])
             if bad:
                 for j in range(NJ):
                     if (bad >> j) & 1:
@@ -445,16 +445,16 @@ class Core:
                 failed = b
             b += 1
         if failed < 0:
-            sfty.tx_fail_us = 0               # (sfty.tx_result's common case, inlined)
+            guard.tx_fail_us = 0               # (guard.tx_result's common case, inlined)
         else:
-            sfty.tx_result(dt, failed)
+            guard.tx_result(dt, failed)
 
         # 7. reports
-        if sfty.fq_n:
+        if guard.fq_n:
             self._emit_faults()
         left = self._telemetry_left - 1
         if left <= 0:
-            self.link.send_telemetry(n, now_us, sfty.mode, sfty.status, self._tick_us_max,
+            self.link.send_telemetry(n, now_us, guard.mode, guard.status, self._tick_us_max,
                                      motors.turn_ambiguous)
             self._tick_us_max = 0
             left = self.config.telemetry_decimation

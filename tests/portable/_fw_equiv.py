@@ -183,7 +183,7 @@ def _set_config(rng, h, cfg):
     return h.frame("SET_CONFIG", **fields)
 
 
-def _host_bytes(rng, h, cfg, stance_r, tick, sfty):
+def _host_bytes(rng, h, cfg, stance_r, tick, safety_state):
     """Host bytes for this tick (or None); a disarmed robot is re-armed now and then."""
     if tick == 3:
         return h.frame("HELLO", proto_major=schema.PROTOCOL_MAJOR,
@@ -194,10 +194,10 @@ def _host_bytes(rng, h, cfg, stance_r, tick, sfty):
     if tick < 20:
         return None
     out = b""
-    if sfty.estop and rng.chance(0.05):
+    if safety_state.estop and rng.chance(0.05):
         out += h.frame("CLEAR_ESTOP")
-    if not sfty.armed and rng.chance(0.03):
-        if not getattr(sfty, "session", True):       # (ARM needs a HELLO after a session end)
+    if not safety_state.armed and rng.chance(0.03):
+        if not getattr(safety_state, "session", True):       # (ARM needs a HELLO after a session end)
             out += h.frame("HELLO", proto_major=schema.PROTOCOL_MAJOR,
                            proto_minor=schema.PROTOCOL_MINOR, session_id=9,
                            schema_hash=schema.schema_hash())
