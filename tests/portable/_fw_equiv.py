@@ -197,7 +197,7 @@ def _host_bytes(rng, h, cfg, stance_r, tick, safety_state):
     if safety_state.estop and rng.chance(0.05):
         out += h.frame("CLEAR_ESTOP")
     if not safety_state.armed and rng.chance(0.03):
-        if not getattr(safety_state, "session", True):       # (ARM needs a HELLO after a session end)
+        if not getattr(safety_state, "session", True):   # (ARM needs a HELLO after an end)
             out += h.frame("HELLO", proto_major=schema.PROTOCOL_MAJOR,
                            proto_minor=schema.PROTOCOL_MINOR, session_id=9,
                            schema_hash=schema.schema_hash())
