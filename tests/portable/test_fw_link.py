@@ -440,11 +440,14 @@ def test_telemetry_allocates_nothing_in_steady_state_with_the_kernels():
     fb = [0, 0]
     lk.bind_telemetry(q, q, q, q, quat, imu, fb, fb)
     lk.host = type("Null", (), {"write": lambda self, d: None})()
+    # status words with 0..3 bytes 0x7E (stuffed lengths differ), made before measuring
+    # (a value past 2^30 is a big int object on a 32-bit port)
+    statuses = [0, 0x7E, 0x7E7E, 0x7E7E7E, 0x7E7E7E7E]
     for rnd in range(2):
         gc.collect()
         a = gc.mem_alloc()
-        for k in range(40):          # 0..39 bytes 0x7E in the status field: 40 lengths
-            lk.send_telemetry(k, k, 0, (0x7E7E7E7E >> (8 * (k % 4))) if k % 2 else 0, 0, 0)
+        for k in range(40):
+            lk.send_telemetry(k, k, 0, statuses[k % 5], 0, 0)
         used = gc.mem_alloc() - a
         if rnd == 1:
             assert used == 0, used
