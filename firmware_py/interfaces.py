@@ -59,9 +59,10 @@ except ImportError:
 
 
 class FakeBus:
-    """A CAN bus in memory: ``rx`` frames wait for the firmware (``inject``), ``sent``
-    collects what it sends (``last`` keeps the latest data per CAN id). ``refuse = True``
-    makes ``send`` report a full transmit queue."""
+    """A CAN bus in memory: ``rx`` frames wait for the firmware (``inject``; ``recv`` or the
+    batch read ``recv_into``), ``sent`` collects what it sends (``last`` keeps the latest
+    data per CAN id; copies, for the tests to read). ``refuse = True`` makes ``send``
+    report a full transmit queue."""
 
     def __init__(self):
         self.rx = []
