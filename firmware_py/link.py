@@ -78,13 +78,12 @@ class FrameWriter:
     (``kernels.frame_into``): its fields packed by a plan (``packing.field_plan``: the
     schema's offsets and wire types, the values from the caller's ``sources`` as ``bind``
     names them) into a reused buffer with the CRC-32 trailer, byte-stuffed into a second
-    one; ``encode`` returns a memoryview of the frame (the
-    same bytes as ``protocol.wire.encode_values``), valid until the next call (host
-    streams copy what they are given). The stuffed length varies with the data: one view
-    per length is made the first time that length occurs and kept, so a steady stream of
-    frames allocates nothing. Integer
-    fields are written modulo 2^bits (no range check: the caller keeps them in range, or
-    lets a u32 counter wrap)."""
+    one. ``encode(sources)`` returns a memoryview of the frame (the same bytes as
+    ``protocol.wire.encode_values``), valid until the next call (host streams copy what
+    they are given). The stuffed length varies with the data: one view per length is made
+    the first time that length occurs and kept, so a steady stream of frames allocates
+    nothing. Integer fields are written modulo 2^bits (no range check: the caller keeps
+    them in range, or lets a u32 counter wrap)."""
 
     def __init__(self, name, bind):
         c = wire.codec(name)
