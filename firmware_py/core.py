@@ -5,7 +5,8 @@
         core.tick(now_us)          # time only from the caller; never raises
 
 ``buses``: CAN bus objects (``send(can_id, data) -> bool``, ``recv() -> (id, data) | None``,
-optionally ``recv_many(limit)`` -> a sequence of at most ``limit`` frames, oldest first),
+optionally ``recv_into(frames, limit) -> n``: at most ``limit`` frames into the core's list,
+oldest first),
 bus b carrying joints 6b..6b+5 (ESC ids 1..6); ``host``: byte stream (``read() -> bytes |
 None``, ``write(data)``, optionally ``connected() -> bool | None``, asked every
 ``HOST_CHECK_TICKS`` ticks: a True -> False change ends the session); ``imu``:
@@ -174,9 +175,10 @@ class Core:
 
     def __init__(self, buses, host, imu=None, store=None, board="unknown"):
         self.buses = list(buses)
-        # optional batch read: bus.recv_many(limit) -> sequence of at most ``limit``
-        # (can_id, data) frames, oldest first, removed from its receive queue (empty: none)
-        self._recv_many = [getattr(bus, "recv_many", None) for bus in self.buses]
+        # optional batch read: bus.recv_into(frames, limit) -> n, frames[0:n] the oldest
+        # (can_id, data) frames, removed from its receive queue (interfaces)
+        self._recv_into = [getattr(bus, "recv_into", None) for bus in self.buses]
+        self._rx_frames = [None] * _MAX_FRAMES_PER_BUS
         self.host = host
         # optional: host.connected() -> True / False / None (unknown); see interfaces
         self._host_connected = getattr(host, "connected", None)
@@ -211,11 +213,14 @@ class Core:
         self.link = Link(host, self, board, FIRMWARE_VERSION)
         # float state the kernels write in place (``kernels``: no float objects per tick)
         self.tau = array("d", bytearray(8 * NJ))
+        self._imu = [0.0] * 6
         self._zero_frame = c610.pack_command(0, 0, 0, 0)
         self.current_cmd = array("d", bytearray(8 * NJ))
         self._scale = array("d", (1.0, 1.0, 1.0, 1.0))
         self._frames = [(bytearray(8), bytearray(8)) for _ in self.buses]
-        self._imu = [0.0] * 6
+        m = self.motors
+        self.link.bind_telemetry(m.q, m.dq, m.current, self.tau, self.estimator.q, self._imu,
+                                 m.fb_received, m.fb_missing)
         self._imu_dt_us = 0
         self._imu_step_us = 0             # the step that _imu_step_s holds
         self._imu_step_s = 0.0
@@ -226,9 +231,8 @@ class Core:
         self._c_kp = self._c_kd = zeros
         self._c_c0 = array("d", bytearray(8 * NJ))
         self._refresh_command_bounds()
-        self._tele_left = 0
+        self._telemetry_left = 0
         self._tick_us_max = 0
-        self._fb_counts = [0] * 5
 
     # ---- public state -------------------------------------------------------------
     @property
@@ -299,21 +303,22 @@ class Core:
         self.now_us = now_us
         n = self.tick_count + 1
         self.tick_count = n
-        sfty = self.safety
-        sfty.tick = n
+        guard = self.safety                # the safety state machine
+        guard.tick = n
         motors = self.motors
 
-        # 1. CAN feedback (a bus with recv_many hands over its frames in one call); the
+        # 1. CAN feedback (a bus with recv_into hands over its frames in one call); the
         # decoder times each joint's frames by this tick's clock (turn prediction)
         motors.now_us = now_us
         b = 0
-        many = self._recv_many
+        into = self._recv_into
+        rx = self._rx_frames
         for bus in self.buses:
-            rm = many[b]
-            if rm is None:
+            ri = into[b]
+            if ri is None:
                 motors.drain(b, bus, _MAX_FRAMES_PER_BUS)
             else:
-                motors.apply_frames(b, rm(_MAX_FRAMES_PER_BUS))
+                motors.apply_frames(b, rx, ri(rx, _MAX_FRAMES_PER_BUS))
             b += 1
         fresh = motors.fresh              # (motors.take_fresh(), inlined)
         motors.fresh = 0
@@ -347,9 +352,9 @@ class Core:
                         est.init_from_accel(buf[3], buf[4], buf[5])
                     self._imu_dt_us = 0
             if ok and finite:
-                sfty.imu_age_us = 0           # (sfty.imu_sample's common case, inlined)
+                guard.imu_age_us = 0           # (guard.imu_sample's common case, inlined)
             else:
-                sfty.imu_sample(dt, ok, finite)
+                guard.imu_sample(dt, ok, finite)
 
         # 3. host frames; the session ends when the board reports the host gone (checked
         # every HOST_CHECK_TICKS ticks) or no intact frame came for watchdog_timeout_ms
@@ -360,23 +365,23 @@ class Core:
                 k = HOST_CHECK_TICKS
                 c = hc()
                 if c is not None:
-                    if self._host_was_connected and not c and sfty.session:
-                        sfty.end_session(safety.SESSION_DISCONNECTED)
+                    if self._host_was_connected and not c and guard.session:
+                        guard.end_session(safety.SESSION_DISCONNECTED)
                     self._host_was_connected = c
             self._host_check_left = k
         if self.link.poll():
-            sfty.host_quiet_us = 0
-        elif sfty.session:
-            a = sfty.host_quiet_us + dt
-            sfty.host_quiet_us = a
+            guard.host_quiet_us = 0
+        elif guard.session:
+            a = guard.host_quiet_us + dt
+            guard.host_quiet_us = a
             if a > self.config.watchdog_timeout_ms * 1000:
-                sfty.end_session(safety.SESSION_SILENT)
+                guard.end_session(safety.SESSION_SILENT)
 
         # 4. timers and monitors
-        sfty.update(dt, motors, fresh)
+        guard.update(dt, motors, fresh)
 
         # 5. control
-        mode = sfty.mode
+        mode = guard.mode
         tau = self.tau
         cur = self.current_cmd
         if mode == MODE_IDLE:
@@ -403,21 +408,21 @@ class Core:
                 if beyond:
                     for j in range(NJ):
                         if (beyond >> j) & 1:
-                            sfty.latch(safety.STATUS_POSITION_LIMIT, j, q[j])
-            bad = sfty.missing | self._unseen
+                            guard.latch(safety.STATUS_POSITION_LIMIT, j, q[j])
+            bad = guard.missing | self._unseen
             if bad:
                 for j in range(NJ):
                     if (bad >> j) & 1:
                         tau[j] = 0.0
-            sat = kernels.all_currents(tau, dq, sfty.i_lim, _MODEL, cur, self._scale)
+            sat = kernels.all_currents(tau, dq, guard.i_lim, _MODEL, cur, self._scale)
             if sat:
                 # latch() is a no-op for a leg already reported while the bit is set
                 # (the common case of a leg that stays saturated): skip the call then.
-                reported = sfty.joint_masks[_IDX_LEG_SATURATED] if (
-                    sfty.status & safety.STATUS_LEG_SATURATED) else 0
+                reported = guard.joint_masks[_IDX_LEG_SATURATED] if (
+                    guard.status & safety.STATUS_LEG_SATURATED) else 0
                 for leg in range(4):
                     if (sat >> leg) & 1 and not (reported >> (3 * leg)) & 1:
-                        sfty.latch(safety.STATUS_LEG_SATURATED, 3 * leg, self._scale[leg])
+                        guard.latch(safety.STATUS_LEG_SATURATED, 3 * leg, self._scale[leg])
             if bad:
                 for j in range(NJ):
                     if (bad >> j) & 1:
@@ -440,18 +445,20 @@ class Core:
                 failed = b
             b += 1
         if failed < 0:
-            sfty.tx_fail_us = 0               # (sfty.tx_result's common case, inlined)
+            guard.tx_fail_us = 0               # (guard.tx_result's common case, inlined)
         else:
-            sfty.tx_result(dt, failed)
+            guard.tx_result(dt, failed)
 
         # 7. reports
-        if sfty.fq_n:
+        if guard.fq_n:
             self._emit_faults()
-        left = self._tele_left - 1
+        left = self._telemetry_left - 1
         if left <= 0:
-            self._send_telemetry()
+            self.link.send_telemetry(n, now_us, guard.mode, guard.status, self._tick_us_max,
+                                     motors.turn_ambiguous)
+            self._tick_us_max = 0
             left = self.config.telemetry_decimation
-        self._tele_left = left
+        self._telemetry_left = left
 
     def _emit_faults(self):
         s = self.safety
@@ -459,20 +466,6 @@ class Core:
         link = self.link
         for k in range(n):
             link.send_fault(s.fq_code[k], s.fq_joint[k], s.fq_value[k], s.fq_tick[k])
-
-    def _send_telemetry(self):
-        s = self.safety
-        m = self.motors
-        f = self._fb_counts
-        f[0] = m.turn_ambiguous
-        f[1] = m.fb_received[0]
-        f[2] = m.fb_received[1]
-        f[3] = m.fb_missing[0]
-        f[4] = m.fb_missing[1]
-        self.link.send_telemetry_state(self.tick_count, self.now_us, s.mode, s.status, m.q, m.dq,
-                                       m.current, self.tau, self.estimator.q, self._imu,
-                                       self._tick_us_max, f)
-        self._tick_us_max = 0
 
     # ---- link handler ---------------------------------------------------------------
     def on_hello(self, accepted):
@@ -547,8 +540,8 @@ class Core:
         self.safety.refresh_limits()
         self.motors.rehome(new.zero_offset)     # (a changed offset re-homes its joint)
         self._refresh_command_bounds()
-        if self._tele_left > new.telemetry_decimation:
-            self._tele_left = new.telemetry_decimation
+        if self._telemetry_left > new.telemetry_decimation:
+            self._telemetry_left = new.telemetry_decimation
 
     def _refresh_command_bounds(self):
         """The accept bounds of JOINT_PD and CARTESIAN_IMPEDANCE values from the config in

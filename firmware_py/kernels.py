@@ -18,7 +18,7 @@ place, and return integer bit masks for the Python policy around them.
 - ``attitude_update``: ``firmware_py.estimator``;
 - ``outside_band``, ``thermal_update``: ``firmware_py.safety`` (over-current and I^2t
   monitors; the policy stays in Python);
-- ``pack_f32le_into``, ``crc32_append``: ``firmware_py.packing`` (host frames);
+- ``pack_fields_into``, ``frame_into``: ``firmware_py.packing`` (host frames);
 - ``unstuff_frame_into``: ``protocol.framing`` (a whole host frame unstuffed and
   CRC-checked); ``unpack_f32le_into``, ``first_outside``: ``firmware_py.command_decoding``
   (a motion command's float32 fields into arrays, its accept bounds in one pass).
@@ -51,8 +51,8 @@ decode_feedback = _pick("decode_feedback", c610.decode_feedback)
 attitude_update = _pick("attitude_update", estimator.attitude_update)
 outside_band = _pick("outside_band", safety.outside_band)
 thermal_update = _pick("thermal_update", safety.thermal_update)
-pack_f32le_into = _pick("pack_f32le_into", packing.pack_f32le_into)
-crc32_append = _pick("crc32_append", packing.crc32_append)
+pack_fields_into = _pick("pack_fields_into", packing.pack_fields_into)
+frame_into = _pick("frame_into", packing.frame_into)
 unstuff_frame_into = _pick("unstuff_frame_into", framing.unstuff_frame_into)
 unpack_f32le_into = _pick("unpack_f32le_into", command_decoding.unpack_f32le_into)
 first_outside = _pick("first_outside", command_decoding.first_outside)

@@ -266,7 +266,9 @@ def test_kernels_module_uses_the_c_module():
         assert getattr(kernels, name) is getattr(NATIVE, name), name
 
 
-def test_pack_f32le_into_equals_its_reference():
+def test_pack_fields_into_equals_its_reference():
+    """Random plans (every wire type, counts, offsets, list / tuple / array sources, start
+    offsets) over float32 edges and integers past their width, both signs."""
     if NATIVE is None:
         return
     # float32 edges (from strings, like HUGE): the largest float32, just past it (rounds
@@ -274,44 +276,41 @@ def test_pack_f32le_into_equals_its_reference():
     specials = (0.0, -0.0, INF, -INF, NAN, HUGE, -HUGE, TINY, float("3.4028235e38"),
                 float("3.4028236e38"), float("1.0000000596046448"), float("1e-45"),
                 float("7e-46"))
-    c_fn = NATIVE.pack_f32le_into
+    widths = {"B": 1, "b": 1, "H": 2, "h": 2, "I": 4, "i": 4, "f": 4, "d": 8}
+    codes = "BbHhIifd"
+    int_specials = (0, -1, 1 << 31, (1 << 32) - 1, 1 << 32, (1 << 40) + 0x7E, -(1 << 31) - 1,
+                    0x3FFFFFFF, 0x40000000, 255, 256, -128, -129, 32767, 65535, 65536)
+    c_fn = NATIVE.pack_fields_into
     rng = Rng(11)
     for case in range(N):
-        n = int(rng.u() * 13)
-        src = rng.vec(n + 2, -1e6, 1e6, specials, 0.3)
+        ints = [rng.pick(int_specials) if rng.u() < 0.4 else int(rng.uniform(-3e9, 3e9))
+                for _ in range(20)]
+        floats = rng.vec(20, -1e6, 1e6, specials, 0.3)
         kind = case % 3
-        if kind == 1:
-            src = _d(src)
-        elif kind == 2:
-            src = tuple(src)
-        offset = int(rng.u() * 8)
-        want = bytearray(b"\xa5" * (offset + 4 * n + 3))
+        fsrc = _d(floats) if kind == 1 else (tuple(floats) if kind == 2 else floats)
+        sources = [ints, fsrc, tuple(ints)]
+        plan = array("H")
+        off = int(rng.u() * 4)
+        for _ in range(1 + int(rng.u() * 8)):
+            code = rng.pick(codes)
+            count = 1 + int(rng.u() * 12)
+            start = int(rng.u() * (20 - count))
+            src = 1 if code in "fd" else rng.pick((0, 2))
+            for v in (off, ord(code), count, src, start):
+                plan.append(v)
+            off += widths[code] * count
+        want = bytearray(b"\xa5" * (off + 3))
         got = bytearray(want)
-        packing.pack_f32le_into(want, offset, src, n)
-        c_fn(got, offset, src, n)
-        assert got == want, "case %d: %r != %r for %r" % (case, got, want, src)
-    # a destination too small: both refuse (the C form before writing anything)
-    buf = bytearray(47)
-    assert _run(c_fn, (buf, 0, [1.0] * 12, 12))[1] == "ValueError"
-    assert buf == bytearray(47)
-    assert _run(packing.pack_f32le_into, (bytearray(47), 0, [1.0] * 12, 12))[1] == "ValueError"
-
-
-def test_crc32_append_equals_its_reference():
-    if NATIVE is None:
-        return
-    c_fn = NATIVE.crc32_append
-    rng = Rng(13)
-    for case in range(N):
-        n = int(rng.u() * 300)
-        data = bytearray(int(rng.u() * 256) for _ in range(n + 4))
-        want = bytearray(data)
-        got = bytearray(data)
-        packing.crc32_append(want, n)
-        c_fn(got, n)
-        assert got == want, "case %d (n %d): %r != %r" % (case, n, got[n:], want[n:])
-    assert _run(c_fn, (bytearray(7), 4))[1] == "ValueError"
-    assert _run(c_fn, (bytearray(7), -1))[1] == "ValueError"
+        packing.pack_fields_into(want, plan, sources)
+        c_fn(got, plan, sources)
+        assert got == want, "case %d: %r != %r for %r" % (case, got, want, list(plan))
+    # a plan past the buffer, an unknown type, a source index out of range: refused
+    # before anything is written
+    for entry in ((0, ord("f"), 12, 1, 0), (0, ord("s"), 1, 0, 0), (0, ord("B"), 1, 5, 0)):
+        buf = bytearray(47)
+        plan = array("H", (0, ord("B"), 1, 0, 0) + entry)
+        assert _run(c_fn, (buf, plan, [[1], [1.0] * 12]))[1] == "ValueError"
+        assert buf == bytearray(47)
 
 
 def test_joint_state_equals_its_reference():
@@ -372,31 +371,37 @@ def test_thermal_update_equals_its_reference():
     _compare("thermal_update", safety.thermal_update, args, (1,))
 
 
-def test_stuff_into_equals_its_references():
-    """The C kernel, the portable reference and (where the port has viper) the viper loop
-    give the frame of protocol.framing (flag, stuffed bytes, flag)."""
+def test_frame_into_equals_its_reference():
+    """Whole frames (fields, CRC-32, stuffing) on random plans whose bytes are often flag
+    and escape bytes; a too small ``out`` is refused by both."""
     if NATIVE is None:
         return
     from protocol import framing
-    impls = [NATIVE.stuff_into, packing.stuff_into]
-    try:
-        from firmware_py._fast import stuff_into as viper_stuff_into
-        impls.append(viper_stuff_into)
-    except Exception:
-        pass
     rng = Rng(23)
     for case in range(N // 4):
-        n = int(rng.u() * 300)
-        src = bytearray(rng.pick((0x7E, 0x7D, 0x5E, 0x5D, int(rng.u() * 256)))
-                        for _ in range(n + 3))
-        want = framing.FLAG_BYTES + framing.stuff(bytes(src[:n])) + framing.FLAG_BYTES
-        for fn in impls:
-            dst = bytearray(2 * n + 2)
-            m = fn(src, n, dst)
-            assert bytes(dst[:m]) == want, "case %d %r" % (case, fn)
-    for fn in (NATIVE.stuff_into, packing.stuff_into):
-        assert _run(fn, (bytearray(4), 4, bytearray(9)))[1] == "ValueError"
-        assert _run(fn, (bytearray(4), 5, bytearray(12)))[1] == "ValueError"
+        nf = 1 + int(rng.u() * 60)
+        ints = [rng.pick((0x7E, 0x7D, 0x7E7D, 0x7D7E7D7E, int(rng.u() * 2 ** 31)))
+                for _ in range(nf)]
+        plan = array("H")
+        off = 0
+        for k in range(nf):
+            code = rng.pick("BHI")
+            for v in (off, ord(code), 1, 0, k):
+                plan.append(v)
+            off += {"B": 1, "H": 2, "I": 4}[code]
+        outs = []
+        for fn in (NATIVE.frame_into, packing.frame_into):
+            raw = bytearray(off + 4)
+            out = bytearray(2 * len(raw) + 2)
+            m = fn(raw, plan, [ints], out)
+            outs.append(bytes(out[:m]))
+        assert outs[0] == outs[1], "case %d" % case
+        body = bytearray(off)
+        packing.pack_fields_into(body, plan, [ints])
+        assert outs[0] == framing.seal(bytes(body)), "case %d" % case
+    plan = array("H", (0, ord("I"), 1, 0, 0))
+    for fn in (NATIVE.frame_into, packing.frame_into):
+        assert _run(fn, (bytearray(8), plan, [[1]], bytearray(17)))[1] == "ValueError"
 
 
 _MOTOR_LISTS = ("seen", "last", "total", "last_us", "last_rpm", "still_us", "band_lo",
@@ -472,7 +477,7 @@ def test_decode_feedback_equals_its_reference():
             if rng.u() < 0.03:
                 frames.append((0x203, b"\x01\x02\x03"))   # too short
             for arr in (ref, nat):
-                arr.apply_frames(bus, list(frames))
+                arr.apply_frames(bus, list(frames), len(frames))
             _same_motors(nat, ref, "step %d bus %d" % (step, bus))
         if step % 50 == 49:
             for arr in (ref, nat):
@@ -511,9 +516,9 @@ def test_decode_feedback_turn_prediction_edges_equal_the_reference():
             frames1.append((0x201 + k, c610.pack_feedback((c0 + p + d) % 8192, rpm, 0)))
         for arr in (ref, nat):
             arr.now_us = t0
-            arr.apply_frames(0, frames0)
+            arr.apply_frames(0, frames0, len(frames0))
             arr.now_us = (t0 + dt) & 0x3FFFFFFF
-            arr.apply_frames(0, frames1)
+            arr.apply_frames(0, frames1, len(frames1))
         _same_motors(nat, ref, "case %d" % case)
 
 
