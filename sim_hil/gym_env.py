@@ -6,8 +6,9 @@
     obs, info = env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
-Each ``step`` sends one JOINT_PD_COMMAND (protocol frames on the emulator's in-process queue
-link) to the real firmware core and advances the emulator in lockstep by
+Each ``step`` sends one ``JointPDCommand`` through the SDK client (``host_sdk.Pupper`` on the
+emulator's lockstep transport, ``sim_hil.sdk_port.lockstep_client``) to the real firmware
+core and advances the emulator in lockstep on the transport's clock by
 ``control_period_s`` (default 0.02 s = 20 firmware ticks of 1 ms): firmware tick (CAN
 feedback, safety, joint PD, actuator model, C610 frames), then the plant (CAN timing,
 M2006 current loops, MuJoCo). The observation comes from the firmware's TELEMETRY, as a
@@ -27,7 +28,7 @@ policy on the robot would see it; reward and termination use the simulator's sta
   ``max_tilt_rad``) or the firmware leaving JOINT_PD (a safety fault). Truncation: the
   ``TimeLimit`` of the registration (``max_episode_steps``).
 - **Reset**: a new emulator seeded from the episode seed (boot encoder offsets, CAN
-  timing); the robot starts standing, the host says HELLO, ARMs and holds the standing pose
+  timing); the robot starts standing, the client connects (HELLO), ARMs and holds the standing pose
   perturbed by up to ``reset_noise_rad`` per joint (drawn from the env's RNG) for
   ``settle_s`` before the first observation. Same seed, same episode, bit for bit.
 """
@@ -38,6 +39,7 @@ import numpy as np
 from gymnasium import spaces
 
 from firmware_py import robot
+from host_sdk.commands import JointPDCommand
 from protocol import schema
 from sim_hil.errors import SimError
 
@@ -120,76 +122,57 @@ class PupperEnv(gym.Env):
         self._obs_lo = lo
         self._obs_hi = hi
         self.emu = None
+        self.robot = None       # host_sdk.Pupper on the emulator's lockstep transport
+        self._sleep = None
         self._prev_action = np.zeros(NJ, dtype=np.float32)
         self._kp = [self.kp] * NJ
         self._kd = [self.kd] * NJ
-        self._zeros = [0.0] * NJ
-        # JOINT_PD_COMMAND after q_ref: dq_ref, kp, kd, tau_ff (fixed for the env)
-        self._pd_tail = self._zeros + self._kp + self._kd + self._zeros
         self.sim_time_s = 0.0
         self.steps = 0
 
     # ---- lifecycle ---------------------------------------------------------------------
     def _close_emulator(self):
-        if self.emu is not None:
-            self.emu.close()
+        if self.robot is not None:
+            self.robot.close(disarm=False)      # closes the emulator too
+            self.robot = None
             self.emu = None
 
     def close(self):
         self._close_emulator()
 
-    def _run_until(self, predicate, max_ticks, what):
-        emu = self.emu
-        host = emu.host
-        for _ in range(max_ticks):
-            host.poll()
-            if predicate():
-                return
-            emu.step()
-        host.poll()
-        if not predicate():
-            raise GymEnvError("emulator: no %s (firmware mode %s, status 0x%x)"
-                              % (what, emu.mode_name, emu.status))
-
-    def _request(self, name, **fields):
-        host = self.emu.host
-        seq = host.send(name, **fields)
-        self._run_until(lambda: host.result(seq) is not None, 200, "answer to " + name)
-        kind, msg = host.result(seq)
-        if kind == "NACK":
-            raise GymEnvError("firmware refused %s: %s" % (name, msg.detail))
-        return msg
-
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
+        from host_sdk.errors import PupperError
         from sim_hil.runner import Emulator
+        from sim_hil.sdk_port import lockstep_client
         self._close_emulator()
         plant_seed = int(self.np_random.integers(0, 2 ** 31 - 1))
         self.emu = Emulator(scene="flat", seed=plant_seed, can=self.can,
                             firmware=self.firmware, link="queue", initial="standing")
-        host = self.emu.host
-        host.hello()
-        self._run_until(lambda: host.hello_ack is not None and host.telemetry is not None,
-                        200, "HELLO_ACK")
-        cfg = self._request("GET_CONFIG")
-        fields = {f.name: getattr(cfg, f.name) for f in schema.BY_NAME["SET_CONFIG"].fields
-                  if f.name != "persist"}
-        # One TELEMETRY per control step (less firmware and decoding work); a watchdog that
-        # tolerates the control period.
-        fields["telemetry_decimation"] = self.ticks_per_step
-        fields["watchdog_timeout_ms"] = max(50, min(5000, 3 * self.ticks_per_step))
-        self._request("SET_CONFIG", persist=0, **fields)
-        self._request("ARM")
-        noise = self.np_random.uniform(-self.reset_noise_rad, self.reset_noise_rad, NJ)
-        q_hold = np.clip(self.q_stand + noise, self.q_lo, self.q_hi)
-        self._send_targets(q_hold)
-        self._run_until(lambda: self.emu.mode == schema.MODE_JOINT_PD, 50, "JOINT_PD mode")
+        try:
+            self.robot = lockstep_client(self.emu, timeout_s=0.2)
+            # One TELEMETRY per control step (less firmware and decoding work); a watchdog
+            # that tolerates the control period.
+            self.robot.set_config(telemetry_decimation=self.ticks_per_step,
+                                  watchdog_timeout_ms=max(50, min(5000,
+                                                                  3 * self.ticks_per_step)))
+            self.robot.arm()
+            noise = self.np_random.uniform(-self.reset_noise_rad, self.reset_noise_rad, NJ)
+            q_hold = np.clip(self.q_stand + noise, self.q_lo, self.q_hi)
+            self._send_targets(q_hold)
+            self.robot.wait_for(lambda f: f.mode == schema.MODE_JOINT_PD, timeout=0.05)
+        except PupperError as e:
+            mode, status = self.emu.mode_name, self.emu.status
+            self._close_emulator()
+            raise GymEnvError("emulator: the episode did not start (firmware mode %s, status "
+                              "0x%x): %s" % (mode, status, e)) from e
+        self._sleep = self.robot.transport.clock.sleep
         # Hold for settle_s, re-sending the target every control period (watchdog), and end
         # right after a TELEMETRY frame so every later step does too.
         settle_steps = max(1, int(round(self.settle_s / self.control_period_s)))
         for _ in range(settle_steps):
             self._send_targets(q_hold)
-            self._advance()
+            self._sleep(self.control_period_s)
         self._align_telemetry()
         self._prev_action = np.zeros(NJ, dtype=np.float32)
         self.sim_time_s = 0.0
@@ -200,31 +183,16 @@ class PupperEnv(gym.Env):
     def _align_telemetry(self):
         """Step single ticks until the freshest TELEMETRY is from the tick just run."""
         emu = self.emu
-        host = emu.host
         for _ in range(self.ticks_per_step + 1):
-            host.poll()
-            t = host.telemetry
-            if t is not None and t.tick == emu.firmware.tick_count:
+            if self.robot.telemetry().tick == emu.firmware.tick_count:
                 return
-            emu.step()
+            self._sleep(TICK_S)
         raise GymEnvError("emulator: TELEMETRY did not arrive every %d ticks"
                           % self.ticks_per_step)
 
     # ---- stepping --------------------------------------------------------------------
     def _send_targets(self, q_ref):
-        host = self.emu.host
-        # Python floats pack to the same float32 bytes as numpy scalars, faster
-        host.send_values("JOINT_PD_COMMAND", q_ref.tolist() + self._pd_tail)
-
-    def _advance(self):
-        emu = self.emu
-        step = emu.step
-        # MuJoCo's step overlapping the firmware's next tick on the second core (as in
-        # Emulator.run_for; the same results), joined before the observation is read
-        with emu._async_steps():
-            for _ in range(self.ticks_per_step):
-                step()
-        emu.host.poll()
+        self.robot.send(JointPDCommand(q_ref=q_ref, kp=self._kp, kd=self._kd))
 
     def step(self, action):
         if self.emu is None:
@@ -238,7 +206,7 @@ class PupperEnv(gym.Env):
         a = a.clip(-1.0, 1.0)
         q_ref = (self.q_stand + self.action_scale_rad * a).clip(self.q_lo, self.q_hi)
         self._send_targets(q_ref)
-        self._advance()
+        self._sleep(self.control_period_s)    # the emulator runs one control period
         self._prev_action = a
         self.steps += 1
         self.sim_time_s += self.control_period_s
@@ -260,7 +228,7 @@ class PupperEnv(gym.Env):
 
     # ---- observation --------------------------------------------------------------------
     def _observation(self):
-        t = self.emu.host.telemetry
+        t = self.robot.telemetry()
         obs = np.empty(OBS_SIZE, dtype=np.float32)
         obs[0:NJ] = t.q
         obs[NJ:2 * NJ] = t.dq
@@ -272,7 +240,7 @@ class PupperEnv(gym.Env):
 
     def _info(self, extra):
         emu = self.emu
-        t = emu.host.telemetry
+        t = self.robot.telemetry()
         d = {"sim_time_s": self.sim_time_s, "mode": emu.mode_name, "status": int(emu.status),
              "telemetry_tick": int(t.tick),
              "base_pos": emu.plant.physics.base_pos().tolist()}

@@ -1,16 +1,18 @@
 """The emulator: a plant, the firmware in the loop, and its host link, on one clock.
 
     emu = Emulator(scene="flat", seed=0, firmware="cpython", link="queue")
-    host = emu.host                      # LockstepHost on the queue link
-    host.hello()
-    emu.run_for(0.5, controller)         # lockstep: per 1 ms controller(emu), tick, step
-    emu.close()
+    robot = sdk_port.lockstep_client(emu)   # host_sdk.Pupper; its reads step the emulator
+    StandController(stand_s=0.5).run(robot, 1.0)
+    robot.close()                            # closes the emulator too
 
 Clock modes:
 
-- **lockstep** (``step`` / ``run_for``): simulated time. Each millisecond the host side
-  acts (``controller(emu)``), then ``firmware.tick(now_us)`` (reads feedback, sends
-  commands), then ``plant.step()``. Same seed, same trace; as fast as the machine allows.
+- **lockstep** (``step`` / ``run_for``): simulated time. Each millisecond
+  ``controller(emu)`` (if any: the emulator's own instruments, e.g. an energy meter), then
+  ``firmware.tick(now_us)`` (reads feedback, sends commands), then ``plant.step()``. The
+  host is the SDK client on ``sim_hil.sdk_port.LockstepTransport``, which runs the
+  emulator as the client reads and waits. Same seed, same trace; as fast as the machine
+  allows.
 - **real time** (``start`` / ``stop``): a thread ticks at 1 kHz against
   ``time.perf_counter``; each tick's lateness is recorded (``realtime_stats``: median,
   p99, max, missed ticks, how far simulated time is behind wall time). The firmware still
@@ -32,7 +34,7 @@ long as no serial fault is injected toward the host); False never.
 Firmware in the loop two ways: ``firmware="cpython"`` (``firmware_py.core.Core`` in this
 process) or ``firmware="micropython"`` (the same core under the real MicroPython unix port,
 ``sim_hil.mp_firmware``). Link: ``"pty"`` (a real serial device for any SDK script) or
-``"queue"`` (in-process, with ``emu.host`` for synchronous lockstep driving).
+``"queue"`` (in-process byte queues: the lockstep transport's, or a real-time client's).
 
 Faults: ``emu.faults`` (``EmulatorFaults``) covers serial corruption and stopping the
 host's command stream (link side) and passes motor/CAN faults to ``plant.faults``.
@@ -45,8 +47,7 @@ import os
 import threading
 import time
 
-from protocol import framing, schema, wire
-from sim_hil import accel
+from protocol import schema
 from sim_hil import board as board_mod
 from sim_hil.errors import SimError
 from sim_hil.faults import EmulatorFaults
@@ -77,185 +78,6 @@ def _mode_name(mode):
 def status_names(status):
     """Names of the set TELEMETRY.status bits, e.g. ``["ARMED", "WATCHDOG"]``."""
     return [name for name, bit in schema.STATUS_BITS if int(status) & bit]
-
-
-_TELEMETRY = wire.codec("TELEMETRY")
-_TELEMETRY_LEN = _TELEMETRY.size + framing.OVERHEAD     # an unstuffed TELEMETRY frame body
-
-
-def _telemetry_f32(codec):
-    """(start, end): the bytes of a frame body of ``codec`` that hold all its float fields
-    (the NaN/inf test of ``accel.frame_body``); None unless they are one run of float32
-    (``codec.f32_runs`` covers every float field, and is None with a float64 among them)."""
-    runs = codec.f32_runs
-    return runs[0] if runs is not None and len(runs) == 1 else None
-
-
-_TELEMETRY_F32 = _telemetry_f32(_TELEMETRY)
-
-
-class LockstepHost:
-    """A synchronous host for lockstep runs, straight on the portable protocol codec.
-
-    The SDK client blocks on replies, which in lockstep only come when the emulator steps;
-    this host never blocks: ``send``/``request`` queue a frame and return its seq, ``poll``
-    (called by ``Emulator.run_for`` before each tick) decodes what the firmware sent.
-    ``port`` is any pyserial-like object (``QueueSerial`` with timeout 0 is the usual one).
-
-    ``telemetry`` is the newest TELEMETRY message. A poll that brings exactly one whole,
-    intact TELEMETRY frame (the usual tick) checks it (CRC, length, NaN/inf: the decoder's
-    counters stay exact) and keeps its bytes; they are decoded when ``telemetry`` is read,
-    so telemetry superseded unread costs no decoding. With ``on_message`` set, every message
-    is decoded as it arrives.
-    """
-
-    def __init__(self, port):
-        self.port = port      # read only what in_waiting says is there: never blocks
-        self.decoder = wire.Decoder()
-        self.seq = 0
-        self._telemetry = None
-        self._telemetry_body = None     # checked, not yet decoded (see the class doc)
-        self.telemetry_count = 0
-        self.hello_ack = None
-        self.replies = {}
-        self.nacks = []
-        self.faults = []
-        self.counts = {}
-        self.on_message = None
-        self._codecs = {}
-        # QueueSerial.read_available: everything waiting in one call (else in_waiting+read)
-        self._take = getattr(port, "read_available", None)
-        self._frame_body = accel.kernels().frame_body
-
-    @property
-    def telemetry(self):
-        """The newest TELEMETRY (a decoded message), or None before the first."""
-        body = self._telemetry_body
-        if body is not None:
-            self._telemetry = _TELEMETRY.decode_body(body)
-            self._telemetry_body = None
-        return self._telemetry
-
-    @telemetry.setter
-    def telemetry(self, msg):
-        self._telemetry = msg
-        self._telemetry_body = None
-
-    def _next_seq(self):
-        self.seq = (self.seq + 1) & 0xFFFF
-        return self.seq
-
-    def send(self, name, **fields):
-        """Encode and write message ``name``; returns its seq."""
-        seq = self._next_seq()
-        self.port.write(wire.encode(name, seq, **fields))
-        return seq
-
-    def send_values(self, name, values):
-        """Like ``send`` with a flat value list in wire order (the fast path)."""
-        c = self._codecs.get(name)
-        if c is None:
-            c = self._codecs[name] = wire.codec(name)
-        seq = self._next_seq()
-        self.port.write(wire.encode_values(c, seq, values))
-        return seq
-
-    def send_command(self, command):
-        """Send an SDK command object (anything with ``to_wire() -> (name, fields)``, e.g.
-        ``host_sdk.JointPDCommand``); returns its seq."""
-        name, fields = command.to_wire()
-        return self.send(name, **fields)
-
-    def hello(self, session_id=0x5EED):
-        return self.send("HELLO", proto_major=schema.PROTOCOL_MAJOR,
-                         proto_minor=schema.PROTOCOL_MINOR, session_id=session_id,
-                         schema_hash=schema.schema_hash())
-
-    def joint_pd(self, q_ref, kp, kd, dq_ref=None, tau_ff=None):
-        """Send a JOINT_PD_COMMAND (12 values each; scalars kp/kd are broadcast)."""
-        n = schema.NUM_JOINTS
-        kp = [float(kp)] * n if not hasattr(kp, "__len__") else list(kp)
-        kd = [float(kd)] * n if not hasattr(kd, "__len__") else list(kd)
-        dq_ref = [0.0] * n if dq_ref is None else list(dq_ref)
-        tau_ff = [0.0] * n if tau_ff is None else list(tau_ff)
-        return self.send_values("JOINT_PD_COMMAND", list(q_ref) + dq_ref + kp + kd + tau_ff)
-
-    def result(self, seq):
-        """``("ACK", msg)``, ``("NACK", msg)`` or None (not answered yet) for request seq."""
-        return self.replies.get(seq)
-
-    def poll(self):
-        """Read and dispatch everything the firmware sent; returns the messages."""
-        port = self.port
-        take = self._take
-        if take is not None:
-            data = take()
-            if not data:
-                return ()
-        else:
-            n = getattr(port, "in_waiting", 0)
-            if not n:
-                return ()
-            data = port.read(n)
-        if (data[0] == 0x7E and self.on_message is None and data[1] == _TELEMETRY.id
-                and _TELEMETRY_F32 is not None and self._telemetry_only(data)):
-            return _LAZY_TELEMETRY
-        msgs = self.decoder.feed(data)
-        counts = self.counts
-        for m in msgs:
-            name = m.name
-            counts[name] = counts.get(name, 0) + 1
-            if name == "TELEMETRY":
-                self._telemetry = m
-                self._telemetry_body = None
-                self.telemetry_count += 1
-            elif name == "ACK":
-                self.replies[m.ack_seq] = ("ACK", m)
-            elif name == "NACK":
-                self.replies[m.ack_seq] = ("NACK", m)
-                self.nacks.append(m)
-            elif name == "FAULT":
-                self.faults.append(m)
-            elif name == "HELLO_ACK":
-                self.hello_ack = m
-            elif name in ("CONFIG", "PONG"):
-                self.replies[m.ack_seq] = (name, m)
-            if self.on_message is not None:
-                self.on_message(m)
-        return msgs
-
-    def _telemetry_only(self, data):
-        """If ``data`` is exactly one whole TELEMETRY frame, intact and of this version's
-        length, account for it as ``Decoder.feed`` would, keep its body for the lazy
-        ``telemetry`` and return True; else False (nothing changed: the decoder takes it).
-        The frame test is ``accel.frame_body`` (the C kernel or its Python reference)."""
-        dec = self.decoder
-        if dec._pending or dec._discarding:
-            return False
-        res = self._frame_body(data, _TELEMETRY_LEN, framing.MAX_STUFFED, framing.CRC_RESIDUE,
-                               _TELEMETRY_F32[0], _TELEMETRY_F32[1])
-        if res is None:
-            return False
-        st = dec.stats
-        st["bytes"] += len(data)
-        st["frames"] += 1
-        if not res[1]:
-            st["nonfinite"] += 1
-        self._telemetry_body = res[0]
-        self.telemetry_count += 1
-        counts = self.counts
-        counts["TELEMETRY"] = counts.get("TELEMETRY", 0) + 1
-        return True
-
-    def stats(self):
-        """Decoder counters plus message counts (what a client's link statistics show)."""
-        d = dict(self.decoder.stats)
-        d["messages"] = dict(self.counts)
-        return d
-
-
-# What ``poll`` returns for a lazily kept TELEMETRY (one message arrived; see the class doc)
-_LAZY_TELEMETRY = ("TELEMETRY",)
 
 
 class _DurationLog:
@@ -452,7 +274,6 @@ class Emulator:
             self.close()
             raise
         self.faults = EmulatorFaults(self)
-        self.host = LockstepHost(self.link.host) if link == "queue" else None
         self._in_process = firmware == "cpython"
         self._set_reporting(report_tick_time is True)
 
@@ -526,13 +347,12 @@ class Emulator:
                            tuple(float(x) for x in st.q), tuple(float(x) for x in st.base_pos)))
 
     def run_for(self, seconds, controller=None):
-        """Lockstep for ``seconds`` of simulated time. Before each tick the lockstep host
-        (queue link) is polled and ``controller(emu)`` called; it may return True to stop
-        early. Returns the number of ticks run.
+        """Lockstep for ``seconds`` of simulated time. Before each tick ``controller(emu)``
+        is called; it may return True to stop early. Returns the number of ticks run.
 
         With ``async_step`` (the default) and a plant that can (``Plant.set_async``: the C
         kernels and two CPUs), MuJoCo's step of each millisecond runs on the second core
-        while the host is polled, the controller called and the firmware's next tick reads
+        while the controller is called and the firmware's next tick reads
         its CAN feedback; whatever reads the physics waits for it, so the results are those
         of the synchronous step bit for bit. The controller is called during the step only
         if it has ``async_safe = True``: it promises to read the plant only through its
@@ -544,7 +364,6 @@ class Emulator:
             raise EmulatorError("run_for: seconds must be >= 0, got %r" % (seconds,))
         if self._thread is not None:
             raise EmulatorError("run_for: the real-time runner is going; stop() it first")
-        host = self.host
         # a controller not marked async_safe may read the physics any way it likes (also
         # through MuJoCo arrays it kept): the step in flight is joined before it runs
         join = None if getattr(controller, "async_safe", False) else getattr(
@@ -554,8 +373,6 @@ class Emulator:
         try:
             with self._async_steps():
                 for _ in range(n):
-                    if host is not None:
-                        host.poll()
                     if controller is not None:
                         if join is not None:
                             join()
@@ -565,8 +382,6 @@ class Emulator:
                     done += 1
         finally:
             self.wall_s += time.perf_counter() - t0
-        if host is not None:
-            host.poll()
         return done
 
     @contextlib.contextmanager
@@ -574,7 +389,7 @@ class Emulator:
         """Within: the plant's asynchronous step as ``async_step`` says (MuJoCo's mj_step of
         each millisecond on the second core while the host and the firmware's next tick
         start; Plant.set_async, the same results bit for bit); after: as before (which
-        joins the last step). For the lockstep loops, run_for and the Gym env's step."""
+        joins the last step)."""
         set_async = getattr(self.plant, "set_async", None)
         prev = set_async(self.async_step) if set_async is not None else None
         try:
@@ -743,8 +558,6 @@ class Emulator:
             d["can_stats"] = {"error": repr(e)}
         if self.firmware_kind == "micropython":
             d["can_tx_refused"] = getattr(self.firmware, "can_tx_refused", 0)
-        if self.host is not None:
-            d["host"] = self.host.stats()
         return d
 
     def close(self):
@@ -789,12 +602,14 @@ def standing_pose():
 
 
 class StandController:
-    """Lockstep host script: HELLO, ARM, then JOINT_PD from the measured pose to
+    """A lockstep host script on a ``host_sdk.Pupper`` (``sim_hil.sdk_port.lockstep_client``
+    or the ``sim:clock=lockstep`` port): ARM, then JOINT_PD from the measured pose to
     ``q_target`` (default: the standing pose) with a smooth (cubic) interpolation over
     ``stand_s``, then hold it. Commands go out every ``period_ms``. ``after`` (optional)
-    takes over once the stand is done: ``after(emu, controller)`` is called every tick.
+    takes over once the stand is done: ``after(robot, script)`` is called every tick.
 
-    ``phase`` is one of hello/arm/stand/hold/after/failed; ``log`` lists (tick, event).
+    ``run(robot, seconds)`` drives it tick by tick. ``phase`` is one of
+    arm/stand/hold/after/failed; ``log`` lists (tick, event).
     """
 
     def __init__(self, q_target=None, stand_s=1.0, kp=6.0, kd=0.3, period_ms=5,
@@ -806,78 +621,67 @@ class StandController:
         self.period_ms = int(period_ms)
         self.hold_s = hold_s
         self.after = after
-        self.phase = "hello"
+        self.phase = "arm"
         self.log = []
-        self._seq = None
+        self.ticks = 0          # the emulator's tick count as this tick's action began
         self._t0_ms = None
         self._q0 = None
         self._sent_ms = -10 ** 9
-        self._deadline = None
         self.stop_commanding = False
 
-    @property
-    def async_safe(self):
-        """True when ``after`` is None or async_safe itself: this controller reads the
-        emulator only through the host and the tick count, so ``Emulator.run_for`` may call
-        it while the plant's last step is still in flight (see ``Plant.set_async``)."""
-        return True if self.after is None else bool(getattr(self.after, "async_safe", False))
+    def run(self, robot, seconds, on_tick=None):
+        """Drive ``robot`` for ``seconds`` of simulated time, one emulator tick at a time:
+        this script's action, then ``on_tick(robot, self)`` (True stops early), then one
+        tick on the transport's clock. Returns the ticks run."""
+        transport = robot.transport
+        emu = transport.emulator
+        sleep = transport.clock.sleep
+        start = emu.ticks
+        end = start + int(round(float(seconds) / TICK_S))
+        while emu.ticks < end:
+            self.step(robot, emu.ticks)
+            if on_tick is not None and on_tick(robot, self):
+                break
+            if emu.ticks < end:
+                sleep(TICK_S)
+            robot.telemetry()       # take what the tick sent (the client keeps the newest)
+        return emu.ticks - start
 
-    def _event(self, emu, what):
-        self.log.append((emu.ticks, what))
+    def _event(self, what):
+        self.log.append((self.ticks, what))
 
-    def __call__(self, emu):
-        host = emu.host
-        ms = emu.ticks
-        if self.phase == "hello":
-            if self._seq is None:
-                self._seq = host.hello()
-                self._deadline = ms + 500
-            elif host.hello_ack is not None:
-                if host.hello_ack.result != 0:
-                    self.phase = "failed"
-                    self._event(emu, "hello refused: %d" % host.hello_ack.result)
-                    return None
-                self._event(emu, "hello ok")
-                self.phase = "arm"
-                self._seq = None
-            elif ms > self._deadline:
-                self.phase = "failed"
-                self._event(emu, "no HELLO_ACK")
+    def step(self, robot, ticks):
+        """This script's action at emulator tick ``ticks`` (ARM blocks: the client's
+        request steps the emulator until the answer)."""
+        from host_sdk.errors import PupperError
+        self.ticks = ticks
         if self.phase == "arm":
-            if self._seq is None:
-                if host.telemetry is None:
-                    return None
-                self._seq = host.send("ARM")
-                self._deadline = ms + 500
-            else:
-                r = host.result(self._seq)
-                if r is not None:
-                    if r[0] != "ACK":
-                        self.phase = "failed"
-                        self._event(emu, "ARM refused: %s" % getattr(r[1], "detail", r))
-                        return None
-                    self._event(emu, "armed")
-                    self.phase = "stand"
-                    self._q0 = list(host.telemetry.q)
-                    self._t0_ms = ms
-                elif ms > self._deadline:
-                    self.phase = "failed"
-                    self._event(emu, "no ARM answer")
+            try:
+                robot.arm()
+            except PupperError as e:
+                self.phase = "failed"
+                self._event("ARM refused: %s" % e)
+                return None
+            self.ticks = ticks = robot.transport.emulator.ticks
+            self._event("armed")
+            self.phase = "stand"
+            self._q0 = [float(x) for x in robot.telemetry().q]
+            self._t0_ms = ticks
         if self.phase in ("stand", "hold"):
-            t = (ms - self._t0_ms) * 1e-3
+            t = (ticks - self._t0_ms) * 1e-3
             if self.phase == "stand" and t >= self.stand_s:
                 self.phase = "hold"
-                self._event(emu, "standing")
+                self._event("standing")
             if self.phase == "hold" and self.hold_s is not None and \
                     t >= self.stand_s + self.hold_s and self.after is not None:
                 self.phase = "after"
-                self._event(emu, "hold done")
+                self._event("hold done")
         if self.phase in ("stand", "hold") and not self.stop_commanding:
-            if ms - self._sent_ms >= self.period_ms:
-                self._sent_ms = ms
-                self.send_pose(emu, (ms - self._t0_ms) * 1e-3)
+            if ticks - self._sent_ms >= self.period_ms:
+                self._sent_ms = ticks
+                self.send_pose(robot, (ticks - self._t0_ms) * 1e-3)
         elif self.phase == "after":
-            return self.after(emu, self)
+            return self.after(robot, self)
         return None
 
     def pose_at(self, t):
@@ -892,37 +696,52 @@ class StandController:
         dq = [(b - a) * dh for a, b in zip(self._q0, self.q_target)]
         return q, dq
 
-    def send_pose(self, emu, t):
+    def send_pose(self, robot, t):
+        """Send the pose of ``t``; a NACK of an earlier command (the client raises it on the
+        next send) is logged and the pose goes out again next tick."""
+        from host_sdk.commands import JointPDCommand
+        from host_sdk.errors import CommandRejected
         q, dq = self.pose_at(t)
-        return emu.host.joint_pd(q, self.kp, self.kd, dq_ref=dq)
+        try:
+            return robot.send(JointPDCommand(q_ref=q, dq_ref=dq, kp=self.kp, kd=self.kd))
+        except CommandRejected as e:
+            self._sent_ms = -10 ** 9
+            self._event("rejected: %s" % e)
+            return None
 
 
-def hold_then_watchdog(emu, hold_s=0.5, after_s=1.3, q_target=None, stand_s=0.0):
-    """The firmware-in-the-loop comparison scenario (lockstep, queue link): HELLO, ARM,
-    JOINT_PD hold of ``q_target`` (default: the standing pose) for ``hold_s``, then the
-    host goes silent for ``after_s`` (watchdog: DAMPING, later IDLE).
+def hold_then_watchdog(robot, hold_s=0.5, after_s=1.3, q_target=None, stand_s=0.0):
+    """The firmware-in-the-loop comparison scenario on a lockstep ``host_sdk.Pupper``:
+    ARM, JOINT_PD hold of ``q_target`` (default: the standing pose) for ``hold_s``, then
+    the host goes silent for ``after_s`` (watchdog: DAMPING, later IDLE).
 
-    Returns {"log", "mode_changes", "q" (per-tick joint angles), "faults", "nacks"}.
+    Returns {"log", "mode_changes", "q" (per-tick joint angles), "faults", "nacks",
+    "phase"}.
     """
+    emu = robot.transport.emulator
     ctl = StandController(q_target=q_target, stand_s=stand_s)
     qs = []
     start = {"ms": None}
+    nacks = []
+    remove = robot.on_event(lambda ev: nacks.append((ev["code"], ev["detail"]))
+                            if ev.get("type") == "NACK" else None)
 
-    def controller(e):
-        ctl(e)
-        if ctl.phase in ("stand", "hold") and start["ms"] is None:
-            start["ms"] = e.ticks
+    def on_tick(r, script):
+        ticks = script.ticks
+        if script.phase in ("stand", "hold") and start["ms"] is None:
+            start["ms"] = ticks
         if start["ms"] is not None:
-            if e.ticks - start["ms"] >= int(round((stand_s + hold_s) * 1000)):
-                ctl.stop_commanding = True
-            qs.append(tuple(float(x) for x in e.plant.state().q))
-            if e.ticks - start["ms"] >= int(round((stand_s + hold_s + after_s) * 1000)):
+            if ticks - start["ms"] >= int(round((stand_s + hold_s) * 1000)):
+                script.stop_commanding = True
+            qs.append(tuple(float(x) for x in emu.plant.state().q))
+            if ticks - start["ms"] >= int(round((stand_s + hold_s + after_s) * 1000)):
                 return True
-        if ctl.phase == "failed":
-            return True
-        return None
+        return script.phase == "failed"
 
-    emu.run_for(stand_s + hold_s + after_s + 1.0, controller)
+    try:
+        ctl.run(robot, stand_s + hold_s + after_s + 1.0, on_tick)
+    finally:
+        remove()
     return {"log": list(ctl.log), "mode_changes": list(emu.mode_changes), "q": qs,
-            "faults": [(f.code, f.joint) for f in emu.host.faults],
-            "nacks": [(n.code, n.detail) for n in emu.host.nacks], "phase": ctl.phase}
+            "faults": [(f["code"], f["joint"]) for f in robot.faults], "nacks": nacks,
+            "phase": ctl.phase}

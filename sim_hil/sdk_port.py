@@ -230,7 +230,6 @@ class LockstepTransport(Transport):
         self.serial_path = None
         self._q = emulator.link.host
         self._q.timeout = 0
-        emulator.host = None        # this transport is the host end: run_for polls nothing else
         self.clock = LockstepClock(self)
         self.energy_j = 0.0 if energy_meter else None
         self.energy_net_j = 0.0 if energy_meter else None
@@ -292,6 +291,29 @@ class LockstepTransport(Transport):
             self.emulator.close()
             with _LOCK:
                 _RUNNING.discard(self.emulator)
+
+
+LOCKSTEP_PORT = "sim:clock=lockstep"
+LOCKSTEP_SESSION_ID = 0x5EED    # a fixed HELLO session id: a seed then fixes every byte
+
+
+def lockstep_client(emulator, timeout_s=1.0, session_id=LOCKSTEP_SESSION_ID,
+                    energy_meter=False, **client_options):
+    """A connected ``host_sdk.Pupper`` on ``emulator`` (built by the caller, ``link="queue"``:
+    a scene, faults or a trace of its own) over a ``LockstepTransport``: the client's
+    handshake, requests and reads step it in simulated time. Closing the client closes the
+    emulator."""
+    from host_sdk.client import Pupper
+
+    if emulator.link is None or emulator.link.path is not None:
+        raise SimPortError("lockstep_client: the emulator needs link='queue'")
+    transport = LockstepTransport(LOCKSTEP_PORT, emulator, energy_meter=energy_meter)
+    try:
+        return Pupper.connect(transport, timeout=timeout_s, session_id=session_id,
+                              **client_options)
+    except BaseException:
+        transport.close()
+        raise
 
 
 def open_sim(port, baudrate=None, timeout_s=None, plant=None, energy_meter=False,

@@ -9,16 +9,16 @@ from protocol import schema
 from sim_hil import board
 from sim_hil.runner import Emulator, EmulatorError, StandController, hold_then_watchdog, \
     standing_pose
+from sim_hil.sdk_port import lockstep_client
 
 HAVE_MP = shutil.which("micropython") is not None
 RESOLUTION_RAD = 2 * math.pi / 8192 / 36      # one encoder count at the output
 
 
 def _scenario(firmware):
-    with Emulator(firmware=firmware, link="queue", initial="standing", seed=4) as emu:
-        res = hold_then_watchdog(emu, hold_s=0.5, after_s=1.2)
-        res["config"] = None
-        return res
+    emu = Emulator(firmware=firmware, link="queue", initial="standing", seed=4)
+    with lockstep_client(emu) as robot:
+        return hold_then_watchdog(robot, hold_s=0.5, after_s=1.2)
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def cpython_run():
 def _check_scenario(res):
     assert res["phase"] == "hold", res["log"]
     events = [e for _, e in res["log"]]
-    assert events[:2] == ["hello ok", "armed"]
+    assert events[0] == "armed"
     modes = [(m, s) for _, m, s in res["mode_changes"]]
     names = [m for m, _ in modes]
     # IDLE at boot, ARM (damping until a command), JOINT_PD, watchdog DAMPING, then IDLE
@@ -71,13 +71,13 @@ def test_micropython_firmware_matches_cpython(cpython_run):
 
 
 def _trace(seed):
-    with Emulator(firmware="cpython", link="queue", initial="lying", seed=seed,
-                  record=True) as emu:
-        emu.faults.set_can_drop_rate(0.01)
-        emu.faults.corrupt_serial(0.001, seed=seed)
-        ctl = StandController(stand_s=0.3)
-        emu.run_for(0.6, ctl)
-        return emu.trace, emu.host.stats(), emu.link.stats()
+    emu = Emulator(firmware="cpython", link="queue", initial="lying", seed=seed, record=True)
+    emu.faults.set_can_drop_rate(0.01)
+    emu.faults.corrupt_serial(0.001, seed=seed)
+    with lockstep_client(emu) as robot:
+        StandController(stand_s=0.3).run(robot, 0.6 - emu.sim_time_s)
+        stats = dict(robot.stats)
+        return list(emu.trace), stats, emu.link.stats()
 
 
 def test_lockstep_is_deterministic_per_seed():
@@ -96,17 +96,16 @@ def test_lockstep_is_deterministic_per_seed():
 def test_calibrated_store_makes_firmware_angles_physical():
     # lying robot at rest (IDLE): the feedback the firmware reads is 1 ms old, so compare
     # where nothing moves
-    with Emulator(link="queue", initial="lying", seed=2) as emu:
-        emu.host.hello()
-        emu.run_for(0.3)
-        tele = emu.host.telemetry
-        q_phys = emu.plant.state().q
+    with lockstep_client(Emulator(link="queue", initial="lying", seed=2)) as robot:
+        robot.transport.clock.sleep(0.3)
+        tele = robot.telemetry()
+        q_phys = robot.transport.ground_truth().q
         for a, b in zip(tele.q, q_phys):
             assert abs(a - b) < 3 * RESOLUTION_RAD
-    with Emulator(link="queue", initial="lying", seed=2, calibrated=False) as emu:
-        emu.host.hello()
-        emu.run_for(0.3)
-        tele = emu.host.telemetry
+    emu = Emulator(link="queue", initial="lying", seed=2, calibrated=False)
+    with lockstep_client(emu) as robot:
+        robot.transport.clock.sleep(0.3)
+        tele = robot.telemetry()
         q_phys = emu.plant.state().q
         for a, b, m in zip(tele.q, q_phys, emu.plant.mount_offsets):
             assert abs(a - (b + m)) < 3 * RESOLUTION_RAD
@@ -143,31 +142,32 @@ def test_bad_emulator_options_are_refused():
 
 def test_raw_protocol_nacks_in_lockstep():
     from host_sdk import JointPDCommand
-    from protocol import framing
-    with Emulator(link="queue", initial="standing", seed=1) as emu:
-        host = emu.host
-        host.hello()
-        emu.run_for(0.005)
-        arm = host.send("ARM")
-        emu.run_for(0.005)
-        assert host.result(arm)[0] == "ACK"
-        host.send_command(JointPDCommand(q_ref=standing_pose(), kp=6.0, kd=0.3))
-        emu.run_for(0.005)
+    from protocol import framing, wire
+    emu = Emulator(link="queue", initial="standing", seed=1)
+    with lockstep_client(emu) as robot:
+        nacks = []
+        robot.on_event(lambda ev: nacks.append(ev) if ev["type"] == "NACK" else None)
+        robot.arm()
+        robot.send(JointPDCommand(q_ref=standing_pose(), kp=6.0, kd=0.3))
+        robot.transport.clock.sleep(0.005)
         assert emu.mode_name == "JOINT_PD"
+        # frames the SDK would refuse to build, written raw on its transport: a NaN target
+        # and an unknown message id
         q = standing_pose()
         q[3] = float("nan")
-        bad = host.joint_pd(q, 6.0, 0.3)
-        seq = (host.seq + 1) & 0xFFFF
-        host.seq = seq
-        host.port.write(framing.seal(bytes([0x55, seq & 0xFF, seq >> 8]) + b"\x00" * 4))
-        emu.run_for(0.005)
-        nack = host.result(bad)
-        assert nack[0] == "NACK" and nack[1].code == schema.ERR_NON_FINITE
-        assert "q_ref[3]" in nack[1].detail
-        unknown = host.result(seq)
-        assert unknown[0] == "NACK" and unknown[1].code == schema.ERR_UNKNOWN_MESSAGE
+        bad, unknown = 0x7001, 0x7002
+        robot.transport.write(wire.encode("JOINT_PD_COMMAND", bad, q_ref=q, dq_ref=[0.0] * 12,
+                                          kp=[6.0] * 12, kd=[0.3] * 12, tau_ff=[0.0] * 12))
+        robot.transport.write(framing.seal(bytes([0x55, unknown & 0xFF, unknown >> 8])
+                                           + b"\x00" * 4))
+        robot.transport.clock.sleep(0.005)
+        tele = robot.telemetry()
+        by_seq = {ev["seq"]: ev for ev in nacks}
+        assert by_seq[bad]["code"] == schema.ERR_NON_FINITE
+        assert "q_ref[3]" in by_seq[bad]["detail"]
+        assert by_seq[unknown]["code"] == schema.ERR_UNKNOWN_MESSAGE
         assert emu.mode_name == "JOINT_PD"            # the previous command stays in force
-        assert host.telemetry.rx_rejected >= 1 and host.telemetry.rx_unknown == 1
+        assert tele.link["rx_rejected"] >= 1 and tele.link["rx_unknown"] == 1
 
 
 def test_fault_calls_check_their_arguments_and_clear_resets():

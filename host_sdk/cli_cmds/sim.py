@@ -7,6 +7,7 @@
 - ``pupper sim run``: a scripted lockstep run (stand up from lying with JOINT_PD
   interpolation, hold, trot forward with the trot planner), reported as JSON.
 
+``pupper sim run`` drives the robot through ``host_sdk.Pupper`` on the lockstep ``sim`` port.
 These are emulator commands: the emulator's parts (``Emulator``, ``StandController``,
 ``SimError``, ``lag_report``) come by name from ``host_sdk.extensions`` when a command
 runs, so ``pupper --help`` and the SDK do not import ``sim_hil``.
@@ -20,6 +21,7 @@ from host_sdk import extensions
 from host_sdk.view import add_view_arguments
 
 NAME = "sim"
+LOCKSTEP_SESSION_ID = 0x5EED    # a fixed HELLO session id: a seed then fixes every byte
 HELP = "run the emulator: serve a virtual robot on a pty, or a scripted lockstep run"
 
 _FIRMWARES = ("cpython", "micropython")
@@ -256,12 +258,8 @@ class _Progress:
 
 class TrotAfterStand:
     """Lockstep host behaviour after the stand: the trot planner's JOINT_PD targets at its
-    own period (default 10 ms), forward speed ``vx``."""
-
-    #: It reads the emulator only through the tick count, the host and ``plant.state()``
-    #: (which waits for a plant step in flight), so ``Emulator.run_for`` may call it while
-    #: the plant's last step is still running (see ``StandController.async_safe``).
-    async_safe = True
+    own period (default 10 ms), forward speed ``vx``; ``after(robot, script)`` of the
+    emulator's ``StandController``."""
 
     def __init__(self, vx=0.3, kp=14.0, kd=0.5):
         from host_sdk.planner.trot import MotionCommand, TrotPlanner
@@ -274,69 +272,61 @@ class TrotAfterStand:
         self.start_pos = None
         self.steps = 0
 
-    def __call__(self, emu, stand):
+    def __call__(self, robot, stand):
+        from host_sdk.commands import JointPDCommand
         if self.start_tick is None:
-            self.start_tick = emu.ticks
-            self.start_pos = tuple(float(x) for x in emu.plant.state().base_pos)
-        if (emu.ticks - self.start_tick) % self.period_ms == 0:
+            self.start_tick = stand.ticks
+            self.start_pos = tuple(float(x) for x in robot.transport.ground_truth().base_pos)
+        if (stand.ticks - self.start_tick) % self.period_ms == 0:
             out = self.planner.step(self.command)
             q_ref, dq_ref = self.planner.joint_targets(out)
-            emu.host.joint_pd(q_ref, self.kp, self.kd, dq_ref=dq_ref)
+            robot.send(JointPDCommand(q_ref=q_ref, dq_ref=dq_ref, kp=self.kp, kd=self.kd))
             self.steps += 1
         return None
 
 
 def scripted_run(seconds, firmware="cpython", can="direct", seed=0, vx=0.3, stand_s=1.0,
                  hold_s=0.5, progress=None):
-    """The ``pupper sim run`` scenario; returns the report dict."""
-    from host_sdk.client import status_names
+    """The ``pupper sim run`` scenario through the SDK client on the lockstep emulator;
+    returns the report dict."""
+    from host_sdk.client import Pupper, status_names
 
-    Emulator = extensions.load("Emulator")
     StandController = extensions.load("StandController")
-
     try:
         trot = TrotAfterStand(vx=vx)
         trot_error = None
     except ImportError as e:  # the planner is optional for the emulator itself
         trot, trot_error = None, repr(e)
     ctl = StandController(stand_s=stand_s, hold_s=hold_s, after=trot)
+    nacks = []
     t_wall0 = time.perf_counter()
-    with Emulator(scene="flat", seed=seed, can=can, firmware=firmware, link="queue",
-                  initial="lying") as emu:
+    port = "sim:clock=lockstep,initial=lying,seed=%d,firmware=%s,can=%s" % (seed, firmware, can)
+    with Pupper.connect(port, session_id=LOCKSTEP_SESSION_ID) as robot:
+        emu = robot.transport.emulator
         startup_s = time.perf_counter() - t_wall0
-        pos0 = tuple(float(x) for x in emu.plant.state().base_pos)
-        chunk = 0.1
-        remaining = float(seconds)
+        pos0 = tuple(float(x) for x in robot.transport.ground_truth().base_pos)
+        robot.on_event(lambda ev: nacks.append({"code": ev["code"], "detail": ev["detail"]})
+                       if ev.get("type") == "NACK" else None)
         heights = {"min": float("inf")}
 
-        def controller(e):
-            ctl(e)
-            if e.ticks % 10 == 0:
-                # The base height only: the physics' base position (what
-                # plant.state().base_pos is built from) instead of a whole PlantState
-                # snapshot (~47 us); plant.physics waits for a plant step in flight.
-                z = float(e.plant.physics.base_pos()[2])
-                if z < heights["min"] and ctl.phase == "after":
-                    heights["min"] = z
+        def on_tick(r, script):
+            if script.ticks % 10 == 0 and script.phase == "after":
+                # the base height only: the physics' base position instead of a whole
+                # PlantState snapshot
+                z = float(emu.plant.physics.base_pos()[2])
+                heights["min"] = min(heights["min"], z)
+            return None
 
-        # It reads the plant only through plant.physics taken anew (see Emulator.run_for).
-        controller.async_safe = getattr(ctl, "async_safe", False)
-
-        while remaining > 1e-9:
-            step = min(chunk, remaining)
-            emu.run_for(step, controller)
-            remaining -= step
+        chunk = 0.1
+        while emu.sim_time_s < float(seconds) - 1e-9:
+            ctl.run(robot, min(chunk, float(seconds) - emu.sim_time_s), on_tick)
             if progress is not None:
                 progress.update(emu.sim_time_s, ctl.phase)
         st = emu.plant.state()
         pos = tuple(float(x) for x in st.base_pos)
         stats = emu.stats()
-        tele = emu.host.telemetry
-        fw_link = {}
-        if tele is not None:
-            for k in ("rx_frames", "rx_crc_errors", "rx_malformed", "rx_oversize",
-                      "rx_unknown", "rx_rejected", "rx_seq_gaps"):
-                fw_link[k] = getattr(tele, k, None)
+        host_stats = robot.stats
+        tele = robot.telemetry()
         trot_s = ((emu.ticks - trot.start_tick) * 1e-3
                   if trot is not None and trot.start_tick is not None else 0.0)
         trot_dx = (pos[0] - trot.start_pos[0]) if trot_s > 0 else 0.0
@@ -361,15 +351,15 @@ def scripted_run(seconds, firmware="cpython", can="direct", seed=0, vx=0.3, stan
                       for t, m, s in emu.mode_changes],
             "final_mode": emu.mode_name,
             "final_status": status_names(emu.status),
-            "link": {"host_decoder": stats.get("host"), "firmware_rx": fw_link,
+            "link": {"host_decoder": host_stats, "firmware_rx": dict(tele.link),
                      "bytes": stats["link"]},
             "firmware_tick_us": stats.get("firmware_tick_us"),
             "can_load": [b.get("load") for b in stats.get("can_stats") or []
                          if isinstance(b, dict)],
             "can_stats": stats.get("can_stats"),
-            "faults": [{"code": f.code, "joint": f.joint, "value": f.value, "tick": f.tick}
-                       for f in emu.host.faults],
-            "nacks": [{"code": n.code, "detail": n.detail} for n in emu.host.nacks],
+            "faults": [{"code": f["code"], "joint": f["joint"], "value": f["value"],
+                        "tick": f["tick"]} for f in robot.faults],
+            "nacks": nacks,
         }
     return report
 
