@@ -13,28 +13,33 @@ import sys
 import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from protocol import schema, wire  # noqa: E402
 from sim_hil import runner  # noqa: E402
 from sim_hil.runner import Emulator, EmulatorError, lag_report, raise_priority  # noqa: E402
 
 HAVE_MP = shutil.which("micropython") is not None
 
 
-def _telemetry(emu, seconds):
-    """Every TELEMETRY the lockstep host decodes over ``seconds`` of lockstep."""
+def _telemetry(emu, seconds, stats=None):
+    """Every TELEMETRY the SDK client decodes over the first ``seconds`` of lockstep (the
+    handshake's included); closes the emulator."""
+    from sim_hil.sdk_port import lockstep_client
     got = []
-    emu.host.on_message = lambda m: got.append(m) if m.name == "TELEMETRY" else None
-    emu.host.hello()
-    emu.run_for(seconds)
-    emu.host.on_message = None
-    return got
+    with lockstep_client(emu) as robot:
+        robot.on_telemetry(got.append)
+        robot.transport.clock.sleep(seconds - emu.sim_time_s)
+        robot.telemetry()           # take the last tick's frame
+        if stats is not None:
+            stats.update(emu.stats())
+        return got
 
 
 @pytest.mark.parametrize("firmware", ["cpython", pytest.param(
     "micropython", marks=pytest.mark.skipif(not HAVE_MP, reason="micropython not installed"))])
 def test_tick_time_reaches_telemetry_when_asked(firmware):
-    with Emulator(firmware=firmware, link="queue", seed=1, report_tick_time=True) as emu:
-        tele = _telemetry(emu, 0.2)
-        stats = emu.stats()
+    emu = Emulator(firmware=firmware, link="queue", seed=1, report_tick_time=True)
+    stats = {}
+    tele = _telemetry(emu, 0.2, stats)
     assert len(tele) > 10
     # a firmware tick takes some microseconds: measured, never 0 once reported
     assert all(m.tick_us_max > 0 for m in tele[1:]), [m.tick_us_max for m in tele[:20]]
@@ -48,18 +53,17 @@ def test_tick_time_reaches_telemetry_when_asked(firmware):
 @pytest.mark.parametrize("firmware", ["cpython", pytest.param(
     "micropython", marks=pytest.mark.skipif(not HAVE_MP, reason="micropython not installed"))])
 def test_lockstep_default_measures_but_keeps_telemetry_bit_exact(firmware):
-    with Emulator(firmware=firmware, link="queue", seed=1) as emu:
-        tele = _telemetry(emu, 0.1)
-        stats = emu.stats()
+    stats = {}
+    tele = _telemetry(Emulator(firmware=firmware, link="queue", seed=1), 0.1, stats)
     assert tele and all(m.tick_us_max == 0 for m in tele)
     assert stats["firmware_tick_us"]["ticks"] == 100 and stats["firmware_tick_us"]["max_us"] > 0
     assert stats["tick_time_reported"] is False
 
 
 def _run_reporting(seed):
-    with Emulator(link="queue", seed=seed, record=True, report_tick_time=True) as emu:
-        tele = _telemetry(emu, 0.3)
-        return emu.trace, tele
+    emu = Emulator(link="queue", seed=seed, record=True, report_tick_time=True)
+    tele = _telemetry(emu, 0.3)
+    return emu.trace[:300], tele
 
 
 def test_reported_tick_time_is_the_only_difference_between_lockstep_runs():
@@ -69,8 +73,9 @@ def test_reported_tick_time_is_the_only_difference_between_lockstep_runs():
     assert len(tele_a) == len(tele_b) > 100
 
     def without_tick_time(m):
-        d = dict(m.as_dict())
-        d.pop("tick_us_max")
+        d = {k: v.tolist() if hasattr(v, "tolist") else v for k, v in m.as_dict().items()}
+        for k in ("tick_us_max", "rx_time", "rx_wall_ns", "age_s"):
+            d.pop(k, None)
         return d
     assert [without_tick_time(m) for m in tele_a] == [without_tick_time(m) for m in tele_b]
 
@@ -131,20 +136,26 @@ def _fake_rt_run(emu, step_s, ticks):
     return fake, seen
 
 
+def _frames_to_host(emu):
+    """The messages the firmware sent toward the host so far (the queue link's host end,
+    decoded by the protocol's codec)."""
+    return wire.Decoder().feed(emu.link.host.read_available())
+
+
 def test_realtime_loop_counts_missed_ticks_and_how_far_behind():
     with Emulator(link="queue", seed=2) as emu:
         # tick 50 takes 5.3 ms: slot 51 is 4.3 ms late, so it and the next 3 are missed
         # and the loop goes on at slot 55 (0.3 ms late)
         fake, reporting = _fake_rt_run(emu, lambda i: 5.3e-3 if i == 50 else 0.2e-3, 120)
         st = emu.realtime_stats()
-        tele_seen = emu.host.poll()
+        tele_seen = _frames_to_host(emu)
     assert emu.error is None
     assert st["ticks"] == 120 and st["missed_ticks"] == 4
     assert 4.0 <= st["behind_ms"] < 4.1, st["behind_ms"]
     assert 4300 <= st["max_us"] < 4400      # slot 51's lateness (plus a yield or two)
     # reporting to the core is on while the real-time loop runs (default None), off after
     assert all(reporting) and emu._reporting is False
-    assert tele_seen is not None
+    assert tele_seen and {m.name for m in tele_seen} == {"TELEMETRY"}
     line = lag_report(st, 0)
     assert "simulated time is 4.0 ms behind wall time: 4 tick(s) missed (4 of 124 since " \
            "the start, 3.2 %)" in line and "overloaded" in line
@@ -153,12 +164,11 @@ def test_realtime_loop_counts_missed_ticks_and_how_far_behind():
 
 def test_realtime_loop_reports_tick_time_in_telemetry():
     with Emulator(link="queue", seed=2) as emu:
-        emu.host.hello()
-        got = []
-        emu.host.on_message = lambda m: got.append(m.tick_us_max) if m.name == "TELEMETRY" \
-            else None
+        emu.link.host.write(wire.encode("HELLO", 1, proto_major=schema.PROTOCOL_MAJOR,
+                                        proto_minor=schema.PROTOCOL_MINOR, session_id=7,
+                                        schema_hash=schema.schema_hash()))
         _fake_rt_run(emu, lambda i: 0.2e-3, 100)
-        emu.host.poll()
+        got = [m.tick_us_max for m in _frames_to_host(emu) if m.name == "TELEMETRY"]
     assert len(got) > 10 and all(v > 0 for v in got[1:]), got[:10]
 
 
