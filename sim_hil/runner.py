@@ -630,9 +630,10 @@ class StandController:
         self.stop_commanding = False
 
     def run(self, robot, seconds, on_tick=None):
-        """Drive ``robot`` for ``seconds`` of simulated time, one emulator tick at a time:
-        this script's action, then ``on_tick(robot, self)`` (True stops early), then one
-        tick on the transport's clock. Returns the ticks run."""
+        """Drive ``robot`` for ``seconds`` of simulated time: this script's action, then
+        ``on_tick(robot, self)`` (True stops early), then the transport's clock runs the
+        emulator to the next tick with something to do (every tick with ``on_tick`` or an
+        ``after``, else the next command). Returns the ticks run."""
         transport = robot.transport
         emu = transport.emulator
         sleep = transport.clock.sleep
@@ -642,9 +643,13 @@ class StandController:
             self.step(robot, emu.ticks)
             if on_tick is not None and on_tick(robot, self):
                 break
-            if emu.ticks < end:
-                sleep(TICK_S)
-            robot.telemetry()       # take what the tick sent (the client keeps the newest)
+            ticks = 1
+            if on_tick is None and self.after is None and self.phase in ("stand", "hold"):
+                ticks = max(1, self._sent_ms + self.period_ms - emu.ticks)
+            ticks = min(ticks, end - emu.ticks)
+            if ticks > 0:
+                sleep(ticks * TICK_S)
+            robot.telemetry()       # take what the ticks sent (the client keeps the newest)
         return emu.ticks - start
 
     def _event(self, what):

@@ -9,9 +9,11 @@ import sys
 
 import pytest
 
+from host_sdk import Pupper
 from sim_hil import accel
 from sim_hil.plant import Plant
 from sim_hil.runner import Emulator, StandController
+from sim_hil.sdk_port import LOCKSTEP_PORT, LockstepTransport
 
 needs_async = pytest.mark.skipif(
     accel.async_step_address() is None,
@@ -169,52 +171,63 @@ def test_the_env_var_turns_it_off():
     assert out == "None PUPPER_SIM_ASYNC=0"
 
 
-def _emu_digest(async_on, controller, seconds=1.5):
+def _emu_digest(async_on, controller, seconds=1.5, silent_s=0.3):
+    """A stand-up through the SDK client (lockstep), then ``silent_s`` of ``run_for`` with
+    ``controller`` and the host silent (the watchdog damps the joints): a digest of every
+    byte the client read and of the plant's end state, the script's phase, the ticks."""
     emu = Emulator(scene="flat", seed=2, can="direct", firmware="cpython", link="queue",
                    initial="lying")
-    try:
-        emu.async_step = async_on
-        host = emu.host
-        take = host._take
-        h = hashlib.sha256()
+    emu.async_step = async_on
+    h = hashlib.sha256()
+    transport = LockstepTransport(LOCKSTEP_PORT, emu)
+    read = transport.read
 
-        def recording():
-            data = take()
-            if data:
-                h.update(data)
-            return data
-        host._take = recording
-        emu.run_for(seconds, controller)
+    def recording(max_bytes=65536):
+        data = read(max_bytes)
+        h.update(data)
+        return data
+    transport.read = recording
+    with Pupper.connect(transport, session_id=0x5EED) as robot:
+        script = StandController(stand_s=0.5)
+        script.run(robot, seconds - emu.sim_time_s)
+        emu.run_for(silent_s, controller)
         h.update(_plant_digest(emu.plant).encode())
-        return h.hexdigest(), controller.phase, emu.ticks
-    finally:
-        emu.close()
+        return h.hexdigest(), script.phase, emu.ticks
+
+
+class _Heights:
+    """A run_for controller that reads the base height through the plant's accessor each
+    tick (async_safe)."""
+
+    async_safe = True
+
+    def __init__(self):
+        self.heights = []
+
+    def __call__(self, emu):
+        self.heights.append(float(emu.plant.physics.base_pos()[2]))
 
 
 @needs_async
 def test_run_for_gives_the_same_bytes_and_state_with_and_without_it():
-    ref = _emu_digest(False, StandController(stand_s=0.5))
+    ref_ctl, got_ctl = _Heights(), _Heights()
+    ref = _emu_digest(False, ref_ctl)
     assert ref[1] == "hold"
-    assert _emu_digest(True, StandController(stand_s=0.5)) == ref
+    assert _emu_digest(True, got_ctl) == ref
+    assert ref_ctl.heights == got_ctl.heights and len(ref_ctl.heights) == 300
 
 
 class _Peeking:
-    """A controller that keeps a MuJoCo array from the first tick (not async_safe)."""
+    """A run_for controller that keeps a MuJoCo array from the first tick (not async_safe)."""
 
     def __init__(self):
-        self.inner = StandController(stand_s=0.5)
         self.qpos = None
         self.heights = []
-
-    @property
-    def phase(self):
-        return self.inner.phase
 
     def __call__(self, emu):
         if self.qpos is None:
             self.qpos = emu.plant.physics.data.qpos
         self.heights.append(float(self.qpos[2]))
-        return self.inner(emu)
 
 
 @needs_async
@@ -224,18 +237,7 @@ def test_a_controller_not_marked_async_safe_sees_each_step_finished():
     a = _emu_digest(False, ref)
     b = _emu_digest(True, got)
     assert a == b and ref.heights == got.heights
-
-
-def test_controllers_say_whether_they_are_async_safe():
-    assert StandController().async_safe is True
-    assert StandController(after=lambda emu, c: None).async_safe is False
-
-    class After:
-        async_safe = True
-
-        def __call__(self, emu, c):
-            return None
-    assert StandController(after=After()).async_safe is True
+    assert ref.heights[-1] < ref.heights[0]        # the damped robot sank: it moved
 
 
 @needs_async
