@@ -11,6 +11,7 @@ cantools = pytest.importorskip("cantools")
 from firmware_py import c610, robot  # noqa: E402
 from host_sdk import candb  # noqa: E402
 from sim_hil.runner import Emulator, StandController  # noqa: E402
+from sim_hil.sdk_port import lockstep_client  # noqa: E402
 
 
 @functools.lru_cache(maxsize=None)
@@ -64,7 +65,8 @@ def test_emulator_frames_decode_to_what_the_firmware_reads_and_sends(db):
     """Lockstep stand-up: every feedback frame the firmware receives decodes (cantools) to
     the values the firmware's decoder reads, and every command frame it sends decodes to
     its joint currents as set-points (sign * i * 1000 mA, rounded, clamped)."""
-    with Emulator(firmware="cpython", link="queue", initial="lying", seed=1) as emu:
+    emu = Emulator(firmware="cpython", link="queue", initial="lying", seed=1)
+    with lockstep_client(emu) as client:
         ports = list(emu.plant.firmware_buses)
         sent = []
         for b, port in enumerate(ports):
@@ -76,7 +78,8 @@ def test_emulator_frames_decode_to_what_the_firmware_reads_and_sends(db):
             port.send = send
         fb = [0]
 
-        def ctl(e, inner=StandController(stand_s=0.8)):
+        def check_feedback(robot, script):
+            # the frames the firmware reads at the next tick
             for port in ports:
                 for can_id, data in list(port.rx):
                     got = db.decode_message(can_id, bytes(data))
@@ -84,8 +87,7 @@ def test_emulator_frames_decode_to_what_the_firmware_reads_and_sends(db):
                         c610.unpack_feedback(bytes(data))
                     assert 0 <= got["rotor_angle"] <= 8191
                     fb[0] += 1
-            return inner(e)
-        emu.run_for(1.0, ctl)
+        StandController(stand_s=0.8).run(client, 1.0 - emu.sim_time_s, check_feedback)
     assert fb[0] > 10000                   # 12 motors x 1 kHz
     moving = 0
     for b, can_id, data, cur in sent:
