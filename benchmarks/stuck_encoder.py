@@ -15,6 +15,7 @@ from firmware_py import c610
 from host_sdk.cli_cmds.sim import TrotAfterStand
 from protocol import schema
 from sim_hil.runner import Emulator, StandController
+from sim_hil.sdk_port import lockstep_client
 
 CODE = {name: k for k, (name, _) in enumerate(schema.STATUS_BITS)}
 TROT_CASES = ((2, 2.5), (0, 2.7), (7, 2.0), (4, 2.2))     # (joint, time of the fault, s)
@@ -25,9 +26,9 @@ def trot_controller(vx=0.5):
     return StandController(stand_s=1.0, hold_s=0.2, after=TrotAfterStand(vx=vx))
 
 
-def fault_joints(emu, name):
-    """Joints named by the FAULT reports of status bit ``name`` so far."""
-    return [f.joint for f in emu.host.faults if f.code == CODE[name]]
+def fault_joints(robot, name):
+    """Joints named by the FAULT reports of status bit ``name`` the client received."""
+    return [f["joint"] for f in robot.faults if f["code"] == CODE[name]]
 
 
 def stuck_run(firmware, joint, t_stick, trot=True, seed=0, step_rad=0.0):
@@ -35,23 +36,24 @@ def stuck_run(firmware, joint, t_stick, trot=True, seed=0, step_rad=0.0):
     ``step_rad`` the host moves that joint's target 50 ms later and the time counts from
     then). Returns (ms to ENCODER_STUCK, 1000 if none, mode 10 ms later, status,
     ENCODER_STUCK joints, TURN_COUNT_LOST joints)."""
-    with Emulator(firmware=firmware, link="queue", initial="lying", seed=seed) as emu:
+    emu = Emulator(firmware=firmware, link="queue", initial="lying", seed=seed)
+    with lockstep_client(emu) as robot:
         ctl = trot_controller() if trot else StandController(stand_s=1.0)
-        emu.run_for(t_stick, ctl)
+        ctl.run(robot, t_stick - emu.sim_time_s)
         assert emu.status & schema.STATUS_ARMED
         target = list(ctl.q_target) if step_rad else None
         emu.faults.stick_encoder(joint)
         if step_rad:
-            emu.run_for(0.05, ctl)
+            ctl.run(robot, 0.05)
             target[joint] += step_rad
             ctl.q_target = target
         t0 = emu.ticks
-        while emu.ticks - t0 < 1000 and not emu.status & schema.STATUS_ENCODER_STUCK:
-            emu.run_for(0.001, ctl)
+        ctl.run(robot, 1.0, lambda r, script: bool(emu.status & schema.STATUS_ENCODER_STUCK))
         latency_ms = emu.ticks - t0
-        emu.run_for(0.01, ctl)
-        return (latency_ms, emu.mode_name, emu.status, fault_joints(emu, "ENCODER_STUCK"),
-                fault_joints(emu, "TURN_COUNT_LOST"))
+        ctl.run(robot, 0.01)
+        robot.telemetry()
+        return (latency_ms, emu.mode_name, emu.status, fault_joints(robot, "ENCODER_STUCK"),
+                fault_joints(robot, "TURN_COUNT_LOST"))
 
 
 def main(argv=None):

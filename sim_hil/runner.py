@@ -686,7 +686,11 @@ class StandController:
                 self._sent_ms = ticks
                 self.send_pose(robot, (ticks - self._t0_ms) * 1e-3)
         elif self.phase == "after":
-            return self.after(robot, self)
+            from host_sdk.errors import CommandRejected
+            try:
+                return self.after(robot, self)
+            except CommandRejected as e:    # an earlier command's NACK (e.g. disarmed)
+                self._event("rejected: %s" % e)
         return None
 
     def pose_at(self, t):

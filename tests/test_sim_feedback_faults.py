@@ -1,6 +1,7 @@
 """Feedback-integrity faults in the emulator (lockstep): the turn count across feedback gaps
 and dropped CAN frames, the stuck encoder, CAN loss accounting.
 
+The host is the SDK client on the lockstep transport (``sim_hil.sdk_port.lockstep_client``).
 The turn-count check runs every tick: before each firmware tick it reads the feedback
 frames waiting in the firmware's CAN receive queues (what that tick decodes) and, from
 the plant's true joint angle at the instant those frames were sampled, the angle each
@@ -17,9 +18,12 @@ import shutil
 import pytest
 
 from firmware_py import robot
+from host_sdk import CartesianImpedanceCommand
 from host_sdk.cli_cmds.sim import TrotAfterStand
+from host_sdk.errors import CommandRejected
 from protocol import schema
 from sim_hil.runner import Emulator, StandController
+from sim_hil.sdk_port import lockstep_client
 
 from benchmarks.stuck_encoder import stuck_run
 
@@ -31,17 +35,18 @@ TOL_RAD = 0.01
 
 
 class TurnTruth:
-    """Per-tick comparison of the firmware's q (TELEMETRY) with the true joint angles; a
-    controller wrapper for ``Emulator.run_for``. ``bad_armed``: (tick, joint, error) while
+    """Per-tick comparison of the firmware's q (TELEMETRY) with the true joint angles; the
+    ``on_tick`` of ``StandController.run``. ``bad_armed``: (tick, joint, error) while
     armed (must stay empty); ``off``: joint -> first tick its angle was off (must all be
     reported lost); ``checked``: armed ticks compared."""
 
-    def __init__(self, emu, inner):
-        self.emu = emu
-        self.inner = inner
+    def __init__(self, robot):
+        self.robot = robot
+        self.emu = emu = robot.transport.emulator
         self.mount = list(emu.plant.mount_offsets)
         self.ports = list(emu.plant.firmware_buses)
         self.q_prev = None                 # true angles at the previous tick (frames' time)
+        self.q_prev_tick = None
         self.expect = {}                   # firmware tick -> expected q (list, None = unknown)
         self.current = [None] * 12
         self.bad_armed = []
@@ -55,10 +60,15 @@ class TurnTruth:
         d = ((count - c_true + 4096) & 8191) - 4096
         return s * (c_true + d) / COUNTS_PER_RAD - self.mount[j]
 
-    def __call__(self, emu):
+    def __call__(self, client, script):
+        emu = self.emu
+        ticks = emu.ticks
         q_now = [float(x) for x in emu.plant.state().q]
-        # the frames the next firmware tick decodes were sampled at the previous tick
-        if self.q_prev is not None:
+        # the frames the next firmware tick decodes were sampled at the previous tick (after
+        # ticks run unwatched, e.g. while ARM waited for its answer, the angles are unknown)
+        if self.q_prev_tick != ticks - 1:
+            self.current = [None] * 12
+        elif self.q_prev is not None:
             for b, port in enumerate(self.ports):
                 for can_id, data in list(port.rx):
                     k = can_id - 0x201
@@ -66,28 +76,29 @@ class TurnTruth:
                         j = 6 * b + k
                         count = (data[0] << 8) | data[1]
                         self.current[j] = self._frame_angle(j, count, self.q_prev[j])
-        self.expect[emu.ticks + 1] = list(self.current)
+        self.expect[ticks + 1] = list(self.current)
         self.q_prev = q_now
-        t = emu.host.telemetry
-        if t is not None and t.tick in self.expect:
+        self.q_prev_tick = ticks
+        t = client.telemetry()
+        if t.tick in self.expect:
             exp = self.expect.pop(t.tick)
             armed = bool(t.status & schema.STATUS_ARMED)
             self.armed_ticks += armed
             for j in range(12):
                 if exp[j] is None:
                     continue
-                err = abs(t.q[j] - exp[j])
+                err = abs(float(t.q[j]) - exp[j])
                 if err > TOL_RAD:
                     self.off.setdefault(j, t.tick)
                     if armed:
                         self.bad_armed.append((t.tick, j, err))
             self.checked += armed
-        for k in [k for k in self.expect if k < emu.ticks - 5]:
+        for k in [k for k in self.expect if k < ticks - 5]:
             del self.expect[k]
-        return self.inner(emu)
+        return None
 
     def lost_reported(self):
-        return {f.joint for f in self.emu.host.faults if f.code == CODE["TURN_COUNT_LOST"]}
+        return set(_codes(self.robot, "TURN_COUNT_LOST"))
 
     def assert_ok(self):
         assert not self.bad_armed, self.bad_armed[:10]
@@ -99,8 +110,14 @@ def _trot(vx=0.5):
     return StandController(stand_s=1.0, hold_s=0.2, after=TrotAfterStand(vx=vx))
 
 
-def _codes(emu, name):
-    return [f.joint for f in emu.host.faults if f.code == CODE[name]]
+def _codes(client, name):
+    client.telemetry()              # take what the emulator sent (FAULTs included)
+    return [f["joint"] for f in client.faults if f["code"] == CODE[name]]
+
+
+def _client(firmware, seed, initial="lying"):
+    return lockstep_client(Emulator(firmware=firmware, link="queue", initial=initial,
+                                    seed=seed))
 
 
 # ---- turn count ---------------------------------------------------------------------------
@@ -111,24 +128,24 @@ def test_long_feedback_gap_of_a_driven_leg_is_reported_and_refuses_arm(firmware)
     trotting). The firmware damps on FEEDBACK_LOST, and when the feedback comes back it
     cannot know the rotor turn: TURN_COUNT_LOST naming joint 4, and ARM is refused with
     that reason (before: q[4] off by whole turns, no fault, ARM accepted)."""
-    with Emulator(firmware=firmware, link="queue", initial="lying", seed=3) as emu:
+    with _client(firmware, 3) as client:
+        emu = client.transport.emulator
         ctl = _trot()
-        chk = TurnTruth(emu, ctl)
-        emu.run_for(1.6, chk)
+        chk = TurnTruth(client)
+        ctl.run(client, 1.6 - emu.sim_time_s, chk)
         assert ctl.phase == "after" and emu.status & schema.STATUS_ARMED
         emu.faults.stop_feedback(4)
-        emu.run_for(0.5, chk)
+        ctl.run(client, 0.5, chk)
         emu.faults.clear()
-        emu.run_for(0.1, chk)
-        assert 4 in _codes(emu, "FEEDBACK_LOST")
-        assert _codes(emu, "TURN_COUNT_LOST") == [4]
+        ctl.run(client, 0.1, chk)
+        assert 4 in _codes(client, "FEEDBACK_LOST")
+        assert _codes(client, "TURN_COUNT_LOST") == [4]
         assert emu.status & schema.STATUS_TURN_COUNT_LOST
         assert not emu.status & schema.STATUS_ARMED
         chk.assert_ok()
-        seq = emu.host.send("ARM")
-        emu.run_for(0.01)
-        kind, msg = emu.host.result(seq)
-        assert kind == "NACK" and msg.detail == "joint 4 turn count lost: rehome", msg
+        with pytest.raises(CommandRejected) as refused:
+            client.arm()
+        assert refused.value.detail == "joint 4 turn count lost: rehome", refused.value
 
 
 @pytest.mark.parametrize("firmware,seed", [("cpython", 11), ("cpython", 12), ("cpython", 13)]
@@ -138,33 +155,35 @@ def test_random_feedback_gaps_while_trotting(firmware, seed):
     armed tick the firmware's q agrees with the truth, and every gap it could not bridge
     is reported (TURN_COUNT_LOST naming the joint)."""
     rng = random.Random(seed)
-    with Emulator(firmware=firmware, link="queue", initial="lying", seed=seed) as emu:
+    with _client(firmware, seed) as client:
+        emu = client.transport.emulator
         ctl = _trot(vx=0.4 + 0.1 * (seed % 3))
-        chk = TurnTruth(emu, ctl)
-        emu.run_for(1.3, chk)
+        chk = TurnTruth(client)
+        ctl.run(client, 1.3 - emu.sim_time_s, chk)
         for _ in range(12):
             j = rng.randrange(12)
             emu.faults.stop_feedback(j)
-            emu.run_for(rng.randint(1, 40) * 1e-3, chk)
+            ctl.run(client, rng.randint(1, 40) * 1e-3, chk)
             emu.faults.clear()
-            emu.run_for(rng.randint(20, 120) * 1e-3, chk)
+            ctl.run(client, rng.randint(20, 120) * 1e-3, chk)
         chk.assert_ok()
         assert chk.checked > 200
 
 
 def _drop_run(firmware, p, seconds=2.5, seed=5):
-    with Emulator(firmware=firmware, link="queue", initial="lying", seed=seed) as emu:
+    with _client(firmware, seed) as client:
+        emu = client.transport.emulator
         ctl = _trot()
-        chk = TurnTruth(emu, ctl)
-        emu.run_for(1.2, chk)
+        chk = TurnTruth(client)
+        ctl.run(client, 1.2 - emu.sim_time_s, chk)
         assert emu.status & schema.STATUS_ARMED
-        t0 = emu.host.telemetry
+        t0 = client.telemetry().feedback
         emu.faults.set_can_drop_rate(p)
-        emu.run_for(seconds, chk)
-        t1 = emu.host.telemetry
-        rx = [t1.can_fb_received[b] - t0.can_fb_received[b] for b in range(2)]
-        miss = [t1.can_fb_missing[b] - t0.can_fb_missing[b] for b in range(2)]
-        return chk, [(f.code, f.joint) for f in emu.host.faults], rx, miss, t1
+        ctl.run(client, seconds, chk)
+        t1 = client.telemetry().feedback
+        rx = [t1["can_fb_received"][b] - t0["can_fb_received"][b] for b in range(2)]
+        miss = [t1["can_fb_missing"][b] - t0["can_fb_missing"][b] for b in range(2)]
+        return chk, [(f["code"], f["joint"]) for f in client.faults], rx, miss, t1
 
 
 @pytest.mark.parametrize("p", [0.01, 0.10, 0.30])
@@ -191,31 +210,25 @@ def test_rehome_in_a_known_pose_clears_the_lost_turn_count():
     """The documented re-index: with the joint in a known pose (here the emulator's true
     angle stands for it), SET_CONFIG with zero_offset[j] = (q + zero_offset[j]) -
     q_known clears the lost turn count, q reads the known angle, and ARM is accepted."""
-    from firmware_py import config as config_mod
-    with Emulator(firmware="cpython", link="queue", initial="lying", seed=2) as emu:
-        emu.host.hello()
-        emu.run_for(0.05)
+    with _client("cpython", 2) as client:
+        emu = client.transport.emulator
+        sleep = client.transport.clock.sleep
+        sleep(0.05 - emu.sim_time_s)
         emu.faults.stop_feedback(2)
-        emu.run_for(0.3)
+        sleep(0.3)
         emu.faults.clear()
-        emu.run_for(0.05)
-        assert _codes(emu, "TURN_COUNT_LOST") == [2]
-        core = emu.firmware
-        cfg = core.config
-        t = emu.host.telemetry
+        sleep(0.05)
+        assert _codes(client, "TURN_COUNT_LOST") == [2]
+        cfg = emu.firmware.config
+        t = client.telemetry()
         q_known = float(emu.plant.state().q[2])
-        fields = {name: getattr(cfg, name) for name in config_mod.FIELD_NAMES}
         zero = list(cfg.zero_offset)
-        zero[2] = (t.q[2] + zero[2]) - q_known
-        fields["zero_offset"] = zero
-        seq = emu.host.send("SET_CONFIG", persist=0, **fields)
-        emu.run_for(0.01)
-        assert emu.host.result(seq) is not None and not emu.host.nacks, emu.host.nacks
-        assert abs(emu.host.telemetry.q[2] - q_known) < 1e-3
-        emu.host.hello()                  # (the silence above ended the session)
-        seq = emu.host.send("ARM")
-        emu.run_for(0.01)
-        assert emu.host.result(seq)[0] == "ACK", emu.host.result(seq)
+        zero[2] = (float(t.q[2]) + zero[2]) - q_known
+        client.set_config(zero_offset=zero, persist=False)    # raises on a NACK
+        sleep(0.01)
+        assert abs(float(client.telemetry().q[2]) - q_known) < 1e-3
+        client.arm()                      # (a new HELLO: the silence above ended the session)
+        assert client.telemetry().status & schema.STATUS_ARMED
 
 
 # ---- stuck encoder ----------------------------------------------------------------------
@@ -258,21 +271,22 @@ def test_raising_and_lowering_the_body_does_not_trip_encoder_stuck():
     kp = [600.0, 600.0, 900.0] * 4
     kd = [10.0, 10.0, 12.0] * 4
     for seed, period in ((0, 1), (0, 10), (0, 23), (1, 10)):
-        with Emulator(firmware="cpython", link="queue", initial="standing", seed=seed) as emu:
-            emu.host.hello()
-            emu.run_for(0.05)
-            emu.host.send("ARM")
-            emu.run_for(0.01)
-            z = [-0.13]
-
-            def ctl(e):
-                if e.ticks % period == 0:
-                    e.host.send("CARTESIAN_IMPEDANCE_COMMAND", r_ref=_feet_flat(z[0]),
-                                v_ref=[0.0] * 12, f_ff=[0.0] * 12, kp=kp, kd=kd)
-            for z[0], seconds in ((-0.13, 1.2), (-0.165, 2.0), (-0.12, 1.5)):
-                emu.run_for(seconds, ctl)
-            bad = [(f.code, f.joint) for f in emu.host.faults
-                   if f.code in (CODE["ENCODER_STUCK"], CODE["TURN_COUNT_LOST"])]
+        with _client("cpython", seed, initial="standing") as client:
+            emu = client.transport.emulator
+            sleep = client.transport.clock.sleep
+            sleep(0.05 - emu.sim_time_s)
+            client.arm()
+            for z, seconds in ((-0.13, 1.2), (-0.165, 2.0), (-0.12, 1.5)):
+                # one command object per height, sent every ``period`` ticks
+                command = CartesianImpedanceCommand(r_ref=_feet_flat(z), kp=kp, kd=kd)
+                end = emu.ticks + int(round(seconds * 1000))
+                while emu.ticks < end:
+                    if emu.ticks % period == 0:
+                        client.send(command)
+                    sleep(min(period - emu.ticks % period, end - emu.ticks) * 1e-3)
+            client.telemetry()
+            bad = [(f["code"], f["joint"]) for f in client.faults
+                   if f["code"] in (CODE["ENCODER_STUCK"], CODE["TURN_COUNT_LOST"])]
             assert not bad, (seed, period, bad)
             assert emu.mode_name == "CARTESIAN_IMPEDANCE", (seed, period, emu.mode_name)
             assert float(emu.plant.state().base_pos[2]) > 0.11
@@ -282,15 +296,16 @@ def test_healthy_runs_latch_no_feedback_fault():
     """Stand-up, hold and trot at several speeds and seeds: no ENCODER_STUCK,
     TURN_COUNT_LOST or CAN_LOSS, and no ambiguous turn choice."""
     for seed, vx in ((0, 0.5), (1, 0.3), (3, 0.6)):
-        with Emulator(firmware="cpython", link="queue", initial="lying", seed=seed) as emu:
-            emu.run_for(4.0, _trot(vx))
-            bad = [(f.code, f.joint) for f in emu.host.faults
-                   if f.code in (CODE["ENCODER_STUCK"], CODE["TURN_COUNT_LOST"],
-                                 CODE["CAN_LOSS"])]
+        with _client("cpython", seed) as client:
+            emu = client.transport.emulator
+            _trot(vx).run(client, 4.0 - emu.sim_time_s)
+            bad = [(f["code"], f["joint"]) for f in client.faults
+                   if f["code"] in (CODE["ENCODER_STUCK"], CODE["TURN_COUNT_LOST"],
+                                    CODE["CAN_LOSS"])]
             assert not bad, (seed, bad)
-            t = emu.host.telemetry
-            assert t.turn_ambiguous == 0 and tuple(t.can_fb_missing) == (0, 0)
-            assert t.can_fb_received[0] > 23900       # 6 motors x 1 kHz x 4 s
+            fb = client.telemetry().feedback
+            assert fb["turn_ambiguous"] == 0 and tuple(fb["can_fb_missing"]) == (0, 0)
+            assert fb["can_fb_received"][0] > 23900       # 6 motors x 1 kHz x 4 s
 
 
 # ---- re-homing through the SDK (real-time emulator, pty) ----------------------------------
