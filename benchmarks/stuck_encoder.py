@@ -14,7 +14,8 @@ import platform
 from firmware_py import c610
 from host_sdk.cli_cmds.sim import TrotAfterStand
 from protocol import schema
-from sim_hil.runner import Emulator, StandController
+from sim_hil.runner import Emulator
+from sim_hil.scripts import StandController
 from sim_hil.sdk_port import lockstep_client
 
 CODE = {name: k for k, (name, _) in enumerate(schema.STATUS_BITS)}

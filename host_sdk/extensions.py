@@ -21,7 +21,7 @@ from host_sdk.errors import PupperError
 # part name -> "module:attribute" (the emulator package's SDK extensions and entry points)
 EMULATOR_PARTS = {
     "Emulator": "sim_hil.runner:Emulator",
-    "StandController": "sim_hil.runner:StandController",
+    "StandController": "sim_hil.scripts:StandController",
     "lag_report": "sim_hil.runner:lag_report",
     "SimError": "sim_hil.errors:SimError",
     "parse_sim_port": "sim_hil.sdk_port:parse_port",

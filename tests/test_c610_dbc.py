@@ -10,7 +10,8 @@ cantools = pytest.importorskip("cantools")
 
 from firmware_py import c610, robot  # noqa: E402
 from host_sdk import candb  # noqa: E402
-from sim_hil.runner import Emulator, StandController  # noqa: E402
+from sim_hil.runner import Emulator  # noqa: E402
+from sim_hil.scripts import StandController  # noqa: E402
 from sim_hil.sdk_port import lockstep_client  # noqa: E402
 
 

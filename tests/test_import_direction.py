@@ -4,8 +4,9 @@
   by-name tables (``host_sdk.extensions.EMULATOR_PARTS``, ``host_sdk.transport``'s
   providers) and imports them on first use.
 - ``sim_hil`` imports ``host_sdk`` only in the modules that extend the SDK (the ``sim``
-  transport and the emulated rigs, which drive the robot through the SDK's client), and
-  those are the modules the SDK's tables name.
+  transport, the emulated rigs and the lockstep scripts, which drive the robot through the
+  SDK's client), and those are the modules the SDK's tables name; and in the Gym
+  environment, which drives it through the client too.
 - ``protocol`` and ``firmware_py`` import neither.
 """
 import ast
@@ -22,8 +23,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # sim_hil's SDK extensions, and the host_sdk modules (interfaces) each may import
 SIM_EXTENSIONS = {
-    "sim_hil.sdk_port": {"host_sdk.errors", "host_sdk.transport"},
+    "sim_hil.sdk_port": {"host_sdk.errors", "host_sdk.transport", "host_sdk.client"},
     "sim_hil.rigs": {"host_sdk.characterize", "host_sdk.client", "host_sdk.commands"},
+    "sim_hil.scripts": {"host_sdk.commands", "host_sdk.errors"},
+}
+# sim_hil modules that drive the emulator through the SDK's client without the SDK naming
+# them (an entry point of their own)
+SIM_SDK_USERS = {
+    "sim_hil.gym_env": {"host_sdk.commands", "host_sdk.errors"},
 }
 
 
@@ -107,9 +114,10 @@ def test_host_sdk_never_imports_sim_hil():
 
 def test_sim_hil_imports_host_sdk_only_in_its_sdk_extensions():
     found = _imports_of("sim_hil", "host_sdk")
-    assert set(found) <= set(SIM_EXTENSIONS), found
+    allowed_by_module = dict(SIM_EXTENSIONS, **SIM_SDK_USERS)
+    assert set(found) <= set(allowed_by_module), found
     for mod, names in found.items():
-        allowed = SIM_EXTENSIONS[mod]
+        allowed = allowed_by_module[mod]
         bad = [n for n in names
                if not any(n == a or n.startswith(a + ".") for a in allowed)]
         assert not bad, "%s imports %s (allowed: %s)" % (mod, bad, sorted(allowed))

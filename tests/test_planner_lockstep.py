@@ -8,7 +8,8 @@ import pytest
 
 from host_sdk.cli_cmds.sim import TrotAfterStand
 from sim_hil import accel
-from sim_hil.runner import Emulator, StandController
+from sim_hil.runner import Emulator
+from sim_hil.scripts import StandController
 from sim_hil.sdk_port import lockstep_client
 
 

@@ -12,7 +12,8 @@ import pytest
 from host_sdk import Pupper
 from sim_hil import accel
 from sim_hil.plant import Plant
-from sim_hil.runner import Emulator, StandController
+from sim_hil.runner import Emulator
+from sim_hil.scripts import StandController
 from sim_hil.sdk_port import LOCKSTEP_PORT, LockstepTransport
 
 needs_async = pytest.mark.skipif(

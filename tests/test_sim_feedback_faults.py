@@ -22,7 +22,8 @@ from host_sdk import CartesianImpedanceCommand
 from host_sdk.cli_cmds.sim import TrotAfterStand
 from host_sdk.errors import CommandRejected
 from protocol import schema
-from sim_hil.runner import Emulator, StandController
+from sim_hil.runner import Emulator
+from sim_hil.scripts import StandController
 from sim_hil.sdk_port import lockstep_client
 
 from benchmarks.stuck_encoder import stuck_run

@@ -7,8 +7,8 @@ import pytest
 
 from protocol import schema
 from sim_hil import board
-from sim_hil.runner import Emulator, EmulatorError, StandController, hold_then_watchdog, \
-    standing_pose
+from sim_hil.runner import Emulator, EmulatorError, standing_pose
+from sim_hil.scripts import StandController, hold_then_watchdog
 from sim_hil.sdk_port import lockstep_client
 
 HAVE_MP = shutil.which("micropython") is not None
