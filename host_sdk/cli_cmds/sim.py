@@ -2,6 +2,10 @@
 
 - ``pupper sim serve``: the real-time emulator with the firmware in the loop; prints
   ``serial: /dev/pts/N`` first (flushed), then serves until Ctrl-C or SIGTERM (exit 0).
+  ``--can IFACE:CH0,CH1`` puts the 12 virtual C610s on a python-can bus and ``--can slcan``
+  on SLCAN ptys (``can0: PATH ...`` and ``can1: ...`` follow the serial line), both
+  without the emulator's firmware by default (``serial: none``): the firmware is outside
+  (``sim_hil.can_bridge``). ``--can-log FILE`` writes the bus traffic with python-can.
   On stderr: the scheduling priority it got, a warning whenever ticks were missed
   (simulated time behind wall time), and a summary at the end (``ServeReporter``).
 - ``pupper sim run``: a scripted lockstep run (stand up from lying with JOINT_PD
@@ -29,18 +33,53 @@ _SCENES = ("flat", "dyno")
 _CANS = ("direct", "virtual")
 
 
-def _common(p, scene=True):
-    p.add_argument("--firmware", choices=_FIRMWARES, default="cpython",
-                   help="firmware in the loop: in-process CPython core, or the same core "
-                        "under the MicroPython unix port (default: %(default)s)")
+def _common(p, scene=True, serve=False):
+    if serve:
+        p.add_argument("--firmware", choices=_FIRMWARES + ("none",), default=None,
+                       help="firmware in the loop: in-process CPython core, the same core "
+                            "under the MicroPython unix port, or none (the motors only, "
+                            "for a firmware outside the emulator). Default: cpython; none "
+                            "with --can slcan or IFACE:CHANNEL,CHANNEL")
+    else:
+        p.add_argument("--firmware", choices=_FIRMWARES, default="cpython",
+                       help="firmware in the loop: in-process CPython core, or the same "
+                            "core under the MicroPython unix port (default: %(default)s)")
     if scene:
         p.add_argument("--scene", choices=_SCENES, default="flat",
                        help="flat ground with the robot, or the single-actuator dyno "
                             "(default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
-    p.add_argument("--can", choices=_CANS, default="direct",
-                   help="CAN path: direct in-process, or python-can virtual buses "
-                        "(default: %(default)s)")
+    if serve:
+        p.add_argument("--can", default="direct", metavar="direct|virtual|slcan|IFACE:CH0,CH1",
+                       help="CAN path: direct in-process, python-can virtual buses in the "
+                            "process, slcan (each bus as SLCAN ptys, like CANable "
+                            "adapters), or the motors on a python-can bus, e.g. "
+                            "socketcan:can0,can1 or pcan:PCAN_USBBUS1,PCAN_USBBUS2 "
+                            "(hardware in the loop; default: %(default)s)")
+        p.add_argument("--slcan-ports", type=int, default=2, metavar="K",
+                       help="with --can slcan: ptys per bus, each an adapter on that bus "
+                            "(default: %(default)s)")
+        p.add_argument("--can-log", metavar="FILE", default=None,
+                       help="write the bus traffic with python-can's writers, the format "
+                            "from the extension (.asc, .blf, .csv, .log, .trc, ...)")
+    else:
+        p.add_argument("--can", choices=_CANS, default="direct",
+                       help="CAN path: direct in-process, or python-can virtual buses "
+                            "(default: %(default)s)")
+
+
+def _joint_at_seconds(text):
+    """``JOINT@SECONDS`` -> (joint, seconds), for ``--stop-feedback``."""
+    import argparse
+    joint, sep, seconds = text.partition("@")
+    try:
+        j, t = int(joint), float(seconds)
+    except ValueError:
+        j, t = None, None
+    if not sep or j is None or not 0 <= j <= 11 or not (t >= 0 and math.isfinite(t)):
+        raise argparse.ArgumentTypeError("expected JOINT@SECONDS with JOINT 0..11 and "
+                                         "SECONDS >= 0, got %r" % text)
+    return j, t
 
 
 def add_arguments(parser):
@@ -52,7 +91,7 @@ def add_arguments(parser):
                     "its host link on a pty. The first line on stdout is 'serial: PATH'; open "
                     "PATH with any SDK script (pupper info --port PATH). Ctrl-C or SIGTERM "
                     "stops it and prints the tick lateness on stderr.")
-    _common(serve)
+    _common(serve, serve=True)
     serve.add_argument("--initial", choices=("lying", "standing", "suspended"), default="lying",
                        help="initial pose of the robot (default: %(default)s)")
     serve.add_argument("--host-link", choices=("relay", "direct"), default="relay",
@@ -64,6 +103,10 @@ def add_arguments(parser):
                             "mode: one CRC error per hit frame)")
     serve.add_argument("--can-drop-rate", type=float, default=0.0, metavar="P",
                        help="drop CAN frames with probability P")
+    serve.add_argument("--stop-feedback", action="append", default=[], metavar="JOINT@S",
+                       type=_joint_at_seconds,
+                       help="fault: joint JOINT's C610 stops sending feedback S seconds "
+                            "after the start (repeatable; e.g. 4@2.5)")
     serve.add_argument("--status-every", type=float, default=0.0, metavar="S",
                        help="print mode and lateness to stderr every S seconds (0: never)")
     serve.add_argument("--priority", choices=("auto", "normal"), default="auto",
@@ -135,6 +178,22 @@ class ServeReporter:
                                rt["missed_ticks"], rt.get("behind_ms") or 0.0,
                                rt.get("frames_to_host_dropped") or 0))
 
+    def can_summary(self, can_stats):
+        """Per bus, what went over an outside bus: the SLCAN ports' frames (to the tool,
+        dropped because it read too slowly, from the tool) or a python-can bus's."""
+        for s in can_stats:
+            for p in s.get("slcan_ports") or ():
+                self._say("can%d %s: %d frame(s) to the tool, %d dropped (read too slowly), "
+                          "%d from the tool, %d error repl%s" % (
+                              s["bus"], p["path"], p["frames_to_tool"], p["lines_dropped"],
+                              p["frames_from_tool"], p["error_replies"],
+                              "y" if p["error_replies"] == 1 else "ies"))
+            if "tx_errors" in s and "interface" in s:
+                self._say("can%d %s:%s: %d frame(s) received, %d sent, %d send error(s)%s" % (
+                    s["bus"], s["interface"], s["channel"], s["rx_frames"], s["tx_frames"],
+                    s["tx_errors"], " (last: %s)" % s["last_tx_error"]
+                    if s.get("last_tx_error") else ""))
+
 
 # ---- serve ------------------------------------------------------------------------------
 
@@ -148,16 +207,25 @@ def _run_serve(args):
     Emulator = extensions.load("Emulator")
     SimError = extensions.load("SimError")
     emu = None
+    can = None
     try:
+        if args.slcan_ports < 1:
+            raise SimError("--slcan-ports must be >= 1, got %d" % args.slcan_ports)
+        can, firmware = extensions.load("make_can")(args.can, args.firmware, args.slcan_ports,
+                                                    args.can_log)
+        args.firmware = firmware
         mp_options = None
         if args.host_link == "direct":
             if args.firmware != "micropython":
                 sys.stderr.write("pupper sim serve: --host-link direct needs --firmware "
                                  "micropython\n")
+                if not isinstance(can, str):
+                    can.close()
                 return 2
             mp_options = {"direct_pty": True}
-        emu = Emulator(scene=args.scene, seed=args.seed, can=args.can, firmware=args.firmware,
+        emu = Emulator(scene=args.scene, seed=args.seed, can=can, firmware=args.firmware,
                        link="pty", initial=args.initial, mp_options=mp_options)
+        can = None                      # the emulator's plant owns (and closes) it now
         if args.serial_corruption:
             emu.faults.corrupt_serial(args.serial_corruption, seed=args.seed)
         if args.can_drop_rate:
@@ -167,6 +235,8 @@ def _run_serve(args):
         sys.stderr.write("pupper sim serve: %s\n" % e)
         if emu is not None:
             emu.close()
+        elif can is not None and not isinstance(can, str):
+            can.close()
         return 2
     stop = threading.Event()
 
@@ -179,15 +249,32 @@ def _run_serve(args):
     reporter = ServeReporter(sys.stderr)
     try:
         emu.start(priority=args.priority == "auto")
-        sys.stdout.write("serial: %s\n" % emu.serial_path)
+        sys.stdout.write("serial: %s\n" % (emu.serial_path or "none"))
+        for b, paths in enumerate(emu.can_ports() or ()):   # SLCAN: a bus's ptys per line
+            sys.stdout.write("can%d: %s\n" % (b, " ".join(paths)))
         sys.stdout.flush()
-        sys.stderr.write("pupper sim: %s firmware, %s scene, seed %d, CAN %s; Ctrl-C stops\n"
-                         % (args.firmware, args.scene, args.seed, args.can))
+        sys.stderr.write("pupper sim: %s firmware, %s scene, seed %d, CAN %s%s; Ctrl-C stops\n"
+                         % (args.firmware, args.scene, args.seed, args.can,
+                            ", log %s" % args.can_log if args.can_log else ""))
         sys.stderr.flush()
         reporter.started(emu)
         last = time.monotonic()
+        started = last
+        pending_faults = sorted(args.stop_feedback, key=lambda f: f[1])
         while not stop.is_set():
-            stop.wait(0.2 if view is None else view.min_period_s)
+            while pending_faults and time.monotonic() - started >= pending_faults[0][1]:
+                joint, _ = pending_faults.pop(0)
+                try:
+                    emu.faults.stop_feedback(joint)
+                    said = "fault: joint %d's C610 stopped its feedback" % joint
+                except SimError as e:       # e.g. joint 4 on the one-actuator dyno
+                    said = "WARNING: --stop-feedback %d: %s" % (joint, e)
+                sys.stderr.write("pupper sim: %s\n" % said)
+                sys.stderr.flush()
+            wait_s = 0.2 if view is None else view.min_period_s
+            if pending_faults:
+                wait_s = min(wait_s, 0.01)
+            stop.wait(wait_s)
             if view is not None:    # the emulator's own state: its telemetry goes to the pty
                 state = EmulatorTelemetry(emu)
                 view.publish_telemetry(state, ground_truth=state.ground_truth)
@@ -209,10 +296,15 @@ def _run_serve(args):
         if view is not None:
             view.close()
         rt = emu.stop()
+        try:
+            can_stats = emu.plant.can_stats()
+        except Exception:   # a summary must not fail on one missing part
+            can_stats = []
         emu.close()
         for sig, handler in old.items():
             signal.signal(sig, handler)
     reporter.finished(rt)
+    reporter.can_summary(can_stats)
     return 0
 
 
