@@ -178,7 +178,8 @@ class PupperEnv(gym.Env):
         self.sim_time_s = 0.0
         self.steps = 0
         self._x_prev = float(self.emu.plant.physics.base_pos()[0])
-        return self._observation(), self._info(None)
+        t = self.robot.telemetry()
+        return self._observation(t), self._info(t, None)
 
     def _align_telemetry(self):
         """Step single ticks until the freshest TELEMETRY is from the tick just run."""
@@ -222,13 +223,13 @@ class PupperEnv(gym.Env):
         fell = bool(pos[2] < self.min_base_height_m or tilt > self.max_tilt_rad)
         fault = self.emu.mode != schema.MODE_JOINT_PD
         terminated = fell or fault
-        info = self._info({"forward_speed_m_s": speed, "power_w": power, "tilt_rad": tilt,
+        t = self.robot.telemetry()
+        info = self._info(t, {"forward_speed_m_s": speed, "power_w": power, "tilt_rad": tilt,
                            "fell": fell, "fault": fault})
-        return self._observation(), float(reward), terminated, False, info
+        return self._observation(t), float(reward), terminated, False, info
 
     # ---- observation --------------------------------------------------------------------
-    def _observation(self):
-        t = self.robot.telemetry()
+    def _observation(self, t):
         obs = np.empty(OBS_SIZE, dtype=np.float32)
         obs[0:NJ] = t.q
         obs[NJ:2 * NJ] = t.dq
@@ -238,9 +239,8 @@ class PupperEnv(gym.Env):
         obs.clip(self._obs_lo, self._obs_hi, out=obs)
         return obs
 
-    def _info(self, extra):
+    def _info(self, t, extra):
         emu = self.emu
-        t = self.robot.telemetry()
         d = {"sim_time_s": self.sim_time_s, "mode": emu.mode_name, "status": int(emu.status),
              "telemetry_tick": int(t.tick),
              "base_pos": emu.plant.physics.base_pos().tolist()}
