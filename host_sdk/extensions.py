@@ -22,7 +22,7 @@ from host_sdk.errors import PupperError
 EMULATOR_PARTS = {
     "Emulator": "sim_hil.runner:Emulator",
     "StandController": "sim_hil.scripts:StandController",
-    "lag_report": "sim_hil.runner:lag_report",
+    "lag_report": "sim_hil.realtime:lag_report",
     "SimError": "sim_hil.errors:SimError",
     "make_can": "sim_hil.can_bridge:make_can",
     "parse_sim_port": "sim_hil.sdk_port:parse_port",

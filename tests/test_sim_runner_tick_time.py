@@ -14,8 +14,9 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from protocol import schema, wire  # noqa: E402
-from sim_hil import runner  # noqa: E402
-from sim_hil.runner import Emulator, EmulatorError, lag_report, raise_priority  # noqa: E402
+from sim_hil import realtime  # noqa: E402
+from sim_hil.realtime import lag_report, raise_priority  # noqa: E402
+from sim_hil.runner import Emulator, EmulatorError  # noqa: E402
 
 HAVE_MP = shutil.which("micropython") is not None
 
@@ -205,9 +206,9 @@ class _FakeSched:
 
 
 def _patch(monkeypatch, fake):
-    monkeypatch.setattr(runner.os, "sched_setscheduler", fake.sched_setscheduler)
-    monkeypatch.setattr(runner.os, "getpriority", fake.getpriority)
-    monkeypatch.setattr(runner.os, "setpriority", fake.setpriority)
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", fake.sched_setscheduler)
+    monkeypatch.setattr(realtime.os, "getpriority", fake.getpriority)
+    monkeypatch.setattr(realtime.os, "setpriority", fake.setpriority)
 
 
 def test_priority_fifo_when_permitted(monkeypatch):
