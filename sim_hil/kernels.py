@@ -27,13 +27,10 @@ operations in the same order; ``tests/test_sim_kernels.py`` pins them).
   path (``CanBusTiming.run_until``, ``VirtualC610.feedback``) is what it must equal.
 """
 import array
-import binascii
 import math
 import os
-import struct
 import types
 
-from protocol import framing
 
 from .errors import SimError
 
@@ -187,37 +184,6 @@ def bank_advance(params, state, outputs, enabled, signs, speeds):
 def bus_millisecond(t0_us, t1_us, sent, clock, layout, motors, q, dq, registers, bank):
     """The reference declines: the plant's general path runs (see the module docstring)."""
     return None
-
-
-# ---- the lockstep host's frame check (Python only) ---------------------------------------
-
-_FRAME_BODY_MAX = 4096
-
-
-def frame_body(data, body_len, max_stuffed, crc_residue, f32_start, f32_end):
-    """The lockstep host's per-tick frame check: if ``data`` (bytes) is exactly one whole
-    frame (a flag, a segment without flags of at most ``max_stuffed`` bytes, a flag) whose
-    unstuffed body is ``body_len`` bytes with an intact CRC-32 (``crc_residue``), returns
-    ``(body, finite)``, ``finite`` False when a float32 (little-endian) in body[f32_start:
-    f32_end] is NaN or infinite; else None. The same tests, in the same sense, as
-    ``protocol.wire.Decoder`` applies to a frame."""
-    if (body_len < 0 or body_len > _FRAME_BODY_MAX or f32_start < 0 or f32_end < f32_start
-            or f32_end > body_len or (f32_end - f32_start) % 4):
-        raise ValueError("frame_body: need 0 <= f32_start <= f32_end <= body_len <= %d and "
-                         "whole float32 fields, got body_len=%r f32=[%r, %r)" % (
-                             _FRAME_BODY_MAX, body_len, f32_start, f32_end))
-    n = len(data)
-    if n < 3 or data[0] != 0x7E or data.find(b"\x7e", 1) != n - 1 or n - 2 > max_stuffed:
-        return None
-    body = data[1:n - 1]
-    if b"\x7d" in body:
-        body = framing.unstuff(body)
-        if body is None:
-            return None
-    if len(body) != body_len or binascii.crc32(body) != crc_residue:
-        return None
-    k = (f32_end - f32_start) // 4
-    return body, math.isfinite(sum(struct.unpack_from("<%df" % k, body, f32_start)))
 
 
 # ---- loader -------------------------------------------------------------------------------

@@ -1,16 +1,18 @@
 """The emulator: a plant, the firmware in the loop, and its host link, on one clock.
 
     emu = Emulator(scene="flat", seed=0, firmware="cpython", link="queue")
-    host = emu.host                      # LockstepHost on the queue link
-    host.hello()
-    emu.run_for(0.5, controller)         # lockstep: per 1 ms controller(emu), tick, step
-    emu.close()
+    robot = sdk_port.lockstep_client(emu)   # host_sdk.Pupper; its reads step the emulator
+    scripts.StandController(stand_s=0.5).run(robot, 1.0)
+    robot.close()                            # closes the emulator too
 
 Clock modes:
 
-- **lockstep** (``step`` / ``run_for``): simulated time. Each millisecond the host side
-  acts (``controller(emu)``), then ``firmware.tick(now_us)`` (reads feedback, sends
-  commands), then ``plant.step()``. Same seed, same trace; as fast as the machine allows.
+- **lockstep** (``step`` / ``run_for``): simulated time. Each millisecond
+  ``controller(emu)`` (if any: the emulator's own instruments, e.g. an energy meter), then
+  ``firmware.tick(now_us)`` (reads feedback, sends commands), then ``plant.step()``. The
+  host is the SDK client on ``sim_hil.sdk_port.LockstepTransport``, which runs the
+  emulator as the client reads and waits. Same seed, same trace; as fast as the machine
+  allows.
 - **real time** (``start`` / ``stop``): a thread ticks at 1 kHz against
   ``time.perf_counter``; each tick's lateness is recorded (``realtime_stats``: median,
   p99, max, missed ticks, how far simulated time is behind wall time). The firmware still
@@ -34,7 +36,7 @@ process) or ``firmware="micropython"`` (the same core under the real MicroPython
 ``sim_hil.mp_firmware``); ``firmware="none"``: no firmware and no host link, only the motors
 on their buses, for a firmware outside the emulator (``can`` a transport to an external bus,
 ``sim_hil.can_bridge``). Link: ``"pty"`` (a real serial device for any SDK script) or
-``"queue"`` (in-process, with ``emu.host`` for synchronous lockstep driving).
+``"queue"`` (in-process byte queues: the lockstep transport's, or a real-time client's).
 
 Faults: ``emu.faults`` (``EmulatorFaults``) covers serial corruption and stopping the
 host's command stream (link side) and passes motor/CAN faults to ``plant.faults``.
@@ -45,8 +47,7 @@ import time
 
 from firmware_py.boards._linux import (  # noqa: F401  (lag_report: re-exported)
     DurationLog, SlotPacer, lag_report, raise_priority)
-from protocol import framing, schema, wire
-from sim_hil import kernels
+from protocol import schema
 from sim_hil import firmware_backends
 from sim_hil.errors import SimError
 from sim_hil.faults import EmulatorFaults
@@ -74,185 +75,6 @@ def _mode_name(mode):
 def status_names(status):
     """Names of the set TELEMETRY.status bits, e.g. ``["ARMED", "WATCHDOG"]``."""
     return [name for name, bit in schema.STATUS_BITS if int(status) & bit]
-
-
-_TELEMETRY = wire.codec("TELEMETRY")
-_TELEMETRY_LEN = _TELEMETRY.size + framing.OVERHEAD     # an unstuffed TELEMETRY frame body
-
-
-def _telemetry_f32(codec):
-    """(start, end): the bytes of a frame body of ``codec`` that hold all its float fields
-    (the NaN/inf test of ``kernels.frame_body``); None unless they are one run of float32
-    (``codec.f32_runs`` covers every float field, and is None with a float64 among them)."""
-    runs = codec.f32_runs
-    return runs[0] if runs is not None and len(runs) == 1 else None
-
-
-_TELEMETRY_F32 = _telemetry_f32(_TELEMETRY)
-
-
-class LockstepHost:
-    """A synchronous host for lockstep runs, straight on the portable protocol codec.
-
-    The SDK client blocks on replies, which in lockstep only come when the emulator steps;
-    this host never blocks: ``send``/``request`` queue a frame and return its seq, ``poll``
-    (called by ``Emulator.run_for`` before each tick) decodes what the firmware sent.
-    ``port`` is any pyserial-like object (``QueueSerial`` with timeout 0 is the usual one).
-
-    ``telemetry`` is the newest TELEMETRY message. A poll that brings exactly one whole,
-    intact TELEMETRY frame (the usual tick) checks it (CRC, length, NaN/inf: the decoder's
-    counters stay exact) and keeps its bytes; they are decoded when ``telemetry`` is read,
-    so telemetry superseded unread costs no decoding. With ``on_message`` set, every message
-    is decoded as it arrives.
-    """
-
-    def __init__(self, port):
-        self.port = port      # read only what in_waiting says is there: never blocks
-        self.decoder = wire.Decoder()
-        self.seq = 0
-        self._telemetry = None
-        self._telemetry_body = None     # checked, not yet decoded (see the class doc)
-        self.telemetry_count = 0
-        self.hello_ack = None
-        self.replies = {}
-        self.nacks = []
-        self.faults = []
-        self.counts = {}
-        self.on_message = None
-        self._codecs = {}
-        # QueueSerial.read_available: everything waiting in one call (else in_waiting+read)
-        self._take = getattr(port, "read_available", None)
-        self._frame_body = kernels.frame_body
-
-    @property
-    def telemetry(self):
-        """The newest TELEMETRY (a decoded message), or None before the first."""
-        body = self._telemetry_body
-        if body is not None:
-            self._telemetry = _TELEMETRY.decode_body(body)
-            self._telemetry_body = None
-        return self._telemetry
-
-    @telemetry.setter
-    def telemetry(self, msg):
-        self._telemetry = msg
-        self._telemetry_body = None
-
-    def _next_seq(self):
-        self.seq = (self.seq + 1) & 0xFFFF
-        return self.seq
-
-    def send(self, name, **fields):
-        """Encode and write message ``name``; returns its seq."""
-        seq = self._next_seq()
-        self.port.write(wire.encode(name, seq, **fields))
-        return seq
-
-    def send_values(self, name, values):
-        """Like ``send`` with a flat value list in wire order (the fast path)."""
-        c = self._codecs.get(name)
-        if c is None:
-            c = self._codecs[name] = wire.codec(name)
-        seq = self._next_seq()
-        self.port.write(wire.encode_values(c, seq, values))
-        return seq
-
-    def send_command(self, command):
-        """Send an SDK command object (anything with ``to_wire() -> (name, fields)``, e.g.
-        ``host_sdk.JointPDCommand``); returns its seq."""
-        name, fields = command.to_wire()
-        return self.send(name, **fields)
-
-    def hello(self, session_id=0x5EED):
-        return self.send("HELLO", proto_major=schema.PROTOCOL_MAJOR,
-                         proto_minor=schema.PROTOCOL_MINOR, session_id=session_id,
-                         schema_hash=schema.schema_hash())
-
-    def joint_pd(self, q_ref, kp, kd, dq_ref=None, tau_ff=None):
-        """Send a JOINT_PD_COMMAND (12 values each; scalars kp/kd are broadcast)."""
-        n = schema.NUM_JOINTS
-        kp = [float(kp)] * n if not hasattr(kp, "__len__") else list(kp)
-        kd = [float(kd)] * n if not hasattr(kd, "__len__") else list(kd)
-        dq_ref = [0.0] * n if dq_ref is None else list(dq_ref)
-        tau_ff = [0.0] * n if tau_ff is None else list(tau_ff)
-        return self.send_values("JOINT_PD_COMMAND", list(q_ref) + dq_ref + kp + kd + tau_ff)
-
-    def result(self, seq):
-        """``("ACK", msg)``, ``("NACK", msg)`` or None (not answered yet) for request seq."""
-        return self.replies.get(seq)
-
-    def poll(self):
-        """Read and dispatch everything the firmware sent; returns the messages."""
-        port = self.port
-        take = self._take
-        if take is not None:
-            data = take()
-            if not data:
-                return ()
-        else:
-            n = getattr(port, "in_waiting", 0)
-            if not n:
-                return ()
-            data = port.read(n)
-        if (data[0] == 0x7E and self.on_message is None and data[1] == _TELEMETRY.id
-                and _TELEMETRY_F32 is not None and self._telemetry_only(data)):
-            return _LAZY_TELEMETRY
-        msgs = self.decoder.feed(data)
-        counts = self.counts
-        for m in msgs:
-            name = m.name
-            counts[name] = counts.get(name, 0) + 1
-            if name == "TELEMETRY":
-                self._telemetry = m
-                self._telemetry_body = None
-                self.telemetry_count += 1
-            elif name == "ACK":
-                self.replies[m.ack_seq] = ("ACK", m)
-            elif name == "NACK":
-                self.replies[m.ack_seq] = ("NACK", m)
-                self.nacks.append(m)
-            elif name == "FAULT":
-                self.faults.append(m)
-            elif name == "HELLO_ACK":
-                self.hello_ack = m
-            elif name in ("CONFIG", "PONG"):
-                self.replies[m.ack_seq] = (name, m)
-            if self.on_message is not None:
-                self.on_message(m)
-        return msgs
-
-    def _telemetry_only(self, data):
-        """If ``data`` is exactly one whole TELEMETRY frame, intact and of this version's
-        length, account for it as ``Decoder.feed`` would, keep its body for the lazy
-        ``telemetry`` and return True; else False (nothing changed: the decoder takes it).
-        The frame test is ``kernels.frame_body``."""
-        dec = self.decoder
-        if dec._pending or dec._discarding:
-            return False
-        res = self._frame_body(data, _TELEMETRY_LEN, framing.MAX_STUFFED, framing.CRC_RESIDUE,
-                               _TELEMETRY_F32[0], _TELEMETRY_F32[1])
-        if res is None:
-            return False
-        st = dec.stats
-        st["bytes"] += len(data)
-        st["frames"] += 1
-        if not res[1]:
-            st["nonfinite"] += 1
-        self._telemetry_body = res[0]
-        self.telemetry_count += 1
-        counts = self.counts
-        counts["TELEMETRY"] = counts.get("TELEMETRY", 0) + 1
-        return True
-
-    def stats(self):
-        """Decoder counters plus message counts (what a client's link statistics show)."""
-        d = dict(self.decoder.stats)
-        d["messages"] = dict(self.counts)
-        return d
-
-
-# What ``poll`` returns for a lazily kept TELEMETRY (one message arrived; see the class doc)
-_LAZY_TELEMETRY = ("TELEMETRY",)
 
 
 class Emulator:
@@ -350,7 +172,6 @@ class Emulator:
             self.close()
             raise
         self.faults = EmulatorFaults(self)
-        self.host = LockstepHost(self.link.host) if link == "queue" and self.link else None
         self._in_process = firmware == "cpython"
         self._set_reporting(report_tick_time is True)
 
@@ -439,29 +260,23 @@ class Emulator:
                            tuple(float(x) for x in st.q), tuple(float(x) for x in st.base_pos)))
 
     def run_for(self, seconds, controller=None):
-        """Lockstep for ``seconds`` of simulated time. Before each tick the lockstep host
-        (queue link) is polled and ``controller(emu)`` called; it may return True to stop
-        early. Returns the number of ticks run."""
+        """Lockstep for ``seconds`` of simulated time. Before each tick ``controller(emu)``
+        is called; it may return True to stop early. Returns the number of ticks run."""
         n = int(round(float(seconds) / TICK_S))
         if n < 0:
             raise EmulatorError("run_for: seconds must be >= 0, got %r" % (seconds,))
         if self._thread is not None:
             raise EmulatorError("run_for: the real-time runner is going; stop() it first")
-        host = self.host
         t0 = time.perf_counter()
         done = 0
         try:
             for _ in range(n):
-                if host is not None:
-                    host.poll()
                 if controller is not None and controller(self):
                     break
                 self.step()
                 done += 1
         finally:
             self.wall_s += time.perf_counter() - t0
-        if host is not None:
-            host.poll()
         return done
 
     def run_until(self, predicate, timeout_s, controller=None):
@@ -621,8 +436,6 @@ class Emulator:
             d["can_stats"] = {"error": repr(e)}
         if self.firmware_kind == "micropython":
             d["can_tx_refused"] = getattr(self.firmware, "can_tx_refused", 0)
-        if self.host is not None:
-            d["host"] = self.host.stats()
         return d
 
     def close(self):
@@ -655,7 +468,7 @@ class Emulator:
         self.close()
 
 
-# ---- scripted host behaviour for lockstep runs ------------------------------------------
+# ---- the pose the lockstep scripts stand up to --------------------------------------------
 
 def standing_pose():
     """The 12 joint angles (rad) of the default stance (``firmware_py.robot``), by IK."""
@@ -664,136 +477,3 @@ def standing_pose():
     for leg, foot in enumerate(robot.default_stance()):
         q.extend(kinematics.leg_ik(leg, foot[0], foot[1], foot[2]))
     return [float(x) for x in q]
-
-
-class StandController:
-    """Lockstep host script: HELLO, ARM, then JOINT_PD from the measured pose to
-    ``q_target`` (default: the standing pose) with a smooth (cubic) interpolation over
-    ``stand_s``, then hold it. Commands go out every ``period_ms``. ``after`` (optional)
-    takes over once the stand is done: ``after(emu, controller)`` is called every tick.
-
-    ``phase`` is one of hello/arm/stand/hold/after/failed; ``log`` lists (tick, event).
-    """
-
-    def __init__(self, q_target=None, stand_s=1.0, kp=6.0, kd=0.3, period_ms=5,
-                 hold_s=None, after=None):
-        self.q_target = list(q_target) if q_target is not None else standing_pose()
-        self.stand_s = float(stand_s)
-        self.kp = kp
-        self.kd = kd
-        self.period_ms = int(period_ms)
-        self.hold_s = hold_s
-        self.after = after
-        self.phase = "hello"
-        self.log = []
-        self._seq = None
-        self._t0_ms = None
-        self._q0 = None
-        self._sent_ms = -10 ** 9
-        self._deadline = None
-        self.stop_commanding = False
-
-    def _event(self, emu, what):
-        self.log.append((emu.ticks, what))
-
-    def __call__(self, emu):
-        host = emu.host
-        ms = emu.ticks
-        if self.phase == "hello":
-            if self._seq is None:
-                self._seq = host.hello()
-                self._deadline = ms + 500
-            elif host.hello_ack is not None:
-                if host.hello_ack.result != 0:
-                    self.phase = "failed"
-                    self._event(emu, "hello refused: %d" % host.hello_ack.result)
-                    return None
-                self._event(emu, "hello ok")
-                self.phase = "arm"
-                self._seq = None
-            elif ms > self._deadline:
-                self.phase = "failed"
-                self._event(emu, "no HELLO_ACK")
-        if self.phase == "arm":
-            if self._seq is None:
-                if host.telemetry is None:
-                    return None
-                self._seq = host.send("ARM")
-                self._deadline = ms + 500
-            else:
-                r = host.result(self._seq)
-                if r is not None:
-                    if r[0] != "ACK":
-                        self.phase = "failed"
-                        self._event(emu, "ARM refused: %s" % getattr(r[1], "detail", r))
-                        return None
-                    self._event(emu, "armed")
-                    self.phase = "stand"
-                    self._q0 = list(host.telemetry.q)
-                    self._t0_ms = ms
-                elif ms > self._deadline:
-                    self.phase = "failed"
-                    self._event(emu, "no ARM answer")
-        if self.phase in ("stand", "hold"):
-            t = (ms - self._t0_ms) * 1e-3
-            if self.phase == "stand" and t >= self.stand_s:
-                self.phase = "hold"
-                self._event(emu, "standing")
-            if self.phase == "hold" and self.hold_s is not None and \
-                    t >= self.stand_s + self.hold_s and self.after is not None:
-                self.phase = "after"
-                self._event(emu, "hold done")
-        if self.phase in ("stand", "hold") and not self.stop_commanding:
-            if ms - self._sent_ms >= self.period_ms:
-                self._sent_ms = ms
-                self.send_pose(emu, (ms - self._t0_ms) * 1e-3)
-        elif self.phase == "after":
-            return self.after(emu, self)
-        return None
-
-    def pose_at(self, t):
-        """(q_ref, dq_ref) of the stand-up interpolation at ``t`` seconds after arming."""
-        T = self.stand_s
-        if t >= T or T <= 0:
-            return list(self.q_target), [0.0] * len(self.q_target)
-        s = t / T
-        h = 3 * s * s - 2 * s * s * s
-        dh = (6 * s - 6 * s * s) / T
-        q = [a + (b - a) * h for a, b in zip(self._q0, self.q_target)]
-        dq = [(b - a) * dh for a, b in zip(self._q0, self.q_target)]
-        return q, dq
-
-    def send_pose(self, emu, t):
-        q, dq = self.pose_at(t)
-        return emu.host.joint_pd(q, self.kp, self.kd, dq_ref=dq)
-
-
-def hold_then_watchdog(emu, hold_s=0.5, after_s=1.3, q_target=None, stand_s=0.0):
-    """The firmware-in-the-loop comparison scenario (lockstep, queue link): HELLO, ARM,
-    JOINT_PD hold of ``q_target`` (default: the standing pose) for ``hold_s``, then the
-    host goes silent for ``after_s`` (watchdog: DAMPING, later IDLE).
-
-    Returns {"log", "mode_changes", "q" (per-tick joint angles), "faults", "nacks"}.
-    """
-    ctl = StandController(q_target=q_target, stand_s=stand_s)
-    qs = []
-    start = {"ms": None}
-
-    def controller(e):
-        ctl(e)
-        if ctl.phase in ("stand", "hold") and start["ms"] is None:
-            start["ms"] = e.ticks
-        if start["ms"] is not None:
-            if e.ticks - start["ms"] >= int(round((stand_s + hold_s) * 1000)):
-                ctl.stop_commanding = True
-            qs.append(tuple(float(x) for x in e.plant.state().q))
-            if e.ticks - start["ms"] >= int(round((stand_s + hold_s + after_s) * 1000)):
-                return True
-        if ctl.phase == "failed":
-            return True
-        return None
-
-    emu.run_for(stand_s + hold_s + after_s + 1.0, controller)
-    return {"log": list(ctl.log), "mode_changes": list(emu.mode_changes), "q": qs,
-            "faults": [(f.code, f.joint) for f in emu.host.faults],
-            "nacks": [(n.code, n.detail) for n in emu.host.nacks], "phase": ctl.phase}

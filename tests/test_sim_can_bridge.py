@@ -11,7 +11,9 @@ can = pytest.importorskip("can")
 from host_sdk.cli import main as cli_main  # noqa: E402
 from sim_hil import can_bridge  # noqa: E402
 from sim_hil.can_bridge import CanBridgeError, make_can, parse_can_spec  # noqa: E402
-from sim_hil.runner import Emulator, StandController  # noqa: E402
+from sim_hil.runner import Emulator  # noqa: E402
+from sim_hil.scripts import StandController  # noqa: E402
+from sim_hil.sdk_port import lockstep_client  # noqa: E402
 
 _channel = [0]
 
@@ -113,12 +115,16 @@ def test_can_log_is_read_back_by_python_can(tmp_path, ext):
     path = str(tmp_path / ("bus" + ext))
     transport, fw = make_can("direct", can_log=path)
     assert isinstance(transport, can_bridge.LoggedTransport)
-    with Emulator(can=transport, firmware=fw, link="queue", seed=3) as emu:
-        emu.run_for(0.25, StandController(stand_s=0.1))
+    emu = Emulator(can=transport, firmware=fw, link="queue", seed=3)
+    robot = lockstep_client(emu)
+    try:
+        StandController(stand_s=0.1).run(robot, 0.25 - emu.sim_time_s)
         ticks = emu.ticks
         queued = emu.plant.can_stats()[0]["can_log_frames"]
         last_fb = {(b, fid): data for b in (0, 1) for fid, data in
                    emu.plant.firmware_buses[b].rx}
+    finally:
+        robot.close(disarm=False)   # (a DISARM would run more ticks after the counts)
     assert transport.log.error is None
     msgs = list(can.LogReader(path))
     assert len(msgs) == transport.log.frames == queued

@@ -445,10 +445,13 @@ def test_serve_stop_feedback_fault_silences_one_motor():
 
 
 def _stand(can, before_close=None):
-    from sim_hil.runner import Emulator, StandController
-    with Emulator(can=can, firmware="cpython", link="queue", seed=2) as emu:
+    from sim_hil.runner import Emulator
+    from sim_hil.scripts import StandController
+    from sim_hil.sdk_port import lockstep_client
+    emu = Emulator(can=can, firmware="cpython", link="queue", seed=2)
+    with lockstep_client(emu) as robot:
         ctl = StandController(stand_s=0.5)
-        emu.run_for(1.2, ctl)
+        ctl.run(robot, 1.2 - emu.sim_time_s)
         if before_close is not None:
             before_close()
         return ctl.phase, emu.plant.state().q.tolist(), emu.can_ports()
