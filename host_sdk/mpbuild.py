@@ -67,13 +67,21 @@ class NativeTarget:
         self.doc = doc
 
 
+# Options of both images for the tick (the qemu image measures the Teensy's): the attribute
+# and global lookup cache on (the mimxrt port's FULL_FEATURES level leaves it off) and
+# 1024 entries instead of 128, so the tick's hot names do not evict each other; a 256-entry
+# mark stack, so a collection of the firmware's heap needs no second pass. Measured with
+# ``python -m benchmarks.firmware --target qemu-m7`` (docs/benchmarks.md).
+TICK_CFLAGS = ("-DMICROPY_OPT_MAP_LOOKUP_CACHE=1 -DMICROPY_OPT_MAP_LOOKUP_CACHE_SIZE=1024 "
+               "-DMICROPY_ALLOC_GC_STACK_SIZE=256")
+
 NATIVE_TARGETS = {
     "micropython-teensy41-image": NativeTarget(
         "micropython-teensy41-image", "mimxrt", "TEENSY41",
         (("MICROPY_PY_SSL", "0"), ("MICROPY_SSL_MBEDTLS", "0")),
         ("firmware.hex", "firmware.bin", "firmware.elf"), True, False,
         "MicroPython for the Teensy 4.1 (ports/mimxrt, machine.CAN) with the firmware frozen "
-        "in; boots into it"),
+        "in; boots into it", cflags=TICK_CFLAGS),
     "qemu-m7-image": NativeTarget(
         "qemu-m7-image", "qemu", "MPS2_AN500",
         (("MICROPY_HEAP_SIZE", str(QEMU_HEAP_BYTES)), ("MICROPY_VFS_LFS2", "1")),
@@ -82,7 +90,7 @@ NATIVE_TARGETS = {
         "heap) with the firmware, the benchmark driver and the portable tests frozen in",
         # littlefs (the tests' RAM filesystem) stamps files with mp_hal_time_ns(), which the
         # qemu port lacks: files get mtime 0 there
-        cflags="'-Dmp_hal_time_ns()=0ULL'"),
+        cflags="'-Dmp_hal_time_ns()=0ULL' " + TICK_CFLAGS),
 }
 
 # The firmware selection of the frozen images: the Teensy's slot-image selection.
