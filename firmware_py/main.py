@@ -12,7 +12,9 @@ tick allocates boxed floats; the reserve adapts to at least three times the larg
 allocation of a tick seen) -> busy-wait for the next deadline. A tick that overruns its
 period moves the deadline instead of bursting to catch up (``Loop.overruns``). A board
 with a ``pace()`` method waits for its own slots instead (``linux_python_can``: sleep,
-then yield, lateness recorded), called before each tick.
+then yield, lateness recorded), called before each tick. A board with a ``start()`` method
+has it called once, after the collector ran and right before the first tick
+(``linux_python_can``: discard the frames that queued while the process started).
 
 Boards are found by name in ``BOARDS`` (``open_board(name, **options)``), imported on
 first use.
@@ -109,6 +111,9 @@ class Loop:
         if freeze is not None:
             freeze()
         pace = getattr(self.board, "pace", None)
+        start = getattr(self.board, "start", None)
+        if start is not None:
+            start()                   # last, right before the first tick
         deadline = now()
         n = 0
         while max_ticks is None or n < max_ticks:

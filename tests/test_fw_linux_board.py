@@ -399,3 +399,50 @@ def test_mpu6050_over_linux_i2c_sets_up_calibrates_and_scales(tmp_path):
     assert abs(out[1]) < 1e-12 and abs(out[2]) < 1e-12
     assert abs(out[3]) < 1e-12 and abs(out[4] + 9.80665) < 1e-9 and abs(out[5] - 9.80665) < 1e-9
     i2c.close()
+
+
+def test_start_drops_the_backlog_and_waits_for_the_buses_to_deliver(tmp_path):
+    """``LinuxBoard.start()`` (called by the loop right before its first tick) drops what
+    queued since the buses opened, waits until every bus delivers again and drops that
+    too, so the first tick decodes only frames that came after it; a silent bus holds it
+    up for at most ``settle_s``."""
+    tag = "fwstart-%d-%d" % (os.getpid(), next(_channel_ids))
+    channels = [tag + "-0", tag + "-1"]
+    board = lpc.open_board("virtual:%s,%s" % tuple(channels),
+                           store_path=os.path.join(str(tmp_path), "c.bin"))
+    motors = [can.Bus(interface="virtual", channel=ch) for ch in channels]
+    try:
+        for m in motors:
+            for k in range(100):
+                m.send(can.Message(arbitration_id=0x201, is_extended_id=False,
+                                   data=bytes([0, k, 0, 0, 0, 0, 0, 0])))
+        fresh_sent = threading.Event()
+
+        def motors_come_up():
+            time.sleep(0.05)
+            for m in motors:
+                m.send(can.Message(arbitration_id=0x202, is_extended_id=False,
+                                   data=bytes(8)))
+            fresh_sent.set()
+        t = threading.Thread(target=motors_come_up)
+        t.start()
+        board.start(settle_s=10.0)
+        t.join()
+        assert fresh_sent.is_set()          # it waited for the buses, not only 0 s
+        for b in board.buses:
+            assert b.discarded == 101 and b.rx_frames == 0, b.stats()
+            assert b.recv() is None
+        # after the start the frames are the core's
+        motors[1].send(can.Message(arbitration_id=0x203, is_extended_id=False,
+                                   data=bytes(8)))
+        assert board.buses[1].recv() == (0x203, bytes(8))
+        assert board.pacer.started_at is not None
+        # a bus that stays silent: start() goes on after settle_s
+        motors[0].send(can.Message(arbitration_id=0x201, is_extended_id=False,
+                                   data=bytes(8)))
+        board.start(settle_s=0.05)
+        assert board.buses[0].discarded == 102 and board.buses[1].discarded == 101
+    finally:
+        for m in motors:
+            m.shutdown()
+        board.close()

@@ -51,6 +51,7 @@ from firmware_py.boards._whole_frames import WholeFrameWriter
 
 PERIOD_S = 1e-3
 GIL_SWITCH_S = 200e-6          # see LinuxBoard.raise_priority
+START_SETTLE_S = 0.5           # LinuxBoard.start: the longest wait for the buses' frames
 DEFAULT_BITRATE = 1000000
 IMU_KINDS = ("none", "mpu6050")
 I2C_RDWR = 0x0707                 # linux/i2c-dev.h
@@ -99,6 +100,11 @@ def _slcan_bulk_class():
         acknowledging each transmitted frame) while whole lines wait, instead of
         answering "nothing" with frames still buffered; parsing, commands and sending
         stay python-can's."""
+
+        def discard_received(self):
+            """Drop what waits in python-can's buffer and the serial port's input queue
+            (python-can's ``flush``: a tcflush of the port)."""
+            self.flush()
 
         def _recv_internal(self, timeout):
             while True:
@@ -189,6 +195,7 @@ class PythonCanBus:
         self.tx_errors = 0
         self.rx_frames = 0
         self.ignored = 0
+        self.discarded = 0
 
     def send(self, can_id, data):
         m = self._msg
@@ -221,6 +228,21 @@ class PythonCanBus:
                 self.log.add(msg.timestamp, self.index, (frame,), True)
             return frame
 
+    def discard_received(self, flush=True, limit=1000000):
+        """Drop every frame received so far (what queued in the interface and the
+        kernel while the process started, up to ``limit``; with ``flush`` the slcan bus's
+        serial input queue first, at once and uncounted); returns how many frames were
+        read and dropped."""
+        discard = getattr(self.bus, "discard_received", None) if flush else None
+        if discard is not None:
+            discard()
+        n = 0
+        recv = self.bus.recv
+        while n < limit and recv(timeout=0) is not None:
+            n += 1
+        self.discarded += n
+        return n
+
     def recv_many(self, limit):
         out = []
         recv = self.recv
@@ -233,7 +255,8 @@ class PythonCanBus:
 
     def stats(self):
         return {"tx_frames": self.tx_frames, "tx_errors": self.tx_errors,
-                "rx_frames": self.rx_frames, "ignored": self.ignored}
+                "rx_frames": self.rx_frames, "ignored": self.ignored,
+                "discarded": self.discarded}
 
     def close(self):
         try:
@@ -444,6 +467,33 @@ class LinuxBoard(Board):
         self.pacer = pacer if pacer is not None else _linux.SlotPacer(PERIOD_S)
         self.pace = self.pacer.wait
         self.priority = None
+
+    def start(self, settle_s=START_SETTLE_S):
+        """Called by ``main.Loop`` once, right before the first tick: drop the frames
+        that queued since the buses opened, then wait (at most ``settle_s``) until every
+        bus delivers frames again, drop those too, and start the slot clock (slot 0 is
+        the first tick).
+
+        The set-up after the open (the host pty, the core, the priority, the collector)
+        lets hundreds of feedback frames queue per bus, kilobytes in the kernel's tty
+        buffers for slcan. The first ticks would decode that stale backlog 64 frames a
+        tick, and a serial port hands a backlog over in bursts of its 4 kB line buffer
+        with pauses of several ms between them, which the turn count takes for feedback
+        gaps (TURN_COUNT_LOST at tick 11 on every joint). After the drop the first frames
+        of a tty take a while to come through again; waiting for them starts the core on
+        a flowing stream instead of counting that wait as feedback lost. A bus that stays
+        silent (no motors powered) does not hold up the start beyond ``settle_s``."""
+        for bus in self.buses:
+            bus.discard_received()
+        deadline = time.monotonic() + settle_s
+        quiet = list(self.buses)
+        while quiet and time.monotonic() < deadline:
+            quiet = [bus for bus in quiet if not bus.discard_received(flush=False)]
+            if quiet:
+                time.sleep(0.0005)
+        for bus in self.buses:
+            bus.discard_received(flush=False)
+        self.pacer.start()
 
     def raise_priority(self, thread_ids=()):
         """Ask for SCHED_FIFO (else a lower nice value) for the calling thread, the CAN

@@ -260,8 +260,9 @@ def _run_firmware(args):
         rt = board.realtime_stats()
         board.close()
     reporter.finished(rt)
-    can_line = "; ".join("bus %d: %d sent, %d send errors, %d received, %d ignored" % (
-        k, c["tx_frames"], c["tx_errors"], c["rx_frames"], c["ignored"])
+    can_line = "; ".join("bus %d: %d sent, %d send errors, %d received, %d ignored, %d "
+                         "dropped at start" % (k, c["tx_frames"], c["tx_errors"],
+                                               c["rx_frames"], c["ignored"], c["discarded"])
         for k, c in enumerate(rt["can"]))
     log = board.log
     logged = ""

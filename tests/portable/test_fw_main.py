@@ -74,6 +74,27 @@ def test_a_board_with_pace_waits_for_its_own_slots():
     assert stamps == [1000, 2000, 3000, 4000, 5000]
 
 
+def test_a_board_with_start_has_it_called_once_right_before_the_first_tick():
+    """``start()`` runs once, after the loop's own set-up and before the first ``pace()``
+    and tick: frames queued before it are not decoded by the first tick."""
+    b = FakeBoard()
+    events = []
+
+    def start():
+        events.append("start")
+        # what queued before start() was dropped there; this frame comes after it
+        b.buses[0].rx = []
+        b.buses[0].inject(0x201, bytes([0x01, 0x00, 0, 0, 0, 0, 0, 0]))
+    b.buses[0].inject(0x202, bytes(8))          # stale: start() drops it
+    b.start = start
+    b.pace = lambda: events.append("pace")
+    loop = main.Loop(b, period_us=1000)
+    core = loop.run(max_ticks=3)
+    assert events == ["start", "pace", "pace", "pace"]
+    assert core.motors.seen[0] == 1 and core.motors.seen[1] == 0
+    assert core.motors.last[0] == 256
+
+
 def test_boards_are_found_by_name():
     assert main.BOARDS["linux-python-can"] == "linux_python_can"
     assert main.BOARDS["micropython-teensy41"] == "micropython_teensy41"
