@@ -12,6 +12,16 @@ pose into the rotor angle each motor must report there (``theta = sign * (q + mo
 the seed, which the firmware's config store also gets, as ``pupper calibrate`` would find
 them), so the check does not go through the firmware. Fault injection reaches the running
 emulator as ``sim serve --stop-feedback JOINT@S`` (S seconds after it started).
+
+A scenario that fails on a stall of the machine is run once more, and only then: a stall
+is a fault the firmware latched at one tick for all six joints of a bus (FEEDBACK_LOST or
+TURN_COUNT_LOST), which no motor of these scenarios produces (they silence at most joint
+7, and its bus's other five keep talking). It is what the firmware rightly does when a
+bus's feedback reaches it 8-10 ms late: over ptys the frames go through the kernel's tty
+buffer worker, a normal-priority kernel thread, and on a loaded VM it (or the emulator)
+is held up that long now and then while both processes run on time. The first attempt's
+faults and both processes' stderr (lateness, missed ticks) are printed; any other failure,
+or a second stall, fails the test.
 """
 import json
 import math
@@ -209,10 +219,73 @@ def _arm_and_hold(robot, target, kp=10.0, kd=0.3, ramp_s=0.5):
     return Commander(robot, JointPDCommand(q_ref=target, kp=kp, kd=kd))
 
 
+FEEDBACK_FAULTS = ("FEEDBACK_LOST", "TURN_COUNT_LOST")
+
+
+def wire_stall(faults):
+    """A description of the first bus whose six joints all latched FEEDBACK_LOST or
+    TURN_COUNT_LOST at one tick (a stall of the bus's delivery: see the module doc), or
+    None."""
+    by_tick = {}
+    for f in faults:
+        if f.get("fault") in FEEDBACK_FAULTS and f.get("joint") is not None:
+            by_tick.setdefault((f["fault"], f.get("tick")), set()).add(f["joint"])
+    for (fault, tick), joints in sorted(by_tick.items(), key=lambda kv: str(kv[0])):
+        for b in range(desc.NUM_BUSES):
+            bus_joints = {j for j in range(12) if desc.joint_bus(j) == b}
+            if bus_joints <= joints:
+                gaps = sorted({round(f["value"] * 1e3, 1) for f in faults
+                               if f.get("fault") == fault and f.get("tick") == tick
+                               and f.get("joint") in bus_joints and "value" in f})
+                return ("%s on every joint of bus %d at firmware tick %s (gap %s ms)"
+                        % (fault, b, tick, gaps))
+    return None
+
+
+def test_wire_stall_is_a_whole_bus_at_one_tick():
+    one = [{"fault": "FEEDBACK_LOST", "joint": 7, "tick": 900, "value": 0.0101}]
+    assert wire_stall(one) is None
+    bus1 = [{"fault": "FEEDBACK_LOST", "joint": j, "tick": 50, "value": 0.011}
+            for j in (6, 7, 8, 9, 10, 11)]
+    assert "bus 1 at firmware tick 50" in wire_stall(bus1)
+    assert wire_stall(bus1[:5] + one) is None              # joint 11 never lost
+    split = bus1[:3] + [dict(f, tick=51) for f in bus1[3:]]
+    assert wire_stall(split) is None                      # not at one tick
+    turn = [{"fault": "TURN_COUNT_LOST", "joint": j, "tick": 11, "value": 0.0085}
+            for j in range(12)]
+    assert "TURN_COUNT_LOST on every joint of bus 0" in wire_stall(turn)
+
+
+def run_once_more_on_a_stall(make_wire, scenario, sim_options=()):
+    """``scenario(wire, seen)`` on a new wire; if it fails and the faults the firmware
+    reported (``seen["robot"].faults``) are a ``wire_stall``, report it and run it once
+    more on another new wire (module doc)."""
+    seen = {}
+    wire = make_wire(*sim_options)
+    try:
+        return scenario(wire, seen)
+    except AssertionError as e:
+        robot = seen.get("robot")
+        stall = wire_stall(robot.faults) if robot is not None else None
+        if stall is None:
+            raise
+        wire.close()
+        sys.stderr.write("test_can_e2e: a stall of the machine, running the scenario once "
+                         "more: %s\n  failure: %s\n%s" % (
+                             stall, str(e)[:500],
+                             "".join("--- %s stderr ---\n%s" % (k, v[-1500:])
+                                     for k, v in wire.stderr.items() if k != "sniffer")))
+    return scenario(make_wire(*sim_options), {})
+
+
 def test_sdk_holds_a_pose_through_firmware_run_on_the_slcan_wire(make_wire):
-    wire = make_wire()
+    run_once_more_on_a_stall(make_wire, _hold_scenario)
+
+
+def _hold_scenario(wire, seen):
     tele_q = []
     with Pupper.connect(wire.serial, timeout=5.0, handle_signals=False) as robot:
+        seen["robot"] = robot
         assert robot.info.board == "linux-slcan"
         assert robot.info.schema_hash == schema.schema_hash()
         cmd = _arm_and_hold(robot, TARGET)
@@ -264,8 +337,13 @@ def test_sdk_holds_a_pose_through_firmware_run_on_the_slcan_wire(make_wire):
 
 
 def test_stopped_feedback_on_the_wire_latches_feedback_lost_naming_the_joint(make_wire):
-    wire = make_wire("--stop-feedback", "7@%g" % STOP_FEEDBACK_AT_S)
+    run_once_more_on_a_stall(make_wire, _stopped_feedback_scenario,
+                             ("--stop-feedback", "7@%g" % STOP_FEEDBACK_AT_S))
+
+
+def _stopped_feedback_scenario(wire, seen):
     with Pupper.connect(wire.serial, timeout=5.0, handle_signals=False) as robot:
+        seen["robot"] = robot
         robot.set_config(damping_timeout_ms=300)
         cmd = _arm_and_hold(robot, TARGET, ramp_s=0.3)
         try:
@@ -283,6 +361,11 @@ def test_stopped_feedback_on_the_wire_latches_feedback_lost_naming_the_joint(mak
             cmd.stop()
         with pytest.raises(CommandRejected, match="7"):
             robot.arm()
+    # the sniffer may still be reading frames sent before the stop: a port keeps at most
+    # 4 kB waiting for a slow reader and the kernel's tty buffers 68 kB more, about
+    # 0.4 s of a bus's traffic, so a window from 1 s on holds only frames sent since
+    wire.sniff("mark settle")
+    time.sleep(1.0)
     wire.sniff("mark after")
     time.sleep(0.5)
     wire.sniff("end")
