@@ -48,7 +48,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED = 3
 COUNTS_PER_OUTPUT_RAD = 36 * 8192 / (2 * math.pi)
 TOLERANCE_RAD = 0.02
-STOP_FEEDBACK_AT_S = 20.0     # after sim serve started: the hold is on by then
+STOP_FEEDBACK_AT_S = 12.0     # after sim serve started: the hold is on by then
 FEEDBACK_LOST_CODE = [n for n, _ in schema.STATUS_BITS].index("FEEDBACK_LOST")
 # the pose held: joints a little off where the suspended legs hang, inside the limits
 TARGET = [0.1, 0.6, -1.2, -0.1, 0.6, -1.2, 0.1, 0.6, -1.2, -0.1, 0.6, -1.2]
@@ -223,22 +223,22 @@ FEEDBACK_FAULTS = ("FEEDBACK_LOST", "TURN_COUNT_LOST")
 
 
 def wire_stall(faults):
-    """A description of the first bus whose six joints all latched FEEDBACK_LOST or
-    TURN_COUNT_LOST at one tick (a stall of the bus's delivery: see the module doc), or
-    None."""
+    """A description of the first fault and tick at which all six joints of a bus (or of
+    both) latched FEEDBACK_LOST or TURN_COUNT_LOST (a stall of the bus's delivery: see
+    the module doc), or None."""
     by_tick = {}
     for f in faults:
         if f.get("fault") in FEEDBACK_FAULTS and f.get("joint") is not None:
             by_tick.setdefault((f["fault"], f.get("tick")), set()).add(f["joint"])
     for (fault, tick), joints in sorted(by_tick.items(), key=lambda kv: str(kv[0])):
-        for b in range(desc.NUM_BUSES):
-            bus_joints = {j for j in range(12) if desc.joint_bus(j) == b}
-            if bus_joints <= joints:
-                gaps = sorted({round(f["value"] * 1e3, 1) for f in faults
-                               if f.get("fault") == fault and f.get("tick") == tick
-                               and f.get("joint") in bus_joints and "value" in f})
-                return ("%s on every joint of bus %d at firmware tick %s (gap %s ms)"
-                        % (fault, b, tick, gaps))
+        buses = [b for b in range(desc.NUM_BUSES)
+                 if {j for j in range(12) if desc.joint_bus(j) == b} <= joints]
+        if buses:
+            gaps = sorted({round(f["value"] * 1e3, 1) for f in faults
+                           if f.get("fault") == fault and f.get("tick") == tick
+                           and "value" in f})
+            return ("%s on every joint of bus %s at firmware tick %s (gap %s ms)"
+                    % (fault, " and ".join(str(b) for b in buses), tick, gaps))
     return None
 
 
@@ -253,7 +253,8 @@ def test_wire_stall_is_a_whole_bus_at_one_tick():
     assert wire_stall(split) is None                      # not at one tick
     turn = [{"fault": "TURN_COUNT_LOST", "joint": j, "tick": 11, "value": 0.0085}
             for j in range(12)]
-    assert "TURN_COUNT_LOST on every joint of bus 0" in wire_stall(turn)
+    assert "TURN_COUNT_LOST on every joint of bus 0 and 1 at firmware tick 11" \
+        in wire_stall(turn)
 
 
 def run_once_more_on_a_stall(make_wire, scenario, sim_options=()):
@@ -276,6 +277,58 @@ def run_once_more_on_a_stall(make_wire, scenario, sim_options=()):
                              "".join("--- %s stderr ---\n%s" % (k, v[-1500:])
                                      for k, v in wire.stderr.items() if k != "sniffer")))
     return scenario(make_wire(*sim_options), {})
+
+
+def test_a_scenario_runs_once_more_only_on_a_stall(capsys):
+    class FakeWire:
+        def __init__(self):
+            self.stderr = {"firmware": "fw summary", "sim": "sim summary"}
+            self.closed = False
+
+        def close(self):
+            self.closed = True
+
+    class FakeRobot:
+        def __init__(self, faults):
+            self.faults = faults
+    stall = [{"fault": "FEEDBACK_LOST", "joint": j, "tick": 7, "value": 0.01}
+             for j in range(6)]
+    made = []
+
+    def make_wire(*options):
+        made.append(FakeWire())
+        return made[-1]
+
+    def failing(faults_per_attempt):
+        def scenario(wire, seen):
+            seen["robot"] = FakeRobot(faults_per_attempt[len(made) - 1])
+            raise AssertionError("attempt %d" % len(made))
+        return scenario
+    # a stall, then a pass
+    calls = []
+
+    def stall_then_pass(wire, seen):
+        calls.append(wire)
+        if len(calls) == 1:
+            seen["robot"] = FakeRobot(stall)
+            raise AssertionError("armed no more")
+        return "ok"
+    assert run_once_more_on_a_stall(make_wire, stall_then_pass) == "ok"
+    assert len(made) == 2 and made[0].closed
+    err = capsys.readouterr().err
+    assert "FEEDBACK_LOST on every joint of bus 0 at firmware tick 7" in err
+    assert "armed no more" in err and "fw summary" in err and "sim summary" in err
+    # any other failure is not retried
+    made.clear()
+    one = [{"fault": "FEEDBACK_LOST", "joint": 3, "tick": 7, "value": 0.01}]
+    with pytest.raises(AssertionError, match="attempt 1"):
+        run_once_more_on_a_stall(make_wire, failing([one, []]))
+    assert len(made) == 1
+    # a second stall fails
+    made.clear()
+    with pytest.raises(AssertionError, match="attempt 2"):
+        run_once_more_on_a_stall(make_wire, failing([stall, stall]))
+    assert len(made) == 2
 
 
 def test_sdk_holds_a_pose_through_firmware_run_on_the_slcan_wire(make_wire):
