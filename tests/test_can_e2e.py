@@ -14,8 +14,8 @@ them), so the check does not go through the firmware. Fault injection reaches th
 emulator as ``sim serve --stop-feedback JOINT@S`` (S seconds after it started).
 
 A scenario that fails on a stall of the machine is run once more, and only then: a stall
-is a fault the firmware latched at one tick for all six joints of a bus (FEEDBACK_LOST or
-TURN_COUNT_LOST), which no motor of these scenarios produces (they silence at most joint
+is a fault the firmware latched for all six joints of a bus within 3 ticks (FEEDBACK_LOST
+or TURN_COUNT_LOST), which no motor of these scenarios produces (they silence at most joint
 7, and its bus's other five keep talking). It is what the firmware rightly does when a
 bus's feedback reaches it 8-10 ms late: over ptys the frames go through the kernel's tty
 buffer worker, a normal-priority kernel thread, and on a loaded VM it (or the emulator)
@@ -222,35 +222,42 @@ def _arm_and_hold(robot, target, kp=10.0, kd=0.3, ramp_s=0.5):
 FEEDBACK_FAULTS = ("FEEDBACK_LOST", "TURN_COUNT_LOST")
 
 
+STALL_TICKS = 3    # a bus's six joints report 1 ms apart: their ages cross a limit together
+
+
 def wire_stall(faults):
-    """A description of the first fault and tick at which all six joints of a bus (or of
-    both) latched FEEDBACK_LOST or TURN_COUNT_LOST (a stall of the bus's delivery: see
-    the module doc), or None."""
-    by_tick = {}
-    for f in faults:
-        if f.get("fault") in FEEDBACK_FAULTS and f.get("joint") is not None:
-            by_tick.setdefault((f["fault"], f.get("tick")), set()).add(f["joint"])
-    for (fault, tick), joints in sorted(by_tick.items(), key=lambda kv: str(kv[0])):
+    """A description of the first fault that all six joints of a bus (or of both)
+    latched, FEEDBACK_LOST or TURN_COUNT_LOST, within ``STALL_TICKS`` ticks (a stall of
+    the bus's delivery: see the module doc), or None."""
+    lost = [f for f in faults if f.get("fault") in FEEDBACK_FAULTS
+            and f.get("joint") is not None and f.get("tick") is not None]
+    for first in sorted(lost, key=lambda f: f["tick"]):
+        near = [f for f in lost if f["fault"] == first["fault"]
+                and 0 <= f["tick"] - first["tick"] < STALL_TICKS]
+        joints = {f["joint"] for f in near}
         buses = [b for b in range(desc.NUM_BUSES)
                  if {j for j in range(12) if desc.joint_bus(j) == b} <= joints]
         if buses:
-            gaps = sorted({round(f["value"] * 1e3, 1) for f in faults
-                           if f.get("fault") == fault and f.get("tick") == tick
-                           and "value" in f})
-            return ("%s on every joint of bus %s at firmware tick %s (gap %s ms)"
-                    % (fault, " and ".join(str(b) for b in buses), tick, gaps))
+            gaps = sorted({round(f["value"] * 1e3, 1) for f in near if "value" in f})
+            return ("%s on every joint of bus %s at firmware tick %d (gap %s ms)"
+                    % (first["fault"], " and ".join(str(b) for b in buses), first["tick"],
+                       gaps))
     return None
 
 
-def test_wire_stall_is_a_whole_bus_at_one_tick():
+def test_wire_stall_is_a_whole_bus_within_a_few_ticks():
     one = [{"fault": "FEEDBACK_LOST", "joint": 7, "tick": 900, "value": 0.0101}]
     assert wire_stall(one) is None
     bus1 = [{"fault": "FEEDBACK_LOST", "joint": j, "tick": 50, "value": 0.011}
             for j in (6, 7, 8, 9, 10, 11)]
     assert "bus 1 at firmware tick 50" in wire_stall(bus1)
     assert wire_stall(bus1[:5] + one) is None              # joint 11 never lost
-    split = bus1[:3] + [dict(f, tick=51) for f in bus1[3:]]
-    assert wire_stall(split) is None                      # not at one tick
+    split = bus1[:3] + [dict(f, tick=52) for f in bus1[3:]]
+    assert "bus 1 at firmware tick 50" in wire_stall(split)   # within STALL_TICKS
+    apart = bus1[:3] + [dict(f, tick=53) for f in bus1[3:]]
+    assert wire_stall(apart) is None                          # not
+    mixed = bus1[:3] + [dict(f, fault="TURN_COUNT_LOST") for f in bus1[3:]]
+    assert wire_stall(mixed) is None
     turn = [{"fault": "TURN_COUNT_LOST", "joint": j, "tick": 11, "value": 0.0085}
             for j in range(12)]
     assert "TURN_COUNT_LOST on every joint of bus 0 and 1 at firmware tick 11" \
