@@ -22,6 +22,9 @@ aside), so the heap lasts far longer than a session; on a stock build (the Pytho
 references, several KB per tick) the reserve rule collects every few dozen ticks.
 A board with a ``pace()`` method waits for its own slots instead of the busy-wait
 (``linux_python_can``: sleep, then yield, lateness recorded), called before each tick.
+A board with a ``start()`` method has it called once, after the collector ran and right
+before the first tick (``linux_python_can``: discard the frames that queued while the
+process started).
 
 Boards are found by name in ``BOARDS`` (``open_board(name, **options)``), imported on
 first use.
@@ -124,6 +127,9 @@ class Loop:
         live = mem_alloc()
         armed = self.armed
         pace = getattr(self.board, "pace", None)
+        start = getattr(self.board, "start", None)
+        if start is not None:
+            start()                   # last, right before the first tick
         deadline = now()
         n = 0
         while max_ticks is None or n < max_ticks:
