@@ -1,5 +1,6 @@
 """Lockstep traces of whole emulator scenarios, tick by tick: every CAN frame the firmware
-sent and received, the telemetry bytes, qpos/qvel, the M2006 bank, the C610s' state and
+sent and received, what the host (``host_sdk.Pupper`` on the lockstep transport) sent and
+decoded, qpos/qvel, the M2006 bank, the C610s' state and
 the bus statistics. The same seed gives the same trace; the C kernels (sim_hil._kernels)
 give the trace of the general Python path they stand in for.
 
@@ -27,9 +28,10 @@ def _f64(xs):
 
 
 class _Recorder:
-    """Hooks a plant (and optionally a lockstep host) and digests everything per tick."""
+    """Hooks a plant and digests everything per tick; ``watch(robot)`` adds what a
+    ``host_sdk.Pupper`` sent and decoded (through the client's hooks, host times left out)."""
 
-    def __init__(self, plant, host=None):
+    def __init__(self, plant):
         self.plant = plant
         self.items = []
         self.digests = []
@@ -49,21 +51,25 @@ class _Recorder:
             plant.step = stepped
         else:
             self._hook_calls(plant)
-        self.host_bytes = []
-        if host is not None:
-            # the bytes the host read from the firmware (however the host reads them)
-            if getattr(host, "_take", None) is not None:
-                obj, attr = host, "_take"
-            else:
-                obj, attr = host.port, "read"
-            read = getattr(obj, attr)
+        self.host = []
 
-            def take_host(*a):
-                data = read(*a)
-                if data:
-                    self.host_bytes.append(bytes(data))
-                return data
-            setattr(obj, attr, take_host)
+    def watch(self, robot):
+        """Record every frame ``robot`` sends, every TELEMETRY it decodes and its events."""
+        def command(name, seq, fields, wall_ns):
+            self.host.append(("cmd", name, seq, repr(sorted(fields.items()))))
+
+        def telemetry(t):
+            self.host.append(("tele", t.seq, t.tick, t.timestamp_us, int(t.mode), t.status,
+                         t.last_cmd_seq, _f64(t.q), _f64(t.dq), _f64(t.current), _f64(t.tau),
+                         _f64(t.quat), _f64(t.gyro), _f64(t.accel), repr(sorted(t.link.items())),
+                         t.tick_us_max, repr(t.feedback), t.dropped, t.nonfinite))
+
+        def event(ev):
+            self.host.append(("event", repr(sorted((k, v) for k, v in ev.items()
+                                              if k != "rx_wall_ns"))))
+        robot.on_command(command)
+        robot.on_telemetry(telemetry)
+        robot.on_event(event)
 
     def _hook_calls(self, plant):
         """Record the frames at the plant's take_sent/deliver_many calls (python-can)."""
@@ -86,7 +92,7 @@ class _Recorder:
         p = self.plant
         bank = p._bank
         phys = p.physics
-        rec = [self.items, b"".join(self.host_bytes), _f64(phys.data.qpos), _f64(phys.data.qvel),
+        rec = [self.items, self.host, _f64(phys.data.qpos), _f64(phys.data.qvel),
                _f64(phys.data.ctrl)]
         for name in ("current_a", "setpoint_a", "mean_current_a", "drive_torque_nm",
                      "friction_level_nm", "power_w", "_td"):
@@ -98,7 +104,7 @@ class _Recorder:
         rec.append(repr((p.unknown_frames, p.imu.sample, p.imu.samples, p.time_us)))
         self.digests.append(hashlib.sha256(repr(rec).encode()).digest())
         self.items = []
-        self.host_bytes = []
+        self.host = []
 
 
 def _emulator(can="direct", initial="lying", seed=3):
@@ -107,24 +113,38 @@ def _emulator(can="direct", initial="lying", seed=3):
                     initial=initial)
 
 
-def _run_emulator(emu, ticks, controller, events=None):
-    rec = _Recorder(emu.plant, emu.host)
+def _run_emulator(emu, ticks, script, events=None):
+    """Run ``script`` (a ``StandController``) on a lockstep ``host_sdk.Pupper`` over ``emu``
+    until the emulator has run ``ticks`` ticks, the handshake included; ``events`` maps a
+    tick to ``action(emu)``, done once the emulator reaches that tick. One digest per tick."""
+    from sim_hil.sdk_port import lockstep_client
+    rec = _Recorder(emu.plant)
+    step = emu.step
+
+    def stepped():
+        step()
+        rec.tick()
+    emu.step = stepped          # every tick the client's reads and sleeps run
+    pending = sorted((events or {}).items())
+
+    def on_tick(robot, script):
+        while pending and emu.ticks >= pending[0][0]:
+            pending.pop(0)[1](emu)
+        return None
+    robot = lockstep_client(emu)
     try:
-        for n in range(ticks):
-            emu.host.poll()
-            controller(emu)
-            if events and n in events:
-                events[n](emu)
-            emu.step()
-            rec.tick()
+        rec.watch(robot)
+        script.run(robot, (ticks - emu.ticks) * 1e-3, on_tick)
+        assert script.phase != "failed", script.log
     finally:
-        emu.close()
+        robot.close()
     return rec.digests
 
 
 def _stand(after=None, stand_s=0.4):
-    from sim_hil.runner import StandController
-    return StandController(stand_s=stand_s, after=after)
+    from sim_hil.scripts import StandController
+    return StandController(stand_s=stand_s, hold_s=0.0 if after is not None else None,
+                           after=after)
 
 
 def _stand_direct(n):
@@ -136,20 +156,23 @@ def _stand_virtual(n):
 
 
 def _random_pd(n):
+    from host_sdk.commands import JointPDCommand
     rnd = random.Random(11)
 
-    def after(emu, ctl):
-        if emu.ticks % 10 == 0:
-            q = [v + rnd.uniform(-0.6, 0.6) for v in ctl.q_target]
-            emu.host.joint_pd(q, kp=[rnd.uniform(2.0, 14.0) for _ in q], kd=0.4)
+    def after(robot, script):
+        if script.ticks % 10 == 0:
+            q = [v + rnd.uniform(-0.6, 0.6) for v in script.q_target]
+            robot.send(JointPDCommand(q_ref=q, kp=[rnd.uniform(2.0, 14.0) for _ in q], kd=0.4))
     return _run_emulator(_emulator(initial="standing"), n(700), _stand(after, 0.05))
 
 
 def _torque_saturating(n):
-    def after(emu, ctl):
-        if emu.ticks % 5 == 0:
-            s = 1.0 if (emu.ticks // 60) % 2 else -1.0
-            emu.host.send("TORQUE_COMMAND", tau=[s * (3.0 if j % 3 else -2.5) for j in range(12)])
+    from host_sdk.commands import TorqueCommand
+
+    def after(robot, script):
+        if script.ticks % 5 == 0:
+            s = 1.0 if (script.ticks // 60) % 2 else -1.0
+            robot.send(TorqueCommand(tau=[s * (3.0 if j % 3 else -2.5) for j in range(12)]))
     return _run_emulator(_emulator(initial="standing"), n(600), _stand(after, 0.05))
 
 
