@@ -223,8 +223,10 @@ def test_recv_into_returns_what_recv_would_in_order_and_at_most_limit(kind):
 
 @pytest.mark.parametrize("kind", ["direct", "virtual"])
 def test_firmware_takes_the_batch_read_with_the_same_result(kind):
-    """Same emulator run, ports with and without recv_into: identical telemetry bytes."""
-    from sim_hil.runner import Emulator, StandController
+    """Same emulator run, ports with and without recv_into: identical telemetry."""
+    from sim_hil.runner import Emulator
+    from sim_hil.scripts import StandController
+    from sim_hil.sdk_port import lockstep_client
     out = []
     for batch in (True, False):
         emu = Emulator(scene="flat", seed=4, can=kind, firmware="cpython", link="queue",
@@ -234,10 +236,14 @@ def test_firmware_takes_the_batch_read_with_the_same_result(kind):
             assert core._recv_into[0] is not None      # the port offers it
             if not batch:
                 core._recv_into = [None] * len(core._recv_into)
-            got = []
-            emu.host.on_message = lambda m: got.append((m.name, m.seq, repr(m)))
-            emu.run_for(0.4, StandController(stand_s=0.2))
-            out.append(got)
-        finally:
+        except BaseException:
             emu.close()
+            raise
+        got = []
+        with lockstep_client(emu) as robot:
+            robot.on_telemetry(lambda t: got.append(
+                (t.seq, t.tick, int(t.mode), t.status, t.last_cmd_seq, t.q.tolist(),
+                 t.dq.tolist(), t.current.tolist(), t.tau.tolist(), repr(t.feedback))))
+            StandController(stand_s=0.2).run(robot, 0.4 - emu.sim_time_s)
+        out.append(got)
     assert len(out[0]) > 300 and out[0] == out[1]
