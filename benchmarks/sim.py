@@ -9,8 +9,9 @@ ratios from one run, not absolute times across machines):
   CPython firmware core, over python-can virtual buses (target >= 5x) and over the direct
   in-process CAN path (target >= 20x), while the robot stands and holds under JOINT_PD,
   and (direct CAN) while it trots forward with the host's trot planner (legs moving, every
-  frame new); each through ``Emulator.run_for`` as users run it, and a per-tick split into
-  host, firmware tick and plant step;
+  frame new); each a ``StandController`` script on ``host_sdk.Pupper`` over the lockstep
+  transport as users run it, and a per-tick split into host (the script and the client),
+  firmware tick and plant step;
 - real-time mode (1 kHz against the wall clock): tick lateness median/p99/max and missed
   ticks, idle and with the SDK client commanding JOINT_PD at 100 Hz through the pty, next
   to an empty loop on the same schedule (what the machine alone does);
@@ -68,7 +69,7 @@ def _stand_emulator(can, firmware, seed=0):
 def _controller(scenario):
     """``stand``: stand up (0.5 s) and hold; ``trot``: stand up, hold 0.2 s, then trot
     forward at 0.3 m/s with the trot planner on the host (``pupper sim run``'s scenario)."""
-    from sim_hil.runner import StandController
+    from sim_hil.scripts import StandController
     if scenario == "stand":
         return StandController(stand_s=0.5)
     if scenario == "trot":
@@ -77,41 +78,62 @@ def _controller(scenario):
     raise ValueError("scenario must be stand or trot, got %r" % (scenario,))
 
 
+def _split_run(robot, ctl, end_tick):
+    """``ctl`` on ``robot`` until emulator tick ``end_tick``, in a loop that does what
+    ``StandController.run`` and ``Emulator.step`` do (without the emulator's lock, tick-time
+    and mode bookkeeping), timing three parts: host (the script's action and the client
+    taking the frames that arrived, spread over the ticks until its next action), the
+    firmware tick and the plant step. The ARM request, which blocks on the emulator
+    stepping itself, is done first and not timed."""
+    from sim_hil.runner import TICK_US
+    emu = robot.transport.emulator
+    fw, plant, clock = emu.firmware, emu.plant, emu.clock
+    perf = time.perf_counter
+    t_host, t_fw, t_plant = [], [], []
+    ctl.step(robot, emu.ticks)
+    while emu.ticks < end_tick:
+        wake = min(emu.ticks + ctl.idle_ticks(emu.ticks), end_tick)
+        ticks = wake - emu.ticks
+        while emu.ticks < wake:
+            a = perf()
+            fw.tick(clock.now_us)
+            b = perf()
+            plant.step()
+            c = perf()
+            clock.now_us += TICK_US
+            emu.ticks += 1
+            t_fw.append(b - a)
+            t_plant.append(c - b)
+        a = perf()
+        robot.telemetry()
+        if emu.ticks < end_tick:
+            ctl.step(robot, emu.ticks)
+        t_host.extend([(perf() - a) / ticks] * ticks)
+    return t_host, t_fw, t_plant
+
+
 def lockstep_once(can, firmware, seconds, breakdown=True, scenario="stand"):
-    """One lockstep run of ``scenario`` (see ``_controller``); returns RTF and, with
-    ``breakdown``, the per-tick split (its own instrumented loop). Without ``breakdown`` it
-    is ``Emulator.run_for``, what ``pupper sim run`` does."""
-    emu = _stand_emulator(can, firmware)
+    """One lockstep run of ``scenario`` (see ``_controller``) on ``host_sdk.Pupper`` over the
+    lockstep transport, from the client's handshake to ``seconds`` of simulated time;
+    returns the real-time factor of the script's run and, with ``breakdown``, the per-tick
+    split (``_split_run``). Without ``breakdown`` it is ``StandController.run``, what
+    ``pupper sim run`` does."""
+    from sim_hil.sdk_port import lockstep_client
+    robot = lockstep_client(_stand_emulator(can, firmware))
     try:
+        emu = robot.transport.emulator
         ctl = _controller(scenario)
-        fw = emu.firmware
-        plant = emu.plant
-        host = emu.host
-        n = int(round(seconds * 1000))
-        t_host = []
-        t_fw = []
-        t_plant = []
+        start = emu.ticks
+        end = int(round(seconds * 1000))
         perf = time.perf_counter
         t0 = perf()
         if breakdown:
-            for _ in range(n):
-                a = perf()
-                host.poll()
-                ctl(emu)
-                b = perf()
-                fw.tick(emu.now_us)
-                c = perf()
-                plant.step()
-                d = perf()
-                emu.now_us += 1000
-                emu.ticks += 1
-                t_host.append(b - a)
-                t_fw.append(c - b)
-                t_plant.append(d - c)
+            t_host, t_fw, t_plant = _split_run(robot, ctl, end)
         else:
-            emu.run_for(seconds, ctl)
+            ctl.run(robot, seconds - emu.sim_time_s)
         wall = perf() - t0
-        out = {"sim_s": n * 1e-3, "wall_s": wall, "rtf": n * 1e-3 / wall,
+        sim_s = (emu.ticks - start) * 1e-3
+        out = {"sim_s": sim_s, "wall_s": wall, "rtf": sim_s / wall,
                "phase": ctl.phase, "mode": emu.mode_name, "scenario": scenario,
                "base_x_m": float(emu.plant.state().base_pos[0])}
         if breakdown:
@@ -126,11 +148,11 @@ def lockstep_once(can, firmware, seconds, breakdown=True, scenario="stand"):
                                                 + out["plant_median_us"])
         return out
     finally:
-        emu.close()
+        robot.close()
 
 
 def lockstep(can, firmware, seconds, repeats, scenario="stand"):
-    """``repeats`` runs of ``Emulator.run_for`` (the real-time factor users get), each after
+    """``repeats`` runs of the script on the client (the real-time factor users get), each after
     one of MuJoCo alone, then ``repeats`` instrumented runs for the per-tick split."""
     runs, mujoco_rtfs = [], []
     for _ in range(repeats):
@@ -218,16 +240,14 @@ def profile_direct(seconds):
     import cProfile
     import io
     import pstats
-    from sim_hil.runner import StandController
-    emu = _stand_emulator("direct", "cpython")
-    try:
+    from sim_hil.scripts import StandController
+    from sim_hil.sdk_port import lockstep_client
+    with lockstep_client(_stand_emulator("direct", "cpython")) as robot:
         ctl = StandController(stand_s=0.5)
         pr = cProfile.Profile()
         pr.enable()
-        emu.run_for(seconds, ctl)
+        ctl.run(robot, seconds - robot.transport.emulator.sim_time_s)
         pr.disable()
-    finally:
-        emu.close()
     buf = io.StringIO()
     pstats.Stats(pr, stream=buf).sort_stats("tottime").print_stats(25)
     return buf.getvalue()

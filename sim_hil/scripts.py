@@ -56,14 +56,19 @@ class StandController:
             self.step(robot, emu.ticks)
             if on_tick is not None and on_tick(robot, self):
                 break
-            ticks = 1
-            if on_tick is None and self.after is None and self.phase in ("stand", "hold"):
-                ticks = max(1, self._sent_ms + self.period_ms - emu.ticks)
+            ticks = 1 if on_tick is not None else self.idle_ticks(emu.ticks)
             ticks = min(ticks, end - emu.ticks)
             if ticks > 0:
                 sleep(ticks * TICK_S)
             robot.telemetry()       # take what the ticks sent (the client keeps the newest)
         return emu.ticks - start
+
+    def idle_ticks(self, ticks):
+        """Emulator ticks from tick ``ticks`` until this script next has something to do:
+        the next command while it stands or holds, else 1 (an ``after`` runs every tick)."""
+        if self.after is None and self.phase in ("stand", "hold"):
+            return max(1, self._sent_ms + self.period_ms - ticks)
+        return 1
 
     def _event(self, what):
         self.log.append((self.ticks, what))
