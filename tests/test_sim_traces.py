@@ -61,7 +61,8 @@ class _Recorder:
         def telemetry(t):
             self.host.append(("tele", t.seq, t.tick, t.timestamp_us, int(t.mode), t.status,
                          t.last_cmd_seq, _f64(t.q), _f64(t.dq), _f64(t.current), _f64(t.tau),
-                         _f64(t.quat), _f64(t.gyro), _f64(t.accel), repr(sorted(t.link.items())),
+                         _f64(t.quat), _f64(t.gyro), _f64(t.accel),
+                         repr(sorted(t.link.items())),
                          t.tick_us_max, repr(t.feedback), t.dropped, t.nonfinite))
 
         def event(ev):
