@@ -205,35 +205,18 @@ def realtime(seconds, with_client):
 
 
 def realtime_baseline(seconds):
-    """The same 1 kHz sleep/yield schedule with no work at all: what the machine itself
-    does to a real-time loop (VM stalls, other processes), for comparison."""
-    from sim_hil import runner
-    perf = time.perf_counter
-    period = runner.TICK_S
-    spin = runner._SPIN_S
-    lat = []
-    missed = 0
-    t0 = perf()
-    k = 0
-    while perf() - t0 < seconds:
-        target = t0 + k * period
-        now = perf()
-        if now < target - spin:
-            time.sleep(target - now - spin)
-            now = perf()
-        while now < target:
-            time.sleep(0)
-            now = perf()
-        late = now - target
-        lat.append(late)
-        if late >= period:
-            skip = int(late / period)
-            missed += skip
-            k += skip
-        k += 1
-    lat.sort()
-    return {"ticks": len(lat), "missed_ticks": missed, "median_us": lat[len(lat) // 2] * 1e6,
-            "p99_us": _percentile(lat, 99) * 1e6, "max_us": lat[-1] * 1e6}
+    """The real-time loop's schedule (``SlotPacer`` at the emulator's 1 kHz) with no work
+    at all: what the machine itself does to a real-time loop (VM stalls, other processes),
+    for comparison."""
+    from firmware_py.boards._linux import SlotPacer
+    from sim_hil.runner import TICK_S
+    pacer = SlotPacer(TICK_S)
+    t0 = pacer.start()
+    while pacer.wait() - t0 < seconds:
+        pass
+    out = pacer.lateness.summary()
+    out["missed_ticks"] = pacer.missed
+    return out
 
 
 def profile_direct(seconds):
