@@ -21,9 +21,12 @@ place, and return integer bit masks for the Python policy around them.
 - ``pack_fields_into``, ``frame_into``: ``firmware_py.packing`` (host frames);
 - ``unstuff_frame_into``: ``protocol.framing`` (a whole host frame unstuffed and
   CRC-checked); ``unpack_f32le_into``, ``first_outside``: ``firmware_py.command_decoding``
-  (a motion command's float32 fields into arrays, its accept bounds in one pass).
+  (a motion command's float32 fields into arrays, its accept bounds in one pass);
+- ``stdin_read_into``: ``firmware_py.stdin_read`` (the bytes stdin has now, without
+  waiting: the MicroPython board's USB CDC host stream).
 """
-from firmware_py import actuator, c610, command_decoding, control, estimator, packing, safety
+from firmware_py import (actuator, c610, command_decoding, control, estimator, packing, safety,
+                         stdin_read)
 from protocol import framing
 
 try:
@@ -56,4 +59,5 @@ frame_into = _pick("frame_into", packing.frame_into)
 unstuff_frame_into = _pick("unstuff_frame_into", framing.unstuff_frame_into)
 unpack_f32le_into = _pick("unpack_f32le_into", command_decoding.unpack_f32le_into)
 first_outside = _pick("first_outside", command_decoding.first_outside)
+stdin_read_into = _pick("stdin_read_into", stdin_read.stdin_read_into)
 del _pick

@@ -11,6 +11,7 @@ import types
 import pytest
 
 import firmware_py.core  # noqa: F401  (import the core with the real shim before faking)
+from firmware_py import stdin_read
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FW = os.path.join(ROOT, "firmware_py")
@@ -487,8 +488,13 @@ def usb(mp_board, monkeypatch):
     port = UsbCdcFifo()
     stdin = types.SimpleNamespace(buffer=port, ready=port.ready)
     stdout = types.SimpleNamespace(buffer=port, ready=port.ready)
-    monkeypatch.setattr(mp_board, "sys", types.SimpleNamespace(stdin=stdin, stdout=stdout))
+    fake_sys = types.SimpleNamespace(stdin=stdin, stdout=stdout)
+    monkeypatch.setattr(mp_board, "sys", fake_sys)
     monkeypatch.setattr(mp_board, "select", FakeSelect)
+    # the reads go through the kernel's Python reference (CPython has no pupper_kernels)
+    assert mp_board.stdin_read_into is stdin_read.stdin_read_into
+    monkeypatch.setattr(stdin_read, "sys", fake_sys)
+    monkeypatch.setattr(stdin_read, "select", FakeSelect)
     calls = []
     monkeypatch.setattr(sys.modules["micropython"], "kbd_intr", calls.append)
     host = mp_board.UsbSerialHost()
@@ -526,6 +532,23 @@ def test_mp_usb_read_and_the_flash_escape(usb):
     with pytest.raises(KeyboardInterrupt):
         host.read()
     assert calls == [-1, 3]
+
+
+def test_stdin_read_into_takes_what_waits_without_blocking(usb):
+    """The kernel's reference (what a stock build runs; the C form makes the same calls):
+    at most max_n and len(buf) bytes, in order, one 1-byte readinto each (the fake
+    asserts none would block), 0 when nothing waits."""
+    _, port, _ = usb
+    buf = bytearray(8)
+    assert stdin_read.stdin_read_into(buf, 8) == 0 and port.reads == 0
+    port.rx.extend(b"\x7eabc\x03\r\x00")
+    assert stdin_read.stdin_read_into(buf, 3) == 3 and bytes(buf[:3]) == b"\x7eab"
+    assert port.reads == 3 and port.rx == bytearray(b"c\x03\r\x00")
+    assert stdin_read.stdin_read_into(buf, 100) == 4 and bytes(buf[:4]) == b"c\x03\r\x00"
+    assert stdin_read.stdin_read_into(buf, 8) == 0 and port.reads == 7
+    port.rx.extend(bytes(range(20)))
+    assert stdin_read.stdin_read_into(buf, 100) == 8 and bytes(buf) == bytes(range(8))
+    assert stdin_read.stdin_read_into(buf, -1) == 0 and len(port.rx) == 12
 
 
 class FakeUartDriver:

@@ -13,10 +13,12 @@
 #include <math.h>
 #include <string.h>
 
+#include "py/mphal.h"
 #include "py/obj.h"
 #include "py/objarray.h"
 #include "py/runtime.h"
 #include "py/smallint.h"
+#include "py/stream.h"
 
 #if !MICROPY_PY_BUILTINS_FLOAT || MICROPY_FLOAT_IMPL != MICROPY_FLOAT_IMPL_DOUBLE
 #error "pupper_kernels needs double-precision floats (MICROPY_FLOAT_IMPL_DOUBLE)"
@@ -1268,6 +1270,29 @@ static mp_obj_t pk_first_outside(size_t n_args, const mp_obj_t *args) {
 }
 static MP_DEFINE_CONST_FUN_OBJ_VAR_BETWEEN(pk_first_outside_obj, 4, 4, pk_first_outside);
 
+// ---- host stream -------------------------------------------------------------------
+
+// stdin_read_into(buf, max_n): the bytes stdin has now into buf[0:n], at most max_n (and
+// len(buf)), without waiting; returns n (stdin_read.stdin_read_into). The same two calls
+// per byte as sys.stdin's poll and buffer.readinto make (the port's HAL: on mimxrt the
+// USB CDC ring buffer, which the receive callback fills after taking out the interrupt
+// character; on the qemu board its UART), without the interpreter in between.
+static mp_obj_t pk_stdin_read_into(mp_obj_t buf_in, mp_obj_t max_n_in) {
+    mp_buffer_info_t info;
+    mp_get_buffer_raise(buf_in, &info, MP_BUFFER_WRITE);
+    mp_int_t cap = mp_obj_get_int(max_n_in);
+    if (cap > (mp_int_t)info.len) {
+        cap = (mp_int_t)info.len;
+    }
+    byte *out = info.buf;
+    mp_int_t n = 0;
+    while (n < cap && (mp_hal_stdio_poll(MP_STREAM_POLL_RD) & MP_STREAM_POLL_RD)) {
+        out[n++] = (byte)mp_hal_stdin_rx_chr();
+    }
+    return MP_OBJ_NEW_SMALL_INT(n);
+}
+static MP_DEFINE_CONST_FUN_OBJ_2(pk_stdin_read_into_obj, pk_stdin_read_into);
+
 // ---- the module --------------------------------------------------------------------
 
 static const mp_rom_map_elem_t pk_globals_table[] = {
@@ -1288,6 +1313,7 @@ static const mp_rom_map_elem_t pk_globals_table[] = {
     { MP_ROM_QSTR(MP_QSTR_unstuff_frame_into), MP_ROM_PTR(&pk_unstuff_frame_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_unpack_f32le_into), MP_ROM_PTR(&pk_unpack_f32le_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_first_outside), MP_ROM_PTR(&pk_first_outside_obj) },
+    { MP_ROM_QSTR(MP_QSTR_stdin_read_into), MP_ROM_PTR(&pk_stdin_read_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_pack_fields_into), MP_ROM_PTR(&pk_pack_fields_into_obj) },
     { MP_ROM_QSTR(MP_QSTR_frame_into), MP_ROM_PTR(&pk_frame_into_obj) },
 };

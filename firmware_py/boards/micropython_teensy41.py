@@ -35,11 +35,14 @@ MicroPython release for the mimxrt port yet: it needs a build of MicroPython mas
   (``micropython.kbd_intr(-1)``: frames contain 0x03); ``pupper flash`` gets back to the
   REPL with the sequence ``EscapeSequence`` recognises (``\\r\\x03``, a pause, ``\\x03``):
   ``read`` then re-enables Ctrl-C and raises KeyboardInterrupt out of the loop. Reads
-  poll ``sys.stdin`` per byte (its only non-blocking form: ``stdin.buffer.read`` blocks
-  until it has all it was asked for) and take the bytes into a preallocated buffer, up
-  to ``max_read`` per call: about 1,100 instructions per byte on a Cortex-M7, so a
-  249-byte CARTESIAN command costs ~270,000 (docs/firmware.md); the UART host reads
-  whole chunks. Writes go to ``sys.stdout.buffer`` only while ``select.poll``
+  take the bytes stdin has now into a preallocated buffer, up to ``max_read`` per call,
+  with ``kernels.stdin_read_into`` (stdin has no count and no non-blocking block read:
+  ``stdin.buffer.read`` blocks until it has all it was asked for): the C kernel makes
+  one ``mp_hal_stdio_poll`` and one ``mp_hal_stdin_rx_chr`` per byte, the Python
+  reference (a stock build) one ``select.poll`` and one 1-byte ``readinto``
+  (docs/firmware.md gives the cost of both). Ctrl-C is not bypassed: on mimxrt the
+  interrupt character is taken out in the USB receive callback, before the ring buffer
+  either form reads. The UART host reads whole chunks. Writes go to ``sys.stdout.buffer`` only while ``select.poll``
   reports it writable (POLLOUT: at least one byte free in the 512 B transmit FIFO);
   otherwise the whole frame is skipped and counted in ``tx_dropped``. POLLOUT does not
   promise room for the whole frame: a host that keeps the port open without reading can
@@ -79,6 +82,7 @@ import micropython
 from firmware_py.boards._teensy41_common import (  # noqa: F401  (re-exported)
     TICKS_MASK, Board, BoardError, EscapeSequence, FileStore, FrameRing, Mpu6050Base,
     elapsed)
+from firmware_py.kernels import stdin_read_into
 
 # machine.CAN constants (extmod/machine_can_port.h), used when a driver lacks the names
 _STATE_BUS_OFF = 4
@@ -193,43 +197,16 @@ class UsbSerialHost:
 
     def __init__(self, max_read=512):
         micropython.kbd_intr(-1)
-        self._in = sys.stdin.buffer
         self._out = sys.stdout.buffer
-        self._poll_in = select.poll()
-        self._poll_in.register(sys.stdin, select.POLLIN)
-        self._ipoll_in = self._poll_in.ipoll
-        self._readinto = self._in.readinto
         self._poll_out = select.poll()
         self._poll_out.register(sys.stdout, select.POLLOUT)
         self._buf = bytearray(max_read)
         self._mv = memoryview(self._buf)
-        self._one = bytearray(1)
         self.escape = EscapeSequence()
         self.tx_dropped = 0
 
-    @micropython.native
-    def _take_waiting(self):
-        """Move the bytes stdin has into the buffer, one poll and one 1-byte readinto per
-        byte (stdin has no count and no non-blocking block read); returns how many."""
-        buf = self._buf
-        one = self._one
-        rd = self._readinto
-        ipoll = self._ipoll_in
-        cap = len(buf)
-        n = 0
-        while n < cap:
-            for _ in ipoll(0):
-                break
-            else:
-                break                     # nothing waiting
-            if not rd(one):
-                break
-            buf[n] = one[0]
-            n += 1
-        return n
-
     def read(self):
-        n = self._take_waiting()
+        n = stdin_read_into(self._buf, len(self._buf))
         if n == 0:
             return None
         if self.escape.feed(self._buf, n, time.ticks_ms()):
