@@ -336,6 +336,60 @@ def test_qemu_image_runs_the_c_kernels(qemu_image):
     assert "NATIVE True True" in text, text
 
 
+_STDIN_SCRIPT = """import select, sys
+import firmware_py.kernels as k
+read_into = k.stdin_read_into
+print('PICKED', read_into is k.native.stdin_read_into)
+buf = bytearray(64)
+buf[0] = 0xAA
+print('EMPTY', read_into(buf, 512), buf[0])       # nothing sent: must return, not wait
+poller = select.poll()
+poller.register(sys.stdin, select.POLLIN)
+print('READY')
+while not poller.poll(0):
+    pass
+print('CAP0', read_into(buf, 0))                  # a byte waits: max_n 0 takes nothing
+got = bytearray()
+sizes = []
+limits = (3, 512)                                 # max_n, then len(buf) is the cap
+for i in range(200000):
+    n = read_into(buf, limits[len(sizes) & 1])
+    if n:
+        sizes.append(n)
+        got.extend(buf[0:n])
+        if len(got) >= 256:
+            break
+print('GOT', bytes(got).hex(), 'CALLS', len(sizes), 'MAX3', max(sizes[0::2]),
+      'MAX64', max(sizes[1::2]))
+print('AFTER', read_into(buf, 512))
+"""
+
+
+def test_qemu_stdin_read_into_takes_the_waiting_bytes_without_waiting(qemu_image):
+    """pupper_kernels.stdin_read_into on the board's stdin (the qemu board's UART): 0 and
+    no wait when nothing is there, every byte value (0x03 and CR included: no Ctrl-C or
+    newline handling) in order, at most max_n and len(buf) per call, and several bytes
+    per call as they come (the emulated UART holds one byte at a time, so qemu delivers
+    the stream byte by byte while the call runs)."""
+    out, _ = qemu_image
+    with mpbuild.QemuBoard(out, icount=True, timeout_s=120) as board:
+        board._write(_STDIN_SCRIPT.encode() + b"\x04")
+        board._read_until(b"OK", 30.0, "the raw REPL's OK")
+        head = board._read_until(b"READY", 60.0, "READY").decode()
+        board._write(bytes(range(256)))
+        text = board._read_until(b"\x04", 120.0, "the script's output").decode()
+        err = board._read_until(b"\x04>", 30.0, "the script's errors").decode()
+    assert err[:-2].strip() == "", err
+    assert "PICKED True" in head and "EMPTY 0 170" in head, head
+    assert "CAP0 0" in text, text
+    m = re.search(r"GOT ([0-9a-f]+) CALLS (\d+) MAX3 (\d+) MAX64 (\d+)", text)
+    assert m is not None, text
+    assert bytes.fromhex(m.group(1)) == bytes(range(256))
+    assert int(m.group(3)) <= 3 and int(m.group(4)) <= 64
+    assert int(m.group(2)) < 256 and int(m.group(4)) > 3      # block reads
+    assert "AFTER 0" in text, text
+
+
 # ---- the portable tests on the emulated Cortex-M7 ----
 
 # A littlefs filesystem in RAM mounted at / (the tests' /tmp and the golden vectors).
