@@ -15,11 +15,10 @@ import errno
 import math
 import os
 import random
-import stat
 import threading
 import time
-import tty
 
+from firmware_py.boards import _linux
 from firmware_py.boards._whole_frames import WholeFrameWriter, frame_end
 from sim_hil.errors import SimError
 
@@ -236,15 +235,7 @@ class PtyLink(Link):
 
     def __init__(self, seed=0, pending_limit=4096):
         Link.__init__(self, seed)
-        self._master, self._slave = os.openpty()
-        try:
-            tty.setraw(self._slave)
-            self.path = os.ttyname(self._slave)
-            os.chmod(self.path, stat.S_IRUSR | stat.S_IWUSR)
-            os.set_blocking(self._master, False)
-        except Exception:
-            self.close()
-            raise
+        self._master, self._slave, self.path = _linux.open_raw_pty()
         self._closed = False
         self._writer = WholeFrameWriter(self._write_master, pending_limit)
         self.firmware = _FirmwareSide(self)
@@ -255,14 +246,7 @@ class PtyLink(Link):
 
     def _write_master(self, data):
         """The writer's sink: what the pty master takes now (0 when full or no reader)."""
-        try:
-            return os.write(self._master, data)
-        except (BlockingIOError, InterruptedError):
-            return 0
-        except OSError as e:
-            if e.errno in (errno.EAGAIN, errno.EIO):
-                return 0
-            raise
+        return _linux.write_pty_master(self._master, data)
 
     def _fw_read(self):
         if self._closed:

@@ -46,11 +46,10 @@ import collections
 import errno
 import os
 import select
-import stat
 import threading
 import time
-import tty
 
+from firmware_py.boards import _linux
 from sim_hil import canbus
 from sim_hil.errors import SimError
 
@@ -303,15 +302,7 @@ class SlcanPort:
     def __init__(self, bus, index, bus_bitrate_bps=1000000, pending_limit=4096):
         self.bus = bus
         self.index = index
-        self._master, self._slave = os.openpty()
-        try:
-            tty.setraw(self._slave)
-            self.path = os.ttyname(self._slave)
-            os.chmod(self.path, stat.S_IRUSR | stat.S_IWUSR)
-            os.set_blocking(self._master, False)
-        except Exception:
-            self.close()
-            raise
+        self._master, self._slave, self.path = _linux.open_raw_pty()
         self.device = SlcanDevice(bus_bitrate_bps, serial_number="PU%d%d" % (bus, index))
         self.splitter = LineSplitter()
         self.pending_limit = int(pending_limit)
@@ -325,14 +316,7 @@ class SlcanPort:
         return self._master
 
     def _write_master(self, data):
-        try:
-            return os.write(self._master, data)
-        except (BlockingIOError, InterruptedError):
-            return 0
-        except OSError as e:
-            if e.errno in (errno.EAGAIN, errno.EIO):
-                return 0
-            raise
+        return _linux.write_pty_master(self._master, data)
 
     def write(self, data, lines=1):
         """Write ``data`` (``lines`` whole lines) for the tool, or queue it behind what

@@ -20,10 +20,13 @@ image (Linux and CPython only: ctypes, os.sched_*).
 import array
 import ctypes
 import ctypes.util
+import errno
 import math
 import os
+import stat
 import struct
 import time
+import tty
 import weakref
 
 FIFO_PRIORITY = 10          # SCHED_FIFO priority asked for by the real-time thread
@@ -432,3 +435,33 @@ if __name__ == "__main__":
     if len(sys.argv) != 3 or sys.argv[1] != "--log-child":
         sys.exit("usage: python -m firmware_py.boards._linux --log-child PATH (started by CanLog)")
     sys.exit(_log_child(sys.argv[2], sys.stdin.buffer, sys.stdout.buffer))
+
+
+def open_raw_pty():
+    """A pty for a serial endpoint: (master, slave, path). The slave is raw and mode 0600
+    and stays open with the caller (so clients can come and go); the master is
+    non-blocking. Both are closed if setting them up fails."""
+    master, slave = os.openpty()
+    try:
+        tty.setraw(slave)
+        path = os.ttyname(slave)
+        os.chmod(path, stat.S_IRUSR | stat.S_IWUSR)
+        os.set_blocking(master, False)
+    except Exception:
+        os.close(master)
+        os.close(slave)
+        raise
+    return master, slave, path
+
+
+def write_pty_master(fd, data):
+    """``os.write`` to a non-blocking pty master: the bytes it took, 0 when it is full or
+    no client has the slave open (EAGAIN, EIO); other errors raise."""
+    try:
+        return os.write(fd, data)
+    except (BlockingIOError, InterruptedError):
+        return 0
+    except OSError as e:
+        if e.errno in (errno.EAGAIN, errno.EIO):
+            return 0
+        raise

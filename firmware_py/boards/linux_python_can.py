@@ -36,10 +36,8 @@ is the only firmware module that imports python-can (``can``).
 import ctypes
 import errno
 import os
-import stat
 import sys
 import time
-import tty
 
 import can
 
@@ -273,15 +271,7 @@ class PtyHost:
     cannot)."""
 
     def __init__(self, pending_limit=4096):
-        self._master, self._slave = os.openpty()
-        try:
-            tty.setraw(self._slave)
-            self.path = os.ttyname(self._slave)
-            os.chmod(self.path, stat.S_IRUSR | stat.S_IWUSR)
-            os.set_blocking(self._master, False)
-        except Exception:
-            self.close()
-            raise
+        self._master, self._slave, self.path = _linux.open_raw_pty()
         self._writer = WholeFrameWriter(self._sink, pending_limit)
         self.watch = _linux.PtyClientWatch(self.path)
         self.connected = self.watch.connected if self.watch.available else None
@@ -289,14 +279,7 @@ class PtyHost:
         self.bytes_out = 0
 
     def _sink(self, data):
-        try:
-            return os.write(self._master, data)
-        except (BlockingIOError, InterruptedError):
-            return 0
-        except OSError as e:
-            if e.errno in (errno.EAGAIN, errno.EIO):
-                return 0
-            raise
+        return _linux.write_pty_master(self._master, data)
 
     @property
     def frames_dropped(self):
